@@ -1,0 +1,123 @@
+//! `objloc bench-bandwidth`: what an object set costs on the wire in each
+//! codec, beside the paper's 13 B/object and a raw scan.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use objloc_core::codec::{encode, Codec, CompactParams};
+use objloc_core::io::Dataset;
+use serde_json::json;
+
+/// Arguments of `objloc bench-bandwidth`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Dataset folder (frames/NNNNNN.csv).
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Folder of raw KITTI scans (.bin) to size a raw scan; the paper's
+    /// 120k points × 12 B is used otherwise.
+    #[arg(long)]
+    scans: Option<PathBuf>,
+    /// Write the results as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+const PAPER_RAW_SCAN_BYTES: f64 = 120_000.0 * 12.0;
+
+/// Runs `objloc bench-bandwidth`.
+pub fn run(args: Args) -> Result<()> {
+    let frames = Dataset::read_all_frames(&args.dataset)?;
+    if frames.is_empty() {
+        bail!("{}: no frames/NNNNNN.csv", args.dataset.display());
+    }
+    let compact = Codec::Compact(CompactParams::default());
+    let names = [
+        "wire13",
+        "compact",
+        "wire13+zstd",
+        "wire13+gzip",
+        "compact+zstd",
+    ];
+    let mut totals = [0usize; 5];
+    let mut objects = 0usize;
+    let mut max_objects = 0usize;
+    for set in frames.values() {
+        let w13 = encode(set, Codec::Wire13)?;
+        let c = encode(set, compact)?;
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+        gz.write_all(&w13)?;
+        let sizes = [
+            w13.len(),
+            c.len(),
+            zstd::encode_all(&w13[..], 19)?.len(),
+            gz.finish()?.len(),
+            zstd::encode_all(&c[..], 19)?.len(),
+        ];
+        for (t, s) in totals.iter_mut().zip(sizes) {
+            *t += s;
+        }
+        objects += set.len();
+        max_objects = max_objects.max(set.len());
+    }
+    let (raw_mean, raw_what) = match &args.scans {
+        Some(dir) => {
+            let sizes: Vec<u64> = std::fs::read_dir(dir)?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|e| e == "bin"))
+                .filter_map(|p| std::fs::metadata(p).ok().map(|m| m.len()))
+                .collect();
+            if sizes.is_empty() {
+                bail!("{}: no .bin scans", dir.display());
+            }
+            (
+                sizes.iter().sum::<u64>() as f64 / sizes.len() as f64,
+                "KITTI .bin as stored (16 B/point with remission)",
+            )
+        }
+        None => (
+            PAPER_RAW_SCAN_BYTES,
+            "the paper's reference: 120k points × 12 B (no .bin given)",
+        ),
+    };
+    let scans = frames.len();
+    let mean_objects = objects as f64 / scans as f64;
+    println!("{scans} scans, {mean_objects:.1} objects/scan on average ({max_objects} at most)");
+    println!(
+        "{:<14} {:>10} {:>12} {:>10}",
+        "codec", "B/object", "B/scan", "vs raw"
+    );
+    let mut codecs = serde_json::Map::new();
+    for (name, total) in names.iter().zip(totals) {
+        let per_object = total as f64 / objects.max(1) as f64;
+        let per_scan = total as f64 / scans as f64;
+        println!(
+            "{name:<14} {per_object:>10.2} {per_scan:>12.0} {:>9.0}×",
+            raw_mean / per_scan
+        );
+        codecs.insert(
+            (*name).into(),
+            json!({"bytes_per_object": per_object, "bytes_per_scan_mean": per_scan}),
+        );
+    }
+    println!(
+        "{:<14} {:>10} {:>12.0}   (the paper's 13 B/object, no header)",
+        "paper",
+        13,
+        13.0 * mean_objects
+    );
+    println!(
+        "{:<14} {:>10} {:>12.0}   ({raw_what})",
+        "raw scan", "", raw_mean
+    );
+    if let Some(path) = &args.json {
+        let v = json!({
+            "scans": scans, "objects_per_scan_mean": mean_objects, "objects_per_scan_max": max_objects,
+            "codecs": codecs, "raw_scan_bytes_mean": raw_mean, "raw_scan_bytes_what": raw_what,
+            "paper_bytes_per_object": 13,
+        });
+        crate::write_json(path, &v)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,341 @@
+//! `objloc eval`: registration measured the paper's way on a dataset folder
+//! (contract in `DESIGN.md`): seeded random yaw per query, optional
+//! degradation, RR at three thresholds in 3-D and in the plane, latency on
+//! one thread.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::ValueEnum;
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
+use objloc_core::degrade::Degrade;
+use objloc_core::io::Dataset;
+use objloc_core::metrics::{median, percentile, pose_error, recall, PoseError, THRESHOLDS};
+use objloc_core::registration::{
+    register, Estimator, GeometricMatcher, Matcher, PreparedSet, RegistrationParams,
+};
+use objloc_core::{ClassFilter, Pose};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde_json::json;
+
+use crate::ClassesArg;
+
+/// Which matcher proposes correspondences.
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+pub enum MatcherArg {
+    /// Learning-free: signatures + consistency graph + maximum clique.
+    Geometric,
+    /// The paper's learned matcher (ONNX).
+    Learned,
+    /// Learned correspondences checked by the geometric consistency graph.
+    Hybrid,
+}
+
+/// Initial-pose estimator.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum EstimatorArg {
+    /// Weighted SVD.
+    Svd,
+    /// RANSAC then SVD on the inliers.
+    Ransac,
+}
+
+/// Arguments of `objloc eval`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Dataset folder: frames/NNNNNN.csv and pair files.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Pair file, relative to the dataset folder.
+    #[arg(long, default_value = "pairs.csv")]
+    pairs: PathBuf,
+    /// Matcher.
+    #[arg(long, value_enum, default_value = "geometric")]
+    matcher: MatcherArg,
+    /// Initial-pose estimator.
+    #[arg(long, value_enum, default_value = "svd")]
+    estimator: EstimatorArg,
+    /// Classes kept in both sets.
+    #[arg(long, value_enum, default_value = "all")]
+    classes: ClassesArg,
+    /// Seed of all randomness (each pair derives its own from seed and index).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Evaluate only the first N pairs.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Corrupt each query: dropout=…,jitter_m=…,spurious=…,class_flip=… (any subset).
+    #[arg(long)]
+    degrade: Option<String>,
+    /// Keep queries in their own frame (no random yaw).
+    #[arg(long)]
+    no_perturb: bool,
+    /// Worker threads across pairs (timings are per registration either way).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// ICP in 4 DoF (yaw, x, y, z) instead of 6.
+    #[arg(long)]
+    planar_icp: bool,
+    /// Draw the error CDFs to this PNG.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Write the results as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// One evaluated pair.
+pub struct PairResult {
+    /// Localised or not.
+    pub localised: bool,
+    /// Reason kind when not localised.
+    pub reason: Option<String>,
+    /// Error of the reported (or best, when not localised) pose.
+    pub error: Option<PoseError>,
+    /// Query prepare + register, ms.
+    pub ms: f64,
+}
+
+fn yaw_pose(yaw: f64) -> Pose {
+    Pose::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+    )
+}
+
+/// Runs `objloc eval`.
+pub fn run(args: Args) -> Result<()> {
+    let matcher: Box<dyn Matcher> = match args.matcher {
+        MatcherArg::Geometric => Box::new(GeometricMatcher::default()),
+        MatcherArg::Learned | MatcherArg::Hybrid => {
+            bail!(
+                "the {:?} matcher is not in this build yet: only --matcher geometric is available",
+                args.matcher
+            )
+        }
+    };
+    let degrade = args
+        .degrade
+        .as_deref()
+        .map(Degrade::parse)
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
+    let dataset = Dataset::open(&args.dataset, &args.pairs)?;
+    let filter: ClassFilter = args.classes.into();
+    let mut params = RegistrationParams::default();
+    params.estimator = match args.estimator {
+        EstimatorArg::Svd => Estimator::Svd,
+        EstimatorArg::Ransac => Estimator::Ransac,
+    };
+    params.icp.planar = args.planar_icp;
+    let pairs: Vec<_> = dataset
+        .pairs
+        .iter()
+        .enumerate()
+        .take(args.limit.unwrap_or(usize::MAX))
+        .collect();
+    if pairs.is_empty() {
+        bail!("{}: no pairs", args.pairs.display());
+    }
+    let maps: BTreeMap<u32, PreparedSet> = dataset
+        .frames
+        .iter()
+        .map(|(f, s)| (*f, PreparedSet::new(&s.filtered(filter))))
+        .collect();
+
+    let bar = ProgressBar::new(pairs.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} pairs, {eta} left")
+            .expect("static template"),
+    );
+    bar.set_message(format!("eval {}", dataset.pairs_file));
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.max(1))
+        .build()
+        .context("thread pool")?;
+    let started = Instant::now();
+    let results: Vec<PairResult> = pool.install(|| {
+        pairs
+            .par_iter()
+            .map(|(index, pair)| {
+                let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
+                rng.set_stream(*index as u64);
+                let yaw = if args.no_perturb {
+                    0.0
+                } else {
+                    rng.random_range(-std::f64::consts::PI..std::f64::consts::PI)
+                };
+                let t_perturbed_from_que = yaw_pose(yaw);
+                let mut query = dataset.frames[&pair.que_frame]
+                    .filtered(filter)
+                    .transformed(&t_perturbed_from_que);
+                if let Some(d) = &degrade {
+                    query = d.apply(&query, &mut rng);
+                }
+                let truth = pair.t_src_from_que * t_perturbed_from_que.inverse();
+                let mut p = params.clone();
+                p.seed = rng.random();
+                let t = Instant::now();
+                let q = PreparedSet::new(&query);
+                let reg = register(&q, &maps[&pair.src_frame], matcher.as_ref(), &p);
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                bar.inc(1);
+                PairResult {
+                    localised: reg.is_localised(),
+                    reason: reg.not_localised.as_ref().map(reason_kind),
+                    error: reg.t_map_from_query.map(|e| pose_error(&e, &truth)),
+                    ms,
+                }
+            })
+            .collect()
+    });
+    bar.finish_and_clear();
+    let wall_s = started.elapsed().as_secs_f64();
+    let summary = summarise(&args, &dataset, filter, &results, degrade, wall_s);
+    print_table(&summary);
+    if let Some(path) = &args.plot {
+        let localised: Vec<PoseError> = results
+            .iter()
+            .filter(|r| r.localised)
+            .filter_map(|r| r.error)
+            .collect();
+        crate::plot::error_cdfs(
+            path,
+            &localised,
+            results.len(),
+            &format!(
+                "{} · {}",
+                summary["dataset"].as_str().unwrap_or(""),
+                dataset.pairs_file
+            ),
+        )?;
+        println!("plot: {}", path.display());
+    }
+    if let Some(path) = &args.json {
+        crate::write_json(path, &summary)?;
+    }
+    Ok(())
+}
+
+fn reason_kind(r: &objloc_core::registration::NotLocalised) -> String {
+    serde_json::to_value(r)
+        .ok()
+        .and_then(|v| v["kind"].as_str().map(String::from))
+        .unwrap_or_default()
+}
+
+fn summarise(
+    args: &Args,
+    dataset: &Dataset,
+    filter: ClassFilter,
+    results: &[PairResult],
+    degrade: Option<Degrade>,
+    wall_s: f64,
+) -> serde_json::Value {
+    let localised: Vec<PoseError> = results
+        .iter()
+        .filter(|r| r.localised)
+        .filter_map(|r| r.error)
+        .collect();
+    let wrong_confident = localised.iter().filter(|e| !e.within_3d(2.0, 5.0)).count();
+    let total = results.len();
+    let rr = |planar: bool| {
+        let r = recall(&localised, total, planar);
+        let mut m = serde_json::Map::new();
+        for (v, (_, _, key)) in r.iter().zip(THRESHOLDS) {
+            m.insert(key.into(), json!((v * 100.0).round() / 100.0));
+        }
+        serde_json::Value::Object(m)
+    };
+    let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
+    for r in results.iter().filter_map(|r| r.reason.clone()) {
+        *reasons.entry(r).or_default() += 1;
+    }
+    let ms: Vec<f64> = results.iter().map(|r| r.ms).collect();
+    let name = args
+        .dataset
+        .canonicalize()
+        .ok()
+        .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .unwrap_or_else(|| args.dataset.display().to_string());
+    json!({
+        "dataset": name,
+        "pairs_file": dataset.pairs_file,
+        "matcher": format!("{:?}", args.matcher).to_lowercase(),
+        "estimator": format!("{:?}", args.estimator).to_lowercase(),
+        "classes": filter.as_str(),
+        "degrade": degrade.map(|d| serde_json::to_value(d).unwrap_or_default()),
+        "perturb_yaw": !args.no_perturb,
+        "planar_icp": args.planar_icp,
+        "seed": args.seed,
+        "pairs": total,
+        "localised": localised.len(),
+        "not_localised": total - localised.len(),
+        "not_localised_by_reason": reasons,
+        "wrong_confident": wrong_confident,
+        "rr": {"3d": rr(false), "planar": rr(true)},
+        "rte_m_median": median(&localised.iter().map(|e| e.rte_3d_m).collect::<Vec<_>>()),
+        "rre_deg_median": median(&localised.iter().map(|e| e.rre_3d_deg).collect::<Vec<_>>()),
+        "rte_planar_m_median": median(&localised.iter().map(|e| e.rte_planar_m).collect::<Vec<_>>()),
+        "rre_yaw_deg_median": median(&localised.iter().map(|e| e.rre_yaw_deg).collect::<Vec<_>>()),
+        "ms_per_pair_median": median(&ms),
+        "ms_per_pair_p99": percentile(&ms, 99.0),
+        "ms_per_pair_max": ms.iter().copied().fold(0.0, f64::max),
+        "threads": args.threads,
+        "wall_s": wall_s,
+    })
+}
+
+fn print_table(s: &serde_json::Value) {
+    println!(
+        "{} / {}: {} pairs, matcher {}, estimator {}, classes {}{}",
+        s["dataset"].as_str().unwrap_or(""),
+        s["pairs_file"].as_str().unwrap_or(""),
+        s["pairs"],
+        s["matcher"].as_str().unwrap_or(""),
+        s["estimator"].as_str().unwrap_or(""),
+        s["classes"].as_str().unwrap_or(""),
+        if s["degrade"].is_null() {
+            String::new()
+        } else {
+            format!(", degraded {}", s["degrade"])
+        },
+    );
+    println!(
+        "{:<28} {:>10} {:>10} {:>10}",
+        "registration recall (%)", "0.3m/1°", "0.5m/5°", "2m/5°"
+    );
+    for (label, key) in [("objloc 3-D", "3d"), ("objloc planar (x,y; yaw)", "planar")] {
+        let r = &s["rr"][key];
+        println!(
+            "{label:<28} {:>10} {:>10} {:>10}",
+            r["0.3m_1deg"], r["0.5m_5deg"], r["2m_5deg"]
+        );
+    }
+    println!(
+        "{:<28} {:>10} {:>10} {:>10}",
+        "paper (KITTI 08 revisits)", 87.5, 99.8, "—"
+    );
+    println!(
+        "localised {} · not localised {} {} · wrong-confident {}",
+        s["localised"], s["not_localised"], s["not_localised_by_reason"], s["wrong_confident"]
+    );
+    println!(
+        "median RTE {:.3} m (planar {:.3}) · RRE {:.3}° (yaw {:.3}°)",
+        s["rte_m_median"].as_f64().unwrap_or(f64::NAN),
+        s["rte_planar_m_median"].as_f64().unwrap_or(f64::NAN),
+        s["rre_deg_median"].as_f64().unwrap_or(f64::NAN),
+        s["rre_yaw_deg_median"].as_f64().unwrap_or(f64::NAN),
+    );
+    println!(
+        "ms/pair (one registration, one thread): median {:.3} · p99 {:.3} · max {:.3}   (paper: 20 ms)",
+        s["ms_per_pair_median"].as_f64().unwrap_or(f64::NAN),
+        s["ms_per_pair_p99"].as_f64().unwrap_or(f64::NAN),
+        s["ms_per_pair_max"].as_f64().unwrap_or(f64::NAN),
+    );
+}

@@ -1,0 +1,99 @@
+//! `objloc`: the command-line client — extract objects from scans, measure
+//! bandwidth, evaluate registration on real revisits.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+mod bandwidth;
+mod eval;
+mod extract;
+mod plot;
+mod register_scans;
+
+/// Which classes a run keeps.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum ClassesArg {
+    /// The paper's static set (sidewalk, building, fence, vegetation, trunk, pole, traffic-sign).
+    Static,
+    /// Every class.
+    All,
+}
+
+impl From<ClassesArg> for objloc_core::ClassFilter {
+    fn from(c: ClassesArg) -> Self {
+        match c {
+            ClassesArg::Static => objloc_core::ClassFilter::Static,
+            ClassesArg::All => objloc_core::ClassFilter::All,
+        }
+    }
+}
+
+/// How `.label` values are read.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum LabelFormatArg {
+    /// Raw SemanticKITTI ids if any value exceeds 18, training ids otherwise.
+    Auto,
+    /// Raw SemanticKITTI ids (lower 16 bits).
+    Raw,
+    /// 0–18 training ids (network predictions).
+    Train,
+}
+
+impl From<LabelFormatArg> for objloc_core::io::LabelFormat {
+    fn from(f: LabelFormatArg) -> Self {
+        match f {
+            LabelFormatArg::Auto => objloc_core::io::LabelFormat::Auto,
+            LabelFormatArg::Raw => objloc_core::io::LabelFormat::Raw,
+            LabelFormatArg::Train => objloc_core::io::LabelFormat::Train,
+        }
+    }
+}
+
+#[derive(Parser)]
+#[command(
+    name = "objloc",
+    version,
+    about = "Compact object-centric LiDAR localisation: client and tools"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Extract objects from a labelled scan and write them (.csv, .ol13 wire13, .olc compact).
+    Extract(extract::Args),
+    /// Bytes per object and per scan for each codec over a dataset's frames.
+    BenchBandwidth(bandwidth::Args),
+    /// Evaluate registration on the pairs of a dataset folder (the paper's metrics).
+    Eval(eval::Args),
+    /// Extract two labelled scans, check centroid agreement under ground truth, register them.
+    RegisterScans(register_scans::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Extract(a) => extract::run(a),
+        Command::BenchBandwidth(a) => bandwidth::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::RegisterScans(a) => register_scans::run(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Writes `value` as pretty JSON to `path`.
+pub fn write_json(path: &PathBuf, value: &serde_json::Value) -> anyhow::Result<()> {
+    use anyhow::Context;
+    std::fs::write(path, serde_json::to_string_pretty(value)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))
+}

@@ -1,0 +1,105 @@
+//! Error CDFs as PNG (plotters, bitmap backend, DejaVu Sans bundled — no
+//! system fonts needed).
+
+use std::path::Path;
+use std::sync::Once;
+
+use anyhow::{anyhow, Result};
+use objloc_core::metrics::PoseError;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        let _ = plotters::style::register_font(
+            "sans-serif",
+            FontStyle::Normal,
+            dejavu::sans::regular(),
+        );
+    });
+}
+
+fn cdf(values: &mut [f64], total: usize) -> Vec<(f64, f64)> {
+    values.sort_by(f64::total_cmp);
+    values
+        .iter()
+        .enumerate()
+        .map(|(i, v)| (*v, 100.0 * (i + 1) as f64 / total.max(1) as f64))
+        .collect()
+}
+
+/// Two panels — translation and rotation error CDFs, 3-D and planar — with
+/// the paper's thresholds marked. Curves reach the localised share of `total`.
+///
+/// # Errors
+/// When the PNG cannot be drawn or written.
+pub fn error_cdfs(path: &Path, errors: &[PoseError], total: usize, title: &str) -> Result<()> {
+    register_font();
+    let root = BitMapBackend::new(path, (1200, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let root = root
+        .titled(title, ("sans-serif", 22))
+        .map_err(|e| anyhow!("{e}"))?;
+    let panels = root.split_evenly((1, 2));
+    let series = [
+        (
+            "translation error (m)",
+            2.5,
+            [0.3, 0.5, 2.0],
+            errors.iter().map(|e| e.rte_3d_m).collect::<Vec<_>>(),
+            errors.iter().map(|e| e.rte_planar_m).collect::<Vec<_>>(),
+        ),
+        (
+            "rotation error (°)",
+            6.0,
+            [1.0, 5.0, 5.0],
+            errors.iter().map(|e| e.rre_3d_deg).collect(),
+            errors.iter().map(|e| e.rre_yaw_deg).collect(),
+        ),
+    ];
+    for (panel, (label, xmax, marks, mut full, mut planar)) in panels.iter().zip(series) {
+        let mut chart = ChartBuilder::on(panel)
+            .margin(15)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..xmax, 0.0..100.0)
+            .map_err(|e| anyhow!("{e}"))?;
+        chart
+            .configure_mesh()
+            .x_desc(label)
+            .y_desc("pairs (%)")
+            .draw()
+            .map_err(|e| anyhow!("{e}"))?;
+        for m in marks {
+            chart
+                .draw_series(LineSeries::new([(m, 0.0), (m, 100.0)], BLACK.mix(0.3)))
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+        chart
+            .draw_series(LineSeries::new(cdf(&mut full, total), BLUE.stroke_width(2)))
+            .map_err(|e| anyhow!("{e}"))?
+            .label("3-D")
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE.stroke_width(2)));
+        chart
+            .draw_series(LineSeries::new(
+                cdf(&mut planar, total),
+                RED.stroke_width(2),
+            ))
+            .map_err(|e| anyhow!("{e}"))?
+            .label(if label.starts_with("translation") {
+                "planar (x, y)"
+            } else {
+                "yaw"
+            })
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], RED.stroke_width(2)));
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| anyhow!("{e}"))?;
+    }
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}

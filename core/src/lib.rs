@@ -1,0 +1,16 @@
+//! objloc-core: the pure heart of objloc — object model, readers, extraction,
+//! codecs and registration. No async runtime, transport, storage or ONNX
+//! Runtime here (`cargo tree -p objloc-core` shows it).
+
+pub mod class;
+pub mod codec;
+pub mod dbscan;
+pub mod extract;
+pub mod io;
+pub mod object;
+
+pub use class::{Class, ClassFilter, LABEL_SET_VERSION};
+pub use object::{Object, ObjectSet, Pose};
+pub mod degrade;
+pub mod metrics;
+pub mod registration;

@@ -1,0 +1,186 @@
+//! The learning-free matcher: same-class candidates, pruned by neighbourhood
+//! signatures, joined in a pairwise-consistency graph, and the largest
+//! consistent groups found by a bounded maximum-clique search (the idea of
+//! TEASER++/3DMAC-style consistency graphs, on objects instead of points).
+
+use serde::{Deserialize, Serialize};
+
+use super::clique::{max_clique, BitGraph};
+use super::matcher::{Correspondence, Hypothesis, Matcher, Matches};
+use super::prepared::{signature_similarity, PreparedSet};
+use crate::class::Class;
+
+/// How far a class's centroid may move between two views of the same object,
+/// metres: compact objects (poles) barely move, large ones (a building seen
+/// from two places) a lot.
+pub fn centroid_sigma_m(class: Class) -> f64 {
+    match class.name() {
+        "pole" | "trunk" | "traffic-sign" => 0.15,
+        "car" | "truck" | "other-vehicle" | "bicycle" | "motorcycle" | "person" | "bicyclist"
+        | "motorcyclist" => 0.3,
+        "fence" => 0.5,
+        _ => 0.8,
+    }
+}
+
+/// Parameters of [`GeometricMatcher`].
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GeometricParams {
+    /// Pairwise distance consistency: |d_query − d_map| ≤ this + σ_a + σ_b.
+    pub distance_tol_m: f64,
+    /// Vertical consistency (gravity-aligned sensors): |Δz_query − Δz_map| ≤ this + σ_a + σ_b.
+    /// `None` drops the check (for sensors that are not kept level).
+    pub vertical_tol_m: Option<f64>,
+    /// Candidates kept per query object, ranked by signature similarity.
+    pub candidates_per_object: usize,
+    /// Cap on consistency-graph vertices (bounds memory and time).
+    pub max_candidates: usize,
+    /// Cap on clique-search expansions per hypothesis.
+    pub max_clique_steps: usize,
+    /// Pose hypotheses returned (best first, each disjoint from the earlier ones).
+    pub hypotheses: usize,
+    /// Signature distance tolerance, metres.
+    pub signature_tol_m: f64,
+}
+
+impl Default for GeometricParams {
+    fn default() -> Self {
+        GeometricParams {
+            distance_tol_m: 0.3,
+            vertical_tol_m: Some(0.3),
+            candidates_per_object: 8,
+            max_candidates: 640,
+            max_clique_steps: 20_000,
+            hypotheses: 3,
+            signature_tol_m: 0.6,
+        }
+    }
+}
+
+/// Learning-free object matcher.
+#[derive(Debug, Clone, Default)]
+pub struct GeometricMatcher {
+    /// Its parameters.
+    pub params: GeometricParams,
+}
+
+impl GeometricMatcher {
+    /// A matcher with `params`.
+    pub fn new(params: GeometricParams) -> Self {
+        GeometricMatcher { params }
+    }
+
+    /// Same-class candidates, best signature matches first per query object.
+    fn candidates(&self, q: &PreparedSet, m: &PreparedSet) -> Vec<Correspondence> {
+        let p = &self.params;
+        let mut all = Vec::new();
+        for i in 0..q.len() {
+            let mut mine: Vec<Correspondence> = (0..m.len())
+                .filter(|&j| m.classes[j] == q.classes[i])
+                .map(|j| Correspondence {
+                    query: i as u32,
+                    map: j as u32,
+                    score: signature_similarity(
+                        &q.signatures[i],
+                        &m.signatures[j],
+                        p.signature_tol_m,
+                    ) as f32,
+                })
+                .collect();
+            mine.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.map.cmp(&b.map)));
+            mine.truncate(p.candidates_per_object);
+            all.extend(mine);
+        }
+        if all.len() > p.max_candidates {
+            all.sort_by(|a, b| {
+                b.score
+                    .total_cmp(&a.score)
+                    .then((a.query, a.map).cmp(&(b.query, b.map)))
+            });
+            all.truncate(p.max_candidates);
+        }
+        all
+    }
+
+    fn consistent(
+        &self,
+        q: &PreparedSet,
+        m: &PreparedSet,
+        a: &Correspondence,
+        b: &Correspondence,
+    ) -> bool {
+        if a.query == b.query || a.map == b.map {
+            return false;
+        }
+        let (qa, qb) = (&q.points[a.query as usize], &q.points[b.query as usize]);
+        let (ma, mb) = (&m.points[a.map as usize], &m.points[b.map as usize]);
+        let slack = centroid_sigma_m(q.classes[a.query as usize])
+            + centroid_sigma_m(q.classes[b.query as usize]);
+        if ((qa - qb).norm() - (ma - mb).norm()).abs() > self.params.distance_tol_m + slack {
+            return false;
+        }
+        match self.params.vertical_tol_m {
+            Some(tol) => (((qa.z - qb.z) - (ma.z - mb.z)).abs()) <= tol + slack,
+            None => true,
+        }
+    }
+}
+
+impl Matcher for GeometricMatcher {
+    fn name(&self) -> &'static str {
+        "geometric"
+    }
+
+    fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Matches {
+        let candidates = self.candidates(query, map);
+        let n = candidates.len();
+        let mut g = BitGraph::new(n);
+        for a in 0..n {
+            for b in a + 1..n {
+                if self.consistent(query, map, &candidates[a], &candidates[b]) {
+                    g.add_edge(a, b);
+                }
+            }
+        }
+        let mut allowed = vec![true; n];
+        let mut out = Matches {
+            truncated: n >= self.params.max_candidates,
+            ..Matches::default()
+        };
+        for _ in 0..self.params.hypotheses {
+            let search = max_clique(&g, Some(&allowed), self.params.max_clique_steps);
+            out.search_steps += search.steps;
+            out.truncated |= !search.exhaustive;
+            if search.clique.len() < 3 {
+                break;
+            }
+            // Retire the clique and whatever agrees with most of it, so the next
+            // hypothesis stands for a different pose.
+            let weighted = |v: usize| Correspondence {
+                score: 1.0 + candidates[v].score,
+                ..candidates[v]
+            };
+            let mut pool = Vec::new();
+            for v in 0..n {
+                if allowed[v]
+                    && 2 * search
+                        .clique
+                        .iter()
+                        .filter(|&&c| c == v || g.has_edge(v, c))
+                        .count()
+                        > search.clique.len()
+                {
+                    allowed[v] = false;
+                    pool.push(weighted(v));
+                }
+            }
+            out.hypotheses.push(Hypothesis {
+                core: search.clique.iter().map(|&v| weighted(v)).collect(),
+                pool,
+            });
+        }
+        out.candidates = n;
+        out
+    }
+}

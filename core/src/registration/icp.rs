@@ -1,0 +1,186 @@
+//! Class-aware ICP on object centroids (Besl & McKay 1992, point-to-point):
+//! each query object pairs with the nearest map object *of its class*
+//! (kiddo kd-tree per class), residuals above the stage's gate are dropped
+//! (trimming), the rest are weighted by class reliability and a Cauchy kernel,
+//! and the gate shrinks stage by stage (coarse to fine). A planar mode solves
+//! 4 DoF (yaw, x, y, z) for ground vehicles whose roll/pitch the centroids
+//! cannot resolve.
+
+use nalgebra::{Matrix6, Point3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use super::geometric::centroid_sigma_m;
+use super::kabsch::{kabsch_planar_weighted, kabsch_weighted};
+use super::prepared::PreparedSet;
+use crate::class::Class;
+use crate::object::Pose;
+
+/// Parameters of [`refine_icp`].
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IcpParams {
+    /// Correspondence gates of the successive stages, metres.
+    pub gates_m: Vec<f64>,
+    /// Iterations per stage at most.
+    pub max_iterations_per_stage: usize,
+    /// A stage ends when an update moves less than this, metres…
+    pub translation_eps_m: f64,
+    /// …and turns less than this, radians.
+    pub rotation_eps_rad: f64,
+    /// Solve yaw + x, y, z only (roll and pitch kept from the initial pose).
+    pub planar: bool,
+}
+
+impl Default for IcpParams {
+    fn default() -> Self {
+        IcpParams {
+            gates_m: vec![2.0, 1.0, 0.5],
+            max_iterations_per_stage: 20,
+            translation_eps_m: 1e-4,
+            rotation_eps_rad: 1e-5,
+            planar: false,
+        }
+    }
+}
+
+/// How much a class's centroid is trusted in ICP: compact objects pin the
+/// pose; large structures' centroids shift with the viewpoint.
+pub fn class_weight(class: Class) -> f64 {
+    let s = centroid_sigma_m(class);
+    (0.15 / s).powi(2)
+}
+
+/// ICP's answer.
+#[derive(Debug, Clone)]
+pub struct IcpResult {
+    /// Refined `t_map_from_query`.
+    pub pose: Pose,
+    /// Iterations run over all stages.
+    pub iterations: usize,
+    /// Correspondences within the last gate.
+    pub correspondences: usize,
+    /// Weighted RMS residual of those, metres.
+    pub rmse_m: f64,
+    /// 6×6 covariance over (x, y, z, roll, pitch, yaw) of the small-angle
+    /// perturbation, from the Gauss–Newton Hessian scaled by the residual
+    /// variance; `None` when the problem is degenerate.
+    pub covariance: Option<Matrix6<f64>>,
+}
+
+type Pairs = Vec<(Point3<f64>, Point3<f64>, f64)>;
+
+fn associate(query: &PreparedSet, map: &PreparedSet, pose: &Pose, gate_m: f64) -> Pairs {
+    let mut pairs = Vec::with_capacity(query.len());
+    for (p, c) in query.points.iter().zip(&query.classes) {
+        let moved = pose * p;
+        if let Some((j, d)) = map.nearest_of_class(*c, &moved) {
+            if d <= gate_m {
+                let robust = 1.0 / (1.0 + (d / (0.5 * gate_m)).powi(2));
+                pairs.push((*p, map.points[j], class_weight(*c) * robust));
+            }
+        }
+    }
+    pairs
+}
+
+/// Refines `initial` (`t_map_from_query`) on all objects.
+pub fn refine_icp(
+    query: &PreparedSet,
+    map: &PreparedSet,
+    initial: &Pose,
+    params: &IcpParams,
+) -> IcpResult {
+    let mut pose = *initial;
+    let mut iterations = 0;
+    for &gate in &params.gates_m {
+        for _ in 0..params.max_iterations_per_stage {
+            iterations += 1;
+            let pairs = associate(query, map, &pose, gate);
+            let next = if params.planar {
+                kabsch_planar_planar_from(&pairs, &pose)
+            } else {
+                kabsch_weighted(&pairs)
+            };
+            let Some(next) = next else { break };
+            let delta = pose.inverse() * next;
+            pose = next;
+            if delta.translation.vector.norm() < params.translation_eps_m
+                && delta.rotation.angle() < params.rotation_eps_rad
+            {
+                break;
+            }
+        }
+    }
+    let last_gate = params.gates_m.last().copied().unwrap_or(0.5);
+    let pairs = associate(query, map, &pose, last_gate);
+    let wsum: f64 = pairs.iter().map(|p| p.2).sum();
+    let sse: f64 = pairs
+        .iter()
+        .map(|(q, m, w)| w * (pose * q - m).norm_squared())
+        .sum();
+    let rmse_m = if wsum > 0.0 {
+        (sse / wsum).sqrt()
+    } else {
+        f64::NAN
+    };
+    IcpResult {
+        pose,
+        iterations,
+        correspondences: pairs.len(),
+        rmse_m,
+        covariance: covariance(&pairs, &pose),
+    }
+}
+
+/// Planar update keeping the current roll/pitch: the query points are first
+/// levelled by the current tilt, then a 4-DoF fit finds yaw and translation.
+fn kabsch_planar_planar_from(pairs: &Pairs, current: &Pose) -> Option<Pose> {
+    let (roll, pitch, _) = current.rotation.euler_angles();
+    let tilt = nalgebra::UnitQuaternion::from_euler_angles(roll, pitch, 0.0);
+    let levelled: Pairs = pairs.iter().map(|(q, m, w)| (tilt * q, *m, *w)).collect();
+    let yaw_t = kabsch_planar_weighted(&levelled)?;
+    Some(yaw_t * Pose::from_parts(nalgebra::Translation3::identity(), tilt))
+}
+
+fn covariance(pairs: &Pairs, pose: &Pose) -> Option<Matrix6<f64>> {
+    if pairs.len() < 4 {
+        return None;
+    }
+    let mut h = Matrix6::zeros();
+    let mut sse = 0.0;
+    for (q, m, w) in pairs {
+        let p = pose * q;
+        // d(T·q)/d[δt, δθ] = [I, −[p]×] for a left-multiplied perturbation.
+        let mut j = nalgebra::Matrix3x6::zeros();
+        j.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&nalgebra::Matrix3::identity());
+        j.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&(-p.coords.cross_matrix()));
+        h += *w * j.transpose() * j;
+        sse += w * (p - m).norm_squared();
+    }
+    // Weighted least squares: Cov = s² H⁻¹, s² = Σ w r² / (3N − 6).
+    let s2 = sse / (3.0 * pairs.len() as f64 - 6.0);
+    let cov = h.try_inverse()? * s2;
+    cov.iter().all(|v| v.is_finite()).then_some(cov)
+}
+
+/// Points of `query` with a same-class map object within `0.3 m + σ(class)`
+/// under `pose`: the support a pose has.
+pub fn count_inliers(query: &PreparedSet, map: &PreparedSet, pose: &Pose) -> usize {
+    query
+        .points
+        .iter()
+        .zip(&query.classes)
+        .filter(|(p, c)| {
+            map.nearest_of_class(**c, &(pose * *p))
+                .is_some_and(|(_, d)| d <= 0.3 + centroid_sigma_m(**c))
+        })
+        .count()
+}
+
+/// `Vector3` helper for tests and callers: the yaw of a pose, radians.
+pub fn yaw_rad(pose: &Pose) -> f64 {
+    let v: Vector3<f64> = pose.rotation * Vector3::x();
+    v.y.atan2(v.x)
+}

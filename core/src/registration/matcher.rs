@@ -1,0 +1,49 @@
+//! The `Matcher` trait: correspondences between a query and a map object set.
+//! The learning-free [`super::GeometricMatcher`] implements it here; the
+//! ONNX-backed learned matcher implements it in its own crate.
+
+use super::prepared::PreparedSet;
+
+/// One putative correspondence: query object `query` is map object `map`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Correspondence {
+    /// Index into the query set.
+    pub query: u32,
+    /// Index into the map set.
+    pub map: u32,
+    /// Match score, higher is better (a weight for weighted SVD).
+    pub score: f32,
+}
+
+/// One pose hypothesis: a core of mutually consistent correspondences that
+/// weighted SVD fits, and a wider pool (the core and what agrees with most of
+/// it) that RANSAC samples from.
+#[derive(Debug, Clone, Default)]
+pub struct Hypothesis {
+    /// Mutually consistent correspondences.
+    pub core: Vec<Correspondence>,
+    /// The core plus correspondences that mostly agree with it.
+    pub pool: Vec<Correspondence>,
+}
+
+/// What a matcher found.
+#[derive(Debug, Clone, Default)]
+pub struct Matches {
+    /// Pose hypotheses, best first, each standing for a different pose.
+    pub hypotheses: Vec<Hypothesis>,
+    /// Candidate correspondences considered.
+    pub candidates: usize,
+    /// Work done, for diagnostics (e.g. clique search steps).
+    pub search_steps: usize,
+    /// Whether the search hit a bound (graph or step cap) before finishing.
+    pub truncated: bool,
+}
+
+/// Finds correspondences between a query and a map object set.
+pub trait Matcher: Send + Sync {
+    /// Short name, as on the command line.
+    fn name(&self) -> &'static str;
+
+    /// Correspondences of `query` objects to `map` objects.
+    fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Matches;
+}

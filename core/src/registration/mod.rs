@@ -1,0 +1,352 @@
+//! Registration: the pose `t_map_from_query` of a query object set in a map
+//! keyframe's frame, with no heading prior — or an honest "not localised".
+//!
+//! ```text
+//! match_objects (Matcher)  →  hypotheses (consistent correspondence groups)
+//!   → estimate_pose (weighted SVD | RANSAC) per hypothesis
+//!   → refine_icp on all objects → count_inliers
+//!   → decide: enough support, no rival of similar support → localised
+//! ```
+
+mod clique;
+mod geometric;
+mod icp;
+mod kabsch;
+mod matcher;
+mod prepared;
+mod ransac;
+
+pub use clique::{max_clique, BitGraph, CliqueSearch};
+pub use geometric::{centroid_sigma_m, GeometricMatcher, GeometricParams};
+pub use icp::{class_weight, count_inliers, refine_icp, yaw_rad, IcpParams, IcpResult};
+pub use kabsch::{kabsch_planar_weighted, kabsch_weighted};
+pub use matcher::{Correspondence, Hypothesis, Matcher, Matches};
+pub use prepared::{signature_similarity, PreparedSet, Signature};
+pub use ransac::{estimate_pose_ransac, RansacParams, RansacResult};
+
+use std::time::Instant;
+
+use nalgebra::Matrix6;
+use serde::{Deserialize, Serialize};
+
+use crate::object::Pose;
+
+/// How a hypothesis' correspondences become an initial pose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Estimator {
+    /// Weighted SVD (Kabsch) on the hypothesis' core.
+    #[default]
+    Svd,
+    /// RANSAC over the hypothesis' pool, then SVD on its inliers.
+    Ransac,
+}
+
+impl Estimator {
+    /// Name on the command line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Estimator::Svd => "svd",
+            Estimator::Ransac => "ransac",
+        }
+    }
+}
+
+/// Everything registration needs to decide.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RegistrationParams {
+    /// Initial-pose estimator.
+    pub estimator: Estimator,
+    /// RANSAC settings.
+    pub ransac: RansacParams,
+    /// ICP settings.
+    pub icp: IcpParams,
+    /// Fewest inliers (after ICP) of a localised answer.
+    pub min_inliers: usize,
+    /// A rival pose (≥ `rival_distance_m` or `rival_angle_deg` away) with at
+    /// least this fraction of the best pose's inliers makes the answer ambiguous.
+    pub ambiguity_ratio: f64,
+    /// How far a rival must be to count as a different pose, metres…
+    pub rival_distance_m: f64,
+    /// …or degrees.
+    pub rival_angle_deg: f64,
+    /// Larger sets are refused (bounded work per request).
+    pub max_objects: usize,
+    /// Seed of RANSAC's RNG.
+    pub seed: u64,
+}
+
+impl Default for RegistrationParams {
+    fn default() -> Self {
+        RegistrationParams {
+            estimator: Estimator::Svd,
+            ransac: RansacParams::default(),
+            icp: IcpParams::default(),
+            min_inliers: 6,
+            ambiguity_ratio: 0.8,
+            rival_distance_m: 1.0,
+            rival_angle_deg: 5.0,
+            max_objects: 2_000,
+            seed: 0,
+        }
+    }
+}
+
+/// Why a registration did not localise. An expected outcome, not an error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum NotLocalised {
+    /// One of the sets is empty.
+    EmptyInput,
+    /// A set exceeds the object limit.
+    TooManyObjects {
+        /// Objects given.
+        objects: usize,
+        /// The limit.
+        limit: usize,
+    },
+    /// The matcher found no group of ≥ 3 consistent correspondences.
+    NoConsistentMatches,
+    /// The best pose has too little support.
+    TooFewInliers {
+        /// Inliers found.
+        found: usize,
+        /// Inliers needed.
+        needed: usize,
+    },
+    /// Two different poses have similar support.
+    Ambiguous {
+        /// Inliers of the best pose.
+        best: usize,
+        /// Inliers of the rival pose.
+        rival: usize,
+    },
+}
+
+impl std::fmt::Display for NotLocalised {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            NotLocalised::EmptyInput => write!(f, "empty object set"),
+            NotLocalised::TooManyObjects { objects, limit } => {
+                write!(f, "{objects} objects exceed the limit of {limit}")
+            }
+            NotLocalised::NoConsistentMatches => {
+                write!(f, "no three mutually consistent object matches")
+            }
+            NotLocalised::TooFewInliers { found, needed } => {
+                write!(f, "{found} inliers < {needed} needed")
+            }
+            NotLocalised::Ambiguous { best, rival } => {
+                write!(
+                    f,
+                    "ambiguous: a different pose has {rival} inliers against the best's {best}"
+                )
+            }
+        }
+    }
+}
+
+/// Time per stage, milliseconds.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct StageTimes {
+    /// Preparing the query (signatures, trees).
+    pub prepare_ms: f64,
+    /// Matching.
+    pub match_ms: f64,
+    /// Initial estimates and ICP over all hypotheses.
+    pub estimate_ms: f64,
+    /// Whole registration.
+    pub total_ms: f64,
+}
+
+/// A registration's answer with its diagnostics.
+#[derive(Debug, Clone)]
+pub struct Registration {
+    /// `None` when localised; the reason otherwise.
+    pub not_localised: Option<NotLocalised>,
+    /// The best pose found (also when not localised, for diagnostics).
+    pub t_map_from_query: Option<Pose>,
+    /// 0–1: support and distinctness of the answer (see [`confidence`]).
+    pub confidence: f64,
+    /// Query objects explained by the pose.
+    pub inliers: usize,
+    /// Inliers of the best rival pose (0 without one).
+    pub rival_inliers: usize,
+    /// ICP's weighted RMS residual, metres.
+    pub rmse_m: f64,
+    /// ICP iterations of the chosen hypothesis.
+    pub icp_iterations: usize,
+    /// Correspondences in the chosen hypothesis' core.
+    pub hypothesis_size: usize,
+    /// Hypotheses tried.
+    pub hypotheses: usize,
+    /// Candidate correspondences considered.
+    pub candidates: usize,
+    /// Whether a search bound was hit.
+    pub search_truncated: bool,
+    /// Pose covariance over (x, y, z, roll, pitch, yaw), m² and rad².
+    pub covariance: Option<Matrix6<f64>>,
+    /// Time per stage.
+    pub times: StageTimes,
+}
+
+impl Registration {
+    /// Whether the answer is a pose.
+    pub fn is_localised(&self) -> bool {
+        self.not_localised.is_none()
+    }
+
+    fn refused(reason: NotLocalised, start: Instant) -> Registration {
+        Registration {
+            not_localised: Some(reason),
+            t_map_from_query: None,
+            confidence: 0.0,
+            inliers: 0,
+            rival_inliers: 0,
+            rmse_m: f64::NAN,
+            icp_iterations: 0,
+            hypothesis_size: 0,
+            hypotheses: 0,
+            candidates: 0,
+            search_truncated: false,
+            covariance: None,
+            times: StageTimes {
+                total_ms: ms_since(start),
+                ..StageTimes::default()
+            },
+        }
+    }
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Confidence of an answer in 0–1: grows with support above the minimum and
+/// shrinks as a rival's support approaches the best's.
+pub fn confidence(inliers: usize, rival_inliers: usize, min_inliers: usize) -> f64 {
+    if inliers == 0 {
+        return 0.0;
+    }
+    let support = 1.0 - (-(inliers as f64) / (min_inliers.max(1) as f64)).exp();
+    let distinct = 1.0 - (rival_inliers as f64 / inliers as f64).min(1.0);
+    support * distinct
+}
+
+fn poses_differ(a: &Pose, b: &Pose, params: &RegistrationParams) -> bool {
+    let d = a.inverse() * b;
+    d.translation.vector.norm() > params.rival_distance_m
+        || d.rotation.angle().to_degrees() > params.rival_angle_deg
+}
+
+/// Registers a query set against a map set (both prepared).
+pub fn register(
+    query: &PreparedSet,
+    map: &PreparedSet,
+    matcher: &dyn Matcher,
+    params: &RegistrationParams,
+) -> Registration {
+    let start = Instant::now();
+    if query.is_empty() || map.is_empty() {
+        return Registration::refused(NotLocalised::EmptyInput, start);
+    }
+    let objects = query.len().max(map.len());
+    if objects > params.max_objects {
+        return Registration::refused(
+            NotLocalised::TooManyObjects {
+                objects,
+                limit: params.max_objects,
+            },
+            start,
+        );
+    }
+    let t_match = Instant::now();
+    let matches = matcher.match_objects(query, map);
+    let match_ms = ms_since(t_match);
+
+    let t_est = Instant::now();
+    // (inliers, −rmse) ranks the refined hypotheses.
+    let mut refined: Vec<(usize, IcpResult, usize)> = Vec::new();
+    for (h, hyp) in matches.hypotheses.iter().enumerate() {
+        let initial = match params.estimator {
+            Estimator::Svd => {
+                let pairs: Vec<_> = hyp
+                    .core
+                    .iter()
+                    .map(|c| {
+                        (
+                            query.points[c.query as usize],
+                            map.points[c.map as usize],
+                            f64::from(c.score),
+                        )
+                    })
+                    .collect();
+                kabsch_weighted(&pairs)
+            }
+            Estimator::Ransac => {
+                let pool = if hyp.pool.len() >= 3 {
+                    &hyp.pool
+                } else {
+                    &hyp.core
+                };
+                estimate_pose_ransac(
+                    query,
+                    map,
+                    pool,
+                    &params.ransac,
+                    params.seed.wrapping_add(h as u64),
+                )
+                .map(|r| r.pose)
+            }
+        };
+        let Some(initial) = initial else { continue };
+        let icp = refine_icp(query, map, &initial, &params.icp);
+        let inliers = count_inliers(query, map, &icp.pose);
+        refined.push((inliers, icp, hyp.core.len()));
+    }
+    refined.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.rmse_m.total_cmp(&b.1.rmse_m)));
+    let estimate_ms = ms_since(t_est);
+
+    let mut out = Registration::refused(NotLocalised::NoConsistentMatches, start);
+    out.hypotheses = matches.hypotheses.len();
+    out.candidates = matches.candidates;
+    out.search_truncated = matches.truncated;
+    out.times = StageTimes {
+        prepare_ms: 0.0,
+        match_ms,
+        estimate_ms,
+        total_ms: 0.0,
+    };
+    if let Some((inliers, best, size)) = refined.first() {
+        let rival_inliers = refined[1..]
+            .iter()
+            .filter(|(_, r, _)| poses_differ(&r.pose, &best.pose, params))
+            .map(|(i, _, _)| *i)
+            .max()
+            .unwrap_or(0);
+        out.t_map_from_query = Some(best.pose);
+        out.inliers = *inliers;
+        out.rival_inliers = rival_inliers;
+        out.rmse_m = best.rmse_m;
+        out.icp_iterations = best.iterations;
+        out.hypothesis_size = *size;
+        out.covariance = best.covariance;
+        out.confidence = confidence(*inliers, rival_inliers, params.min_inliers);
+        out.not_localised = if *inliers < params.min_inliers {
+            Some(NotLocalised::TooFewInliers {
+                found: *inliers,
+                needed: params.min_inliers,
+            })
+        } else if rival_inliers as f64 >= params.ambiguity_ratio * *inliers as f64 {
+            Some(NotLocalised::Ambiguous {
+                best: *inliers,
+                rival: rival_inliers,
+            })
+        } else {
+            None
+        };
+    }
+    out.times.total_ms = ms_since(start);
+    out
+}
