@@ -33,13 +33,7 @@ pub fn run(args: Args) -> Result<()> {
         bail!("{}: no frames/NNNNNN.csv", args.dataset.display());
     }
     let compact = Codec::Compact(CompactParams::default());
-    let names = [
-        "wire13",
-        "compact",
-        "wire13+zstd",
-        "wire13+gzip",
-        "compact+zstd",
-    ];
+    let names = ["wire13", "compact", "wire13+zstd", "wire13+gzip", "compact+zstd"];
     let mut totals = [0usize; 5];
     let mut objects = 0usize;
     let mut max_objects = 0usize;
@@ -71,46 +65,23 @@ pub fn run(args: Args) -> Result<()> {
             if sizes.is_empty() {
                 bail!("{}: no .bin scans", dir.display());
             }
-            (
-                sizes.iter().sum::<u64>() as f64 / sizes.len() as f64,
-                "KITTI .bin as stored (16 B/point with remission)",
-            )
+            (sizes.iter().sum::<u64>() as f64 / sizes.len() as f64, "KITTI .bin as stored (16 B/point with remission)")
         }
-        None => (
-            PAPER_RAW_SCAN_BYTES,
-            "the paper's reference: 120k points × 12 B (no .bin given)",
-        ),
+        None => (PAPER_RAW_SCAN_BYTES, "the paper's reference: 120k points × 12 B (no .bin given)"),
     };
     let scans = frames.len();
     let mean_objects = objects as f64 / scans as f64;
     println!("{scans} scans, {mean_objects:.1} objects/scan on average ({max_objects} at most)");
-    println!(
-        "{:<14} {:>10} {:>12} {:>10}",
-        "codec", "B/object", "B/scan", "vs raw"
-    );
+    println!("{:<14} {:>10} {:>12} {:>10}", "codec", "B/object", "B/scan", "vs raw");
     let mut codecs = serde_json::Map::new();
     for (name, total) in names.iter().zip(totals) {
         let per_object = total as f64 / objects.max(1) as f64;
         let per_scan = total as f64 / scans as f64;
-        println!(
-            "{name:<14} {per_object:>10.2} {per_scan:>12.0} {:>9.0}×",
-            raw_mean / per_scan
-        );
-        codecs.insert(
-            (*name).into(),
-            json!({"bytes_per_object": per_object, "bytes_per_scan_mean": per_scan}),
-        );
+        println!("{name:<14} {per_object:>10.2} {per_scan:>12.0} {:>9.0}×", raw_mean / per_scan);
+        codecs.insert((*name).into(), json!({"bytes_per_object": per_object, "bytes_per_scan_mean": per_scan}));
     }
-    println!(
-        "{:<14} {:>10} {:>12.0}   (the paper's 13 B/object, no header)",
-        "paper",
-        13,
-        13.0 * mean_objects
-    );
-    println!(
-        "{:<14} {:>10} {:>12.0}   ({raw_what})",
-        "raw scan", "", raw_mean
-    );
+    println!("{:<14} {:>10} {:>12.0}   (the paper's 13 B/object, no header)", "paper", 13, 13.0 * mean_objects);
+    println!("{:<14} {:>10} {:>12.0}   ({raw_what})", "raw scan", "", raw_mean);
     if let Some(path) = &args.json {
         let v = json!({
             "scans": scans, "objects_per_scan_mean": mean_objects, "objects_per_scan_max": max_objects,

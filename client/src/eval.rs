@@ -15,7 +15,7 @@ use objloc_core::degrade::Degrade;
 use objloc_core::io::Dataset;
 use objloc_core::metrics::{median, percentile, pose_error, recall, PoseError, THRESHOLDS};
 use objloc_core::registration::{
-    register, Estimator, GeometricMatcher, Matcher, PreparedSet, RegistrationParams,
+    register, Estimator, GeometricMatcher, IcpMode, Matcher, PreparedSet, RegistrationParams,
 };
 use objloc_core::{ClassFilter, Pose};
 use rand::{Rng, SeedableRng};
@@ -43,6 +43,17 @@ pub enum EstimatorArg {
     Svd,
     /// RANSAC then SVD on the inliers.
     Ransac,
+}
+
+/// ICP degrees of freedom.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum IcpArg {
+    /// Six at every stage.
+    Full,
+    /// Yaw and x, y, z.
+    Planar,
+    /// Planar stages, then 6 DoF when ≥ 16 correspondences.
+    Auto,
 }
 
 /// Arguments of `objloc eval`.
@@ -78,15 +89,30 @@ pub struct Args {
     /// Worker threads across pairs (timings are per registration either way).
     #[arg(long, default_value_t = 1)]
     threads: usize,
-    /// ICP in 4 DoF (yaw, x, y, z) instead of 6.
-    #[arg(long)]
-    planar_icp: bool,
+    /// ICP degrees of freedom: full (6), planar (yaw, x, y, z), auto (planar, 6-DoF polish with enough objects).
+    #[arg(long, value_enum, default_value = "auto")]
+    icp: IcpArg,
     /// Draw the error CDFs to this PNG.
     #[arg(long)]
     plot: Option<PathBuf>,
     /// Write the results as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Geometric matcher parameters as JSON (GeometricParams; absent keys keep defaults).
+    #[arg(long)]
+    matcher_params: Option<PathBuf>,
+    /// Registration parameters as JSON (RegistrationParams; absent keys keep defaults).
+    #[arg(long)]
+    registration_params: Option<PathBuf>,
+    /// Fewest inliers of a localised answer (default: the library's).
+    #[arg(long)]
+    min_inliers: Option<usize>,
+    /// Rival support ratio that makes an answer ambiguous (default: the library's).
+    #[arg(long)]
+    ambiguity_ratio: Option<f64>,
+    /// Write one CSV line per pair (outcome, errors, inliers, inliers under ground truth).
+    #[arg(long)]
+    pairs_out: Option<PathBuf>,
 }
 
 /// One evaluated pair.
@@ -99,65 +125,64 @@ pub struct PairResult {
     pub error: Option<PoseError>,
     /// Query prepare + register, ms.
     pub ms: f64,
+    /// Inliers of the reported pose.
+    pub inliers: usize,
+    /// Inliers of the best rival pose.
+    pub rival_inliers: usize,
+    /// Size of the chosen hypothesis' core.
+    pub hypothesis_size: usize,
+    /// Inliers the ground-truth pose would have (what the pair allows).
+    pub gt_inliers: usize,
+    /// Objects in the query and map sets.
+    pub sizes: (usize, usize),
+    /// Stage times of the registration.
+    pub times: objloc_core::registration::StageTimes,
 }
 
 fn yaw_pose(yaw: f64) -> Pose {
-    Pose::from_parts(
-        Translation3::identity(),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
-    )
+    Pose::from_parts(Translation3::identity(), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw))
 }
 
 /// Runs `objloc eval`.
 pub fn run(args: Args) -> Result<()> {
     let matcher: Box<dyn Matcher> = match args.matcher {
-        MatcherArg::Geometric => Box::new(GeometricMatcher::default()),
+        MatcherArg::Geometric => Box::new(GeometricMatcher::new(read_json_or_default(args.matcher_params.as_ref())?)),
         MatcherArg::Learned | MatcherArg::Hybrid => {
-            bail!(
-                "the {:?} matcher is not in this build yet: only --matcher geometric is available",
-                args.matcher
-            )
+            bail!("the {:?} matcher is not in this build yet: only --matcher geometric is available", args.matcher)
         }
     };
-    let degrade = args
-        .degrade
-        .as_deref()
-        .map(Degrade::parse)
-        .transpose()
-        .map_err(anyhow::Error::msg)?;
+    let degrade = args.degrade.as_deref().map(Degrade::parse).transpose().map_err(anyhow::Error::msg)?;
     let dataset = Dataset::open(&args.dataset, &args.pairs)?;
     let filter: ClassFilter = args.classes.into();
-    let mut params = RegistrationParams::default();
+    let mut params: RegistrationParams = read_json_or_default(args.registration_params.as_ref())?;
     params.estimator = match args.estimator {
         EstimatorArg::Svd => Estimator::Svd,
         EstimatorArg::Ransac => Estimator::Ransac,
     };
-    params.icp.planar = args.planar_icp;
-    let pairs: Vec<_> = dataset
-        .pairs
-        .iter()
-        .enumerate()
-        .take(args.limit.unwrap_or(usize::MAX))
-        .collect();
+    params.icp.mode = match args.icp {
+        IcpArg::Full => IcpMode::Full,
+        IcpArg::Planar => IcpMode::Planar,
+        IcpArg::Auto => IcpMode::Auto,
+    };
+    if let Some(m) = args.min_inliers {
+        params.min_inliers = m;
+    }
+    if let Some(r) = args.ambiguity_ratio {
+        params.ambiguity_ratio = r;
+    }
+    let pairs: Vec<_> = dataset.pairs.iter().enumerate().take(args.limit.unwrap_or(usize::MAX)).collect();
     if pairs.is_empty() {
         bail!("{}: no pairs", args.pairs.display());
     }
-    let maps: BTreeMap<u32, PreparedSet> = dataset
-        .frames
-        .iter()
-        .map(|(f, s)| (*f, PreparedSet::new(&s.filtered(filter))))
-        .collect();
+    let maps: BTreeMap<u32, PreparedSet> =
+        dataset.frames.iter().map(|(f, s)| (*f, PreparedSet::new(&s.filtered(filter)))).collect();
 
     let bar = ProgressBar::new(pairs.len() as u64);
     bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} pairs, {eta} left")
-            .expect("static template"),
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} pairs, {eta} left").expect("static template"),
     );
     bar.set_message(format!("eval {}", dataset.pairs_file));
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(args.threads.max(1))
-        .build()
-        .context("thread pool")?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.max(1)).build().context("thread pool")?;
     let started = Instant::now();
     let results: Vec<PairResult> = pool.install(|| {
         pairs
@@ -165,15 +190,10 @@ pub fn run(args: Args) -> Result<()> {
             .map(|(index, pair)| {
                 let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
                 rng.set_stream(*index as u64);
-                let yaw = if args.no_perturb {
-                    0.0
-                } else {
-                    rng.random_range(-std::f64::consts::PI..std::f64::consts::PI)
-                };
+                let yaw =
+                    if args.no_perturb { 0.0 } else { rng.random_range(-std::f64::consts::PI..std::f64::consts::PI) };
                 let t_perturbed_from_que = yaw_pose(yaw);
-                let mut query = dataset.frames[&pair.que_frame]
-                    .filtered(filter)
-                    .transformed(&t_perturbed_from_que);
+                let mut query = dataset.frames[&pair.que_frame].filtered(filter).transformed(&t_perturbed_from_que);
                 if let Some(d) = &degrade {
                     query = d.apply(&query, &mut rng);
                 }
@@ -184,8 +204,17 @@ pub fn run(args: Args) -> Result<()> {
                 let q = PreparedSet::new(&query);
                 let reg = register(&q, &maps[&pair.src_frame], matcher.as_ref(), &p);
                 let ms = t.elapsed().as_secs_f64() * 1e3;
+                let mut times = reg.times;
+                times.prepare_ms = ms - times.total_ms;
                 bar.inc(1);
+                let map = &maps[&pair.src_frame];
                 PairResult {
+                    inliers: reg.inliers,
+                    rival_inliers: reg.rival_inliers,
+                    hypothesis_size: reg.hypothesis_size,
+                    gt_inliers: objloc_core::registration::count_inliers(&q, map, &truth),
+                    sizes: (q.len(), map.len()),
+                    times,
                     localised: reg.is_localised(),
                     reason: reg.not_localised.as_ref().map(reason_kind),
                     error: reg.t_map_from_query.map(|e| pose_error(&e, &truth)),
@@ -199,34 +228,63 @@ pub fn run(args: Args) -> Result<()> {
     let summary = summarise(&args, &dataset, filter, &results, degrade, wall_s);
     print_table(&summary);
     if let Some(path) = &args.plot {
-        let localised: Vec<PoseError> = results
-            .iter()
-            .filter(|r| r.localised)
-            .filter_map(|r| r.error)
-            .collect();
+        let localised: Vec<PoseError> = results.iter().filter(|r| r.localised).filter_map(|r| r.error).collect();
         crate::plot::error_cdfs(
             path,
             &localised,
             results.len(),
-            &format!(
-                "{} · {}",
-                summary["dataset"].as_str().unwrap_or(""),
-                dataset.pairs_file
-            ),
+            &format!("{} · {}", summary["dataset"].as_str().unwrap_or(""), dataset.pairs_file),
         )?;
         println!("plot: {}", path.display());
     }
     if let Some(path) = &args.json {
         crate::write_json(path, &summary)?;
     }
+    if let Some(path) = &args.pairs_out {
+        write_pairs_out(path, &pairs, &results)?;
+    }
     Ok(())
 }
 
+fn write_pairs_out(path: &PathBuf, pairs: &[(usize, &objloc_core::io::Pair)], results: &[PairResult]) -> Result<()> {
+    use std::fmt::Write as _;
+    let mut s = String::from("index,src_frame,que_frame,localised,reason,rte_m,rre_deg,rte_planar_m,rre_yaw_deg,inliers,rival_inliers,hypothesis_size,gt_inliers,query_objects,map_objects,ms\n");
+    for ((index, pair), r) in pairs.iter().zip(results) {
+        let e = r.error.map_or(",,,".to_string(), |e| {
+            format!("{:.4},{:.4},{:.4},{:.4}", e.rte_3d_m, e.rre_3d_deg, e.rte_planar_m, e.rre_yaw_deg)
+        });
+        let _ = writeln!(
+            s,
+            "{index},{},{},{},{},{e},{},{},{},{},{},{},{:.3}",
+            pair.src_frame,
+            pair.que_frame,
+            r.localised,
+            r.reason.as_deref().unwrap_or(""),
+            r.inliers,
+            r.rival_inliers,
+            r.hypothesis_size,
+            r.gt_inliers,
+            r.sizes.0,
+            r.sizes.1,
+            r.ms
+        );
+    }
+    std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Parameters from a JSON file (absent keys keep their defaults), or the defaults.
+pub fn read_json_or_default<T: serde::de::DeserializeOwned + Default>(path: Option<&PathBuf>) -> Result<T> {
+    match path {
+        None => Ok(T::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
+        }
+    }
+}
+
 fn reason_kind(r: &objloc_core::registration::NotLocalised) -> String {
-    serde_json::to_value(r)
-        .ok()
-        .and_then(|v| v["kind"].as_str().map(String::from))
-        .unwrap_or_default()
+    serde_json::to_value(r).ok().and_then(|v| v["kind"].as_str().map(String::from)).unwrap_or_default()
 }
 
 fn summarise(
@@ -237,11 +295,7 @@ fn summarise(
     degrade: Option<Degrade>,
     wall_s: f64,
 ) -> serde_json::Value {
-    let localised: Vec<PoseError> = results
-        .iter()
-        .filter(|r| r.localised)
-        .filter_map(|r| r.error)
-        .collect();
+    let localised: Vec<PoseError> = results.iter().filter(|r| r.localised).filter_map(|r| r.error).collect();
     let wrong_confident = localised.iter().filter(|e| !e.within_3d(2.0, 5.0)).count();
     let total = results.len();
     let rr = |planar: bool| {
@@ -271,7 +325,7 @@ fn summarise(
         "classes": filter.as_str(),
         "degrade": degrade.map(|d| serde_json::to_value(d).unwrap_or_default()),
         "perturb_yaw": !args.no_perturb,
-        "planar_icp": args.planar_icp,
+        "icp": format!("{:?}", args.icp).to_lowercase(),
         "seed": args.seed,
         "pairs": total,
         "localised": localised.len(),
@@ -286,6 +340,11 @@ fn summarise(
         "ms_per_pair_median": median(&ms),
         "ms_per_pair_p99": percentile(&ms, 99.0),
         "ms_per_pair_max": ms.iter().copied().fold(0.0, f64::max),
+        "stage_ms_median": {
+            "prepare_query": median(&results.iter().map(|r| r.times.prepare_ms).collect::<Vec<_>>()),
+            "match": median(&results.iter().map(|r| r.times.match_ms).collect::<Vec<_>>()),
+            "estimate_and_icp": median(&results.iter().map(|r| r.times.estimate_ms).collect::<Vec<_>>()),
+        },
         "threads": args.threads,
         "wall_s": wall_s,
     })
@@ -300,27 +359,14 @@ fn print_table(s: &serde_json::Value) {
         s["matcher"].as_str().unwrap_or(""),
         s["estimator"].as_str().unwrap_or(""),
         s["classes"].as_str().unwrap_or(""),
-        if s["degrade"].is_null() {
-            String::new()
-        } else {
-            format!(", degraded {}", s["degrade"])
-        },
+        if s["degrade"].is_null() { String::new() } else { format!(", degraded {}", s["degrade"]) },
     );
-    println!(
-        "{:<28} {:>10} {:>10} {:>10}",
-        "registration recall (%)", "0.3m/1°", "0.5m/5°", "2m/5°"
-    );
+    println!("{:<28} {:>10} {:>10} {:>10}", "registration recall (%)", "0.3m/1°", "0.5m/5°", "2m/5°");
     for (label, key) in [("objloc 3-D", "3d"), ("objloc planar (x,y; yaw)", "planar")] {
         let r = &s["rr"][key];
-        println!(
-            "{label:<28} {:>10} {:>10} {:>10}",
-            r["0.3m_1deg"], r["0.5m_5deg"], r["2m_5deg"]
-        );
+        println!("{label:<28} {:>10} {:>10} {:>10}", r["0.3m_1deg"], r["0.5m_5deg"], r["2m_5deg"]);
     }
-    println!(
-        "{:<28} {:>10} {:>10} {:>10}",
-        "paper (KITTI 08 revisits)", 87.5, 99.8, "—"
-    );
+    println!("{:<28} {:>10} {:>10} {:>10}", "paper (KITTI 08 revisits)", 87.5, 99.8, "—");
     println!(
         "localised {} · not localised {} {} · wrong-confident {}",
         s["localised"], s["not_localised"], s["not_localised_by_reason"], s["wrong_confident"]
@@ -337,5 +383,12 @@ fn print_table(s: &serde_json::Value) {
         s["ms_per_pair_median"].as_f64().unwrap_or(f64::NAN),
         s["ms_per_pair_p99"].as_f64().unwrap_or(f64::NAN),
         s["ms_per_pair_max"].as_f64().unwrap_or(f64::NAN),
+    );
+    let st = &s["stage_ms_median"];
+    println!(
+        "stage medians: prepare query {:.3} · match {:.3} · estimate+ICP {:.3} ms",
+        st["prepare_query"].as_f64().unwrap_or(f64::NAN),
+        st["match"].as_f64().unwrap_or(f64::NAN),
+        st["estimate_and_icp"].as_f64().unwrap_or(f64::NAN),
     );
 }

@@ -35,12 +35,7 @@ pub struct Args {
 }
 
 /// Reads a scan and its labels and extracts its objects.
-pub fn extract_scan(
-    scan: &Path,
-    labels: &Path,
-    format: LabelFormatArg,
-    params: &ExtractParams,
-) -> Result<ObjectSet> {
+pub fn extract_scan(scan: &Path, labels: &Path, format: LabelFormatArg, params: &ExtractParams) -> Result<ObjectSet> {
     let s = read_scan(scan)?;
     let l = read_labels(labels, s.points_m.len(), format.into())?;
     Ok(extract_objects(&s, &l, params))
@@ -49,10 +44,10 @@ pub fn extract_scan(
 /// Loads extraction parameters from JSON, or the defaults.
 pub fn load_params(path: Option<&Path>, classes: ClassesArg) -> Result<ExtractParams> {
     let mut params = match path {
-        Some(p) => serde_json::from_str(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("parsing extraction parameters {}", p.display()))?,
+        Some(p) => {
+            serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?)
+                .with_context(|| format!("parsing extraction parameters {}", p.display()))?
+        }
         None => ExtractParams::default(),
     };
     params.classes = classes.into();
@@ -63,16 +58,10 @@ pub fn load_params(path: Option<&Path>, classes: ClassesArg) -> Result<ExtractPa
 /// Writes `set` in the format `path`'s extension names.
 pub fn write_set(path: &Path, set: &ObjectSet) -> Result<()> {
     let bytes = match path.extension().and_then(|e| e.to_str()) {
-        Some("csv") => {
-            return write_frame_csv(path, set)
-                .with_context(|| format!("writing {}", path.display()))
-        }
+        Some("csv") => return write_frame_csv(path, set).with_context(|| format!("writing {}", path.display())),
         Some("ol13") => encode(set, Codec::Wire13)?,
         Some("olc") => encode(set, Codec::Compact(CompactParams::default()))?,
-        _ => bail!(
-            "{}: unknown output extension (use .csv, .ol13 or .olc)",
-            path.display()
-        ),
+        _ => bail!("{}: unknown output extension (use .csv, .ol13 or .olc)", path.display()),
     };
     std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
 }
@@ -83,20 +72,13 @@ pub fn run(args: Args) -> Result<()> {
     let t = std::time::Instant::now();
     let set = extract_scan(&args.scan, &args.labels, args.label_format, &params)?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
-    println!(
-        "{} objects from {} ({ms:.1} ms including reading)",
-        set.len(),
-        args.scan.display()
-    );
+    println!("{} objects from {} ({ms:.1} ms including reading)", set.len(), args.scan.display());
     for (class, n) in set.class_counts() {
         println!("  {:<14} {n}", class.name());
     }
     let w13 = encode(&set, Codec::Wire13)?.len();
     let compact = encode(&set, Codec::Compact(CompactParams::default()))?.len();
-    println!(
-        "bytes: wire13 {w13}, compact {compact} (1 cm), raw scan {}",
-        std::fs::metadata(&args.scan)?.len()
-    );
+    println!("bytes: wire13 {w13}, compact {compact} (1 cm), raw scan {}", std::fs::metadata(&args.scan)?.len());
     if let Some(out) = &args.output {
         write_set(out, &set)?;
         println!("wrote {}", out.display());

@@ -52,11 +52,7 @@ impl From<LabelFormatArg> for objloc_core::io::LabelFormat {
 }
 
 #[derive(Parser)]
-#[command(
-    name = "objloc",
-    version,
-    about = "Compact object-centric LiDAR localisation: client and tools"
-)]
+#[command(name = "objloc", version, about = "Compact object-centric LiDAR localisation: client and tools")]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -12,21 +12,13 @@ use plotters::style::FontStyle;
 fn register_font() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
-        let _ = plotters::style::register_font(
-            "sans-serif",
-            FontStyle::Normal,
-            dejavu::sans::regular(),
-        );
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
     });
 }
 
 fn cdf(values: &mut [f64], total: usize) -> Vec<(f64, f64)> {
     values.sort_by(f64::total_cmp);
-    values
-        .iter()
-        .enumerate()
-        .map(|(i, v)| (*v, 100.0 * (i + 1) as f64 / total.max(1) as f64))
-        .collect()
+    values.iter().enumerate().map(|(i, v)| (*v, 100.0 * (i + 1) as f64 / total.max(1) as f64)).collect()
 }
 
 /// Two panels — translation and rotation error CDFs, 3-D and planar — with
@@ -38,9 +30,7 @@ pub fn error_cdfs(path: &Path, errors: &[PoseError], total: usize, title: &str) 
     register_font();
     let root = BitMapBackend::new(path, (1200, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
-    let root = root
-        .titled(title, ("sans-serif", 22))
-        .map_err(|e| anyhow!("{e}"))?;
+    let root = root.titled(title, ("sans-serif", 22)).map_err(|e| anyhow!("{e}"))?;
     let panels = root.split_evenly((1, 2));
     let series = [
         (
@@ -65,16 +55,9 @@ pub fn error_cdfs(path: &Path, errors: &[PoseError], total: usize, title: &str) 
             .y_label_area_size(50)
             .build_cartesian_2d(0.0..xmax, 0.0..100.0)
             .map_err(|e| anyhow!("{e}"))?;
-        chart
-            .configure_mesh()
-            .x_desc(label)
-            .y_desc("pairs (%)")
-            .draw()
-            .map_err(|e| anyhow!("{e}"))?;
+        chart.configure_mesh().x_desc(label).y_desc("pairs (%)").draw().map_err(|e| anyhow!("{e}"))?;
         for m in marks {
-            chart
-                .draw_series(LineSeries::new([(m, 0.0), (m, 100.0)], BLACK.mix(0.3)))
-                .map_err(|e| anyhow!("{e}"))?;
+            chart.draw_series(LineSeries::new([(m, 0.0), (m, 100.0)], BLACK.mix(0.3))).map_err(|e| anyhow!("{e}"))?;
         }
         chart
             .draw_series(LineSeries::new(cdf(&mut full, total), BLUE.stroke_width(2)))
@@ -82,16 +65,9 @@ pub fn error_cdfs(path: &Path, errors: &[PoseError], total: usize, title: &str) 
             .label("3-D")
             .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE.stroke_width(2)));
         chart
-            .draw_series(LineSeries::new(
-                cdf(&mut planar, total),
-                RED.stroke_width(2),
-            ))
+            .draw_series(LineSeries::new(cdf(&mut planar, total), RED.stroke_width(2)))
             .map_err(|e| anyhow!("{e}"))?
-            .label(if label.starts_with("translation") {
-                "planar (x, y)"
-            } else {
-                "yaw"
-            })
+            .label(if label.starts_with("translation") { "planar (x, y)" } else { "yaw" })
             .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], RED.stroke_width(2)));
         chart
             .configure_series_labels()

@@ -41,8 +41,7 @@ pub struct Args {
 
 /// Reads a ground-truth transform file (`#` comments allowed).
 pub fn read_transform(path: &PathBuf) -> Result<Pose> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let v: Vec<f64> = text
         .lines()
         .filter(|l| !l.trim_start().starts_with('#'))
@@ -74,28 +73,12 @@ pub fn centroid_agreement_m(src: &ObjectSet, que: &ObjectSet, t_src_from_que: &P
 /// Runs `objloc register-scans`.
 pub fn run(args: Args) -> Result<()> {
     let params = load_params(args.params.as_deref(), args.classes)?;
-    let src = extract_scan(
-        &args.src,
-        &args.src.with_extension("label"),
-        args.label_format,
-        &params,
-    )?;
-    let que = extract_scan(
-        &args.que,
-        &args.que.with_extension("label"),
-        args.label_format,
-        &params,
-    )?;
+    let src = extract_scan(&args.src, &args.src.with_extension("label"), args.label_format, &params)?;
+    let que = extract_scan(&args.que, &args.que.with_extension("label"), args.label_format, &params)?;
     let gt = read_transform(&args.gt)?;
     println!("objects: src {} · query {}", src.len(), que.len());
-    println!(
-        "median nearest same-class centroid distance under GT: {:.3} m",
-        centroid_agreement_m(&src, &que, &gt)
-    );
-    let yaw = Pose::new(
-        nalgebra::Vector3::zeros(),
-        nalgebra::Vector3::z() * args.yaw_deg.to_radians(),
-    );
+    println!("median nearest same-class centroid distance under GT: {:.3} m", centroid_agreement_m(&src, &que, &gt));
+    let yaw = Pose::new(nalgebra::Vector3::zeros(), nalgebra::Vector3::z() * args.yaw_deg.to_radians());
     let reg = register(
         &PreparedSet::new(&que.transformed(&yaw)),
         &PreparedSet::new(&src),

@@ -33,20 +33,8 @@ pub struct ClassInfo {
     pub is_static: bool,
 }
 
-const fn info(
-    id: u16,
-    name: &'static str,
-    class_idx: u8,
-    train_id: u8,
-    is_static: bool,
-) -> ClassInfo {
-    ClassInfo {
-        id,
-        name,
-        class_idx,
-        train_id,
-        is_static,
-    }
+const fn info(id: u16, name: &'static str, class_idx: u8, train_id: u8, is_static: bool) -> ClassInfo {
+    ClassInfo { id, name, class_idx, train_id, is_static }
 }
 
 /// Label set version 1: the 19 SemanticKITTI evaluation classes. `class_idx`
@@ -127,18 +115,12 @@ impl Class {
 
     /// The class of a 0–18 training id (`learning_map` minus one).
     pub fn from_train_id(train_id: u16) -> Option<Class> {
-        LABEL_SET
-            .iter()
-            .find(|c| u16::from(c.train_id) == train_id)
-            .map(|c| Class(c.id))
+        LABEL_SET.iter().find(|c| u16::from(c.train_id) == train_id).map(|c| Class(c.id))
     }
 
     /// The class whose SemanticKITTI name is `name`.
     pub fn from_name(name: &str) -> Option<Class> {
-        LABEL_SET
-            .iter()
-            .find(|c| c.name == name)
-            .map(|c| Class(c.id))
+        LABEL_SET.iter().find(|c| c.name == name).map(|c| Class(c.id))
     }
 
     /// Canonical SemanticKITTI id.
@@ -148,10 +130,7 @@ impl Class {
 
     /// Everything the label set says of this class.
     pub fn info(self) -> &'static ClassInfo {
-        LABEL_SET
-            .iter()
-            .find(|c| c.id == self.0)
-            .expect("a Class is only built from ids of LABEL_SET")
+        LABEL_SET.iter().find(|c| c.id == self.0).expect("a Class is only built from ids of LABEL_SET")
     }
 
     /// SemanticKITTI name.
@@ -187,9 +166,7 @@ mod tests {
 
     #[test]
     fn train_ids_follow_learning_map_minus_one() {
-        let names: Vec<_> = (0..19)
-            .map(|t| Class::from_train_id(t).unwrap().name())
-            .collect();
+        let names: Vec<_> = (0..19).map(|t| Class::from_train_id(t).unwrap().name()).collect();
         assert_eq!(names[0], "car");
         assert_eq!(names[10], "sidewalk");
         assert_eq!(names[12], "building");
@@ -200,22 +177,8 @@ mod tests {
 
     #[test]
     fn static_set_is_the_papers() {
-        let statics: Vec<_> = Class::all()
-            .filter(|c| c.info().is_static)
-            .map(Class::name)
-            .collect();
-        assert_eq!(
-            statics,
-            [
-                "sidewalk",
-                "building",
-                "fence",
-                "vegetation",
-                "trunk",
-                "pole",
-                "traffic-sign"
-            ]
-        );
+        let statics: Vec<_> = Class::all().filter(|c| c.info().is_static).map(Class::name).collect();
+        assert_eq!(statics, ["sidewalk", "building", "fence", "vegetation", "trunk", "pole", "traffic-sign"]);
     }
 
     #[test]
@@ -233,11 +196,7 @@ mod tests {
             ("pole", 10),
             ("traffic-sign", 11),
         ] {
-            assert_eq!(
-                Class::from_name(name).unwrap().info().class_idx,
-                idx,
-                "{name}"
-            );
+            assert_eq!(Class::from_name(name).unwrap().info().class_idx, idx, "{name}");
         }
     }
 }

@@ -33,23 +33,17 @@ impl Degrade {
     pub fn parse(spec: &str) -> Result<Degrade, String> {
         let mut d = Degrade::default();
         for part in spec.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-            let (key, value) = part
-                .split_once('=')
-                .ok_or_else(|| format!("'{part}' is not key=value"))?;
-            let v: f64 = value
-                .trim()
-                .parse()
-                .map_err(|_| format!("{key}: '{value}' is not a number"))?;
-            let (slot, max) =
-                match key.trim() {
-                    "dropout" => (&mut d.dropout, 1.0),
-                    "jitter_m" => (&mut d.jitter_m, 10.0),
-                    "spurious" => (&mut d.spurious, 10.0),
-                    "class_flip" => (&mut d.class_flip, 1.0),
-                    other => return Err(format!(
-                        "unknown degrade key '{other}' (dropout, jitter_m, spurious, class_flip)"
-                    )),
-                };
+            let (key, value) = part.split_once('=').ok_or_else(|| format!("'{part}' is not key=value"))?;
+            let v: f64 = value.trim().parse().map_err(|_| format!("{key}: '{value}' is not a number"))?;
+            let (slot, max) = match key.trim() {
+                "dropout" => (&mut d.dropout, 1.0),
+                "jitter_m" => (&mut d.jitter_m, 10.0),
+                "spurious" => (&mut d.spurious, 10.0),
+                "class_flip" => (&mut d.class_flip, 1.0),
+                other => {
+                    return Err(format!("unknown degrade key '{other}' (dropout, jitter_m, spurious, class_flip)"))
+                }
+            };
             if !(0.0..=max).contains(&v) {
                 return Err(format!("{key} = {v} outside 0–{max}"));
             }
@@ -74,11 +68,7 @@ impl Degrade {
             let mut idx: Vec<usize> = (0..objects.len()).collect();
             idx.shuffle(rng);
             for &i in idx.iter().take(flips) {
-                let others: Vec<Class> = classes
-                    .iter()
-                    .copied()
-                    .filter(|c| *c != objects[i].class)
-                    .collect();
+                let others: Vec<Class> = classes.iter().copied().filter(|c| *c != objects[i].class).collect();
                 objects[i].class = others[rng.random_range(0..others.len())];
             }
         }
@@ -102,21 +92,13 @@ impl Degrade {
                 }
             }
             for _ in 0..spurious {
-                let position_m = std::array::from_fn(|k| {
-                    if hi[k] > lo[k] {
-                        rng.random_range(lo[k]..hi[k])
-                    } else {
-                        lo[k]
-                    }
-                });
+                let position_m =
+                    std::array::from_fn(|k| if hi[k] > lo[k] { rng.random_range(lo[k]..hi[k]) } else { lo[k] });
                 let class = classes[rng.random_range(0..classes.len())];
                 objects.push(Object { position_m, class });
             }
         }
-        ObjectSet {
-            label_set_version: set.label_set_version,
-            objects,
-        }
+        ObjectSet { label_set_version: set.label_set_version, objects }
     }
 }
 
@@ -135,19 +117,9 @@ mod tests {
     #[test]
     fn parse_accepts_subsets_and_names_errors() {
         let d = Degrade::parse("dropout=0.3,jitter_m=0.1,spurious=0.2,class_flip=0.05").unwrap();
-        assert_eq!(
-            d,
-            Degrade {
-                dropout: 0.3,
-                jitter_m: 0.1,
-                spurious: 0.2,
-                class_flip: 0.05
-            }
-        );
+        assert_eq!(d, Degrade { dropout: 0.3, jitter_m: 0.1, spurious: 0.2, class_flip: 0.05 });
         assert_eq!(Degrade::parse("jitter_m=0.2").unwrap().jitter_m, 0.2);
-        assert!(Degrade::parse("dropuot=0.3")
-            .unwrap_err()
-            .contains("unknown degrade key"));
+        assert!(Degrade::parse("dropuot=0.3").unwrap_err().contains("unknown degrade key"));
         assert!(Degrade::parse("dropout=2").unwrap_err().contains("outside"));
     }
 
@@ -157,19 +129,11 @@ mod tests {
         let car = Class::from_name("car").unwrap();
         let set = ObjectSet::new(
             (0..100)
-                .map(|i| Object {
-                    position_m: [i as f32, 0.0, 0.0],
-                    class: if i % 2 == 0 { pole } else { car },
-                })
+                .map(|i| Object { position_m: [i as f32, 0.0, 0.0], class: if i % 2 == 0 { pole } else { car } })
                 .collect(),
         );
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let d = Degrade {
-            dropout: 0.3,
-            spurious: 0.2,
-            class_flip: 0.0,
-            jitter_m: 0.0,
-        };
+        let d = Degrade { dropout: 0.3, spurious: 0.2, class_flip: 0.0, jitter_m: 0.0 };
         let out = d.apply(&set, &mut rng);
         assert_eq!(out.len(), 70 + 20);
     }

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use crate::class::{Class, ClassFilter};
-use crate::dbscan::dbscan_grid;
+use crate::dbscan::dbscan_voxel;
 use crate::io::{Labels, Scan};
 use crate::object::{Object, ObjectSet};
 
@@ -20,6 +20,10 @@ pub struct ClassClustering {
     /// Minimum neighbourhood size (the point included) of a core point; also
     /// the smallest cluster kept.
     pub min_points: usize,
+    /// Voxel size of the downsampling before DBSCAN, metres (0: exact DBSCAN
+    /// on every point). See [`crate::dbscan::dbscan_voxel`].
+    #[serde(default)]
+    pub voxel_m: f32,
     /// Clusters longer than this in the ground plane (along their principal
     /// axis) are cut into equal segments no longer than it; `None` keeps them whole.
     pub max_extent_m: Option<f32>,
@@ -42,11 +46,7 @@ impl Default for ExtractParams {
     /// ground classes, building and vegetation 2 m), with the minimum sizes of
     /// the issue; see `core/EXTRACTION.md` for what was measured.
     fn default() -> Self {
-        let c = |eps_m, min_points| ClassClustering {
-            eps_m,
-            min_points,
-            max_extent_m: None,
-        };
+        let c = |eps_m, min_points| ClassClustering { eps_m, min_points, voxel_m: eps_m / 3.0, max_extent_m: None };
         let mut clustering = BTreeMap::new();
         for (name, cfg) in [
             ("trunk", c(0.2, 50)),
@@ -63,10 +63,7 @@ impl Default for ExtractParams {
         ] {
             clustering.insert(name.to_string(), cfg);
         }
-        ExtractParams {
-            classes: ClassFilter::Static,
-            clustering,
-        }
+        ExtractParams { classes: ClassFilter::Static, clustering }
     }
 }
 
@@ -78,14 +75,10 @@ impl ExtractParams {
     pub fn validate(&self) -> Result<(), String> {
         for (name, cfg) in &self.clustering {
             if Class::from_name(name).is_none() {
-                return Err(format!(
-                    "extraction parameters name an unknown class '{name}'"
-                ));
+                return Err(format!("extraction parameters name an unknown class '{name}'"));
             }
             if !(cfg.eps_m > 0.0 && cfg.eps_m.is_finite()) || cfg.min_points == 0 {
-                return Err(format!(
-                    "class '{name}': eps_m must be > 0 and min_points ≥ 1"
-                ));
+                return Err(format!("class '{name}': eps_m must be > 0 and min_points ≥ 1"));
             }
             if cfg.max_extent_m.is_some_and(|m| !(m > 0.0)) {
                 return Err(format!("class '{name}': max_extent_m must be > 0"));
@@ -97,16 +90,11 @@ impl ExtractParams {
     /// A stable 64-bit fingerprint (FNV-1a of the canonical JSON form).
     pub fn fingerprint(&self) -> u64 {
         let json = serde_json_canonical(self);
-        json.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-            (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
-        })
+        json.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
     }
 
     fn settings_for(&self, class: Class) -> Option<&ClassClustering> {
-        self.classes
-            .keeps(class)
-            .then(|| self.clustering.get(class.name()))
-            .flatten()
+        self.classes.keeps(class).then(|| self.clustering.get(class.name())).flatten()
     }
 }
 
@@ -114,10 +102,7 @@ fn serde_json_canonical(p: &ExtractParams) -> String {
     // BTreeMap keeps the key order stable; Debug of f32 is round-trip exact.
     let mut s = format!("classes={};", p.classes.as_str());
     for (k, v) in &p.clustering {
-        s.push_str(&format!(
-            "{k}:{:?}/{}/{:?};",
-            v.eps_m, v.min_points, v.max_extent_m
-        ));
+        s.push_str(&format!("{k}:{:?}/{}/{:?}/{:?};", v.eps_m, v.min_points, v.voxel_m, v.max_extent_m));
     }
     s
 }
@@ -128,21 +113,28 @@ fn serde_json_canonical(p: &ExtractParams) -> String {
 /// Never on valid `Labels` from [`crate::io::read_labels`], which checks that
 /// there is one label per point.
 pub fn extract_objects(scan: &Scan, labels: &Labels, params: &ExtractParams) -> ObjectSet {
-    assert_eq!(
-        scan.points_m.len(),
-        labels.classes.len(),
-        "one label per point"
-    );
-    let mut per_class: BTreeMap<Class, Vec<[f32; 3]>> = BTreeMap::new();
+    assert_eq!(scan.points_m.len(), labels.classes.len(), "one label per point");
+    // Resolve each class's settings once: a per-point map lookup by name
+    // would cost more than the clustering.
+    let active: Vec<(Class, ClassClustering)> =
+        Class::all().filter_map(|c| params.settings_for(c).map(|cfg| (c, *cfg))).collect();
+    let mut slot_of_id = [u8::MAX; 256];
+    for (slot, (c, _)) in active.iter().enumerate() {
+        slot_of_id[usize::from(c.id())] = slot as u8;
+    }
+    let mut per_slot: Vec<Vec<[f32; 3]>> = vec![Vec::new(); active.len()];
     for (p, c) in scan.points_m.iter().zip(&labels.classes) {
-        if let Some(c) = c.filter(|c| params.settings_for(*c).is_some()) {
-            per_class.entry(c).or_default().push(*p);
+        if let Some(c) = c {
+            let slot = slot_of_id[usize::from(c.id())];
+            if slot != u8::MAX {
+                per_slot[usize::from(slot)].push(*p);
+            }
         }
     }
+    let per_class = active.iter().zip(per_slot).map(|((c, cfg), pts)| (*c, cfg, pts));
     let mut objects = Vec::new();
-    for (class, points) in per_class {
-        let cfg = params.settings_for(class).expect("filtered above");
-        let labels = dbscan_grid(&points, cfg.eps_m, cfg.min_points);
+    for (class, cfg, points) in per_class {
+        let labels = dbscan_voxel(&points, cfg.eps_m, cfg.min_points, cfg.voxel_m);
         let nclusters = labels.iter().flatten().max().map_or(0, |m| *m as usize + 1);
         let mut clusters: Vec<Vec<[f32; 3]>> = vec![Vec::new(); nclusters];
         for (p, l) in points.iter().zip(&labels) {
@@ -154,16 +146,10 @@ pub fn extract_objects(scan: &Scan, labels: &Labels, params: &ExtractParams) -> 
             match cfg.max_extent_m {
                 Some(max_extent_m) => {
                     for segment in split_by_extent(cluster, max_extent_m) {
-                        objects.push(Object {
-                            position_m: centroid(&segment),
-                            class,
-                        });
+                        objects.push(Object { position_m: centroid(&segment), class });
                     }
                 }
-                None => objects.push(Object {
-                    position_m: centroid(cluster),
-                    class,
-                }),
+                None => objects.push(Object { position_m: centroid(cluster), class }),
             }
         }
     }
@@ -195,13 +181,8 @@ fn split_by_extent(points: &[[f32; 3]], max_extent_m: f32) -> Vec<Vec<[f32; 3]>>
     }
     let angle = 0.5 * (2.0 * sxy).atan2(sxx - syy);
     let (ax, ay) = (angle.cos() as f32, angle.sin() as f32);
-    let proj: Vec<f32> = points
-        .iter()
-        .map(|p| (p[0] - c[0]) * ax + (p[1] - c[1]) * ay)
-        .collect();
-    let (lo, hi) = proj
-        .iter()
-        .fold((f32::MAX, f32::MIN), |(lo, hi), &t| (lo.min(t), hi.max(t)));
+    let proj: Vec<f32> = points.iter().map(|p| (p[0] - c[0]) * ax + (p[1] - c[1]) * ay).collect();
+    let (lo, hi) = proj.iter().fold((f32::MAX, f32::MIN), |(lo, hi), &t| (lo.min(t), hi.max(t)));
     let k = (((hi - lo) / max_extent_m).ceil() as usize).max(1);
     if k == 1 {
         return vec![points.to_vec()];
@@ -233,9 +214,7 @@ mod tests {
 
     #[test]
     fn split_cuts_a_long_wall_into_bounded_segments() {
-        let wall: Vec<[f32; 3]> = (0..1000)
-            .map(|i| [i as f32 * 0.03, 0.5 * (i % 7) as f32 * 0.01, 1.0])
-            .collect();
+        let wall: Vec<[f32; 3]> = (0..1000).map(|i| [i as f32 * 0.03, 0.5 * (i % 7) as f32 * 0.01, 1.0]).collect();
         let segs = split_by_extent(&wall, 10.0);
         assert_eq!(segs.len(), 3);
         assert_eq!(segs.iter().map(Vec::len).sum::<usize>(), 1000);

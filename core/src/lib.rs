@@ -12,5 +12,6 @@ pub mod object;
 pub use class::{Class, ClassFilter, LABEL_SET_VERSION};
 pub use object::{Object, ObjectSet, Pose};
 pub mod degrade;
+pub mod fixtures;
 pub mod metrics;
 pub mod registration;

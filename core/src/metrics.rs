@@ -23,12 +23,9 @@ pub struct PoseError {
 /// `estimate` against `truth` (both `t_map_from_query`).
 pub fn pose_error(estimate: &Pose, truth: &Pose) -> PoseError {
     let dt = estimate.translation.vector - truth.translation.vector;
-    let r = estimate.rotation.to_rotation_matrix().matrix().transpose()
-        * truth.rotation.to_rotation_matrix().matrix();
+    let r = estimate.rotation.to_rotation_matrix().matrix().transpose() * truth.rotation.to_rotation_matrix().matrix();
     let cos = ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
-    let mut dyaw = (yaw_rad(estimate) - yaw_rad(truth))
-        .to_degrees()
-        .rem_euclid(360.0);
+    let mut dyaw = (yaw_rad(estimate) - yaw_rad(truth)).to_degrees().rem_euclid(360.0);
     if dyaw > 180.0 {
         dyaw = 360.0 - dyaw;
     }
@@ -41,11 +38,7 @@ pub fn pose_error(estimate: &Pose, truth: &Pose) -> PoseError {
 }
 
 /// The paper's three recall thresholds (metres, degrees) and their JSON keys.
-pub const THRESHOLDS: [(f64, f64, &str); 3] = [
-    (0.3, 1.0, "0.3m_1deg"),
-    (0.5, 5.0, "0.5m_5deg"),
-    (2.0, 5.0, "2m_5deg"),
-];
+pub const THRESHOLDS: [(f64, f64, &str); 3] = [(0.3, 1.0, "0.3m_1deg"), (0.5, 5.0, "0.5m_5deg"), (2.0, 5.0, "2m_5deg")];
 
 impl PoseError {
     /// Within (rte, rre) in 3-D.
@@ -63,16 +56,7 @@ impl PoseError {
 /// `errors` holds the localised pairs only (the rest count as misses).
 pub fn recall(errors: &[PoseError], total: usize, planar: bool) -> [f64; 3] {
     THRESHOLDS.map(|(t, r, _)| {
-        let hits = errors
-            .iter()
-            .filter(|e| {
-                if planar {
-                    e.within_planar(t, r)
-                } else {
-                    e.within_3d(t, r)
-                }
-            })
-            .count();
+        let hits = errors.iter().filter(|e| if planar { e.within_planar(t, r) } else { e.within_3d(t, r) }).count();
         if total == 0 {
             0.0
         } else {
@@ -105,10 +89,7 @@ mod tests {
     #[test]
     fn errors_of_known_offsets() {
         let truth = Pose::new(Vector3::new(1.0, 2.0, 0.0), Vector3::new(0.0, 0.0, 0.5));
-        let est = Pose::new(
-            Vector3::new(1.3, 2.4, 1.0),
-            Vector3::new(0.0, 0.0, 0.5 + 2f64.to_radians()),
-        );
+        let est = Pose::new(Vector3::new(1.3, 2.4, 1.0), Vector3::new(0.0, 0.0, 0.5 + 2f64.to_radians()));
         let e = pose_error(&est, &truth);
         assert!((e.rte_planar_m - 0.5).abs() < 1e-12);
         assert!((e.rte_3d_m - (0.25f64 + 1.0).sqrt()).abs() < 1e-12);
@@ -120,14 +101,8 @@ mod tests {
 
     #[test]
     fn yaw_error_wraps() {
-        let a = Pose::new(
-            Vector3::zeros(),
-            Vector3::new(0.0, 0.0, 179f64.to_radians()),
-        );
-        let b = Pose::new(
-            Vector3::zeros(),
-            Vector3::new(0.0, 0.0, -179f64.to_radians()),
-        );
+        let a = Pose::new(Vector3::zeros(), Vector3::new(0.0, 0.0, 179f64.to_radians()));
+        let b = Pose::new(Vector3::zeros(), Vector3::new(0.0, 0.0, -179f64.to_radians()));
         assert!((pose_error(&a, &b).rre_yaw_deg - 2.0).abs() < 1e-9);
     }
 

@@ -21,11 +21,7 @@ pub struct Object {
 impl Object {
     /// The centroid as an f64 point, for geometry.
     pub fn point(&self) -> Point3<f64> {
-        Point3::new(
-            f64::from(self.position_m[0]),
-            f64::from(self.position_m[1]),
-            f64::from(self.position_m[2]),
-        )
+        Point3::new(f64::from(self.position_m[0]), f64::from(self.position_m[1]), f64::from(self.position_m[2]))
     }
 }
 
@@ -40,20 +36,14 @@ pub struct ObjectSet {
 
 impl Default for ObjectSet {
     fn default() -> Self {
-        ObjectSet {
-            label_set_version: LABEL_SET_VERSION,
-            objects: Vec::new(),
-        }
+        ObjectSet { label_set_version: LABEL_SET_VERSION, objects: Vec::new() }
     }
 }
 
 impl ObjectSet {
     /// A set in the current label set.
     pub fn new(objects: Vec<Object>) -> Self {
-        ObjectSet {
-            label_set_version: LABEL_SET_VERSION,
-            objects,
-        }
+        ObjectSet { label_set_version: LABEL_SET_VERSION, objects }
     }
 
     /// Number of objects.
@@ -70,12 +60,7 @@ impl ObjectSet {
     pub fn filtered(&self, filter: ClassFilter) -> ObjectSet {
         ObjectSet {
             label_set_version: self.label_set_version,
-            objects: self
-                .objects
-                .iter()
-                .copied()
-                .filter(|o| filter.keeps(o.class))
-                .collect(),
+            objects: self.objects.iter().copied().filter(|o| filter.keeps(o.class)).collect(),
         }
     }
 
@@ -87,16 +72,10 @@ impl ObjectSet {
             .iter()
             .map(|o| {
                 let p = t_to_from * o.point();
-                Object {
-                    position_m: [p.x as f32, p.y as f32, p.z as f32],
-                    class: o.class,
-                }
+                Object { position_m: [p.x as f32, p.y as f32, p.z as f32], class: o.class }
             })
             .collect();
-        ObjectSet {
-            label_set_version: self.label_set_version,
-            objects,
-        }
+        ObjectSet { label_set_version: self.label_set_version, objects }
     }
 
     /// Object counts per class, in class-id order.

@@ -39,10 +39,7 @@ pub fn get_varint(bytes: &[u8], pos: &mut usize, what: &'static str) -> Result<u
             return Ok(v);
         }
     }
-    Err(CodecError::Malformed {
-        offset: *pos,
-        detail: format!("{what}: varint longer than 10 bytes"),
-    })
+    Err(CodecError::Malformed { offset: *pos, detail: format!("{what}: varint longer than 10 bytes") })
 }
 
 /// Zigzag: small magnitudes of either sign become small unsigned numbers.
@@ -115,11 +112,7 @@ pub struct BitReader<'a> {
 impl<'a> BitReader<'a> {
     /// Reads `bytes`, which start at message offset `base`.
     pub fn new(bytes: &'a [u8], base: usize) -> Self {
-        BitReader {
-            bytes,
-            base,
-            bit: 0,
-        }
+        BitReader { bytes, base, bit: 0 }
     }
 
     /// Bits not yet read.
@@ -138,10 +131,7 @@ impl<'a> BitReader<'a> {
     /// Truncated input.
     pub fn get(&mut self, n: u32, what: &'static str) -> Result<u64, CodecError> {
         if self.remaining_bits() < n as usize {
-            return Err(CodecError::Truncated {
-                offset: self.offset(),
-                what,
-            });
+            return Err(CodecError::Truncated { offset: self.offset(), what });
         }
         let mut v = 0u64;
         for _ in 0..n {

@@ -57,10 +57,7 @@ impl CompactParams {
         if (1..=1000).contains(&self.resolution_mm) {
             Ok(())
         } else {
-            Err(CodecError::BadParams(format!(
-                "resolution_mm {} outside 1–1000",
-                self.resolution_mm
-            )))
+            Err(CodecError::BadParams(format!("resolution_mm {} outside 1–1000", self.resolution_mm)))
         }
     }
 
@@ -97,11 +94,7 @@ fn put_field(w: &mut BitWriter, values: &[u64], allow_zero_width: bool) {
     }
 }
 
-pub(super) fn encode_body(
-    set: &ObjectSet,
-    params: CompactParams,
-    out: &mut Vec<u8>,
-) -> Result<(), CodecError> {
+pub(super) fn encode_body(set: &ObjectSet, params: CompactParams, out: &mut Vec<u8>) -> Result<(), CodecError> {
     let res = params.resolution_m();
     let mut groups: BTreeMap<Class, Vec<[i64; 3]>> = BTreeMap::new();
     for o in &set.objects {
@@ -115,8 +108,7 @@ pub(super) fn encode_body(
         q.sort_unstable();
         w.put(u64::from(class.id()), 8);
         w.put_exp_golomb(q.len() as u64 - 1, 0);
-        let mins: [i64; 3] =
-            std::array::from_fn(|k| q.iter().map(|p| p[k]).min().expect("group is not empty"));
+        let mins: [i64; 3] = std::array::from_fn(|k| q.iter().map(|p| p[k]).min().expect("group is not empty"));
         for m in mins {
             w.put_exp_golomb(zigzag(m), MIN_K);
         }
@@ -134,22 +126,10 @@ pub(super) fn encode_body(
 fn get_field(r: &mut BitReader, n: usize, what: &'static str) -> Result<Vec<u64>, CodecError> {
     let mode = r.get(1, what)?;
     let p = r.get(5, what)? as u32;
-    (0..n)
-        .map(|_| {
-            if mode == 0 {
-                r.get(p, what)
-            } else {
-                r.get_exp_golomb(p, what)
-            }
-        })
-        .collect()
+    (0..n).map(|_| if mode == 0 { r.get(p, what) } else { r.get_exp_golomb(p, what) }).collect()
 }
 
-pub(super) fn decode_body(
-    bytes: &[u8],
-    body: usize,
-    count: u64,
-) -> Result<Vec<Object>, CodecError> {
+pub(super) fn decode_body(bytes: &[u8], body: usize, count: u64) -> Result<Vec<Object>, CodecError> {
     let mut pos = body;
     let resolution_mm = bits::get_varint(bytes, &mut pos, "the resolution")?;
     if !(1..=1000).contains(&resolution_mm) {
@@ -170,11 +150,7 @@ pub(super) fn decode_body(
     // Every object costs at least one bit (see the module docs).
     let body_bits = (bytes.len() - pos) as u64 * 8;
     if count > body_bits {
-        return Err(CodecError::TooManyObjects {
-            count,
-            limit: body_bits,
-            why: "bits in the body",
-        });
+        return Err(CodecError::TooManyObjects { count, limit: body_bits, why: "bits in the body" });
     }
     let mut r = BitReader::new(&bytes[pos..], pos);
     let mut objects = Vec::with_capacity(count as usize);
@@ -220,11 +196,7 @@ pub(super) fn decode_body(
             let mut position_m = [0f32; 3];
             for k in 0..3 {
                 if q[k].abs() > max_q {
-                    return Err(CodecError::BadCoordinate {
-                        index,
-                        axis: AXES[k],
-                        value: (q[k] as f64 * res) as f32,
-                    });
+                    return Err(CodecError::BadCoordinate { index, axis: AXES[k], value: (q[k] as f64 * res) as f32 });
                 }
                 position_m[k] = (q[k] as f64 * res) as f32;
             }
@@ -243,10 +215,7 @@ pub(super) fn decode_body(
     }
     let pad = r.remaining_bits() as u32;
     if r.get(pad, "padding")? != 0 {
-        return Err(CodecError::Malformed {
-            offset: r.offset(),
-            detail: "non-zero padding bits".into(),
-        });
+        return Err(CodecError::Malformed { offset: r.offset(), detail: "non-zero padding bits".into() });
     }
     Ok(objects)
 }

@@ -125,9 +125,7 @@ pub enum CodecError {
         id: u16,
     },
     /// A coordinate that is NaN, infinite or beyond [`MAX_ABS_COORD_M`].
-    #[error(
-        "object {index}: {axis} = {value} is not a finite coordinate within ±{MAX_ABS_COORD_M} m"
-    )]
+    #[error("object {index}: {axis} = {value} is not a finite coordinate within ±{MAX_ABS_COORD_M} m")]
     BadCoordinate {
         /// Object index.
         index: usize,
@@ -167,18 +165,11 @@ fn check_objects(set: &ObjectSet) -> Result<(), CodecError> {
     for (index, o) in set.objects.iter().enumerate() {
         for (k, &value) in o.position_m.iter().enumerate() {
             if !value.is_finite() || value.abs() > MAX_ABS_COORD_M {
-                return Err(CodecError::BadCoordinate {
-                    index,
-                    axis: AXES[k],
-                    value,
-                });
+                return Err(CodecError::BadCoordinate { index, axis: AXES[k], value });
             }
         }
         if o.class.id() > 255 {
-            return Err(CodecError::UnknownClass {
-                index,
-                id: o.class.id(),
-            });
+            return Err(CodecError::UnknownClass { index, id: o.class.id() });
         }
     }
     Ok(())
@@ -220,24 +211,15 @@ pub fn encode(set: &ObjectSet, codec: Codec) -> Result<Vec<u8>, CodecError> {
 /// Truncated input, bad magic or an over-long count varint.
 pub fn decode_header(bytes: &[u8]) -> Result<(Header, usize), CodecError> {
     if bytes.len() < 6 {
-        return Err(CodecError::Truncated {
-            offset: bytes.len(),
-            what: "the 6-byte header",
-        });
+        return Err(CodecError::Truncated { offset: bytes.len(), what: "the 6-byte header" });
     }
     if bytes[..2] != MAGIC {
-        return Err(CodecError::BadMagic {
-            found: [bytes[0], bytes[1]],
-        });
+        return Err(CodecError::BadMagic { found: [bytes[0], bytes[1]] });
     }
     let mut pos = 6;
     let count = bits::get_varint(bytes, &mut pos, "the object count")?;
     if count > MAX_OBJECTS as u64 {
-        return Err(CodecError::TooManyObjects {
-            count,
-            limit: MAX_OBJECTS as u64,
-            why: "MAX_OBJECTS",
-        });
+        return Err(CodecError::TooManyObjects { count, limit: MAX_OBJECTS as u64, why: "MAX_OBJECTS" });
     }
     let header = Header {
         codec_id: bytes[2],
@@ -266,10 +248,7 @@ pub fn decode(bytes: &[u8]) -> Result<ObjectSet, CodecError> {
         }
         other => return Err(CodecError::UnknownCodec(other)),
     };
-    Ok(ObjectSet {
-        label_set_version: header.label_set_version,
-        objects,
-    })
+    Ok(ObjectSet { label_set_version: header.label_set_version, objects })
 }
 
 /// [`decode`], refusing sets of another label-set version.
@@ -279,10 +258,7 @@ pub fn decode(bytes: &[u8]) -> Result<ObjectSet, CodecError> {
 pub fn decode_current(bytes: &[u8]) -> Result<ObjectSet, CodecError> {
     let set = decode(bytes)?;
     if set.label_set_version != LABEL_SET_VERSION {
-        return Err(CodecError::LabelSetMismatch {
-            found: set.label_set_version,
-            expected: LABEL_SET_VERSION,
-        });
+        return Err(CodecError::LabelSetMismatch { found: set.label_set_version, expected: LABEL_SET_VERSION });
     }
     Ok(set)
 }
@@ -291,17 +267,10 @@ fn check_version(codec: &'static str, found: u8, supported: u8) -> Result<(), Co
     if found == supported {
         Ok(())
     } else {
-        Err(CodecError::UnsupportedVersion {
-            codec,
-            found,
-            supported,
-        })
+        Err(CodecError::UnsupportedVersion { codec, found, supported })
     }
 }
 
 fn class_from_byte(id: u8, index: usize) -> Result<crate::class::Class, CodecError> {
-    crate::class::Class::from_id(u16::from(id)).ok_or(CodecError::UnknownClass {
-        index,
-        id: u16::from(id),
-    })
+    crate::class::Class::from_id(u16::from(id)).ok_or(CodecError::UnknownClass { index, id: u16::from(id) })
 }

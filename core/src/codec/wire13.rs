@@ -17,18 +17,11 @@ pub(super) fn encode_body(set: &ObjectSet, out: &mut Vec<u8>) {
     }
 }
 
-pub(super) fn decode_body(
-    bytes: &[u8],
-    body: usize,
-    count: u64,
-) -> Result<Vec<Object>, CodecError> {
+pub(super) fn decode_body(bytes: &[u8], body: usize, count: u64) -> Result<Vec<Object>, CodecError> {
     let rest = &bytes[body..];
     let need = count as usize * 13; // count ≤ MAX_OBJECTS: no overflow
     if rest.len() < need {
-        return Err(CodecError::Truncated {
-            offset: bytes.len(),
-            what: "wire13 objects (13 bytes each)",
-        });
+        return Err(CodecError::Truncated { offset: bytes.len(), what: "wire13 objects (13 bytes each)" });
     }
     if rest.len() > need {
         return Err(CodecError::TrailingBytes(rest.len() - need));
@@ -40,18 +33,11 @@ pub(super) fn decode_body(
             for k in 0..3 {
                 let value = f32::from_le_bytes(c[4 * k..4 * k + 4].try_into().expect("4 bytes"));
                 if !value.is_finite() || value.abs() > MAX_ABS_COORD_M {
-                    return Err(CodecError::BadCoordinate {
-                        index,
-                        axis: AXES[k],
-                        value,
-                    });
+                    return Err(CodecError::BadCoordinate { index, axis: AXES[k], value });
                 }
                 position_m[k] = value;
             }
-            Ok(Object {
-                position_m,
-                class: class_from_byte(c[12], index)?,
-            })
+            Ok(Object { position_m, class: class_from_byte(c[12], index)? })
         })
         .collect()
 }

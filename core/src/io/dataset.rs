@@ -45,11 +45,7 @@ impl Dataset {
     /// # Errors
     /// When the pair file or a named frame is missing or malformed.
     pub fn open(dir: &Path, pairs_file: &Path) -> Result<Dataset, ReadError> {
-        let pairs_path = if pairs_file.is_absolute() {
-            pairs_file.to_owned()
-        } else {
-            dir.join(pairs_file)
-        };
+        let pairs_path = if pairs_file.is_absolute() { pairs_file.to_owned() } else { dir.join(pairs_file) };
         let pairs = read_pairs_csv(&pairs_path)?;
         let mut frames = BTreeMap::new();
         for p in &pairs {
@@ -59,16 +55,10 @@ impl Dataset {
                 }
             }
         }
-        let pairs_file = pairs_file.file_name().map_or_else(
-            || pairs_file.display().to_string(),
-            |n| n.to_string_lossy().into_owned(),
-        );
-        Ok(Dataset {
-            dir: dir.to_owned(),
-            pairs_file,
-            pairs,
-            frames,
-        })
+        let pairs_file = pairs_file
+            .file_name()
+            .map_or_else(|| pairs_file.display().to_string(), |n| n.to_string_lossy().into_owned());
+        Ok(Dataset { dir: dir.to_owned(), pairs_file, pairs, frames })
     }
 
     /// Every frame CSV of `dir/frames/`, whether or not a pair names it.
@@ -77,13 +67,11 @@ impl Dataset {
     /// When the folder cannot be listed or a frame is malformed.
     pub fn read_all_frames(dir: &Path) -> Result<BTreeMap<u32, ObjectSet>, ReadError> {
         let frames_dir = dir.join("frames");
-        let entries = std::fs::read_dir(&frames_dir)
-            .map_err(|e| ReadError::whole(&frames_dir, format!("cannot list: {e}")))?;
+        let entries =
+            std::fs::read_dir(&frames_dir).map_err(|e| ReadError::whole(&frames_dir, format!("cannot list: {e}")))?;
         let mut frames = BTreeMap::new();
         for entry in entries {
-            let path = entry
-                .map_err(|e| ReadError::whole(&frames_dir, e.to_string()))?
-                .path();
+            let path = entry.map_err(|e| ReadError::whole(&frames_dir, e.to_string()))?.path();
             let Some(stem) = path.file_stem().and_then(|s| s.to_str()) else {
                 continue;
             };
@@ -123,45 +111,27 @@ pub fn read_frame_csv(path: &Path) -> Result<ObjectSet, ReadError> {
             return Err(ReadError::at_line(
                 path,
                 line_no,
-                format!(
-                    "expected 6 fields ({FRAME_CSV_HEADER}), found {}",
-                    fields.len()
-                ),
+                format!("expected 6 fields ({FRAME_CSV_HEADER}), found {}", fields.len()),
             ));
         }
         let mut position_m = [0f32; 3];
         for (k, axis) in ["x", "y", "z"].iter().enumerate() {
-            let v: f32 = fields[k].parse().map_err(|_| {
-                ReadError::at_line(
-                    path,
-                    line_no,
-                    format!("{axis} = '{}' is not a number", fields[k]),
-                )
-            })?;
+            let v: f32 = fields[k]
+                .parse()
+                .map_err(|_| ReadError::at_line(path, line_no, format!("{axis} = '{}' is not a number", fields[k])))?;
             if !v.is_finite() {
-                return Err(ReadError::at_line(
-                    path,
-                    line_no,
-                    format!("{axis} = {v} is not finite"),
-                ));
+                return Err(ReadError::at_line(path, line_no, format!("{axis} = {v} is not finite")));
             }
             position_m[k] = v;
         }
         let id: u16 = fields[4].parse().map_err(|_| {
-            ReadError::at_line(
-                path,
-                line_no,
-                format!("semantickitti_id '{}' is not an integer", fields[4]),
-            )
+            ReadError::at_line(path, line_no, format!("semantickitti_id '{}' is not an integer", fields[4]))
         })?;
         let class = Class::from_raw_label(id).ok_or_else(|| {
             ReadError::at_line(
                 path,
                 line_no,
-                format!(
-                    "semantickitti_id {id} is not a class of label set {}",
-                    crate::class::LABEL_SET_VERSION
-                ),
+                format!("semantickitti_id {id} is not a class of label set {}", crate::class::LABEL_SET_VERSION),
             )
         })?;
         objects.push(Object { position_m, class });
@@ -179,11 +149,7 @@ pub fn write_frame_csv(path: &Path, set: &ObjectSet) -> std::io::Result<()> {
     for o in &set.objects {
         let info = o.class.info();
         let [x, y, z] = o.position_m;
-        let _ = writeln!(
-            s,
-            "{x:.6},{y:.6},{z:.6},{},{},{}",
-            info.class_idx, info.id, info.name
-        );
+        let _ = writeln!(s, "{x:.6},{y:.6},{z:.6},{},{},{}", info.class_idx, info.id, info.name);
     }
     std::fs::write(path, s)
 }
@@ -204,71 +170,39 @@ pub fn read_pairs_csv(path: &Path) -> Result<Vec<Pair>, ReadError> {
         }
         let f: Vec<&str> = line.split(',').map(str::trim).collect();
         if f.len() < 4 {
-            return Err(ReadError::at_line(
-                path,
-                line_no,
-                format!("expected at least 4 fields, found {}", f.len()),
-            ));
+            return Err(ReadError::at_line(path, line_no, format!("expected at least 4 fields, found {}", f.len())));
         }
         let frame = |k: usize, name: &str| {
-            f[k].parse::<u32>().map_err(|_| {
-                ReadError::at_line(
-                    path,
-                    line_no,
-                    format!("{name} '{}' is not a frame number", f[k]),
-                )
-            })
+            f[k].parse::<u32>()
+                .map_err(|_| ReadError::at_line(path, line_no, format!("{name} '{}' is not a frame number", f[k])))
         };
         let src_frame = frame(0, "src_frame")?;
         let que_frame = frame(1, "que_frame")?;
-        let dist_xz_m = f[2].parse::<f64>().map_err(|_| {
-            ReadError::at_line(
-                path,
-                line_no,
-                format!("dist_xz_m '{}' is not a number", f[2]),
-            )
-        })?;
+        let dist_xz_m = f[2]
+            .parse::<f64>()
+            .map_err(|_| ReadError::at_line(path, line_no, format!("dist_xz_m '{}' is not a number", f[2])))?;
         let numbers: Vec<f64> = f[3]
             .split_whitespace()
             .map(|t| {
-                t.parse::<f64>().map_err(|_| {
-                    ReadError::at_line(path, line_no, format!("T holds '{t}', not a number"))
-                })
+                t.parse::<f64>().map_err(|_| ReadError::at_line(path, line_no, format!("T holds '{t}', not a number")))
             })
             .collect::<Result<_, _>>()?;
         if numbers.len() != 16 {
             return Err(ReadError::at_line(
                 path,
                 line_no,
-                format!(
-                    "T has {} numbers, expected 16 (4×4 row-major)",
-                    numbers.len()
-                ),
+                format!("T has {} numbers, expected 16 (4×4 row-major)", numbers.len()),
             ));
         }
-        let t_src_from_que = pose_from_row_major(&numbers)
-            .map_err(|e| ReadError::at_line(path, line_no, format!("T: {e}")))?;
-        pairs.push(Pair {
-            src_frame,
-            que_frame,
-            dist_xz_m,
-            t_src_from_que,
-        });
+        let t_src_from_que =
+            pose_from_row_major(&numbers).map_err(|e| ReadError::at_line(path, line_no, format!("T: {e}")))?;
+        pairs.push(Pair { src_frame, que_frame, dist_xz_m, t_src_from_que });
     }
     Ok(pairs)
 }
 
 /// A pair line in the layout [`read_pairs_csv`] reads.
 pub fn pair_line(pair: &Pair) -> String {
-    let t: Vec<String> = pose_to_row_major(&pair.t_src_from_que)
-        .iter()
-        .map(|v| format!("{v:.6}"))
-        .collect();
-    format!(
-        "{},{},{:.3},{}",
-        pair.src_frame,
-        pair.que_frame,
-        pair.dist_xz_m,
-        t.join(" ")
-    )
+    let t: Vec<String> = pose_to_row_major(&pair.t_src_from_que).iter().map(|v| format!("{v:.6}")).collect();
+    format!("{},{},{:.3},{}", pair.src_frame, pair.que_frame, pair.dist_xz_m, t.join(" "))
 }

@@ -56,26 +56,16 @@ pub fn parse_scan(path: &Path, bytes: &[u8]) -> Result<Scan, ReadError> {
     if bytes.len() % 16 != 0 {
         return Err(ReadError::whole(
             path,
-            format!(
-                "length {} bytes is not a multiple of 16 (x, y, z, remission as f32): truncated?",
-                bytes.len()
-            ),
+            format!("length {} bytes is not a multiple of 16 (x, y, z, remission as f32): truncated?", bytes.len()),
         ));
     }
     let n = bytes.len() / 16;
-    let mut scan = Scan {
-        points_m: Vec::with_capacity(n),
-        remission: Vec::with_capacity(n),
-    };
+    let mut scan = Scan { points_m: Vec::with_capacity(n), remission: Vec::with_capacity(n) };
     for (i, chunk) in bytes.chunks_exact(16).enumerate() {
         let f = |k: usize| f32::from_le_bytes(chunk[4 * k..4 * k + 4].try_into().expect("4 bytes"));
         let p = [f(0), f(1), f(2)];
         if p.iter().any(|c| !c.is_finite()) {
-            return Err(ReadError::at_byte(
-                path,
-                i * 16,
-                format!("point {i} has a non-finite coordinate {p:?}"),
-            ));
+            return Err(ReadError::at_byte(path, i * 16, format!("point {i} has a non-finite coordinate {p:?}")));
         }
         scan.points_m.push(p);
         scan.remission.push(f(3));
@@ -88,11 +78,7 @@ pub fn parse_scan(path: &Path, bytes: &[u8]) -> Result<Scan, ReadError> {
 /// # Errors
 /// When the file cannot be read, its length is not a multiple of 4, or its
 /// count differs from the scan's.
-pub fn read_labels(
-    path: &Path,
-    expected_points: usize,
-    format: LabelFormat,
-) -> Result<Labels, ReadError> {
+pub fn read_labels(path: &Path, expected_points: usize, format: LabelFormat) -> Result<Labels, ReadError> {
     parse_labels(path, &read_bytes(path)?, expected_points, format)
 }
 
@@ -107,19 +93,17 @@ pub fn parse_labels(
     format: LabelFormat,
 ) -> Result<Labels, ReadError> {
     if bytes.len() % 4 != 0 {
-        return Err(ReadError::whole(
-            path,
-            format!("length {} bytes is not a multiple of 4", bytes.len()),
-        ));
+        return Err(ReadError::whole(path, format!("length {} bytes is not a multiple of 4", bytes.len())));
     }
-    let raw: Vec<u16> = bytes
-        .chunks_exact(4)
-        .map(|c| (u32::from_le_bytes(c.try_into().expect("4 bytes")) & 0xFFFF) as u16)
-        .collect();
+    let raw: Vec<u16> =
+        bytes.chunks_exact(4).map(|c| (u32::from_le_bytes(c.try_into().expect("4 bytes")) & 0xFFFF) as u16).collect();
     if raw.len() != expected_points {
         return Err(ReadError::whole(
             path,
-            format!("{} labels for a scan of {expected_points} points: label and scan files do not belong together", raw.len()),
+            format!(
+                "{} labels for a scan of {expected_points} points: label and scan files do not belong together",
+                raw.len()
+            ),
         ));
     }
     let format = match format {
@@ -130,11 +114,7 @@ pub fn parse_labels(
     let classes = match format {
         LabelFormat::Train => {
             if let Some(i) = raw.iter().position(|&v| v > 18) {
-                return Err(ReadError::at_byte(
-                    path,
-                    4 * i,
-                    format!("training id {} > 18", raw[i]),
-                ));
+                return Err(ReadError::at_byte(path, 4 * i, format!("training id {} > 18", raw[i])));
             }
             raw.iter().map(|&v| Class::from_train_id(v)).collect()
         }
@@ -157,14 +137,11 @@ pub fn pose_from_row_major(values: &[f64]) -> Result<Pose, String> {
         return Err("non-finite number in pose".into());
     }
     let r = Matrix3::new(
-        values[0], values[1], values[2], values[4], values[5], values[6], values[8], values[9],
-        values[10],
+        values[0], values[1], values[2], values[4], values[5], values[6], values[8], values[9], values[10],
     );
     let det = r.determinant();
     if (det - 1.0).abs() > 0.05 {
-        return Err(format!(
-            "rotation block has determinant {det:.4}, not a rotation"
-        ));
+        return Err(format!("rotation block has determinant {det:.4}, not a rotation"));
     }
     let rot = Rotation3::from_matrix_eps(&r, 1e-12, 100, Rotation3::identity());
     Ok(Isometry3::from_parts(
@@ -187,10 +164,7 @@ pub fn pose_to_row_major(pose: &Pose) -> [f64; 16] {
 
 fn parse_numbers(path: &Path, line_no: usize, line: &str) -> Result<Vec<f64>, ReadError> {
     line.split_whitespace()
-        .map(|t| {
-            t.parse::<f64>()
-                .map_err(|_| ReadError::at_line(path, line_no, format!("'{t}' is not a number")))
-        })
+        .map(|t| t.parse::<f64>().map_err(|_| ReadError::at_line(path, line_no, format!("'{t}' is not a number"))))
         .collect()
 }
 
@@ -207,11 +181,7 @@ pub fn read_poses(path: &Path) -> Result<Vec<Pose>, ReadError> {
         }
         let v = parse_numbers(path, i + 1, line)?;
         if v.len() != 12 {
-            return Err(ReadError::at_line(
-                path,
-                i + 1,
-                format!("expected 12 numbers, found {}", v.len()),
-            ));
+            return Err(ReadError::at_line(path, i + 1, format!("expected 12 numbers, found {}", v.len())));
         }
         poses.push(pose_from_row_major(&v).map_err(|e| ReadError::at_line(path, i + 1, e))?);
     }
@@ -243,10 +213,7 @@ mod tests {
 
     #[test]
     fn pose_round_trips_row_major() {
-        let pose = Pose::new(
-            nalgebra::Vector3::new(1.0, -2.0, 0.5),
-            nalgebra::Vector3::new(0.01, -0.02, 2.5),
-        );
+        let pose = Pose::new(nalgebra::Vector3::new(1.0, -2.0, 0.5), nalgebra::Vector3::new(0.01, -0.02, 2.5));
         let back = pose_from_row_major(&pose_to_row_major(&pose)).unwrap();
         assert!((back.translation.vector - pose.translation.vector).norm() < 1e-12);
         assert!(back.rotation.angle_to(&pose.rotation) < 1e-9);
@@ -257,8 +224,6 @@ mod tests {
         let mut v = pose_to_row_major(&Pose::identity());
         v[0] = 2.0;
         assert!(pose_from_row_major(&v).unwrap_err().contains("determinant"));
-        assert!(pose_from_row_major(&v[..10])
-            .unwrap_err()
-            .contains("12 or 16"));
+        assert!(pose_from_row_major(&v[..10]).unwrap_err().contains("12 or 16"));
     }
 }

@@ -8,12 +8,11 @@ mod dataset;
 mod kitti;
 
 pub use dataset::{
-    frame_path, pair_line, read_frame_csv, read_pairs_csv, write_frame_csv, Dataset, Pair,
-    FRAME_CSV_HEADER,
+    frame_path, pair_line, read_frame_csv, read_pairs_csv, write_frame_csv, Dataset, Pair, FRAME_CSV_HEADER,
 };
 pub use kitti::{
-    parse_labels, parse_scan, pose_from_row_major, pose_to_row_major, read_calib_tr, read_labels,
-    read_poses, read_scan, LabelFormat, Labels, Scan,
+    parse_labels, parse_scan, pose_from_row_major, pose_to_row_major, read_calib_tr, read_labels, read_poses,
+    read_scan, LabelFormat, Labels, Scan,
 };
 
 use std::path::{Path, PathBuf};
@@ -32,27 +31,15 @@ pub struct ReadError {
 
 impl ReadError {
     pub(crate) fn whole(path: &Path, detail: impl Into<String>) -> Self {
-        ReadError {
-            path: path.to_owned(),
-            location: None,
-            detail: detail.into(),
-        }
+        ReadError { path: path.to_owned(), location: None, detail: detail.into() }
     }
 
     pub(crate) fn at_line(path: &Path, line: usize, detail: impl Into<String>) -> Self {
-        ReadError {
-            path: path.to_owned(),
-            location: Some(format!("line {line}")),
-            detail: detail.into(),
-        }
+        ReadError { path: path.to_owned(), location: Some(format!("line {line}")), detail: detail.into() }
     }
 
     pub(crate) fn at_byte(path: &Path, byte: usize, detail: impl Into<String>) -> Self {
-        ReadError {
-            path: path.to_owned(),
-            location: Some(format!("byte {byte}")),
-            detail: detail.into(),
-        }
+        ReadError { path: path.to_owned(), location: Some(format!("byte {byte}")), detail: detail.into() }
     }
 }
 

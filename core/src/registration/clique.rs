@@ -14,11 +14,7 @@ impl BitGraph {
     /// A graph of `n` vertices and no edges.
     pub fn new(n: usize) -> BitGraph {
         let words = n.div_ceil(64).max(1);
-        BitGraph {
-            n,
-            words,
-            adj: vec![0; n * words],
-        }
+        BitGraph { n, words, adj: vec![0; n * words] }
     }
 
     /// Number of vertices.
@@ -77,10 +73,7 @@ fn ones(set: &[u64]) -> impl Iterator<Item = usize> + '_ {
 }
 
 fn first_one(set: &[u64]) -> Option<usize> {
-    set.iter()
-        .enumerate()
-        .find(|(_, &w)| w != 0)
-        .map(|(i, w)| i * 64 + w.trailing_zeros() as usize)
+    set.iter().enumerate().find(|(_, &w)| w != 0).map(|(i, w)| i * 64 + w.trailing_zeros() as usize)
 }
 
 struct Search<'g> {
@@ -147,34 +140,20 @@ pub fn max_clique(g: &BitGraph, allowed: Option<&[bool]>, max_steps: usize) -> C
     // A greedy clique from the highest-degree vertex is a good first bound.
     let mut greedy: Vec<usize> = Vec::new();
     let mut pool = cand.clone();
-    while let Some(v) = ones(&pool).max_by_key(|&v| {
-        g.row(v)
-            .iter()
-            .zip(&pool)
-            .map(|(a, p)| (a & p).count_ones())
-            .sum::<u32>()
-    }) {
+    while let Some(v) =
+        ones(&pool).max_by_key(|&v| g.row(v).iter().zip(&pool).map(|(a, p)| (a & p).count_ones()).sum::<u32>())
+    {
         greedy.push(v);
         for (p, a) in pool.iter_mut().zip(g.row(v)) {
             *p &= a;
         }
     }
-    let mut s = Search {
-        g,
-        best: greedy,
-        current: Vec::new(),
-        steps: 0,
-        max_steps,
-    };
+    let mut s = Search { g, best: greedy, current: Vec::new(), steps: 0, max_steps };
     s.expand(cand);
     let exhaustive = s.steps < max_steps;
     let mut clique = s.best;
     clique.sort_unstable();
-    CliqueSearch {
-        clique,
-        steps: s.steps,
-        exhaustive,
-    }
+    CliqueSearch { clique, steps: s.steps, exhaustive }
 }
 
 #[cfg(test)]
@@ -183,9 +162,7 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     fn is_clique(g: &BitGraph, c: &[usize]) -> bool {
-        c.iter()
-            .enumerate()
-            .all(|(i, &a)| c[i + 1..].iter().all(|&b| g.has_edge(a, b)))
+        c.iter().enumerate().all(|(i, &a)| c[i + 1..].iter().all(|&b| g.has_edge(a, b)))
     }
 
     #[test]

@@ -16,8 +16,7 @@ use crate::class::Class;
 pub fn centroid_sigma_m(class: Class) -> f64 {
     match class.name() {
         "pole" | "trunk" | "traffic-sign" => 0.15,
-        "car" | "truck" | "other-vehicle" | "bicycle" | "motorcycle" | "person" | "bicyclist"
-        | "motorcyclist" => 0.3,
+        "car" | "truck" | "other-vehicle" | "bicycle" | "motorcycle" | "person" | "bicyclist" | "motorcyclist" => 0.3,
         "fence" => 0.5,
         _ => 0.8,
     }
@@ -50,7 +49,7 @@ impl Default for GeometricParams {
             distance_tol_m: 0.3,
             vertical_tol_m: Some(0.3),
             candidates_per_object: 8,
-            max_candidates: 640,
+            max_candidates: 192,
             max_clique_steps: 20_000,
             hypotheses: 3,
             signature_tol_m: 0.6,
@@ -81,11 +80,7 @@ impl GeometricMatcher {
                 .map(|j| Correspondence {
                     query: i as u32,
                     map: j as u32,
-                    score: signature_similarity(
-                        &q.signatures[i],
-                        &m.signatures[j],
-                        p.signature_tol_m,
-                    ) as f32,
+                    score: signature_similarity(&q.signatures[i], &m.signatures[j], p.signature_tol_m) as f32,
                 })
                 .collect();
             mine.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.map.cmp(&b.map)));
@@ -93,35 +88,27 @@ impl GeometricMatcher {
             all.extend(mine);
         }
         if all.len() > p.max_candidates {
-            all.sort_by(|a, b| {
-                b.score
-                    .total_cmp(&a.score)
-                    .then((a.query, a.map).cmp(&(b.query, b.map)))
-            });
+            all.sort_by(|a, b| b.score.total_cmp(&a.score).then((a.query, a.map).cmp(&(b.query, b.map))));
             all.truncate(p.max_candidates);
         }
         all
     }
 
-    fn consistent(
-        &self,
-        q: &PreparedSet,
-        m: &PreparedSet,
-        a: &Correspondence,
-        b: &Correspondence,
-    ) -> bool {
+    fn consistent(&self, q: &PreparedSet, m: &PreparedSet, a: &Correspondence, b: &Correspondence) -> bool {
         if a.query == b.query || a.map == b.map {
             return false;
         }
-        let (qa, qb) = (&q.points[a.query as usize], &q.points[b.query as usize]);
-        let (ma, mb) = (&m.points[a.map as usize], &m.points[b.map as usize]);
-        let slack = centroid_sigma_m(q.classes[a.query as usize])
-            + centroid_sigma_m(q.classes[b.query as usize]);
-        if ((qa - qb).norm() - (ma - mb).norm()).abs() > self.params.distance_tol_m + slack {
+        let (ia, ib, ja, jb) = (a.query as usize, b.query as usize, a.map as usize, b.map as usize);
+        let slack = q.sigma_m[ia] + q.sigma_m[ib];
+        if f64::from((q.distance_m(ia, ib) - m.distance_m(ja, jb)).abs()) > self.params.distance_tol_m + slack {
             return false;
         }
         match self.params.vertical_tol_m {
-            Some(tol) => (((qa.z - qb.z) - (ma.z - mb.z)).abs()) <= tol + slack,
+            Some(tol) => {
+                let dz_q = q.points[ia].z - q.points[ib].z;
+                let dz_m = m.points[ja].z - m.points[jb].z;
+                (dz_q - dz_m).abs() <= tol + slack
+            }
             None => true,
         }
     }
@@ -144,10 +131,7 @@ impl Matcher for GeometricMatcher {
             }
         }
         let mut allowed = vec![true; n];
-        let mut out = Matches {
-            truncated: n >= self.params.max_candidates,
-            ..Matches::default()
-        };
+        let mut out = Matches { truncated: n >= self.params.max_candidates, ..Matches::default() };
         for _ in 0..self.params.hypotheses {
             let search = max_clique(&g, Some(&allowed), self.params.max_clique_steps);
             out.search_steps += search.steps;
@@ -157,28 +141,17 @@ impl Matcher for GeometricMatcher {
             }
             // Retire the clique and whatever agrees with most of it, so the next
             // hypothesis stands for a different pose.
-            let weighted = |v: usize| Correspondence {
-                score: 1.0 + candidates[v].score,
-                ..candidates[v]
-            };
+            let weighted = |v: usize| Correspondence { score: 1.0 + candidates[v].score, ..candidates[v] };
             let mut pool = Vec::new();
             for v in 0..n {
                 if allowed[v]
-                    && 2 * search
-                        .clique
-                        .iter()
-                        .filter(|&&c| c == v || g.has_edge(v, c))
-                        .count()
-                        > search.clique.len()
+                    && 2 * search.clique.iter().filter(|&&c| c == v || g.has_edge(v, c)).count() > search.clique.len()
                 {
                     allowed[v] = false;
                     pool.push(weighted(v));
                 }
             }
-            out.hypotheses.push(Hypothesis {
-                core: search.clique.iter().map(|&v| weighted(v)).collect(),
-                pool,
-            });
+            out.hypotheses.push(Hypothesis { core: search.clique.iter().map(|&v| weighted(v)).collect(), pool });
         }
         out.candidates = n;
         out

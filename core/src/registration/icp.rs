@@ -27,8 +27,23 @@ pub struct IcpParams {
     pub translation_eps_m: f64,
     /// …and turns less than this, radians.
     pub rotation_eps_rad: f64,
-    /// Solve yaw + x, y, z only (roll and pitch kept from the initial pose).
-    pub planar: bool,
+    /// Degrees of freedom solved.
+    pub mode: IcpMode,
+    /// In [`IcpMode::Auto`], the fewest last-gate correspondences for the 6-DoF polish.
+    pub full_dof_min_correspondences: usize,
+}
+
+/// Which degrees of freedom ICP solves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum IcpMode {
+    /// All six at every stage.
+    Full,
+    /// Yaw and x, y, z only (roll and pitch kept from the initial pose).
+    Planar,
+    /// Planar stages, then a 6-DoF polish at the last gate when enough
+    /// correspondences pin roll and pitch (few objects overfit them).
+    Auto,
 }
 
 impl Default for IcpParams {
@@ -38,7 +53,8 @@ impl Default for IcpParams {
             max_iterations_per_stage: 20,
             translation_eps_m: 1e-4,
             rotation_eps_rad: 1e-5,
-            planar: false,
+            mode: IcpMode::Auto,
+            full_dof_min_correspondences: 16,
         }
     }
 }
@@ -46,8 +62,11 @@ impl Default for IcpParams {
 /// How much a class's centroid is trusted in ICP: compact objects pin the
 /// pose; large structures' centroids shift with the viewpoint.
 pub fn class_weight(class: Class) -> f64 {
-    let s = centroid_sigma_m(class);
-    (0.15 / s).powi(2)
+    weight_of_sigma(centroid_sigma_m(class))
+}
+
+fn weight_of_sigma(sigma_m: f64) -> f64 {
+    (0.15 / sigma_m).powi(2)
 }
 
 /// ICP's answer.
@@ -71,12 +90,12 @@ type Pairs = Vec<(Point3<f64>, Point3<f64>, f64)>;
 
 fn associate(query: &PreparedSet, map: &PreparedSet, pose: &Pose, gate_m: f64) -> Pairs {
     let mut pairs = Vec::with_capacity(query.len());
-    for (p, c) in query.points.iter().zip(&query.classes) {
+    for ((p, c), sigma) in query.points.iter().zip(&query.classes).zip(&query.sigma_m) {
         let moved = pose * p;
         if let Some((j, d)) = map.nearest_of_class(*c, &moved) {
             if d <= gate_m {
                 let robust = 1.0 / (1.0 + (d / (0.5 * gate_m)).powi(2));
-                pairs.push((*p, map.points[j], class_weight(*c) * robust));
+                pairs.push((*p, map.points[j], weight_of_sigma(*sigma) * robust));
             }
         }
     }
@@ -84,52 +103,47 @@ fn associate(query: &PreparedSet, map: &PreparedSet, pose: &Pose, gate_m: f64) -
 }
 
 /// Refines `initial` (`t_map_from_query`) on all objects.
-pub fn refine_icp(
-    query: &PreparedSet,
-    map: &PreparedSet,
-    initial: &Pose,
-    params: &IcpParams,
-) -> IcpResult {
+pub fn refine_icp(query: &PreparedSet, map: &PreparedSet, initial: &Pose, params: &IcpParams) -> IcpResult {
     let mut pose = *initial;
     let mut iterations = 0;
+    let planar = params.mode != IcpMode::Full;
     for &gate in &params.gates_m {
-        for _ in 0..params.max_iterations_per_stage {
-            iterations += 1;
-            let pairs = associate(query, map, &pose, gate);
-            let next = if params.planar {
-                kabsch_planar_planar_from(&pairs, &pose)
-            } else {
-                kabsch_weighted(&pairs)
-            };
-            let Some(next) = next else { break };
-            let delta = pose.inverse() * next;
-            pose = next;
-            if delta.translation.vector.norm() < params.translation_eps_m
-                && delta.rotation.angle() < params.rotation_eps_rad
-            {
-                break;
-            }
-        }
+        iterations += run_stage(query, map, &mut pose, gate, planar, params);
     }
     let last_gate = params.gates_m.last().copied().unwrap_or(0.5);
+    if params.mode == IcpMode::Auto
+        && associate(query, map, &pose, last_gate).len() >= params.full_dof_min_correspondences
+    {
+        iterations += run_stage(query, map, &mut pose, last_gate, false, params);
+    }
     let pairs = associate(query, map, &pose, last_gate);
     let wsum: f64 = pairs.iter().map(|p| p.2).sum();
-    let sse: f64 = pairs
-        .iter()
-        .map(|(q, m, w)| w * (pose * q - m).norm_squared())
-        .sum();
-    let rmse_m = if wsum > 0.0 {
-        (sse / wsum).sqrt()
-    } else {
-        f64::NAN
-    };
-    IcpResult {
-        pose,
-        iterations,
-        correspondences: pairs.len(),
-        rmse_m,
-        covariance: covariance(&pairs, &pose),
+    let sse: f64 = pairs.iter().map(|(q, m, w)| w * (pose * q - m).norm_squared()).sum();
+    let rmse_m = if wsum > 0.0 { (sse / wsum).sqrt() } else { f64::NAN };
+    IcpResult { pose, iterations, correspondences: pairs.len(), rmse_m, covariance: covariance(&pairs, &pose) }
+}
+
+fn run_stage(
+    query: &PreparedSet,
+    map: &PreparedSet,
+    pose: &mut Pose,
+    gate: f64,
+    planar: bool,
+    params: &IcpParams,
+) -> usize {
+    for it in 1..=params.max_iterations_per_stage {
+        let pairs = associate(query, map, pose, gate);
+        let next = if planar { kabsch_planar_planar_from(&pairs, pose) } else { kabsch_weighted(&pairs) };
+        let Some(next) = next else { return it };
+        let delta = pose.inverse() * next;
+        *pose = next;
+        if delta.translation.vector.norm() < params.translation_eps_m
+            && delta.rotation.angle() < params.rotation_eps_rad
+        {
+            return it;
+        }
     }
+    params.max_iterations_per_stage
 }
 
 /// Planar update keeping the current roll/pitch: the query points are first
@@ -152,10 +166,8 @@ fn covariance(pairs: &Pairs, pose: &Pose) -> Option<Matrix6<f64>> {
         let p = pose * q;
         // d(T·q)/d[δt, δθ] = [I, −[p]×] for a left-multiplied perturbation.
         let mut j = nalgebra::Matrix3x6::zeros();
-        j.fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(&nalgebra::Matrix3::identity());
-        j.fixed_view_mut::<3, 3>(0, 3)
-            .copy_from(&(-p.coords.cross_matrix()));
+        j.fixed_view_mut::<3, 3>(0, 0).copy_from(&nalgebra::Matrix3::identity());
+        j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-p.coords.cross_matrix()));
         h += *w * j.transpose() * j;
         sse += w * (p - m).norm_squared();
     }
@@ -172,10 +184,7 @@ pub fn count_inliers(query: &PreparedSet, map: &PreparedSet, pose: &Pose) -> usi
         .points
         .iter()
         .zip(&query.classes)
-        .filter(|(p, c)| {
-            map.nearest_of_class(**c, &(pose * *p))
-                .is_some_and(|(_, d)| d <= 0.3 + centroid_sigma_m(**c))
-        })
+        .filter(|(p, c)| map.nearest_of_class(**c, &(pose * *p)).is_some_and(|(_, d)| d <= 0.3 + centroid_sigma_m(**c)))
         .count()
 }
 

@@ -52,6 +52,23 @@ pub fn kabsch_planar_weighted(pairs: &[(Point3<f64>, Point3<f64>, f64)]) -> Opti
     Some(Pose::from_parts(Translation3::from(t), rot))
 }
 
+/// Angle between a pose's z axis and the vertical, degrees.
+pub fn tilt_deg(pose: &Pose) -> f64 {
+    let z = pose.rotation * Vector3::z();
+    z.z.clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+/// For a level sensor: the 6-DoF fit when its tilt is plausible (≤
+/// `max_tilt_deg`), else the 4-DoF fit. Nearly coplanar objects (a row of
+/// parked cars) admit an upside-down 6-DoF solution; the fallback removes it
+/// while keeping the roll/pitch that well-spread objects do resolve.
+pub fn kabsch_level(pairs: &[(Point3<f64>, Point3<f64>, f64)], max_tilt_deg: f64) -> Option<Pose> {
+    match kabsch_weighted(pairs) {
+        Some(p) if tilt_deg(&p) <= max_tilt_deg => Some(p),
+        _ => kabsch_planar_weighted(pairs),
+    }
+}
+
 fn centroids(pairs: &[(Point3<f64>, Point3<f64>, f64)], wsum: f64) -> (Point3<f64>, Point3<f64>) {
     let mut cq = Vector3::zeros();
     let mut cm = Vector3::zeros();
@@ -69,16 +86,8 @@ mod tests {
 
     fn random_pose(rng: &mut impl Rng) -> Pose {
         Pose::new(
-            Vector3::new(
-                rng.random_range(-10.0..10.0),
-                rng.random_range(-10.0..10.0),
-                rng.random_range(-1.0..1.0),
-            ),
-            Vector3::new(
-                rng.random_range(-0.5..0.5),
-                rng.random_range(-0.5..0.5),
-                rng.random_range(-3.1..3.1),
-            ),
+            Vector3::new(rng.random_range(-10.0..10.0), rng.random_range(-10.0..10.0), rng.random_range(-1.0..1.0)),
+            Vector3::new(rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5), rng.random_range(-3.1..3.1)),
         )
     }
 

@@ -18,8 +18,8 @@ mod ransac;
 
 pub use clique::{max_clique, BitGraph, CliqueSearch};
 pub use geometric::{centroid_sigma_m, GeometricMatcher, GeometricParams};
-pub use icp::{class_weight, count_inliers, refine_icp, yaw_rad, IcpParams, IcpResult};
-pub use kabsch::{kabsch_planar_weighted, kabsch_weighted};
+pub use icp::{class_weight, count_inliers, refine_icp, yaw_rad, IcpMode, IcpParams, IcpResult};
+pub use kabsch::{kabsch_level, kabsch_planar_weighted, kabsch_weighted, tilt_deg};
 pub use matcher::{Correspondence, Hypothesis, Matcher, Matches};
 pub use prepared::{signature_similarity, PreparedSet, Signature};
 pub use ransac::{estimate_pose_ransac, RansacParams, RansacResult};
@@ -75,6 +75,12 @@ pub struct RegistrationParams {
     pub max_objects: usize,
     /// Seed of RANSAC's RNG.
     pub seed: u64,
+    /// The sensor is kept level (a ground vehicle): initial poses are fitted in
+    /// 4 DoF (yaw, x, y, z) and poses tilted beyond `max_tilt_deg` are rejected.
+    /// Nearly coplanar objects (a row of cars) otherwise admit an upside-down fit.
+    pub gravity_aligned: bool,
+    /// Largest roll/pitch difference a pose may have when `gravity_aligned`, degrees.
+    pub max_tilt_deg: f64,
 }
 
 impl Default for RegistrationParams {
@@ -83,12 +89,14 @@ impl Default for RegistrationParams {
             estimator: Estimator::Svd,
             ransac: RansacParams::default(),
             icp: IcpParams::default(),
-            min_inliers: 6,
-            ambiguity_ratio: 0.8,
+            min_inliers: 4,
+            ambiguity_ratio: 0.6,
             rival_distance_m: 1.0,
             rival_angle_deg: 5.0,
             max_objects: 2_000,
             seed: 0,
+            gravity_aligned: true,
+            max_tilt_deg: 10.0,
         }
     }
 }
@@ -138,10 +146,7 @@ impl std::fmt::Display for NotLocalised {
                 write!(f, "{found} inliers < {needed} needed")
             }
             NotLocalised::Ambiguous { best, rival } => {
-                write!(
-                    f,
-                    "ambiguous: a different pose has {rival} inliers against the best's {best}"
-                )
+                write!(f, "ambiguous: a different pose has {rival} inliers against the best's {best}")
             }
         }
     }
@@ -211,10 +216,7 @@ impl Registration {
             candidates: 0,
             search_truncated: false,
             covariance: None,
-            times: StageTimes {
-                total_ms: ms_since(start),
-                ..StageTimes::default()
-            },
+            times: StageTimes { total_ms: ms_since(start), ..StageTimes::default() },
         }
     }
 }
@@ -236,8 +238,7 @@ pub fn confidence(inliers: usize, rival_inliers: usize, min_inliers: usize) -> f
 
 fn poses_differ(a: &Pose, b: &Pose, params: &RegistrationParams) -> bool {
     let d = a.inverse() * b;
-    d.translation.vector.norm() > params.rival_distance_m
-        || d.rotation.angle().to_degrees() > params.rival_angle_deg
+    d.translation.vector.norm() > params.rival_distance_m || d.rotation.angle().to_degrees() > params.rival_angle_deg
 }
 
 /// Registers a query set against a map set (both prepared).
@@ -253,13 +254,7 @@ pub fn register(
     }
     let objects = query.len().max(map.len());
     if objects > params.max_objects {
-        return Registration::refused(
-            NotLocalised::TooManyObjects {
-                objects,
-                limit: params.max_objects,
-            },
-            start,
-        );
+        return Registration::refused(NotLocalised::TooManyObjects { objects, limit: params.max_objects }, start);
     }
     let t_match = Instant::now();
     let matches = matcher.match_objects(query, map);
@@ -269,32 +264,33 @@ pub fn register(
     // (inliers, −rmse) ranks the refined hypotheses.
     let mut refined: Vec<(usize, IcpResult, usize)> = Vec::new();
     for (h, hyp) in matches.hypotheses.iter().enumerate() {
+        // A rival whose consistent core is well below the best pose's support
+        // cannot reach the ambiguity ratio after ICP in practice: skip its ICP.
+        let best_so_far = refined.iter().map(|r| r.0).max().unwrap_or(0);
+        if (hyp.core.len() as f64) < 0.5 * params.ambiguity_ratio * best_so_far as f64 {
+            continue;
+        }
         let initial = match params.estimator {
             Estimator::Svd => {
                 let pairs: Vec<_> = hyp
                     .core
                     .iter()
-                    .map(|c| {
-                        (
-                            query.points[c.query as usize],
-                            map.points[c.map as usize],
-                            f64::from(c.score),
-                        )
-                    })
+                    .map(|c| (query.points[c.query as usize], map.points[c.map as usize], f64::from(c.score)))
                     .collect();
-                kabsch_weighted(&pairs)
+                if params.gravity_aligned {
+                    kabsch_level(&pairs, params.max_tilt_deg)
+                } else {
+                    kabsch_weighted(&pairs)
+                }
             }
             Estimator::Ransac => {
-                let pool = if hyp.pool.len() >= 3 {
-                    &hyp.pool
-                } else {
-                    &hyp.core
-                };
+                let pool = if hyp.pool.len() >= 3 { &hyp.pool } else { &hyp.core };
                 estimate_pose_ransac(
                     query,
                     map,
                     pool,
                     &params.ransac,
+                    params.gravity_aligned.then_some(params.max_tilt_deg),
                     params.seed.wrapping_add(h as u64),
                 )
                 .map(|r| r.pose)
@@ -302,6 +298,9 @@ pub fn register(
         };
         let Some(initial) = initial else { continue };
         let icp = refine_icp(query, map, &initial, &params.icp);
+        if params.gravity_aligned && tilt_deg(&icp.pose) > params.max_tilt_deg {
+            continue;
+        }
         let inliers = count_inliers(query, map, &icp.pose);
         refined.push((inliers, icp, hyp.core.len()));
     }
@@ -312,12 +311,7 @@ pub fn register(
     out.hypotheses = matches.hypotheses.len();
     out.candidates = matches.candidates;
     out.search_truncated = matches.truncated;
-    out.times = StageTimes {
-        prepare_ms: 0.0,
-        match_ms,
-        estimate_ms,
-        total_ms: 0.0,
-    };
+    out.times = StageTimes { prepare_ms: 0.0, match_ms, estimate_ms, total_ms: 0.0 };
     if let Some((inliers, best, size)) = refined.first() {
         let rival_inliers = refined[1..]
             .iter()
@@ -334,15 +328,9 @@ pub fn register(
         out.covariance = best.covariance;
         out.confidence = confidence(*inliers, rival_inliers, params.min_inliers);
         out.not_localised = if *inliers < params.min_inliers {
-            Some(NotLocalised::TooFewInliers {
-                found: *inliers,
-                needed: params.min_inliers,
-            })
+            Some(NotLocalised::TooFewInliers { found: *inliers, needed: params.min_inliers })
         } else if rival_inliers as f64 >= params.ambiguity_ratio * *inliers as f64 {
-            Some(NotLocalised::Ambiguous {
-                best: *inliers,
-                rival: rival_inliers,
-            })
+            Some(NotLocalised::Ambiguous { best: *inliers, rival: rival_inliers })
         } else {
             None
         };

@@ -6,6 +6,7 @@
 use kiddo::{KdTree, SquaredEuclidean};
 use nalgebra::Point3;
 
+use super::geometric::centroid_sigma_m;
 use crate::class::Class;
 use crate::object::ObjectSet;
 
@@ -26,6 +27,10 @@ pub struct PreparedSet {
     pub classes: Vec<Class>,
     /// Per-object neighbourhood signature.
     pub signatures: Vec<Signature>,
+    /// Per-object centroid uncertainty, metres ([`centroid_sigma_m`] of its class).
+    pub sigma_m: Vec<f64>,
+    /// Row-major n×n matrix of pairwise distances, metres.
+    pub distances_m: Vec<f32>,
     trees: Vec<(Class, KdTree<f64, 3>)>,
 }
 
@@ -45,15 +50,20 @@ impl PreparedSet {
             };
             trees[slot].1.add(&[p.x, p.y, p.z], i as u64);
         }
-        let signatures = points
-            .iter()
-            .enumerate()
-            .map(|(i, p)| {
-                let mut s: Signature = points
-                    .iter()
-                    .enumerate()
-                    .filter(|(j, _)| *j != i)
-                    .map(|(j, q)| ((p - q).norm(), classes[j]))
+        let n = points.len();
+        let mut distances_m = vec![0f32; n * n];
+        for i in 0..n {
+            for j in i + 1..n {
+                let d = (points[i] - points[j]).norm() as f32;
+                distances_m[i * n + j] = d;
+                distances_m[j * n + i] = d;
+            }
+        }
+        let signatures = (0..n)
+            .map(|i| {
+                let mut s: Signature = (0..n)
+                    .filter(|&j| j != i)
+                    .map(|j| (f64::from(distances_m[i * n + j]), classes[j]))
                     .filter(|(d, _)| *d <= SIGNATURE_RADIUS_M)
                     .collect();
                 s.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -61,12 +71,8 @@ impl PreparedSet {
                 s
             })
             .collect();
-        PreparedSet {
-            points,
-            classes,
-            signatures,
-            trees,
-        }
+        let sigma_m = classes.iter().map(|c| centroid_sigma_m(*c)).collect();
+        PreparedSet { points, classes, signatures, sigma_m, distances_m, trees }
     }
 
     /// Number of objects.
@@ -77,6 +83,11 @@ impl PreparedSet {
     /// Whether there are no objects.
     pub fn is_empty(&self) -> bool {
         self.points.is_empty()
+    }
+
+    /// Distance between objects `i` and `j`, metres.
+    pub fn distance_m(&self, i: usize, j: usize) -> f32 {
+        self.distances_m[i * self.points.len() + j]
     }
 
     /// The nearest object of `class` to `p`: (index, distance m).
@@ -91,16 +102,23 @@ impl PreparedSet {
 /// at a distance within `tol_m`: a rotation-invariant similarity of two objects'
 /// surroundings.
 pub fn signature_similarity(a: &Signature, b: &Signature, tol_m: f64) -> u32 {
+    // Both are sorted by distance: only a window of `b` can match each entry
+    // of `a`, and the window only moves forward.
     let mut used = [false; SIGNATURE_NEIGHBOURS];
+    let mut start = 0;
     let mut score = 0;
     for (da, ca) in a {
-        if let Some(k) = b
-            .iter()
-            .enumerate()
-            .position(|(k, (db, cb))| !used[k] && cb == ca && (da - db).abs() <= tol_m)
-        {
-            used[k] = true;
-            score += 1;
+        while start < b.len() && b[start].0 < da - tol_m {
+            start += 1;
+        }
+        let mut k = start;
+        while k < b.len() && b[k].0 <= da + tol_m {
+            if !used[k] && b[k].1 == *ca {
+                used[k] = true;
+                score += 1;
+                break;
+            }
+            k += 1;
         }
     }
     score

@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::kabsch::kabsch_weighted;
+use super::kabsch::{kabsch_level, kabsch_planar_weighted, kabsch_weighted};
 use super::matcher::Correspondence;
 use super::prepared::PreparedSet;
 use crate::object::Pose;
@@ -27,11 +27,7 @@ pub struct RansacParams {
 
 impl Default for RansacParams {
     fn default() -> Self {
-        RansacParams {
-            inlier_tol_m: 0.8,
-            max_iterations: 500,
-            confidence: 0.999,
-        }
+        RansacParams { inlier_tol_m: 0.8, max_iterations: 500, confidence: 0.999 }
     }
 }
 
@@ -47,11 +43,14 @@ pub struct RansacResult {
 }
 
 /// Robustly fits `t_map_from_query` to `corr`; `None` with fewer than 3.
+/// With `level_max_tilt_deg` (a level sensor), samples are fitted in 4 DoF
+/// and the refit falls back to 4 DoF when tilted beyond it.
 pub fn estimate_pose_ransac(
     query: &PreparedSet,
     map: &PreparedSet,
     corr: &[Correspondence],
     params: &RansacParams,
+    level_max_tilt_deg: Option<f64>,
     seed: u64,
 ) -> Option<RansacResult> {
     let n = corr.len();
@@ -82,9 +81,10 @@ pub fn estimate_pose_ransac(
         if !rigid {
             continue;
         }
-        let sample: Vec<(Point3<f64>, Point3<f64>, f64)> =
-            s.iter().map(|c| (q(c), m(c), 1.0)).collect();
-        let Some(pose) = kabsch_weighted(&sample) else {
+        let sample: Vec<(Point3<f64>, Point3<f64>, f64)> = s.iter().map(|c| (q(c), m(c), 1.0)).collect();
+        let sample_pose =
+            if level_max_tilt_deg.is_some() { kabsch_planar_weighted(&sample) } else { kabsch_weighted(&sample) };
+        let Some(pose) = sample_pose else {
             continue;
         };
         let (mut count, mut cost) = (0usize, 0.0);
@@ -95,10 +95,7 @@ pub fn estimate_pose_ransac(
                 cost += r2;
             }
         }
-        if best
-            .as_ref()
-            .is_none_or(|(bc, bcost, _)| count > *bc || (count == *bc && cost < *bcost))
-        {
+        if best.as_ref().is_none_or(|(bc, bcost, _)| count > *bc || (count == *bc && cost < *bcost)) {
             best = Some((count, cost, pose));
             let w = count as f64 / n as f64;
             let p_fail = 1.0 - w.powi(3);
@@ -110,17 +107,12 @@ pub fn estimate_pose_ransac(
         }
     }
     let (_, _, pose) = best?;
-    let inliers: Vec<usize> = (0..n)
-        .filter(|&i| (pose * q(&corr[i]) - m(&corr[i])).norm_squared() < tol2)
-        .collect();
-    let refit: Vec<_> = inliers
-        .iter()
-        .map(|&i| (q(&corr[i]), m(&corr[i]), f64::from(corr[i].score)))
-        .collect();
-    let pose = kabsch_weighted(&refit).unwrap_or(pose);
-    Some(RansacResult {
-        pose,
-        inliers,
-        iterations: it,
-    })
+    let inliers: Vec<usize> = (0..n).filter(|&i| (pose * q(&corr[i]) - m(&corr[i])).norm_squared() < tol2).collect();
+    let refit: Vec<_> = inliers.iter().map(|&i| (q(&corr[i]), m(&corr[i]), f64::from(corr[i].score))).collect();
+    let refit_pose = match level_max_tilt_deg {
+        Some(max_tilt_deg) => kabsch_level(&refit, max_tilt_deg),
+        None => kabsch_weighted(&refit),
+    };
+    let pose = refit_pose.unwrap_or(pose);
+    Some(RansacResult { pose, inliers, iterations: it })
 }
