@@ -1,6 +1,6 @@
 //! Class-aware ICP on object centroids (Besl & McKay 1992, point-to-point):
 //! each query object pairs with the nearest map object *of its class*
-//! (kiddo kd-tree per class), residuals above the stage's gate are dropped
+//! (a scan of that class), residuals above the stage's gate are dropped
 //! (trimming), the rest are weighted by class reliability and a Cauchy kernel,
 //! and the gate shrinks stage by stage (coarse to fine). A planar mode solves
 //! 4 DoF (yaw, x, y, z) for ground vehicles whose roll/pitch the centroids

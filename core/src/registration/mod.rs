@@ -62,8 +62,12 @@ pub struct RegistrationParams {
     pub ransac: RansacParams,
     /// ICP settings.
     pub icp: IcpParams,
-    /// Fewest inliers (after ICP) of a localised answer.
+    /// Fewest inliers (after ICP) of a localised answer…
     pub min_inliers: usize,
+    /// …and at least this fraction of the smaller set: in dense sets a wrong
+    /// pose collects a few chance inliers (measured: 5 of 28 on the negative
+    /// pair kitti00 88↔850).
+    pub min_inlier_fraction: f64,
     /// A rival pose (≥ `rival_distance_m` or `rival_angle_deg` away) with at
     /// least this fraction of the best pose's inliers makes the answer ambiguous.
     pub ambiguity_ratio: f64,
@@ -90,6 +94,7 @@ impl Default for RegistrationParams {
             ransac: RansacParams::default(),
             icp: IcpParams::default(),
             min_inliers: 4,
+            min_inlier_fraction: 0.2,
             ambiguity_ratio: 0.6,
             rival_distance_m: 1.0,
             rival_angle_deg: 5.0,
@@ -327,8 +332,10 @@ pub fn register(
         out.hypothesis_size = *size;
         out.covariance = best.covariance;
         out.confidence = confidence(*inliers, rival_inliers, params.min_inliers);
-        out.not_localised = if *inliers < params.min_inliers {
-            Some(NotLocalised::TooFewInliers { found: *inliers, needed: params.min_inliers })
+        let needed =
+            params.min_inliers.max((params.min_inlier_fraction * query.len().min(map.len()) as f64).ceil() as usize);
+        out.not_localised = if *inliers < needed {
+            Some(NotLocalised::TooFewInliers { found: *inliers, needed })
         } else if rival_inliers as f64 >= params.ambiguity_ratio * *inliers as f64 {
             Some(NotLocalised::Ambiguous { best: *inliers, rival: rival_inliers })
         } else {

@@ -1,9 +1,8 @@
-//! An object set prepared for registration: f64 points, per-class kd-trees
-//! (kiddo) for ICP's nearest-neighbour queries, and a rotation-invariant
+//! An object set prepared for registration: f64 points, per-class index
+//! lists for ICP's nearest-neighbour queries, pairwise distances, and a rotation-invariant
 //! neighbourhood signature per object for candidate pruning. A map keyframe is
 //! prepared once and reused by every query against it.
 
-use kiddo::{KdTree, SquaredEuclidean};
 use nalgebra::Point3;
 
 use super::geometric::centroid_sigma_m;
@@ -31,7 +30,11 @@ pub struct PreparedSet {
     pub sigma_m: Vec<f64>,
     /// Row-major n×n matrix of pairwise distances, metres.
     pub distances_m: Vec<f32>,
-    trees: Vec<(Class, KdTree<f64, 3>)>,
+    /// Object indices per class. Sets are small (≤ a few thousand, a few
+    /// dozen per class), so a scan of the class beats a tree — and kiddo's
+    /// tree panics on construction when more than a bucket of objects share
+    /// one coordinate value, which hostile or quantised input can do.
+    by_class: Vec<(Class, Vec<u32>)>,
 }
 
 impl PreparedSet {
@@ -39,16 +42,12 @@ impl PreparedSet {
     pub fn new(set: &ObjectSet) -> PreparedSet {
         let points: Vec<Point3<f64>> = set.objects.iter().map(|o| o.point()).collect();
         let classes: Vec<Class> = set.objects.iter().map(|o| o.class).collect();
-        let mut trees: Vec<(Class, KdTree<f64, 3>)> = Vec::new();
-        for (i, (p, c)) in points.iter().zip(&classes).enumerate() {
-            let slot = match trees.iter().position(|(tc, _)| tc == c) {
-                Some(s) => s,
-                None => {
-                    trees.push((*c, KdTree::new()));
-                    trees.len() - 1
-                }
-            };
-            trees[slot].1.add(&[p.x, p.y, p.z], i as u64);
+        let mut by_class: Vec<(Class, Vec<u32>)> = Vec::new();
+        for (i, c) in classes.iter().enumerate() {
+            match by_class.iter_mut().find(|(k, _)| k == c) {
+                Some((_, v)) => v.push(i as u32),
+                None => by_class.push((*c, vec![i as u32])),
+            }
         }
         let n = points.len();
         let mut distances_m = vec![0f32; n * n];
@@ -72,7 +71,7 @@ impl PreparedSet {
             })
             .collect();
         let sigma_m = classes.iter().map(|c| centroid_sigma_m(*c)).collect();
-        PreparedSet { points, classes, signatures, sigma_m, distances_m, trees }
+        PreparedSet { points, classes, signatures, sigma_m, distances_m, by_class }
     }
 
     /// Number of objects.
@@ -92,9 +91,17 @@ impl PreparedSet {
 
     /// The nearest object of `class` to `p`: (index, distance m).
     pub fn nearest_of_class(&self, class: Class, p: &Point3<f64>) -> Option<(usize, f64)> {
-        let (_, tree) = self.trees.iter().find(|(c, _)| *c == class)?;
-        let nn = tree.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]);
-        Some((nn.item as usize, nn.distance.sqrt()))
+        let (_, members) = self.by_class.iter().find(|(c, _)| *c == class)?;
+        members
+            .iter()
+            .map(|&j| (j as usize, (self.points[j as usize] - p).norm_squared()))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(j, d2)| (j, d2.sqrt()))
+    }
+
+    /// Indices of the objects of `class`.
+    pub fn of_class(&self, class: Class) -> &[u32] {
+        self.by_class.iter().find(|(c, _)| *c == class).map_or(&[], |(_, v)| v)
     }
 }
 
