@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use objloc_core::codec::{encode, Codec, CompactParams};
 use objloc_core::extract::{extract_objects, ExtractParams};
-use objloc_core::io::{read_labels, read_scan, write_frame_csv};
+use objloc_core::io::{parse_labels, parse_scan, write_frame_csv};
 use objloc_core::ObjectSet;
 
 use crate::{ClassesArg, LabelFormatArg};
@@ -14,7 +14,7 @@ use crate::{ClassesArg, LabelFormatArg};
 /// Arguments of `objloc extract`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// KITTI Velodyne scan (.bin).
+    /// KITTI Velodyne scan (.bin, or .bin.zst).
     #[arg(long)]
     scan: PathBuf,
     /// SemanticKITTI labels (.label), raw ids or 0–18 training ids.
@@ -34,10 +34,26 @@ pub struct Args {
     params: Option<PathBuf>,
 }
 
-/// Reads a scan and its labels and extracts its objects.
+/// The bytes of `path`, zstd-decompressed when it ends in `.zst` (the
+/// bundled fixtures are stored that way).
+fn read_maybe_zstd(path: &Path) -> Result<Vec<u8>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    if path.extension().is_some_and(|e| e == "zst") {
+        return zstd::decode_all(&bytes[..]).with_context(|| format!("{}: not valid zstd", path.display()));
+    }
+    Ok(bytes)
+}
+
+/// The `.label` file beside a `.bin` scan (`x.bin` → `x.label`, `x.bin.zst` → `x.label.zst`).
+pub fn labels_beside(scan: &Path) -> std::path::PathBuf {
+    let name = scan.file_name().map(|n| n.to_string_lossy().replacen(".bin", ".label", 1)).unwrap_or_default();
+    scan.with_file_name(name)
+}
+
+/// Reads a scan and its labels (plain or `.zst`) and extracts its objects.
 pub fn extract_scan(scan: &Path, labels: &Path, format: LabelFormatArg, params: &ExtractParams) -> Result<ObjectSet> {
-    let s = read_scan(scan)?;
-    let l = read_labels(labels, s.points_m.len(), format.into())?;
+    let s = parse_scan(scan, &read_maybe_zstd(scan)?)?;
+    let l = parse_labels(labels, &read_maybe_zstd(labels)?, s.points_m.len(), format.into())?;
     Ok(extract_objects(&s, &l, params))
 }
 
@@ -78,7 +94,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let w13 = encode(&set, Codec::Wire13)?.len();
     let compact = encode(&set, Codec::Compact(CompactParams::default()))?.len();
-    println!("bytes: wire13 {w13}, compact {compact} (1 cm), raw scan {}", std::fs::metadata(&args.scan)?.len());
+    println!("bytes: wire13 {w13}, compact {compact} (1 cm), raw scan {}", read_maybe_zstd(&args.scan)?.len());
     if let Some(out) = &args.output {
         write_set(out, &set)?;
         println!("wrote {}", out.display());

@@ -10,13 +10,13 @@ use objloc_core::metrics::{median, pose_error};
 use objloc_core::registration::{register, GeometricMatcher, PreparedSet, RegistrationParams};
 use objloc_core::{ObjectSet, Pose};
 
-use crate::extract::{extract_scan, load_params};
+use crate::extract::{extract_scan, labels_beside, load_params};
 use crate::{ClassesArg, LabelFormatArg};
 
 /// Arguments of `objloc register-scans`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Map-side scan (.bin); its labels are the same path with .label.
+    /// Map-side scan (.bin or .bin.zst); its labels are beside it (.label or .label.zst).
     #[arg(long)]
     src: PathBuf,
     /// Query scan (.bin); labels beside it.
@@ -73,8 +73,8 @@ pub fn centroid_agreement_m(src: &ObjectSet, que: &ObjectSet, t_src_from_que: &P
 /// Runs `objloc register-scans`.
 pub fn run(args: Args) -> Result<()> {
     let params = load_params(args.params.as_deref(), args.classes)?;
-    let src = extract_scan(&args.src, &args.src.with_extension("label"), args.label_format, &params)?;
-    let que = extract_scan(&args.que, &args.que.with_extension("label"), args.label_format, &params)?;
+    let src = extract_scan(&args.src, &labels_beside(&args.src), args.label_format, &params)?;
+    let que = extract_scan(&args.que, &labels_beside(&args.que), args.label_format, &params)?;
     let gt = read_transform(&args.gt)?;
     println!("objects: src {} · query {}", src.len(), que.len());
     println!("median nearest same-class centroid distance under GT: {:.3} m", centroid_agreement_m(&src, &que, &gt));

@@ -1,4 +1,5 @@
 //! Extraction speed on real fixture scans (one core): per-class grid DBSCAN
+#![allow(missing_docs)]
 //! and centroids, reading excluded.
 
 use criterion::{criterion_group, criterion_main, Criterion};

@@ -80,7 +80,7 @@ impl ExtractParams {
             if !(cfg.eps_m > 0.0 && cfg.eps_m.is_finite()) || cfg.min_points == 0 {
                 return Err(format!("class '{name}': eps_m must be > 0 and min_points ≥ 1"));
             }
-            if cfg.max_extent_m.is_some_and(|m| !(m > 0.0)) {
+            if cfg.max_extent_m.is_some_and(|m| m.is_nan() || m <= 0.0) {
                 return Err(format!("class '{name}': max_extent_m must be > 0"));
             }
         }

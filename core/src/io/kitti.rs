@@ -53,7 +53,7 @@ pub fn read_scan(path: &Path) -> Result<Scan, ReadError> {
 /// # Errors
 /// As [`read_scan`].
 pub fn parse_scan(path: &Path, bytes: &[u8]) -> Result<Scan, ReadError> {
-    if bytes.len() % 16 != 0 {
+    if !bytes.len().is_multiple_of(16) {
         return Err(ReadError::whole(
             path,
             format!("length {} bytes is not a multiple of 16 (x, y, z, remission as f32): truncated?", bytes.len()),
@@ -92,7 +92,7 @@ pub fn parse_labels(
     expected_points: usize,
     format: LabelFormat,
 ) -> Result<Labels, ReadError> {
-    if bytes.len() % 4 != 0 {
+    if !bytes.len().is_multiple_of(4) {
         return Err(ReadError::whole(path, format!("length {} bytes is not a multiple of 4", bytes.len())));
     }
     let raw: Vec<u16> =

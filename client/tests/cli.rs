@@ -1,0 +1,170 @@
+//! The `objloc` binary on the bundled real fixtures: documented JSON keys,
+//! reproducibility across --threads/--limit, clear errors.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn fixtures() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures")
+}
+
+fn objloc(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_objloc")).args(args).output().expect("objloc runs")
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn eval_writes_the_documented_json_and_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    let (j, png) = (dir.path().join("eval.json"), dir.path().join("cdf.png"));
+    let ds = fixtures().join("objects/kitti07");
+    let out = objloc(&[
+        "eval",
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--limit",
+        "120",
+        "--estimator",
+        "ransac",
+        "--json",
+        j.to_str().unwrap(),
+        "--plot",
+        png.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v = json(&j);
+    for key in [
+        "dataset",
+        "pairs_file",
+        "matcher",
+        "estimator",
+        "classes",
+        "degrade",
+        "pairs",
+        "localised",
+        "not_localised",
+        "wrong_confident",
+        "rr",
+        "rte_m_median",
+        "rre_deg_median",
+        "ms_per_pair_median",
+        "ms_per_pair_p99",
+        "ms_per_pair_max",
+    ] {
+        assert!(v.get(key).is_some(), "missing {key}");
+    }
+    assert_eq!(v["dataset"], "kitti07");
+    assert_eq!(v["pairs"], 120);
+    assert_eq!(v["estimator"], "ransac");
+    assert_eq!(v["wrong_confident"], 0);
+    for frame in ["3d", "planar"] {
+        for t in ["0.3m_1deg", "0.5m_5deg", "2m_5deg"] {
+            assert!(v["rr"][frame][t].is_number(), "rr.{frame}.{t}");
+        }
+    }
+    assert_eq!(v["rr"]["3d"]["0.5m_5deg"], 100.0);
+    assert!(std::fs::metadata(&png).unwrap().len() > 10_000, "plot written");
+}
+
+#[test]
+fn a_pair_result_does_not_depend_on_threads_or_limit() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = fixtures().join("objects/kitti00");
+    let run = |extra: &[&str], name: &str| {
+        let p = dir.path().join(name);
+        let mut args = vec![
+            "eval",
+            "--dataset",
+            ds.to_str().unwrap(),
+            "--pairs",
+            "pairs_far.csv",
+            "--degrade",
+            "dropout=0.2,jitter_m=0.05",
+            "--pairs-out",
+            p.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let out = objloc(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        // Everything but the timing column.
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect::<Vec<_>>()
+    };
+    let one = run(&["--limit", "60"], "a.csv");
+    let two = run(&["--limit", "90", "--threads", "2"], "b.csv");
+    assert_eq!(one[..], two[..61]);
+}
+
+#[test]
+fn bench_bandwidth_reports_every_codec() {
+    let dir = tempfile::tempdir().unwrap();
+    let j = dir.path().join("bw.json");
+    let ds = fixtures().join("objects/kitti07");
+    let out = objloc(&["bench-bandwidth", "--dataset", ds.to_str().unwrap(), "--json", j.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v = json(&j);
+    assert_eq!(v["scans"], 165);
+    for codec in ["wire13", "compact", "wire13+zstd"] {
+        assert!(v["codecs"][codec]["bytes_per_object"].is_number(), "{codec}");
+    }
+    assert!(v["codecs"]["compact"]["bytes_per_object"].as_f64().unwrap() <= 5.0);
+    assert!(v["codecs"]["wire13"]["bytes_per_object"].as_f64().unwrap() >= 13.0);
+    assert!(v["raw_scan_bytes_mean"].as_f64().unwrap() > 1e6);
+}
+
+#[test]
+fn extract_writes_each_format_and_refuses_bad_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = fixtures().join("scans/kitti08/000720");
+    let unz = |ext: &str| {
+        let data = zstd::decode_all(std::fs::File::open(base.with_extension(format!("{ext}.zst"))).unwrap()).unwrap();
+        let p = dir.path().join(format!("000720.{ext}"));
+        std::fs::write(&p, data).unwrap();
+        p
+    };
+    let (bin, label) = (unz("bin"), unz("label"));
+    for ext in ["csv", "ol13", "olc"] {
+        let o = dir.path().join(format!("out.{ext}"));
+        let out = objloc(&[
+            "extract",
+            "--scan",
+            bin.to_str().unwrap(),
+            "--labels",
+            label.to_str().unwrap(),
+            "-o",
+            o.to_str().unwrap(),
+        ]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(String::from_utf8_lossy(&out.stdout).contains("objects from"));
+        assert!(std::fs::metadata(&o).unwrap().len() > 0);
+    }
+    // Truncated scan: clear error, non-zero exit.
+    let bytes = std::fs::read(&bin).unwrap();
+    let cut = dir.path().join("cut.bin");
+    std::fs::write(&cut, &bytes[..bytes.len() - 7]).unwrap();
+    let out = objloc(&["extract", "--scan", cut.to_str().unwrap(), "--labels", label.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("cut.bin") && err.contains("not a multiple of 16"), "{err}");
+    // Labels of another scan.
+    let other = dir.path().join("short.label");
+    std::fs::write(&other, &std::fs::read(&label).unwrap()[..400]).unwrap();
+    let out = objloc(&["extract", "--scan", bin.to_str().unwrap(), "--labels", other.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("do not belong together"));
+}
+
+#[test]
+fn unavailable_matcher_and_bad_degrade_are_clear_errors() {
+    let ds = fixtures().join("objects/kitti07");
+    let out = objloc(&["eval", "--dataset", ds.to_str().unwrap(), "--matcher", "learned"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("only --matcher geometric"));
+    let out = objloc(&["eval", "--dataset", ds.to_str().unwrap(), "--degrade", "dropout=0.3,noise=1"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown degrade key 'noise'"));
+}
