@@ -1,0 +1,8 @@
+//! objloc-proto: the gRPC wire types and services generated from
+//! `proto/objloc/v1/objloc.proto` (the single source of wire truth).
+#![allow(missing_docs, clippy::all)]
+
+/// objloc.v1.
+pub mod v1 {
+    tonic::include_proto!("objloc.v1");
+}

@@ -1,0 +1,111 @@
+//! Conversions between domain types and wire types, at the edge.
+
+use objloc_core::io::pose_to_row_major;
+use objloc_proto::v1 as pb;
+
+use crate::service::{KeyframeInput, LocalizeAnswer, Stats};
+use crate::store::{StoredKeyframe, TileStats};
+
+/// Row-major 4×4 of a pose, or empty.
+pub fn pose16(p: Option<&objloc_core::Pose>) -> Vec<f64> {
+    p.map(|p| pose_to_row_major(p).to_vec()).unwrap_or_default()
+}
+
+/// The gRPC response of an answer.
+pub fn localize_response(a: &LocalizeAnswer, server_ms: f64) -> pb::LocalizeResponse {
+    pb::LocalizeResponse {
+        status: if a.localised {
+            pb::localize_response::Status::Localised
+        } else {
+            pb::localize_response::Status::NotLocalised
+        } as i32,
+        reason: a.reason.clone().unwrap_or_default(),
+        t_keyframe_from_vehicle: pose16(a.t_keyframe_from_vehicle.as_ref()),
+        t_tile_from_vehicle: pose16(a.t_tile_from_vehicle.as_ref()),
+        lat: a.lat,
+        lon: a.lon,
+        heading_deg: a.heading_deg,
+        covariance: a.covariance.map(|c| c.transpose().iter().copied().collect()).unwrap_or_default(),
+        confidence: a.confidence,
+        inliers: a.inliers,
+        rmse_m: if a.rmse_m.is_finite() { a.rmse_m } else { 0.0 },
+        keyframe: a.keyframe.unwrap_or(0),
+        tile: a.tile.map(|t| t.to_string()).unwrap_or_default(),
+        server_ms,
+        times: Some(pb::StageTimes {
+            decode_ms: a.times.decode_ms,
+            lookup_ms: a.times.lookup_ms,
+            register_ms: a.times.register_ms,
+            total_ms: a.times.total_ms,
+        }),
+        request_id: a.request_id.clone(),
+        timestamp_ns: a.timestamp_ns,
+        keyframes_tried: a.keyframes_tried,
+    }
+}
+
+/// The JSON answer (keys fixed in DESIGN.md).
+pub fn localize_json(a: &LocalizeAnswer, server_ms: f64) -> serde_json::Value {
+    let opt16 = |p: Option<&objloc_core::Pose>| p.map(|p| serde_json::json!(pose_to_row_major(p).to_vec()));
+    serde_json::json!({
+        "status": if a.localised { "localised" } else { "not_localised" },
+        "reason": a.reason,
+        "t_keyframe_from_vehicle": opt16(a.t_keyframe_from_vehicle.as_ref()),
+        "t_tile_from_vehicle": opt16(a.t_tile_from_vehicle.as_ref()),
+        "lat": a.localised.then_some(a.lat),
+        "lon": a.localised.then_some(a.lon),
+        "heading_deg": a.localised.then_some(a.heading_deg),
+        "covariance": a.covariance.map(|c| c.transpose().iter().copied().collect::<Vec<f64>>()),
+        "confidence": a.confidence,
+        "inliers": a.inliers,
+        "rmse_m": a.rmse_m.is_finite().then_some(a.rmse_m),
+        "keyframe": a.keyframe,
+        "tile": a.tile.map(|t| t.to_string()),
+        "keyframes_tried": a.keyframes_tried,
+        "server_ms": server_ms,
+        "times": a.times,
+        "request_id": a.request_id,
+        "timestamp_ns": a.timestamp_ns,
+    })
+}
+
+/// A keyframe of an upload.
+pub fn keyframe_input(k: pb::Keyframe) -> KeyframeInput {
+    KeyframeInput {
+        id: k.id,
+        objects: k.objects.map(|o| o.payload.to_vec()).unwrap_or_default(),
+        lat: k.lat,
+        lon: k.lon,
+        height_m: k.height_m,
+        q_wxyz: [k.qw, k.qx, k.qy, k.qz],
+    }
+}
+
+/// A tile summary on the wire.
+pub fn tile_summary(t: &TileStats) -> pb::TileSummary {
+    let (lat, lon) = t.key.centre();
+    pb::TileSummary { key: t.key.to_string(), keyframes: t.keyframes, bytes: t.bytes, lat, lon }
+}
+
+/// A keyframe summary on the wire.
+pub fn keyframe_summary(k: &StoredKeyframe) -> pb::KeyframeSummary {
+    let objects = objloc_core::codec::decode_header(&k.objects).map(|(h, _)| h.count as u32).unwrap_or(0);
+    pb::KeyframeSummary {
+        id: k.id,
+        lat: k.lat,
+        lon: k.lon,
+        objects,
+        t_tile_from_keyframe: pose16(Some(&k.t_tile_from_keyframe)),
+    }
+}
+
+/// Stats on the wire.
+pub fn stats(s: &Stats) -> pb::StatsResponse {
+    pb::StatsResponse {
+        tiles: s.tiles,
+        keyframes: s.keyframes,
+        bytes: s.bytes,
+        label_set_version: u32::from(s.label_set_version),
+        extraction_fingerprint: String::new(),
+    }
+}

@@ -1,0 +1,136 @@
+//! gRPC: each method converts, calls the service, converts back.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Instant;
+
+use futures::{Stream, StreamExt};
+use objloc_proto::v1 as pb;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::convert;
+use crate::service::{Fix, LocalizeInput, Service};
+use crate::tiles::TileKey;
+
+/// The gRPC face of the service.
+#[derive(Clone)]
+pub struct GrpcApi {
+    /// The service.
+    pub service: Arc<Service>,
+}
+
+fn bearer<T>(r: &Request<T>) -> Option<String> {
+    r.metadata().get("authorization").and_then(|v| v.to_str().ok()).map(str::to_string)
+}
+
+fn observe(route: &'static str, start: Instant, ok: bool) {
+    let outcome = if ok { "ok" } else { "error" };
+    metrics::counter!("objloc_requests_total", "transport" => "grpc", "route" => route, "outcome" => outcome)
+        .increment(1);
+    metrics::histogram!("objloc_request_seconds", "transport" => "grpc", "route" => route)
+        .record(start.elapsed().as_secs_f64());
+}
+
+impl GrpcApi {
+    async fn localize_one(&self, req: pb::LocalizeRequest) -> Result<pb::LocalizeResponse, Status> {
+        let start = Instant::now();
+        let fix = req.fix.ok_or_else(|| Status::invalid_argument("missing fix"))?;
+        let payload = req.objects.map(|o| o.payload).unwrap_or_default();
+        let objects = self.service.decode_objects(&payload).map_err(|e| e.to_status())?;
+        let input = LocalizeInput {
+            objects,
+            fix: Fix { lat: fix.lat, lon: fix.lon, accuracy_m: fix.accuracy_m, heading_deg: fix.heading_deg },
+            request_id: req.request_id,
+            timestamp_ns: req.timestamp_ns,
+            decode_ms: start.elapsed().as_secs_f64() * 1e3,
+        };
+        let answer = self.service.localize(input).await.map_err(|e| e.to_status())?;
+        Ok(convert::localize_response(&answer, start.elapsed().as_secs_f64() * 1e3))
+    }
+}
+
+#[tonic::async_trait]
+impl pb::localizer_server::Localizer for GrpcApi {
+    async fn localize(&self, request: Request<pb::LocalizeRequest>) -> Result<Response<pb::LocalizeResponse>, Status> {
+        let start = Instant::now();
+        self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let r = self.localize_one(request.into_inner()).await;
+        observe("localize", start, r.is_ok());
+        r.map(Response::new)
+    }
+
+    type LocalizeStreamStream = Pin<Box<dyn Stream<Item = Result<pb::LocalizeResponse, Status>> + Send>>;
+
+    async fn localize_stream(
+        &self,
+        request: Request<Streaming<pb::LocalizeRequest>>,
+    ) -> Result<Response<Self::LocalizeStreamStream>, Status> {
+        self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let api = self.clone();
+        let out = request.into_inner().then(move |item| {
+            let api = api.clone();
+            async move {
+                let start = Instant::now();
+                let r = api.localize_one(item?).await;
+                observe("localize_stream", start, r.is_ok());
+                r
+            }
+        });
+        Ok(Response::new(Box::pin(out)))
+    }
+}
+
+#[tonic::async_trait]
+impl pb::map_admin_server::MapAdmin for GrpcApi {
+    async fn upload_keyframes(
+        &self,
+        request: Request<Streaming<pb::UploadRequest>>,
+    ) -> Result<Response<pb::UploadResponse>, Status> {
+        let start = Instant::now();
+        self.service.authorize_write(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let mut stream = request.into_inner();
+        let mut keyframes = Vec::new();
+        while let Some(msg) = stream.next().await {
+            keyframes.extend(msg?.keyframes.into_iter().map(convert::keyframe_input));
+        }
+        let r = self.service.upload(keyframes).await.map_err(|e| e.to_status());
+        observe("upload", start, r.is_ok());
+        let o = r?;
+        Ok(Response::new(pb::UploadResponse { stored: o.stored, unchanged: o.unchanged, acknowledged: o.acknowledged }))
+    }
+
+    async fn list_tiles(
+        &self,
+        request: Request<pb::ListTilesRequest>,
+    ) -> Result<Response<pb::ListTilesResponse>, Status> {
+        self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let tiles = self.service.tiles().map_err(|e| e.to_status())?;
+        Ok(Response::new(pb::ListTilesResponse { tiles: tiles.iter().map(convert::tile_summary).collect() }))
+    }
+
+    async fn get_tile(&self, request: Request<pb::GetTileRequest>) -> Result<Response<pb::GetTileResponse>, Status> {
+        self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let key = TileKey::parse(&request.get_ref().key).map_err(Status::invalid_argument)?;
+        let (stats, kfs) = self.service.tile(key).map_err(|e| e.to_status())?;
+        Ok(Response::new(pb::GetTileResponse {
+            tile: Some(convert::tile_summary(&stats)),
+            keyframes: kfs.iter().map(convert::keyframe_summary).collect(),
+        }))
+    }
+
+    async fn delete_tile(
+        &self,
+        request: Request<pb::DeleteTileRequest>,
+    ) -> Result<Response<pb::DeleteTileResponse>, Status> {
+        self.service.authorize_write(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let key = TileKey::parse(&request.get_ref().key).map_err(Status::invalid_argument)?;
+        let deleted = self.service.delete_tile(key).map_err(|e| e.to_status())?;
+        Ok(Response::new(pb::DeleteTileResponse { deleted }))
+    }
+
+    async fn stats(&self, request: Request<pb::StatsRequest>) -> Result<Response<pb::StatsResponse>, Status> {
+        self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let s = self.service.stats().map_err(|e| e.to_status())?;
+        Ok(Response::new(convert::stats(&s)))
+    }
+}

@@ -1,0 +1,73 @@
+//! objloc-server: a map of GPS-keyed tiles in sled, served over gRPC (tonic)
+//! and HTTP (axum) from one service layer.
+//!
+//! `run(grpc, http, service, shutdown)` takes its listeners and one shutdown
+//! future, so tests bind port 0 and own the server's lifetime.
+
+pub mod convert;
+pub mod demo;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod openapi;
+pub mod service;
+pub mod settings;
+pub mod store;
+pub mod tiles;
+
+use std::future::Future;
+use std::sync::{Arc, OnceLock};
+
+use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
+use objloc_proto::v1::{localizer_server::LocalizerServer, map_admin_server::MapAdminServer};
+use tokio::net::TcpListener;
+
+use crate::service::Service;
+
+/// The process-wide Prometheus recorder (installed once).
+pub fn metrics_handle() -> PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            PrometheusBuilder::new()
+                .install_recorder()
+                .unwrap_or_else(|_| PrometheusBuilder::new().build_recorder().handle())
+        })
+        .clone()
+}
+
+/// Serves gRPC on `grpc` and HTTP on `http` until `shutdown` resolves, then
+/// stops accepting and lets in-flight requests finish.
+///
+/// # Errors
+/// A transport failure of either server.
+pub async fn run(
+    grpc: TcpListener,
+    http: TcpListener,
+    service: Arc<Service>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let (tx, rx) = tokio::sync::watch::channel(false);
+    let api = grpc::GrpcApi { service: Arc::clone(&service) };
+    let max = service.settings().max_request_bytes + 4096;
+    let mut grpc_rx = rx.clone();
+    let grpc_server = tonic::transport::Server::builder()
+        .add_service(LocalizerServer::new(api.clone()).max_decoding_message_size(max))
+        .add_service(MapAdminServer::new(api).max_decoding_message_size(64 << 20))
+        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(grpc), async move {
+            let _ = grpc_rx.wait_for(|s| *s).await;
+        });
+    let state = http::HttpState { service, metrics: metrics_handle() };
+    let mut http_rx = rx;
+    let http_server = axum::serve(http, http::router(state)).with_graceful_shutdown(async move {
+        let _ = http_rx.wait_for(|s| *s).await;
+    });
+    tokio::spawn(async move {
+        shutdown.await;
+        let _ = tx.send(true);
+    });
+    let (g, h) = tokio::join!(grpc_server, http_server);
+    g?;
+    h?;
+    Ok(())
+}

@@ -1,0 +1,95 @@
+//! `objloc-server`: the map server binary.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::Parser;
+use objloc_server::service::Service;
+use objloc_server::settings::Settings;
+use objloc_server::store::SledStore;
+
+#[derive(Parser)]
+#[command(
+    name = "objloc-server",
+    version,
+    about = "objloc map server: gRPC + HTTP localisation over GPS-keyed tiles in sled"
+)]
+struct Args {
+    /// Folder of the embedded sled store [default: ./objloc-data].
+    #[arg(long, env = "OBJLOC_DATA")]
+    data: Option<PathBuf>,
+    /// gRPC listen address [default: 127.0.0.1:50051].
+    #[arg(long, env = "OBJLOC_GRPC")]
+    grpc: Option<String>,
+    /// HTTP listen address [default: 127.0.0.1:8080].
+    #[arg(long, env = "OBJLOC_HTTP")]
+    http: Option<String>,
+    /// Write token (repeatable; also OBJLOC_TOKENS, comma-separated).
+    #[arg(long = "token")]
+    tokens: Vec<String>,
+    /// TOML settings file (keys of Settings); flags and env override it.
+    #[arg(long, env = "OBJLOC_CONFIG")]
+    config: Option<PathBuf>,
+    /// Load the bundled demo map (real KITTI 00 keyframes) into the store at start.
+    #[arg(long)]
+    demo: bool,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .init();
+    let args = Args::parse();
+    let mut settings = match &args.config {
+        Some(p) => Settings::from_toml_file(p).map_err(anyhow::Error::msg)?,
+        None => Settings::default(),
+    };
+    if let Some(d) = args.data {
+        settings.data_dir = d;
+    }
+    if let Some(a) = args.grpc {
+        settings.grpc_addr = a;
+    }
+    if let Some(a) = args.http {
+        settings.http_addr = a;
+    }
+    settings.tokens.extend(args.tokens);
+    if let Ok(env_tokens) = std::env::var("OBJLOC_TOKENS") {
+        settings.tokens.extend(env_tokens.split(',').filter(|t| !t.is_empty()).map(String::from));
+    }
+    let store = SledStore::open(&settings.data_dir)
+        .with_context(|| format!("opening store {}", settings.data_dir.display()))?;
+    let grpc = tokio::net::TcpListener::bind(&settings.grpc_addr)
+        .await
+        .with_context(|| format!("binding gRPC {}", settings.grpc_addr))?;
+    let http = tokio::net::TcpListener::bind(&settings.http_addr)
+        .await
+        .with_context(|| format!("binding HTTP {}", settings.http_addr))?;
+    let service = Arc::new(Service::new(Arc::new(store), settings.clone()).map_err(|e| anyhow::anyhow!("{e}"))?);
+    if args.demo {
+        let demo = objloc_server::demo::Demo::load();
+        let o = service.upload(demo.keyframes()).await.map_err(|e| anyhow::anyhow!("loading the demo map: {e}"))?;
+        tracing::info!(stored = o.stored, unchanged = o.unchanged, "demo map loaded (KITTI 00, first drive)");
+    }
+    tracing::info!(grpc = %grpc.local_addr()?, http = %http.local_addr()?, data = %settings.data_dir.display(), "objloc-server listening");
+    objloc_server::run(grpc, http, service, shutdown_signal()).await?;
+    tracing::info!("stopped; store flushed");
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            s.recv().await;
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}

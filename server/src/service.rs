@@ -1,0 +1,576 @@
+//! Each operation of the server, written once; gRPC and HTTP handlers only
+//! convert to and from these types and call in.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use nalgebra::{Matrix3, Matrix6, Quaternion, Translation3, UnitQuaternion, Vector3};
+use objloc_core::codec::{decode, encode, Codec, CodecError, CompactParams};
+use objloc_core::registration::{register, GeometricMatcher, PreparedSet, RegistrationParams};
+use objloc_core::{Class, Object, ObjectSet, Pose, LABEL_SET_VERSION};
+use tokio::sync::Semaphore;
+
+use crate::error::ServiceError;
+use crate::settings::Settings;
+use crate::store::{MapStore, StoredKeyframe, TileStats};
+use crate::tiles::{valid_lat_lon, Enu, TileKey};
+
+/// A rough GNSS fix.
+#[derive(Debug, Clone, Copy)]
+pub struct Fix {
+    /// WGS84 degrees.
+    pub lat: f64,
+    /// WGS84 degrees.
+    pub lon: f64,
+    /// Horizontal accuracy, metres.
+    pub accuracy_m: Option<f64>,
+    /// Compass heading, degrees (not used as a prior today).
+    pub heading_deg: Option<f64>,
+}
+
+/// A localisation request, decoded.
+#[derive(Debug, Clone)]
+pub struct LocalizeInput {
+    /// The vehicle's objects in its LiDAR frame.
+    pub objects: ObjectSet,
+    /// The fix.
+    pub fix: Fix,
+    /// Echoed.
+    pub request_id: String,
+    /// Echoed.
+    pub timestamp_ns: Option<i64>,
+    /// Time spent decoding, ms.
+    pub decode_ms: f64,
+}
+
+/// Server time per stage, ms.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct Times {
+    /// Decoding the set.
+    pub decode_ms: f64,
+    /// Finding the keyframes near the fix.
+    pub lookup_ms: f64,
+    /// Registration against them.
+    pub register_ms: f64,
+    /// Whole request.
+    pub total_ms: f64,
+}
+
+/// The answer to a localisation.
+#[derive(Debug, Clone, Default)]
+pub struct LocalizeAnswer {
+    /// Localised or not.
+    pub localised: bool,
+    /// Why not.
+    pub reason: Option<String>,
+    /// Vehicle pose in the matched keyframe's LiDAR frame.
+    pub t_keyframe_from_vehicle: Option<Pose>,
+    /// Vehicle pose in the tile's ENU frame.
+    pub t_tile_from_vehicle: Option<Pose>,
+    /// WGS84 of the vehicle.
+    pub lat: f64,
+    /// WGS84 of the vehicle.
+    pub lon: f64,
+    /// Compass heading of the vehicle's x axis, degrees clockwise from north.
+    pub heading_deg: f64,
+    /// 6×6 over (x, y, z, roll, pitch, yaw) in the tile frame.
+    pub covariance: Option<Matrix6<f64>>,
+    /// 0–1.
+    pub confidence: f64,
+    /// Inliers.
+    pub inliers: u32,
+    /// ICP residual, m.
+    pub rmse_m: f64,
+    /// Matched keyframe.
+    pub keyframe: Option<u64>,
+    /// Its tile.
+    pub tile: Option<TileKey>,
+    /// Keyframes registered against.
+    pub keyframes_tried: u32,
+    /// Stage times.
+    pub times: Times,
+    /// Echoed.
+    pub request_id: String,
+    /// Echoed.
+    pub timestamp_ns: Option<i64>,
+}
+
+/// One keyframe of an upload.
+#[derive(Debug, Clone)]
+pub struct KeyframeInput {
+    /// Unique id.
+    pub id: u64,
+    /// Encoded object set.
+    pub objects: Vec<u8>,
+    /// WGS84 of the LiDAR origin.
+    pub lat: f64,
+    /// WGS84 of the LiDAR origin.
+    pub lon: f64,
+    /// Height, m.
+    pub height_m: f64,
+    /// Rotation ENU-from-LiDAR (w, x, y, z).
+    pub q_wxyz: [f64; 4],
+}
+
+/// What an upload did.
+#[derive(Debug, Clone, Default)]
+pub struct UploadOutcome {
+    /// Written.
+    pub stored: u32,
+    /// Identical re-uploads.
+    pub unchanged: u32,
+    /// Every id of the request (durable).
+    pub acknowledged: Vec<u64>,
+}
+
+/// Map totals.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct Stats {
+    /// Tiles.
+    pub tiles: u64,
+    /// Keyframes.
+    pub keyframes: u64,
+    /// Record bytes.
+    pub bytes: u64,
+    /// The map's label-set version (0: empty map).
+    pub label_set_version: u16,
+}
+
+/// A decoded keyframe, ready to register against.
+pub struct CachedKeyframe {
+    /// As stored.
+    pub stored: StoredKeyframe,
+    /// Prepared for matching.
+    pub prepared: PreparedSet,
+}
+
+/// Decoded tiles, bounded by keyframe count; the oldest tile goes first.
+#[derive(Default)]
+struct TileCache {
+    tiles: HashMap<TileKey, Arc<Vec<CachedKeyframe>>>,
+    order: VecDeque<TileKey>,
+    keyframes: usize,
+}
+
+/// The service every transport calls.
+pub struct Service {
+    store: Arc<dyn MapStore>,
+    settings: Settings,
+    cache: Mutex<TileCache>,
+    in_flight: Arc<Semaphore>,
+    matcher: GeometricMatcher,
+    params: RegistrationParams,
+}
+
+fn ct_eq(a: &[u8], b: &[u8]) -> bool {
+    // Constant time in the content; the length of a token is not a secret.
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Compass heading (clockwise from north) of a pose's x axis in ENU.
+pub fn heading_deg(t_enu_from_x: &Pose) -> f64 {
+    let v = t_enu_from_x.rotation * Vector3::x();
+    (90.0 - v.y.atan2(v.x).to_degrees()).rem_euclid(360.0)
+}
+
+impl Service {
+    /// A service over `store`.
+    ///
+    /// # Errors
+    /// Invalid settings.
+    pub fn new(store: Arc<dyn MapStore>, settings: Settings) -> Result<Service, ServiceError> {
+        settings.validate().map_err(ServiceError::InvalidArgument)?;
+        let params = RegistrationParams { max_objects: settings.max_objects, ..RegistrationParams::default() };
+        Ok(Service {
+            store,
+            in_flight: Arc::new(Semaphore::new(settings.max_in_flight)),
+            settings,
+            cache: Mutex::new(TileCache::default()),
+            matcher: GeometricMatcher::default(),
+            params,
+        })
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+
+    /// Checks a write's bearer token (`Authorization: Bearer <token>`).
+    ///
+    /// # Errors
+    /// [`ServiceError::Unauthenticated`] when missing or wrong, or when the
+    /// server has no tokens (writes are then disabled).
+    pub fn authorize_write(&self, authorization: Option<&str>) -> Result<(), ServiceError> {
+        if self.settings.tokens.is_empty() {
+            return Err(ServiceError::Unauthenticated("this server has no write tokens configured"));
+        }
+        let token = authorization
+            .and_then(|h| h.strip_prefix("Bearer "))
+            .ok_or(ServiceError::Unauthenticated("missing 'authorization: Bearer <token>'"))?;
+        if self.settings.tokens.iter().any(|t| ct_eq(t.as_bytes(), token.as_bytes())) {
+            Ok(())
+        } else {
+            Err(ServiceError::Unauthenticated("wrong token"))
+        }
+    }
+
+    /// Checks a read's token when reads require one.
+    ///
+    /// # Errors
+    /// As [`Service::authorize_write`] when `auth_reads` is set.
+    pub fn authorize_read(&self, authorization: Option<&str>) -> Result<(), ServiceError> {
+        if self.settings.auth_reads {
+            self.authorize_write(authorization)
+        } else {
+            Ok(())
+        }
+    }
+
+    fn map_label_set(&self) -> Result<Option<u16>, ServiceError> {
+        Ok(self.store.meta("label_set_version")?.and_then(|v| v.try_into().ok()).map(u16::from_le_bytes))
+    }
+
+    /// Decodes an encoded object set, enforcing the limits and the map's label set.
+    ///
+    /// # Errors
+    /// Size, decoding, object count or label-set violations, named.
+    pub fn decode_objects(&self, bytes: &[u8]) -> Result<ObjectSet, ServiceError> {
+        if bytes.len() > self.settings.max_request_bytes {
+            return Err(ServiceError::TooLarge { size: bytes.len(), limit: self.settings.max_request_bytes });
+        }
+        let set = decode(bytes).map_err(|e| ServiceError::InvalidArgument(format!("object set: {e}")))?;
+        self.check_set(set)
+    }
+
+    /// Builds a set from JSON objects (SemanticKITTI ids), with the same checks.
+    ///
+    /// # Errors
+    /// A non-finite or out-of-range coordinate or an unknown class, by index.
+    pub fn objects_from_json(&self, objects: &[([f64; 3], u16)]) -> Result<ObjectSet, ServiceError> {
+        let mut out = Vec::with_capacity(objects.len().min(self.settings.max_objects + 1));
+        for (index, (p, id)) in objects.iter().enumerate() {
+            let class = Class::from_raw_label(*id).ok_or_else(|| {
+                ServiceError::InvalidArgument(format!(
+                    "objects[{index}]: class {id} is not a SemanticKITTI id of label set {LABEL_SET_VERSION}"
+                ))
+            })?;
+            for (k, axis) in ["x", "y", "z"].iter().enumerate() {
+                if !p[k].is_finite() || p[k].abs() > f64::from(objloc_core::codec::MAX_ABS_COORD_M) {
+                    return Err(ServiceError::InvalidArgument(format!(
+                        "objects[{index}].{axis} = {} is not a finite coordinate within ±{} m",
+                        p[k],
+                        objloc_core::codec::MAX_ABS_COORD_M
+                    )));
+                }
+            }
+            out.push(Object { position_m: [p[0] as f32, p[1] as f32, p[2] as f32], class });
+        }
+        self.check_set(ObjectSet::new(out))
+    }
+
+    fn check_set(&self, set: ObjectSet) -> Result<ObjectSet, ServiceError> {
+        if set.len() > self.settings.max_objects {
+            return Err(ServiceError::InvalidArgument(format!(
+                "{} objects exceed the limit of {}",
+                set.len(),
+                self.settings.max_objects
+            )));
+        }
+        if set.label_set_version != LABEL_SET_VERSION {
+            return Err(ServiceError::LabelSetMismatch(format!(
+                "the set uses label set {}, this server {LABEL_SET_VERSION}",
+                set.label_set_version
+            )));
+        }
+        if let Some(map) = self.map_label_set()? {
+            if map != set.label_set_version {
+                return Err(ServiceError::LabelSetMismatch(format!(
+                    "the set uses label set {}, the map {map}",
+                    set.label_set_version
+                )));
+            }
+        }
+        Ok(set)
+    }
+
+    fn check_fix(fix: &Fix) -> Result<(), ServiceError> {
+        if !valid_lat_lon(fix.lat, fix.lon) {
+            return Err(ServiceError::InvalidArgument(format!(
+                "fix lat {} lon {} is not a valid WGS84 position",
+                fix.lat, fix.lon
+            )));
+        }
+        if fix.accuracy_m.is_some_and(|a| !(a.is_finite() && a > 0.0 && a <= 1000.0)) {
+            return Err(ServiceError::InvalidArgument("accuracy_m must be in (0, 1000]".into()));
+        }
+        Ok(())
+    }
+
+    /// Localises a vehicle.
+    ///
+    /// # Errors
+    /// Invalid fix, overload, deadline or store failure. "Not localised" is an answer.
+    pub async fn localize(self: &Arc<Self>, input: LocalizeInput) -> Result<LocalizeAnswer, ServiceError> {
+        Self::check_fix(&input.fix)?;
+        let start = Instant::now();
+        let permit = self
+            .in_flight
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| ServiceError::Overloaded(self.settings.max_in_flight))?;
+        let this = Arc::clone(self);
+        let deadline = std::time::Duration::from_millis(self.settings.deadline_ms);
+        // Matching and ICP are CPU work: on the blocking pool, bounded by the semaphore.
+        let job = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            this.localize_blocking(input)
+        });
+        let mut answer = match tokio::time::timeout(deadline, job).await {
+            Err(_) => return Err(ServiceError::DeadlineExceeded(self.settings.deadline_ms)),
+            Ok(Err(join)) => {
+                return Err(ServiceError::Store(crate::store::StoreError::Engine(format!(
+                    "localisation task failed: {join}"
+                ))))
+            }
+            Ok(Ok(r)) => r?,
+        };
+        answer.times.total_ms = ms(start) + answer.times.decode_ms;
+        let status = if answer.localised { "localised" } else { "not_localised" };
+        metrics::counter!("objloc_localisations_total", "status" => status).increment(1);
+        Ok(answer)
+    }
+
+    fn localize_blocking(&self, input: LocalizeInput) -> Result<LocalizeAnswer, ServiceError> {
+        let t_lookup = Instant::now();
+        let fix = input.fix;
+        let radius = fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m) + self.settings.search_margin_m;
+        let here = Enu { lat0: fix.lat, lon0: fix.lon };
+        let mut near: Vec<(f64, TileKey, Arc<Vec<CachedKeyframe>>, usize)> = Vec::new();
+        for tile in TileKey::within(fix.lat, fix.lon, radius) {
+            let kfs = self.cached_tile(tile)?;
+            for (i, k) in kfs.iter().enumerate() {
+                let (e, n) = here.to_enu(k.stored.lat, k.stored.lon);
+                let d = e.hypot(n);
+                if d <= radius {
+                    near.push((d, tile, Arc::clone(&kfs), i));
+                }
+            }
+        }
+        near.sort_by(|a, b| a.0.total_cmp(&b.0));
+        near.truncate(self.settings.max_keyframes_tried);
+        let mut answer = LocalizeAnswer {
+            request_id: input.request_id,
+            timestamp_ns: input.timestamp_ns,
+            times: Times { decode_ms: input.decode_ms, lookup_ms: ms(t_lookup), ..Times::default() },
+            ..LocalizeAnswer::default()
+        };
+        if near.is_empty() {
+            answer.reason = Some(format!("no map keyframe within {radius:.0} m of the fix"));
+            return Ok(answer);
+        }
+        let t_reg = Instant::now();
+        let query = PreparedSet::new(&input.objects);
+        let mut best: Option<(objloc_core::registration::Registration, TileKey, &CachedKeyframe)> = None;
+        for (_, tile, kfs, i) in &near {
+            let kf = &kfs[*i];
+            answer.keyframes_tried += 1;
+            let reg = register(&query, &kf.prepared, &self.matcher, &self.params);
+            let better = best
+                .as_ref()
+                .is_none_or(|(b, _, _)| reg.is_localised() || (!b.is_localised() && reg.inliers > b.inliers));
+            let done = reg.is_localised();
+            if better {
+                best = Some((reg, *tile, kf));
+            }
+            if done {
+                break;
+            }
+        }
+        answer.times.register_ms = ms(t_reg);
+        let (reg, tile, kf) = best.expect("at least one keyframe tried");
+        answer.inliers = reg.inliers as u32;
+        answer.rmse_m = reg.rmse_m;
+        answer.confidence = reg.confidence;
+        answer.keyframe = Some(kf.stored.id);
+        answer.tile = Some(tile);
+        match (&reg.not_localised, reg.t_map_from_query) {
+            (None, Some(t_kf_from_vehicle)) => {
+                let t_tile_from_vehicle = kf.stored.t_tile_from_keyframe * t_kf_from_vehicle;
+                let p = t_tile_from_vehicle.translation.vector;
+                let (lat, lon) = tile.enu().to_geodetic(p.x, p.y);
+                answer.localised = true;
+                answer.t_keyframe_from_vehicle = Some(t_kf_from_vehicle);
+                answer.t_tile_from_vehicle = Some(t_tile_from_vehicle);
+                answer.lat = lat;
+                answer.lon = lon;
+                answer.heading_deg = heading_deg(&t_tile_from_vehicle);
+                answer.covariance =
+                    reg.covariance.map(|c| rotate_covariance(&c, &kf.stored.t_tile_from_keyframe.rotation));
+            }
+            (reason, _) => {
+                answer.reason = Some(reason.as_ref().map_or("no pose".to_string(), |r| r.to_string()));
+            }
+        }
+        Ok(answer)
+    }
+
+    fn cached_tile(&self, tile: TileKey) -> Result<Arc<Vec<CachedKeyframe>>, ServiceError> {
+        if let Some(t) = self.cache.lock().expect("cache lock").tiles.get(&tile) {
+            metrics::counter!("objloc_cache_hits_total").increment(1);
+            return Ok(Arc::clone(t));
+        }
+        metrics::counter!("objloc_cache_misses_total").increment(1);
+        let mut kfs = Vec::new();
+        for stored in self.store.tile(tile)? {
+            let set = decode(&stored.objects).map_err(|e| {
+                ServiceError::Store(crate::store::StoreError::Corrupt {
+                    key: format!("{tile}/{}", stored.id),
+                    detail: e.to_string(),
+                })
+            })?;
+            kfs.push(CachedKeyframe { prepared: PreparedSet::new(&set), stored });
+        }
+        let kfs = Arc::new(kfs);
+        // A std Mutex is right here: it is never held across an await.
+        let mut cache = self.cache.lock().expect("cache lock");
+        cache.keyframes += kfs.len();
+        cache.tiles.insert(tile, Arc::clone(&kfs));
+        cache.order.push_back(tile);
+        while cache.keyframes > self.settings.cache_keyframes {
+            let Some(old) = cache.order.pop_front() else { break };
+            if let Some(t) = cache.tiles.remove(&old) {
+                cache.keyframes -= t.len();
+            }
+        }
+        Ok(kfs)
+    }
+
+    fn invalidate(&self, tile: TileKey) {
+        let mut cache = self.cache.lock().expect("cache lock");
+        if let Some(t) = cache.tiles.remove(&tile) {
+            cache.keyframes -= t.len();
+            cache.order.retain(|k| *k != tile);
+        }
+    }
+
+    /// Stores keyframes (atomic, durable, idempotent).
+    ///
+    /// # Errors
+    /// Any invalid keyframe (nothing is written then), or a store failure.
+    pub async fn upload(self: &Arc<Self>, keyframes: Vec<KeyframeInput>) -> Result<UploadOutcome, ServiceError> {
+        if keyframes.len() > self.settings.max_keyframes_per_upload {
+            return Err(ServiceError::InvalidArgument(format!(
+                "{} keyframes exceed the limit of {} per upload",
+                keyframes.len(),
+                self.settings.max_keyframes_per_upload
+            )));
+        }
+        let mut records = Vec::with_capacity(keyframes.len());
+        for (i, k) in keyframes.iter().enumerate() {
+            let at = |m: String| ServiceError::InvalidArgument(format!("keyframe {} (#{i}): {m}", k.id));
+            if !valid_lat_lon(k.lat, k.lon) || !k.height_m.is_finite() {
+                return Err(at(format!("lat {} lon {} height {} is not a valid position", k.lat, k.lon, k.height_m)));
+            }
+            let [w, x, y, z] = k.q_wxyz;
+            let norm = (w * w + x * x + y * y + z * z).sqrt();
+            if !norm.is_finite() || (norm - 1.0).abs() > 1e-3 {
+                return Err(at(format!("rotation quaternion has norm {norm}, not 1")));
+            }
+            let set = self.decode_objects(&k.objects).map_err(|e| at(e.to_string()))?;
+            let tile = TileKey::of(k.lat, k.lon);
+            let (e, n) = tile.enu().to_enu(k.lat, k.lon);
+            let objects =
+                encode(&set, Codec::Compact(CompactParams::default())).map_err(|e: CodecError| at(e.to_string()))?;
+            let t_tile_from_keyframe = Pose::from_parts(
+                Translation3::new(e, n, k.height_m),
+                UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+            );
+            records.push((tile, StoredKeyframe { id: k.id, lat: k.lat, lon: k.lon, t_tile_from_keyframe, objects }));
+        }
+        let store = Arc::clone(&self.store);
+        let tiles: Vec<TileKey> = records.iter().map(|r| r.0).collect();
+        let outcome = tokio::task::spawn_blocking(move || -> Result<_, ServiceError> {
+            if store.meta("label_set_version")?.is_none() && !records.is_empty() {
+                store.set_meta("label_set_version", &LABEL_SET_VERSION.to_le_bytes())?;
+            }
+            Ok(store.put(&records)?)
+        })
+        .await
+        .map_err(|e| ServiceError::Store(crate::store::StoreError::Engine(e.to_string())))??;
+        for t in tiles {
+            self.invalidate(t);
+        }
+        metrics::counter!("objloc_keyframes_stored_total").increment(u64::from(outcome.stored));
+        Ok(UploadOutcome {
+            stored: outcome.stored,
+            unchanged: outcome.unchanged,
+            acknowledged: keyframes.iter().map(|k| k.id).collect(),
+        })
+    }
+
+    /// Totals per tile.
+    ///
+    /// # Errors
+    /// Store failure.
+    pub fn tiles(&self) -> Result<Vec<TileStats>, ServiceError> {
+        Ok(self.store.tiles()?)
+    }
+
+    /// One tile's keyframes.
+    ///
+    /// # Errors
+    /// Unknown tile or store failure.
+    pub fn tile(&self, key: TileKey) -> Result<(TileStats, Vec<StoredKeyframe>), ServiceError> {
+        let kfs = self.store.tile(key)?;
+        if kfs.is_empty() {
+            return Err(ServiceError::NotFound(format!("tile {key}")));
+        }
+        let bytes = kfs.iter().map(|k| crate::store::encode_record(k).len() as u64).sum();
+        Ok((TileStats { key, keyframes: kfs.len() as u32, bytes }, kfs))
+    }
+
+    /// Deletes a tile.
+    ///
+    /// # Errors
+    /// Unknown tile or store failure.
+    pub fn delete_tile(&self, key: TileKey) -> Result<u32, ServiceError> {
+        let n = self.store.delete_tile(key)?;
+        self.invalidate(key);
+        if n == 0 {
+            return Err(ServiceError::NotFound(format!("tile {key}")));
+        }
+        Ok(n)
+    }
+
+    /// Map totals.
+    ///
+    /// # Errors
+    /// Store failure.
+    pub fn stats(&self) -> Result<Stats, ServiceError> {
+        let tiles = self.store.tiles()?;
+        let s = Stats {
+            tiles: tiles.len() as u64,
+            keyframes: tiles.iter().map(|t| u64::from(t.keyframes)).sum(),
+            bytes: tiles.iter().map(|t| t.bytes).sum(),
+            label_set_version: self.map_label_set()?.unwrap_or(0),
+        };
+        metrics::gauge!("objloc_store_keyframes").set(s.keyframes as f64);
+        metrics::gauge!("objloc_store_bytes").set(s.bytes as f64);
+        Ok(s)
+    }
+}
+
+/// Expresses a keyframe-frame covariance (translation, rotation blocks) in the tile frame.
+fn rotate_covariance(c: &Matrix6<f64>, r_tile_from_keyframe: &UnitQuaternion<f64>) -> Matrix6<f64> {
+    let r: Matrix3<f64> = *r_tile_from_keyframe.to_rotation_matrix().matrix();
+    let mut big = Matrix6::zeros();
+    big.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    big.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
+    big * c * big.transpose()
+}

@@ -1,0 +1,89 @@
+//! Server settings: flags, environment and an optional TOML file override the
+//! defaults written once in `impl Default`; `validate` does the sanity checks.
+
+use std::path::PathBuf;
+
+use serde::Deserialize;
+
+/// Everything the server can be told.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Settings {
+    /// Folder of the embedded sled store.
+    pub data_dir: PathBuf,
+    /// gRPC listen address.
+    pub grpc_addr: String,
+    /// HTTP listen address.
+    pub http_addr: String,
+    /// Bearer tokens allowed to write (upload, delete).
+    pub tokens: Vec<String>,
+    /// Require a token for reads too.
+    pub auth_reads: bool,
+    /// Largest request body, bytes.
+    pub max_request_bytes: usize,
+    /// Most objects in one query or keyframe set.
+    pub max_objects: usize,
+    /// Most keyframes in one upload request.
+    pub max_keyframes_per_upload: usize,
+    /// Localisations running at once (on the blocking pool); more are refused.
+    pub max_in_flight: usize,
+    /// Deadline of one localisation, milliseconds.
+    pub deadline_ms: u64,
+    /// Fix accuracy assumed when the request gives none, metres.
+    pub default_accuracy_m: f64,
+    /// Keyframes are searched within accuracy + this, metres.
+    pub search_margin_m: f64,
+    /// Keyframes tried per query, nearest first.
+    pub max_keyframes_tried: usize,
+    /// Decoded keyframes kept in memory.
+    pub cache_keyframes: usize,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            data_dir: PathBuf::from("./objloc-data"),
+            grpc_addr: "127.0.0.1:50051".into(),
+            http_addr: "127.0.0.1:8080".into(),
+            tokens: Vec::new(),
+            auth_reads: false,
+            max_request_bytes: 1 << 20,
+            max_objects: 2_000,
+            max_keyframes_per_upload: 10_000,
+            max_in_flight: 64,
+            deadline_ms: 2_000,
+            default_accuracy_m: 15.0,
+            search_margin_m: 5.0,
+            max_keyframes_tried: 3,
+            cache_keyframes: 10_000,
+        }
+    }
+}
+
+impl Settings {
+    /// Reads a TOML file over the defaults.
+    ///
+    /// # Errors
+    /// An unreadable file or an unknown/malformed key, named.
+    pub fn from_toml_file(path: &std::path::Path) -> Result<Settings, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Sanity checks.
+    ///
+    /// # Errors
+    /// The first setting out of range.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.max_in_flight == 0 || self.max_keyframes_tried == 0 || self.max_objects == 0 {
+            return Err("max_in_flight, max_keyframes_tried and max_objects must be ≥ 1".into());
+        }
+        if !(self.default_accuracy_m > 0.0 && self.search_margin_m >= 0.0) {
+            return Err("default_accuracy_m must be > 0 and search_margin_m ≥ 0".into());
+        }
+        if self.tokens.iter().any(|t| t.len() < 8) {
+            return Err("tokens must be at least 8 characters".into());
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,305 @@
+//! The map store: keyframes grouped by tile, behind [`MapStore`] so another
+//! engine can replace sled. The sled layout:
+//!
+//! - tree `keyframes`: key `tile (9 B, see tiles.rs) · keyframe id (u64 BE)`,
+//!   value [`encode_record`]: `version u8 · lat f64 · lon f64 · pose 7×f64
+//!   (t_tile_from_keyframe: tx ty tz qw qx qy qz) · encoded object set (compact)`.
+//! - tree `meta`: `schema_version`, `label_set_version`, `extraction_fingerprint`.
+//!
+//! An upload is one sled batch (all or nothing) flushed before it is
+//! acknowledged; an identical re-upload writes nothing.
+
+use std::path::Path;
+
+use nalgebra::{Quaternion, Translation3, UnitQuaternion};
+use objloc_core::Pose;
+
+use crate::tiles::TileKey;
+
+/// Version of the record layout.
+pub const SCHEMA_VERSION: u8 = 1;
+const RECORD_HEADER: usize = 1 + 8 * 9;
+
+/// A keyframe as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredKeyframe {
+    /// Keyframe id, unique in the map.
+    pub id: u64,
+    /// WGS84 of the LiDAR origin.
+    pub lat: f64,
+    /// WGS84 of the LiDAR origin.
+    pub lon: f64,
+    /// Pose of the keyframe's LiDAR frame in its tile's ENU frame.
+    pub t_tile_from_keyframe: Pose,
+    /// The object set, encoded (compact codec).
+    pub objects: Vec<u8>,
+}
+
+/// Store failures (I/O, corruption); expected outcomes are not errors.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The engine failed.
+    #[error("store: {0}")]
+    Engine(String),
+    /// A record does not parse.
+    #[error("store: corrupt record {key}: {detail}")]
+    Corrupt {
+        /// Hex of the key.
+        key: String,
+        /// What is wrong.
+        detail: String,
+    },
+    /// The map was built with other settings than this server's.
+    #[error("store: {0}")]
+    Incompatible(String),
+}
+
+impl From<sled::Error> for StoreError {
+    fn from(e: sled::Error) -> Self {
+        StoreError::Engine(e.to_string())
+    }
+}
+
+/// Per-tile totals.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TileStats {
+    /// The tile.
+    pub key: TileKey,
+    /// Keyframes in it.
+    pub keyframes: u32,
+    /// Bytes of their records.
+    pub bytes: u64,
+}
+
+/// What an upload changed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PutOutcome {
+    /// Records written (new or changed).
+    pub stored: u32,
+    /// Identical re-uploads.
+    pub unchanged: u32,
+}
+
+/// A keyframe store.
+pub trait MapStore: Send + Sync {
+    /// Writes `keyframes` atomically and durably.
+    ///
+    /// # Errors
+    /// Engine failure; then nothing was written.
+    fn put(&self, keyframes: &[(TileKey, StoredKeyframe)]) -> Result<PutOutcome, StoreError>;
+    /// The keyframes of one tile.
+    ///
+    /// # Errors
+    /// Engine failure or a corrupt record.
+    fn tile(&self, key: TileKey) -> Result<Vec<StoredKeyframe>, StoreError>;
+    /// Totals per tile, in key order.
+    ///
+    /// # Errors
+    /// Engine failure.
+    fn tiles(&self) -> Result<Vec<TileStats>, StoreError>;
+    /// Deletes a tile durably; returns the keyframes removed.
+    ///
+    /// # Errors
+    /// Engine failure.
+    fn delete_tile(&self, key: TileKey) -> Result<u32, StoreError>;
+    /// A metadata value.
+    ///
+    /// # Errors
+    /// Engine failure.
+    fn meta(&self, name: &str) -> Result<Option<Vec<u8>>, StoreError>;
+    /// Sets a metadata value durably.
+    ///
+    /// # Errors
+    /// Engine failure.
+    fn set_meta(&self, name: &str, value: &[u8]) -> Result<(), StoreError>;
+}
+
+/// The record bytes of a keyframe.
+pub fn encode_record(k: &StoredKeyframe) -> Vec<u8> {
+    let mut v = Vec::with_capacity(RECORD_HEADER + k.objects.len());
+    v.push(SCHEMA_VERSION);
+    let t = k.t_tile_from_keyframe.translation.vector;
+    let q = k.t_tile_from_keyframe.rotation.quaternion();
+    for f in [k.lat, k.lon, t.x, t.y, t.z, q.w, q.i, q.j, q.k] {
+        v.extend_from_slice(&f.to_le_bytes());
+    }
+    v.extend_from_slice(&k.objects);
+    v
+}
+
+fn decode_record(key: &[u8], v: &[u8]) -> Result<StoredKeyframe, StoreError> {
+    let corrupt = |detail: &str| StoreError::Corrupt { key: hex(key), detail: detail.into() };
+    if key.len() != 17 {
+        return Err(corrupt("key is not 17 bytes"));
+    }
+    if v.len() < RECORD_HEADER || v[0] != SCHEMA_VERSION {
+        return Err(corrupt("short record or unknown schema version"));
+    }
+    let f = |i: usize| f64::from_le_bytes(v[1 + 8 * i..9 + 8 * i].try_into().expect("8 bytes"));
+    let q = UnitQuaternion::from_quaternion(Quaternion::new(f(5), f(6), f(7), f(8)));
+    Ok(StoredKeyframe {
+        id: u64::from_be_bytes(key[9..17].try_into().expect("8 bytes")),
+        lat: f(0),
+        lon: f(1),
+        t_tile_from_keyframe: Pose::from_parts(Translation3::new(f(2), f(3), f(4)), q),
+        objects: v[RECORD_HEADER..].to_vec(),
+    })
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn record_key(tile: TileKey, id: u64) -> [u8; 17] {
+    let mut k = [0u8; 17];
+    k[..9].copy_from_slice(&tile.to_bytes());
+    k[9..].copy_from_slice(&id.to_be_bytes());
+    k
+}
+
+/// The sled-backed store.
+pub struct SledStore {
+    db: sled::Db,
+    keyframes: sled::Tree,
+    meta: sled::Tree,
+}
+
+impl SledStore {
+    /// Opens (or creates) the store in `dir`.
+    ///
+    /// # Errors
+    /// When sled cannot open the folder.
+    pub fn open(dir: &Path) -> Result<SledStore, StoreError> {
+        let db = sled::Config::new().path(dir).mode(sled::Mode::HighThroughput).open()?;
+        let keyframes = db.open_tree("keyframes")?;
+        let meta = db.open_tree("meta")?;
+        let store = SledStore { db, keyframes, meta };
+        match store.meta("schema_version")? {
+            None => store.set_meta("schema_version", &[SCHEMA_VERSION])?,
+            Some(v) if v == [SCHEMA_VERSION] => {}
+            Some(v) => {
+                return Err(StoreError::Incompatible(format!(
+                    "schema version {v:?}, this build reads {SCHEMA_VERSION}"
+                )))
+            }
+        }
+        Ok(store)
+    }
+
+    /// Bytes on disk (sled's estimate).
+    pub fn size_on_disk(&self) -> u64 {
+        self.db.size_on_disk().unwrap_or(0)
+    }
+}
+
+impl MapStore for SledStore {
+    fn put(&self, keyframes: &[(TileKey, StoredKeyframe)]) -> Result<PutOutcome, StoreError> {
+        let mut batch = sled::Batch::default();
+        let mut out = PutOutcome::default();
+        for (tile, k) in keyframes {
+            let key = record_key(*tile, k.id);
+            let value = encode_record(k);
+            if self.keyframes.get(key)?.is_some_and(|old| old == value) {
+                out.unchanged += 1;
+            } else {
+                batch.insert(&key[..], value);
+                out.stored += 1;
+            }
+        }
+        if out.stored > 0 {
+            self.keyframes.apply_batch(batch)?;
+            // sled's flush is the durability point: acknowledge only after it.
+            self.keyframes.flush()?;
+        }
+        Ok(out)
+    }
+
+    fn tile(&self, key: TileKey) -> Result<Vec<StoredKeyframe>, StoreError> {
+        self.keyframes
+            .scan_prefix(key.to_bytes())
+            .map(|kv| {
+                let (k, v) = kv?;
+                decode_record(&k, &v)
+            })
+            .collect()
+    }
+
+    fn tiles(&self) -> Result<Vec<TileStats>, StoreError> {
+        let mut out: Vec<TileStats> = Vec::new();
+        for kv in self.keyframes.iter() {
+            let (k, v) = kv?;
+            let tile = TileKey::from_bytes(&k)
+                .ok_or_else(|| StoreError::Corrupt { key: hex(&k), detail: "short key".into() })?;
+            match out.last_mut() {
+                Some(t) if t.key == tile => {
+                    t.keyframes += 1;
+                    t.bytes += v.len() as u64;
+                }
+                _ => out.push(TileStats { key: tile, keyframes: 1, bytes: v.len() as u64 }),
+            }
+        }
+        Ok(out)
+    }
+
+    fn delete_tile(&self, key: TileKey) -> Result<u32, StoreError> {
+        let mut batch = sled::Batch::default();
+        let mut n = 0;
+        for kv in self.keyframes.scan_prefix(key.to_bytes()) {
+            let (k, _) = kv?;
+            batch.remove(k);
+            n += 1;
+        }
+        if n > 0 {
+            self.keyframes.apply_batch(batch)?;
+            self.keyframes.flush()?;
+        }
+        Ok(n)
+    }
+
+    fn meta(&self, name: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        Ok(self.meta.get(name)?.map(|v| v.to_vec()))
+    }
+
+    fn set_meta(&self, name: &str, value: &[u8]) -> Result<(), StoreError> {
+        self.meta.insert(name, value)?;
+        self.meta.flush()?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn kf(id: u64) -> StoredKeyframe {
+        StoredKeyframe {
+            id,
+            lat: 49.0,
+            lon: 8.4,
+            t_tile_from_keyframe: Pose::new(
+                nalgebra::Vector3::new(1.0, 2.0, 3.0),
+                nalgebra::Vector3::new(0.0, 0.0, 1.0),
+            ),
+            objects: vec![1, 2, 3],
+        }
+    }
+
+    #[test]
+    fn put_is_idempotent_and_survives_reopen() {
+        let dir = tempfile::tempdir().unwrap();
+        let t = TileKey::of(49.0, 8.4);
+        {
+            let s = SledStore::open(dir.path()).unwrap();
+            assert_eq!(s.put(&[(t, kf(1)), (t, kf(2))]).unwrap(), PutOutcome { stored: 2, unchanged: 0 });
+            assert_eq!(s.put(&[(t, kf(1))]).unwrap(), PutOutcome { stored: 0, unchanged: 1 });
+        }
+        let s = SledStore::open(dir.path()).unwrap();
+        let got = s.tile(t).unwrap();
+        assert_eq!(got.len(), 2);
+        assert_eq!(got[0].id, 1);
+        assert!((got[0].t_tile_from_keyframe.translation.vector.z - 3.0).abs() < 1e-12);
+        assert_eq!(s.tiles().unwrap()[0].keyframes, 2);
+        assert_eq!(s.delete_tile(t).unwrap(), 2);
+        assert!(s.tile(t).unwrap().is_empty());
+    }
+}

@@ -1,0 +1,384 @@
+//! End to end: one real server (gRPC + HTTP) on 127.0.0.1 port 0 over a real
+//! sled store, the bundled real KITTI demo map uploaded over gRPC, real
+//! queries localised over gRPC and HTTP and checked against ground truth.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use objloc_core::codec::{encode, Codec, CompactParams};
+use objloc_core::io::pose_from_row_major;
+use objloc_core::metrics::pose_error;
+use objloc_proto::v1 as pb;
+use objloc_proto::v1::localizer_client::LocalizerClient;
+use objloc_proto::v1::map_admin_client::MapAdminClient;
+use objloc_server::demo::{Demo, DemoQuery};
+use objloc_server::service::Service;
+use objloc_server::settings::Settings;
+use objloc_server::store::SledStore;
+use tonic::transport::Channel;
+
+const TOKEN: &str = "e2e-secret-token";
+
+struct Server {
+    grpc: SocketAddr,
+    http: SocketAddr,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Server {
+    async fn start(dir: &std::path::Path, tweak: impl FnOnce(&mut Settings)) -> Server {
+        let mut settings = Settings { data_dir: dir.to_owned(), tokens: vec![TOKEN.into()], ..Settings::default() };
+        tweak(&mut settings);
+        let store = SledStore::open(dir).unwrap();
+        let service = Arc::new(Service::new(Arc::new(store), settings).unwrap());
+        let g = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let h = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let (grpc, http) = (g.local_addr().unwrap(), h.local_addr().unwrap());
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(async move {
+            objloc_server::run(g, h, service, async move {
+                let _ = rx.await;
+            })
+            .await
+            .unwrap();
+        });
+        Server { grpc, http, stop: Some(tx), task }
+    }
+
+    async fn stop(mut self) {
+        let _ = self.stop.take().unwrap().send(());
+        self.task.await.unwrap();
+    }
+
+    async fn localizer(&self) -> LocalizerClient<Channel> {
+        LocalizerClient::connect(format!("http://{}", self.grpc)).await.unwrap()
+    }
+
+    async fn admin(&self) -> MapAdminClient<Channel> {
+        MapAdminClient::connect(format!("http://{}", self.grpc)).await.unwrap()
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("http://{}{path}", self.http)
+    }
+}
+
+fn with_token<T>(msg: T, token: &str) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(msg);
+    r.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+    r
+}
+
+fn pb_keyframes(demo: &Demo) -> Vec<pb::UploadRequest> {
+    demo.keyframes()
+        .chunks(60)
+        .map(|c| pb::UploadRequest {
+            keyframes: c
+                .iter()
+                .map(|k| pb::Keyframe {
+                    id: k.id,
+                    objects: Some(pb::ObjectSet { payload: k.objects.clone().into() }),
+                    lat: k.lat,
+                    lon: k.lon,
+                    height_m: k.height_m,
+                    qw: k.q_wxyz[0],
+                    qx: k.q_wxyz[1],
+                    qy: k.q_wxyz[2],
+                    qz: k.q_wxyz[3],
+                })
+                .collect(),
+        })
+        .collect()
+}
+
+async fn upload_demo(s: &Server, demo: &Demo) -> pb::UploadResponse {
+    let req = with_token(futures::stream::iter(pb_keyframes(demo)), TOKEN);
+    s.admin().await.upload_keyframes(req).await.unwrap().into_inner()
+}
+
+/// A GPS fix a few metres off the truth (deterministic per query).
+fn fix_of(q: &DemoQuery, i: usize) -> pb::GpsFix {
+    let (de, dn) = (((i * 37) % 7) as f64 - 3.0, ((i * 53) % 7) as f64 - 3.0);
+    let enu = objloc_server::tiles::Enu { lat0: q.lat, lon0: q.lon };
+    let (lat, lon) = enu.to_geodetic(de, dn);
+    pb::GpsFix { lat, lon, accuracy_m: Some(10.0), heading_deg: None }
+}
+
+fn localize_req(q: &DemoQuery, i: usize, codec: Codec) -> pb::LocalizeRequest {
+    pb::LocalizeRequest {
+        objects: Some(pb::ObjectSet { payload: encode(&q.objects, codec).unwrap().into() }),
+        fix: Some(fix_of(q, i)),
+        request_id: format!("q{}", q.frame),
+        timestamp_ns: Some(i as i64),
+    }
+}
+
+/// Planar error (m, yaw °) of an answer against the demo's ground truth.
+fn check(demo: &Demo, q: &DemoQuery, t16: &[f64], keyframe: u64) -> (f64, f64) {
+    let est = pose_from_row_major(t16).unwrap();
+    let truth = demo.t_keyframe_from_query(q, keyframe as u32).unwrap();
+    let e = pose_error(&est, &truth);
+    (e.rte_planar_m, e.rre_yaw_deg)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn upload_then_localise_real_queries_over_grpc_and_http() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |_| {}).await;
+    let demo = Demo::load();
+    let up = upload_demo(&s, &demo).await;
+    assert_eq!(up.stored as usize, demo.map.len());
+    // Idempotent re-upload.
+    let again = upload_demo(&s, &demo).await;
+    assert_eq!((again.stored, again.unchanged as usize), (0, demo.map.len()));
+
+    let mut client = s.localizer().await;
+    let (mut good, mut wrong, mut n) = (0, 0, 0);
+    for (i, q) in demo.queries.iter().enumerate() {
+        let codec = if i % 2 == 0 { Codec::Compact(CompactParams::default()) } else { Codec::Wire13 };
+        let r = client.localize(localize_req(q, i, codec)).await.unwrap().into_inner();
+        assert_eq!(r.request_id, format!("q{}", q.frame));
+        assert_eq!(r.timestamp_ns, Some(i as i64));
+        n += 1;
+        if r.status == pb::localize_response::Status::Localised as i32 {
+            assert_eq!(r.t_tile_from_vehicle.len(), 16);
+            assert_eq!(r.covariance.len(), 36);
+            let (dxy, dyaw) = check(&demo, q, &r.t_keyframe_from_vehicle, r.keyframe);
+            if dxy < 0.5 && dyaw < 2.0 {
+                good += 1;
+            } else if dxy > 2.0 || dyaw > 5.0 {
+                wrong += 1;
+            }
+        } else {
+            assert!(!r.reason.is_empty());
+        }
+    }
+    eprintln!("gRPC: {good}/{n} within 0.5 m / 2° planar, {wrong} wrong-confident");
+    assert!(good as f64 >= 0.9 * n as f64, "{good}/{n}");
+    assert_eq!(wrong, 0);
+
+    // HTTP, JSON and octet-stream, on a few queries.
+    let http = reqwest::Client::new();
+    for (i, q) in demo.queries.iter().enumerate().step_by(10) {
+        let fix = fix_of(q, i);
+        let objects: Vec<_> = q
+            .objects
+            .objects
+            .iter()
+            .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
+            .collect();
+        let body = serde_json::json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 10, "heading_deg": null, "request_id": "h", "objects": objects});
+        let v: serde_json::Value =
+            http.post(s.url("/v1/localize")).json(&body).send().await.unwrap().json().await.unwrap();
+        assert_eq!(v["request_id"], "h");
+        if v["status"] == "localised" {
+            let t: Vec<f64> = serde_json::from_value(v["t_keyframe_from_vehicle"].clone()).unwrap();
+            let (dxy, _) = check(&demo, q, &t, v["keyframe"].as_u64().unwrap());
+            assert!(dxy < 0.5, "HTTP JSON query {}: {dxy:.2} m", q.frame);
+            assert!(v["lat"].as_f64().unwrap().is_finite() && v["covariance"].as_array().unwrap().len() == 36);
+        }
+        let bytes = encode(&q.objects, Codec::Compact(CompactParams::default())).unwrap();
+        let v: serde_json::Value = http
+            .post(s.url(&format!("/v1/localize?lat={}&lon={}&accuracy_m=10", fix.lat, fix.lon)))
+            .header("content-type", "application/octet-stream")
+            .body(bytes)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert!(v["status"] == "localised" || v["status"] == "not_localised", "{v}");
+    }
+
+    // Metrics show the traffic.
+    let m = http.get(s.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert!(m.contains("objloc_requests_total") && m.contains("objloc_localisations_total"), "{m}");
+    assert!(m.contains("objloc_store_keyframes"));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn writes_need_the_token_and_bad_requests_change_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| st.max_request_bytes = 64 * 1024).await;
+    let demo = Demo::load();
+    let mut admin = s.admin().await;
+    // Missing and wrong tokens.
+    let r = admin.upload_keyframes(tonic::Request::new(futures::stream::iter(pb_keyframes(&demo)))).await;
+    assert_eq!(r.unwrap_err().code(), tonic::Code::Unauthenticated);
+    let r = admin.upload_keyframes(with_token(futures::stream::iter(pb_keyframes(&demo)), "wrong-token-123")).await;
+    assert_eq!(r.unwrap_err().code(), tonic::Code::Unauthenticated);
+    assert_eq!(admin.stats(pb::StatsRequest {}).await.unwrap().into_inner().keyframes, 0);
+    // One bad keyframe (NaN latitude) in a batch: nothing is written.
+    let mut reqs = pb_keyframes(&demo);
+    reqs[0].keyframes[5].lat = f64::NAN;
+    let r = admin.upload_keyframes(with_token(futures::stream::iter(reqs), TOKEN)).await;
+    let e = r.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("not a valid position"), "{}", e.message());
+    assert_eq!(admin.stats(pb::StatsRequest {}).await.unwrap().into_inner().keyframes, 0);
+    upload_demo(&s, &demo).await;
+    let before = admin.stats(pb::StatsRequest {}).await.unwrap().into_inner();
+
+    let mut client = s.localizer().await;
+    let q = &demo.queries[0];
+    let mut bad = localize_req(q, 0, Codec::Wire13);
+    bad.objects = Some(pb::ObjectSet { payload: vec![b'O', b'L', 1, 1, 1, 0, 5, 0, 0].into() });
+    let e = client.localize(bad).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("truncated"), "{}", e.message());
+    let mut other_labels = localize_req(q, 0, Codec::Wire13);
+    let mut p = other_labels.objects.take().unwrap().payload.to_vec();
+    p[4] = 9;
+    other_labels.objects = Some(pb::ObjectSet { payload: p.into() });
+    assert_eq!(client.localize(other_labels).await.unwrap_err().code(), tonic::Code::FailedPrecondition);
+    let mut far = localize_req(q, 0, Codec::Wire13);
+    far.fix.as_mut().unwrap().lat = 91.0;
+    assert_eq!(client.localize(far).await.unwrap_err().code(), tonic::Code::InvalidArgument);
+
+    let http = reqwest::Client::new();
+    let post = |body: serde_json::Value| http.post(s.url("/v1/localize")).json(&body).send();
+    let r = post(serde_json::json!({"lat": q.lat, "lon": q.lon, "objects": [{"x": 1, "y": 2, "z": 0, "class": 99}]}))
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    assert!(r.text().await.unwrap().contains("class 99"));
+    let r = post(serde_json::json!({"lat": q.lat, "lon": q.lon, "objects": [{"x": 1e9, "y": 2, "z": 0, "class": 80}]}))
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let r = http
+        .post(s.url("/v1/localize"))
+        .header("content-type", "application/json")
+        .body("{\"lat\": 1,")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let r = http.post(s.url("/v1/localize")).header("content-type", "text/plain").body("x").send().await.unwrap();
+    assert_eq!(r.status(), 400);
+    let r = http
+        .post(s.url("/v1/localize?lat=49&lon=8.4"))
+        .header("content-type", "application/octet-stream")
+        .body(vec![0u8; 100 * 1024])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 413);
+    // HTTP writes without a token.
+    let key = before_key(&http, &s).await;
+    assert_eq!(http.delete(s.url(&format!("/v1/tiles/{key}"))).send().await.unwrap().status(), 401);
+    let r = http
+        .post(s.url("/v1/keyframes"))
+        .bearer_auth("nope-nope-nope")
+        .json(&serde_json::json!({"keyframes": []}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 401);
+    let after = admin.stats(pb::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!((before.keyframes, before.bytes), (after.keyframes, after.bytes), "the store is unchanged");
+
+    // With the token, a tile can be read and deleted.
+    let tile: serde_json::Value =
+        http.get(s.url(&format!("/v1/tiles/{key}"))).send().await.unwrap().json().await.unwrap();
+    let n = tile["keyframes"].as_u64().unwrap();
+    let r: serde_json::Value =
+        http.delete(s.url(&format!("/v1/tiles/{key}"))).bearer_auth(TOKEN).send().await.unwrap().json().await.unwrap();
+    assert_eq!(r["deleted"].as_u64().unwrap(), n);
+    assert_eq!(http.get(s.url(&format!("/v1/tiles/{key}"))).send().await.unwrap().status(), 404);
+    assert_eq!(http.get(s.url("/v1/tiles/garbage")).send().await.unwrap().status(), 400);
+    s.stop().await;
+}
+
+async fn before_key(http: &reqwest::Client, s: &Server) -> String {
+    let tiles: serde_json::Value = http.get(s.url("/v1/tiles")).send().await.unwrap().json().await.unwrap();
+    let list = tiles["tiles"].as_array().unwrap();
+    assert!(list.len() >= 2, "the demo map spans several tiles: {tiles}");
+    list[0]["key"].as_str().unwrap().to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_map_persists_across_restarts() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = Demo::load();
+    let s = Server::start(dir.path(), |_| {}).await;
+    upload_demo(&s, &demo).await;
+    s.stop().await;
+    let s = Server::start(dir.path(), |_| {}).await;
+    let st = s.admin().await.stats(pb::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!(st.keyframes as usize, demo.map.len());
+    let r = s.localizer().await.localize(localize_req(&demo.queries[3], 3, Codec::Wire13)).await.unwrap().into_inner();
+    assert_eq!(r.status, pb::localize_response::Status::Localised as i32, "{}", r.reason);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_concurrent_burst_completes_without_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = Arc::new(Demo::load());
+    let s = Server::start(dir.path(), |_| {}).await;
+    upload_demo(&s, &demo).await;
+    let channel = Channel::from_shared(format!("http://{}", s.grpc)).unwrap().connect().await.unwrap();
+    let mut tasks = Vec::new();
+    for c in 0..64 {
+        let (channel, demo) = (channel.clone(), Arc::clone(&demo));
+        tasks.push(tokio::spawn(async move {
+            let mut client = LocalizerClient::new(channel);
+            let mut localised = 0;
+            for r in 0..50 {
+                let i = (c * 50 + r) % demo.queries.len();
+                let resp = client
+                    .localize(localize_req(&demo.queries[i], i, Codec::Compact(CompactParams::default())))
+                    .await
+                    .unwrap();
+                localised += usize::from(resp.into_inner().status == pb::localize_response::Status::Localised as i32);
+            }
+            localised
+        }));
+    }
+    let mut total = 0;
+    for t in tasks {
+        total += t.await.unwrap();
+    }
+    assert!(total > 64 * 50 * 8 / 10, "{total} of 3200 localised");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_route_of_the_openapi_document_answers() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |_| {}).await;
+    let http = reqwest::Client::new();
+    let doc: serde_json::Value = http.get(s.url("/openapi.json")).send().await.unwrap().json().await.unwrap();
+    let paths = doc["paths"].as_object().unwrap();
+    for route in [
+        "/v1/localize",
+        "/v1/keyframes",
+        "/v1/tiles",
+        "/v1/tiles/{key}",
+        "/healthz",
+        "/readyz",
+        "/metrics",
+        "/openapi.json",
+    ] {
+        assert!(paths.contains_key(route), "{route} missing from the document");
+    }
+    for (path, item) in paths {
+        for method in item.as_object().unwrap().keys().filter(|m| *m != "parameters") {
+            let url = s.url(&path.replace("{key}", "17-1-1"));
+            let r = match method.as_str() {
+                "get" => http.get(&url).send().await.unwrap(),
+                "post" => http.post(&url).json(&serde_json::json!({})).send().await.unwrap(),
+                "delete" => http.delete(&url).send().await.unwrap(),
+                other => panic!("unexpected method {other}"),
+            };
+            assert!(r.status() != 404 || path.contains("{key}"), "{method} {path}: {}", r.status());
+            assert_ne!(r.status(), 405, "{method} {path}");
+        }
+    }
+    assert_eq!(http.get(s.url("/healthz")).send().await.unwrap().text().await.unwrap(), "ok");
+    s.stop().await;
+}
