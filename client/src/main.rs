@@ -7,8 +7,11 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand, ValueEnum};
 
 mod bandwidth;
+mod bench_load;
+mod demo;
 mod eval;
 mod extract;
+mod localize;
 mod plot;
 mod register_scans;
 
@@ -68,6 +71,12 @@ enum Command {
     Eval(eval::Args),
     /// Extract two labelled scans, check centroid agreement under ground truth, register them.
     RegisterScans(register_scans::Args),
+    /// The whole system on loopback: server + real map + real vehicle queries, scored.
+    Demo(demo::Args),
+    /// Localise one scan or object set against a server.
+    Localize(localize::Args),
+    /// Load-test a server's Localize over loopback gRPC.
+    BenchLoad(bench_load::Args),
 }
 
 fn main() -> ExitCode {
@@ -77,6 +86,9 @@ fn main() -> ExitCode {
         Command::BenchBandwidth(a) => bandwidth::run(a),
         Command::Eval(a) => eval::run(a),
         Command::RegisterScans(a) => register_scans::run(a),
+        Command::Demo(a) => demo::run(a),
+        Command::Localize(a) => localize::run(a),
+        Command::BenchLoad(a) => bench_load::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

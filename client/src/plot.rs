@@ -79,3 +79,49 @@ pub fn error_cdfs(path: &Path, errors: &[PoseError], total: usize, title: &str) 
     root.present().map_err(|e| anyhow!("{e}"))?;
     Ok(())
 }
+
+/// The demo map (object centroids), the queries' true positions and the
+/// server's estimates, in the demo's ENU frame.
+///
+/// # Errors
+/// When the PNG cannot be drawn or written.
+pub fn demo_map(path: &Path, map: &[(f64, f64)], truth: &[(f64, f64)], estimates: &[(f64, f64)]) -> Result<()> {
+    register_font();
+    let all: Vec<&(f64, f64)> = map.iter().chain(truth).collect();
+    let (x0, x1) = all.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (y0, y1) = all.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let root = BitMapBackend::new(path, (1000, 1000)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("objloc demo: KITTI 00 map (first drive) and second-drive queries", ("sans-serif", 20))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(x0 - 10.0..x1 + 10.0, y0 - 10.0..y1 + 10.0)
+        .map_err(|e| anyhow!("{e}"))?;
+    chart.configure_mesh().x_desc("east (m)").y_desc("north (m)").draw().map_err(|e| anyhow!("{e}"))?;
+    chart
+        .draw_series(map.iter().map(|p| Circle::new(*p, 1, BLACK.mix(0.25).filled())))
+        .map_err(|e| anyhow!("{e}"))?
+        .label("map objects")
+        .legend(|(x, y)| Circle::new((x, y), 3, BLACK.mix(0.4).filled()));
+    chart
+        .draw_series(truth.iter().map(|p| Circle::new(*p, 5, GREEN.stroke_width(2))))
+        .map_err(|e| anyhow!("{e}"))?
+        .label("query, true (KITTI poses)")
+        .legend(|(x, y)| Circle::new((x, y), 5, GREEN.stroke_width(2)));
+    chart
+        .draw_series(estimates.iter().map(|p| Cross::new(*p, 4, RED.stroke_width(2))))
+        .map_err(|e| anyhow!("{e}"))?
+        .label("query, estimated by the server")
+        .legend(|(x, y)| Cross::new((x, y), 4, RED.stroke_width(2)));
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .border_style(BLACK)
+        .background_style(WHITE)
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}

@@ -168,3 +168,23 @@ fn unavailable_matcher_and_bad_degrade_are_clear_errors() {
     let out = objloc(&["eval", "--dataset", ds.to_str().unwrap(), "--degrade", "dropout=0.3,noise=1"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown degrade key 'noise'"));
 }
+
+#[test]
+fn demo_runs_the_whole_system_on_real_data() {
+    let dir = tempfile::tempdir().unwrap();
+    let (j, png) = (dir.path().join("demo.json"), dir.path().join("demo.png"));
+    let out = objloc(&["demo", "--json", j.to_str().unwrap(), "--plot", png.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v = json(&j);
+    for key in
+        ["queries", "localised", "rr_planar_0.5m_5deg", "bytes_per_query_mean", "latency_ms_p50", "latency_ms_p99"]
+    {
+        assert!(v.get(key).is_some(), "missing {key}");
+    }
+    let n = v["queries"].as_u64().unwrap();
+    assert!(n >= 50);
+    assert!(v["rr_planar_0.5m_5deg"].as_f64().unwrap() >= 90.0, "{v}");
+    assert_eq!(v["wrong_confident"], 0);
+    assert!(v["bytes_per_query_mean"].as_f64().unwrap() < 400.0);
+    assert!(std::fs::metadata(&png).unwrap().len() > 10_000);
+}

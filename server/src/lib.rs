@@ -36,6 +36,18 @@ pub fn metrics_handle() -> PrometheusHandle {
         .clone()
 }
 
+/// Accepted connections with Nagle's algorithm off: a localisation is one
+/// small request and one small answer, and Nagle + delayed ACK would add
+/// ~40 ms to each.
+fn nodelay(listener: TcpListener) -> impl futures::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use futures::StreamExt;
+    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
+        let s = s?;
+        s.set_nodelay(true)?;
+        Ok(s)
+    })
+}
+
 /// Serves gRPC on `grpc` and HTTP on `http` until `shutdown` resolves, then
 /// stops accepting and lets in-flight requests finish.
 ///
@@ -54,7 +66,7 @@ pub async fn run(
     let grpc_server = tonic::transport::Server::builder()
         .add_service(LocalizerServer::new(api.clone()).max_decoding_message_size(max))
         .add_service(MapAdminServer::new(api).max_decoding_message_size(64 << 20))
-        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(grpc), async move {
+        .serve_with_incoming_shutdown(nodelay(grpc), async move {
             let _ = grpc_rx.wait_for(|s| *s).await;
         });
     let state = http::HttpState { service, metrics: metrics_handle() };

@@ -1,0 +1,120 @@
+//! `objloc bench-load`: a bounded, loopback load test of `Localize` over
+//! gRPC with the bundled demo queries (they match `objloc-server --demo`).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
+use objloc_client::ObjlocClient;
+use objloc_core::metrics::percentile;
+use objloc_proto::v1 as pb;
+use objloc_server::demo::Demo;
+use serde_json::json;
+
+/// Arguments of `objloc bench-load`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// gRPC endpoint of a server holding the demo map (`objloc-server --demo`).
+    #[arg(long)]
+    server: String,
+    /// Query folder (only the bundled demo queries are supported today).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Clients sending at once.
+    #[arg(long, default_value_t = 16)]
+    concurrency: usize,
+    /// Requests in all.
+    #[arg(long, default_value_t = 2000)]
+    requests: usize,
+    /// Stop after this many seconds whatever is left.
+    #[arg(long, default_value_t = 60)]
+    max_seconds: u64,
+    /// Query codec.
+    #[arg(long, value_enum, default_value = "compact")]
+    codec: crate::localize::CodecArg,
+    /// Write the results as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// Runs `objloc bench-load`.
+pub fn run(args: Args) -> Result<()> {
+    if args.dataset.is_some() {
+        bail!("--dataset: only the bundled demo queries are supported so far (they need GPS fixes); omit it");
+    }
+    if !(args.server.contains("127.0.0.1") || args.server.contains("localhost") || args.server.contains("[::1]")) {
+        bail!("bench-load only targets loopback servers ({} is not)", args.server);
+    }
+    let demo = Demo::load();
+    let codec = args.codec.codec();
+    let reqs: Arc<Vec<pb::LocalizeRequest>> = Arc::new(
+        demo.queries
+            .iter()
+            .map(|q| {
+                ObjlocClient::localize_request(
+                    &q.objects,
+                    codec,
+                    pb::GpsFix { lat: q.lat, lon: q.lon, accuracy_m: Some(10.0), heading_deg: None },
+                    String::new(),
+                )
+            })
+            .collect::<Result<_, _>>()?,
+    );
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    rt.block_on(async {
+        let client = ObjlocClient::connect(&args.server, Duration::from_secs(5)).await?;
+        let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let stop_at = Instant::now() + Duration::from_secs(args.max_seconds);
+        let start = Instant::now();
+        let mut tasks = Vec::new();
+        for _ in 0..args.concurrency.max(1) {
+            let (mut client, reqs, next) = (client.clone(), Arc::clone(&reqs), Arc::clone(&next));
+            client.retries = 0;
+            let total = args.requests;
+            tasks.push(tokio::spawn(async move {
+                let mut lat = Vec::new();
+                let mut errors: BTreeMap<String, usize> = BTreeMap::new();
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if i >= total || Instant::now() > stop_at {
+                        break;
+                    }
+                    let t = Instant::now();
+                    match client.localize(reqs[i % reqs.len()].clone()).await {
+                        Ok(_) => lat.push(t.elapsed().as_secs_f64() * 1e3),
+                        Err(objloc_client::ClientError::Server { code, .. }) => *errors.entry(format!("{code:?}")).or_default() += 1,
+                        Err(e) => *errors.entry(e.to_string()).or_default() += 1,
+                    }
+                }
+                (lat, errors)
+            }));
+        }
+        let mut lat = Vec::new();
+        let mut errors: BTreeMap<String, usize> = BTreeMap::new();
+        for t in tasks {
+            let (l, e) = t.await?;
+            lat.extend(l);
+            for (k, v) in e {
+                *errors.entry(k).or_default() += v;
+            }
+        }
+        let wall = start.elapsed().as_secs_f64();
+        let n_err: usize = errors.values().sum();
+        let v = json!({
+            "requests": lat.len() + n_err, "errors": n_err, "errors_by_kind": errors,
+            "rps": (lat.len() + n_err) as f64 / wall,
+            "p50_ms": percentile(&lat, 50.0), "p90_ms": percentile(&lat, 90.0), "p99_ms": percentile(&lat, 99.0),
+            "concurrency": args.concurrency, "codec": codec.name(), "wall_s": wall,
+        });
+        println!(
+            "{} requests in {wall:.2} s: {:.0} req/s · p50 {:.2} ms · p90 {:.2} ms · p99 {:.2} ms · errors {n_err} {:?}",
+            v["requests"], v["rps"].as_f64().unwrap_or(0.0), v["p50_ms"].as_f64().unwrap_or(0.0), v["p90_ms"].as_f64().unwrap_or(0.0), v["p99_ms"].as_f64().unwrap_or(0.0), errors
+        );
+        if let Some(p) = &args.json {
+            crate::write_json(p, &v)?;
+        }
+        Ok(())
+    })
+}

@@ -1,0 +1,190 @@
+//! objloc-client: a typed gRPC client for vehicles and operators. Calls carry
+//! a deadline; idempotent calls (localise, upload of whole batches, reads)
+//! are retried with exponential backoff on transient failures; errors carry
+//! the server's reason.
+
+use std::time::Duration;
+
+use objloc_core::codec::{encode, Codec};
+use objloc_core::ObjectSet;
+use objloc_proto::v1 as pb;
+use objloc_proto::v1::localizer_client::LocalizerClient;
+use objloc_proto::v1::map_admin_client::MapAdminClient;
+use prost::Message;
+use tonic::transport::{Channel, Endpoint};
+
+/// Client failures.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The server could not be reached.
+    #[error("cannot reach the server: {0}")]
+    Connect(String),
+    /// The server refused or failed the call.
+    #[error("server said {code:?}: {message}")]
+    Server {
+        /// gRPC code.
+        code: tonic::Code,
+        /// The server's message.
+        message: String,
+    },
+    /// The set could not be encoded.
+    #[error("cannot encode the object set: {0}")]
+    Encode(String),
+}
+
+impl From<tonic::Status> for ClientError {
+    fn from(s: tonic::Status) -> Self {
+        ClientError::Server { code: s.code(), message: s.message().to_string() }
+    }
+}
+
+fn transient(code: tonic::Code) -> bool {
+    matches!(code, tonic::Code::Unavailable | tonic::Code::ResourceExhausted | tonic::Code::DeadlineExceeded)
+}
+
+/// A connection to one objloc server.
+#[derive(Clone)]
+pub struct ObjlocClient {
+    localizer: LocalizerClient<Channel>,
+    admin: MapAdminClient<Channel>,
+    token: Option<String>,
+    /// Retries of an idempotent call after the first attempt.
+    pub retries: u32,
+}
+
+/// A localisation answer with what it cost on the wire.
+pub struct Answer {
+    /// The server's response.
+    pub response: pb::LocalizeResponse,
+    /// Bytes of the request message on the wire (protobuf + 5-byte gRPC frame).
+    pub request_bytes: usize,
+    /// Bytes of the response message (protobuf + 5-byte frame).
+    pub response_bytes: usize,
+}
+
+impl ObjlocClient {
+    /// Connects to `url` (the gRPC endpoint, e.g. `http://127.0.0.1:50051`).
+    ///
+    /// # Errors
+    /// A bad URL or an unreachable server.
+    pub async fn connect(url: &str, deadline: Duration) -> Result<ObjlocClient, ClientError> {
+        let channel = Endpoint::from_shared(url.to_string())
+            .map_err(|e| ClientError::Connect(format!("{url}: {e}")))?
+            .timeout(deadline)
+            .tcp_nodelay(true)
+            .connect_timeout(Duration::from_secs(5))
+            .connect()
+            .await
+            .map_err(|e| ClientError::Connect(format!("{url}: {e}")))?;
+        Ok(ObjlocClient {
+            localizer: LocalizerClient::new(channel.clone()),
+            admin: MapAdminClient::new(channel),
+            token: None,
+            retries: 3,
+        })
+    }
+
+    /// Uses `token` for writes.
+    pub fn with_token(mut self, token: impl Into<String>) -> Self {
+        self.token = Some(token.into());
+        self
+    }
+
+    fn authed<T>(&self, msg: T) -> tonic::Request<T> {
+        let mut r = tonic::Request::new(msg);
+        if let Some(t) = &self.token {
+            if let Ok(v) = format!("Bearer {t}").parse() {
+                r.metadata_mut().insert("authorization", v);
+            }
+        }
+        r
+    }
+
+    /// The request message for `set` at `fix`.
+    ///
+    /// # Errors
+    /// A set that cannot be encoded (NaN, out of range…).
+    pub fn localize_request(
+        set: &ObjectSet,
+        codec: Codec,
+        fix: pb::GpsFix,
+        request_id: String,
+    ) -> Result<pb::LocalizeRequest, ClientError> {
+        let payload = encode(set, codec).map_err(|e| ClientError::Encode(e.to_string()))?;
+        Ok(pb::LocalizeRequest {
+            objects: Some(pb::ObjectSet { payload: payload.into() }),
+            fix: Some(fix),
+            request_id,
+            timestamp_ns: None,
+        })
+    }
+
+    /// Localises; retried with backoff on transient failures.
+    ///
+    /// # Errors
+    /// The server's refusal, or exhausted retries.
+    pub async fn localize(&mut self, req: pb::LocalizeRequest) -> Result<Answer, ClientError> {
+        let request_bytes = req.encoded_len() + 5;
+        let mut backoff = Duration::from_millis(20);
+        let mut attempt = 0;
+        loop {
+            match self.localizer.localize(self.authed(req.clone())).await {
+                Ok(r) => {
+                    let response = r.into_inner();
+                    let response_bytes = response.encoded_len() + 5;
+                    return Ok(Answer { response, request_bytes, response_bytes });
+                }
+                Err(s) if transient(s.code()) && attempt < self.retries => {
+                    attempt += 1;
+                    tokio::time::sleep(backoff).await;
+                    backoff *= 2;
+                }
+                Err(s) => return Err(s.into()),
+            }
+        }
+    }
+
+    /// Uploads keyframes in one atomic request (retried: uploads are idempotent).
+    ///
+    /// # Errors
+    /// The server's refusal (e.g. a wrong token), or exhausted retries.
+    pub async fn upload(&mut self, keyframes: Vec<pb::Keyframe>) -> Result<pb::UploadResponse, ClientError> {
+        let mut backoff = Duration::from_millis(50);
+        let mut attempt = 0;
+        loop {
+            let req = self.authed(futures::stream::iter(vec![pb::UploadRequest { keyframes: keyframes.clone() }]));
+            match self.admin.upload_keyframes(req).await {
+                Ok(r) => return Ok(r.into_inner()),
+                Err(s) if transient(s.code()) && attempt < self.retries => {
+                    attempt += 1;
+                    tokio::time::sleep(backoff).await;
+                    backoff *= 2;
+                }
+                Err(s) => return Err(s.into()),
+            }
+        }
+    }
+
+    /// Map totals.
+    ///
+    /// # Errors
+    /// The server's refusal.
+    pub async fn stats(&mut self) -> Result<pb::StatsResponse, ClientError> {
+        Ok(self.admin.stats(self.authed(pb::StatsRequest {})).await?.into_inner())
+    }
+}
+
+/// The wire form of a server-side keyframe input.
+pub fn keyframe_message(k: &objloc_server::service::KeyframeInput) -> pb::Keyframe {
+    pb::Keyframe {
+        id: k.id,
+        objects: Some(pb::ObjectSet { payload: k.objects.clone().into() }),
+        lat: k.lat,
+        lon: k.lon,
+        height_m: k.height_m,
+        qw: k.q_wxyz[0],
+        qx: k.q_wxyz[1],
+        qy: k.q_wxyz[2],
+        qz: k.q_wxyz[3],
+    }
+}
