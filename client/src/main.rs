@@ -12,6 +12,7 @@ mod demo;
 mod eval;
 mod extract;
 mod localize;
+mod map;
 mod plot;
 mod register_scans;
 
@@ -77,6 +78,17 @@ enum Command {
     Localize(localize::Args),
     /// Load-test a server's Localize over loopback gRPC.
     BenchLoad(bench_load::Args),
+    /// Build map files.
+    #[command(subcommand)]
+    Map(MapCommand),
+    /// Upload a map file to a server (resumable).
+    Upload(map::UploadArgs),
+}
+
+#[derive(Subcommand)]
+enum MapCommand {
+    /// A map file from a dataset folder and its KITTI poses.
+    Build(map::BuildArgs),
 }
 
 fn main() -> ExitCode {
@@ -89,6 +101,8 @@ fn main() -> ExitCode {
         Command::Demo(a) => demo::run(a),
         Command::Localize(a) => localize::run(a),
         Command::BenchLoad(a) => bench_load::run(a),
+        Command::Map(MapCommand::Build(a)) => map::build(a),
+        Command::Upload(a) => map::upload(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -4,15 +4,14 @@
 //! per 2 m); the queries are second-drive frames, ~2900 frames later, so no
 //! query — nor any frame within 50 of one — is in the map.
 //!
-//! KITTI poses are cam0 poses in the frame of cam0 at frame 0 (x right,
-//! y down, z forward). objloc's ENU frame takes frame 0's forward as north:
-//! `t_enu_from_lidar = A · P_i · Tr` with A = [[1,0,0],[0,0,1],[0,−1,0]].
+//! Poses go to ENU with [`objloc_core::io::kitti_enu_from_lidar`] (frame 0's
+//! forward taken as north).
 
 use std::collections::HashMap;
 
-use nalgebra::{Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::Matrix4;
 use objloc_core::codec::{encode, Codec};
-use objloc_core::io::pose_from_row_major;
+use objloc_core::io::{kitti_enu_from_lidar, pose_from_row_major};
 use objloc_core::{Class, Object, ObjectSet, Pose};
 
 use crate::service::KeyframeInput;
@@ -88,17 +87,11 @@ impl Demo {
     /// Parses the bundled files (compiled into the binary).
     pub fn load() -> Demo {
         let tr = pose_from_row_major(&TR_00_02).expect("Tr is a rotation");
-        let a = Pose::from_parts(
-            Translation3::identity(),
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::new(
-                1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0,
-            ))),
-        );
         let poses = POSES
             .lines()
             .map(|l| {
                 let v: Vec<f64> = l.split_whitespace().map(|t| t.parse().expect("bundled demo data")).collect();
-                (v[0] as u32, a * pose_from_row_major(&v[1..]).expect("bundled demo data") * tr)
+                (v[0] as u32, kitti_enu_from_lidar(&pose_from_row_major(&v[1..]).expect("bundled demo data"), &tr))
             })
             .collect();
         let query_sets: HashMap<u32, ObjectSet> = parse_objects(QUERY_OBJECTS).into_iter().collect();

@@ -34,6 +34,12 @@ struct Args {
     /// Load the bundled demo map (real KITTI 00 keyframes) into the store at start.
     #[arg(long)]
     demo: bool,
+    /// Write the whole store to FILE and exit (backup; the server must not be running on --data).
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["import", "demo"])]
+    export: Option<PathBuf>,
+    /// Load FILE (from --export) into the empty store at --data and exit (restore).
+    #[arg(long, value_name = "FILE", conflicts_with = "demo")]
+    import: Option<PathBuf>,
 }
 
 #[tokio::main]
@@ -59,8 +65,19 @@ async fn main() -> anyhow::Result<()> {
     if let Ok(env_tokens) = std::env::var("OBJLOC_TOKENS") {
         settings.tokens.extend(env_tokens.split(',').filter(|t| !t.is_empty()).map(String::from));
     }
-    let store = SledStore::open(&settings.data_dir)
-        .with_context(|| format!("opening store {}", settings.data_dir.display()))?;
+    let store = SledStore::open(&settings.data_dir).with_context(|| {
+        format!("opening store {} (is another objloc-server using it?)", settings.data_dir.display())
+    })?;
+    if let Some(file) = &args.export {
+        let n = store.export(file)?;
+        println!("exported {n} records from {} to {}", settings.data_dir.display(), file.display());
+        return Ok(());
+    }
+    if let Some(file) = &args.import {
+        let n = store.import(file)?;
+        println!("imported {n} records from {} into {}", file.display(), settings.data_dir.display());
+        return Ok(());
+    }
     let grpc = tokio::net::TcpListener::bind(&settings.grpc_addr)
         .await
         .with_context(|| format!("binding gRPC {}", settings.grpc_addr))?;

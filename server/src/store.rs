@@ -146,6 +146,10 @@ fn decode_record(key: &[u8], v: &[u8]) -> Result<StoredKeyframe, StoreError> {
     })
 }
 
+fn fnv1a(b: &[u8]) -> u64 {
+    b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, x| (h ^ u64::from(*x)).wrapping_mul(0x0100_0000_01b3))
+}
+
 fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
@@ -184,6 +188,84 @@ impl SledStore {
             }
         }
         Ok(store)
+    }
+
+    /// Writes every record (meta and keyframes) to `path`: `OLMAP1\n`, then
+    /// per record `tree u8 · key len u32 LE · key · value len u32 LE · value`,
+    /// then the record count (u64 LE) and an FNV-1a-64 of all bytes before it.
+    ///
+    /// # Errors
+    /// Engine or file failure.
+    pub fn export(&self, path: &Path) -> Result<u64, StoreError> {
+        let mut out = b"OLMAP1\n".to_vec();
+        let mut n = 0u64;
+        for (tag, tree) in [(0u8, &self.meta), (1u8, &self.keyframes)] {
+            for kv in tree.iter() {
+                let (k, v) = kv?;
+                out.push(tag);
+                out.extend_from_slice(&(k.len() as u32).to_le_bytes());
+                out.extend_from_slice(&k);
+                out.extend_from_slice(&(v.len() as u32).to_le_bytes());
+                out.extend_from_slice(&v);
+                n += 1;
+            }
+        }
+        out.extend_from_slice(&n.to_le_bytes());
+        let sum = fnv1a(&out);
+        out.extend_from_slice(&sum.to_le_bytes());
+        std::fs::write(path, out).map_err(|e| StoreError::Engine(format!("{}: {e}", path.display())))?;
+        Ok(n)
+    }
+
+    /// Loads an [`SledStore::export`] file into this store, which must hold no keyframes.
+    ///
+    /// # Errors
+    /// A non-empty store, or a file that is truncated, corrupt or not an export.
+    pub fn import(&self, path: &Path) -> Result<u64, StoreError> {
+        if !self.keyframes.is_empty() {
+            return Err(StoreError::Incompatible("import needs an empty store".into()));
+        }
+        let bytes = std::fs::read(path).map_err(|e| StoreError::Engine(format!("{}: {e}", path.display())))?;
+        let bad = |d: &str| StoreError::Corrupt { key: path.display().to_string(), detail: d.into() };
+        if bytes.len() < 7 + 16 || &bytes[..7] != b"OLMAP1\n" {
+            return Err(bad("not an objloc map export"));
+        }
+        let (body, tail) = bytes.split_at(bytes.len() - 8);
+        if fnv1a(body).to_le_bytes() != tail {
+            return Err(bad("checksum mismatch: truncated or corrupt"));
+        }
+        let count = u64::from_le_bytes(body[body.len() - 8..].try_into().expect("8 bytes"));
+        let records = &body[7..body.len() - 8];
+        let (mut meta, mut kfs) = (sled::Batch::default(), sled::Batch::default());
+        let (mut pos, mut n) = (0usize, 0u64);
+        let take = |pos: &mut usize, len: usize| -> Result<&[u8], StoreError> {
+            let s = records.get(*pos..*pos + len).ok_or_else(|| bad("record runs past the end"))?;
+            *pos += len;
+            Ok(s)
+        };
+        while pos < records.len() {
+            let tag = take(&mut pos, 1)?[0];
+            let kl = u32::from_le_bytes(take(&mut pos, 4)?.try_into().expect("4 bytes")) as usize;
+            let k = take(&mut pos, kl)?.to_vec();
+            let vl = u32::from_le_bytes(take(&mut pos, 4)?.try_into().expect("4 bytes")) as usize;
+            let v = take(&mut pos, vl)?.to_vec();
+            match tag {
+                0 => meta.insert(k, v),
+                1 => {
+                    decode_record(&k, &v)?;
+                    kfs.insert(k, v)
+                }
+                _ => return Err(bad("unknown tree tag")),
+            }
+            n += 1;
+        }
+        if n != count {
+            return Err(bad("record count mismatch"));
+        }
+        self.meta.apply_batch(meta)?;
+        self.keyframes.apply_batch(kfs)?;
+        self.db.flush()?;
+        Ok(n)
     }
 
     /// Bytes on disk (sled's estimate).
@@ -299,6 +381,18 @@ mod tests {
         assert_eq!(got[0].id, 1);
         assert!((got[0].t_tile_from_keyframe.translation.vector.z - 3.0).abs() < 1e-12);
         assert_eq!(s.tiles().unwrap()[0].keyframes, 2);
+        // Export, import into an empty store: the same records back.
+        let file = dir.path().join("map.olmap");
+        assert_eq!(s.export(&file).unwrap(), 3); // schema_version + 2 keyframes
+        let other = tempfile::tempdir().unwrap();
+        let t2 = SledStore::open(other.path()).unwrap();
+        t2.import(&file).unwrap();
+        assert_eq!(t2.tile(t).unwrap(), s.tile(t).unwrap());
+        assert!(t2.import(&file).is_err(), "import into a non-empty store is refused");
+        let mut bytes = std::fs::read(&file).unwrap();
+        bytes.truncate(bytes.len() - 3);
+        std::fs::write(&file, &bytes).unwrap();
+        assert!(SledStore::open(tempfile::tempdir().unwrap().path()).unwrap().import(&file).is_err());
         assert_eq!(s.delete_tile(t).unwrap(), 2);
         assert!(s.tile(t).unwrap().is_empty());
     }

@@ -162,6 +162,19 @@ pub fn pose_to_row_major(pose: &Pose) -> [f64; 16] {
     out
 }
 
+/// The pose of a KITTI scan's LiDAR in an ENU frame (x east, y north, z up)
+/// whose north is the sequence's initial heading: KITTI poses are cam0 poses
+/// in the frame of cam0 at frame 0 (x right, y down, z forward), so
+/// `t_enu_from_lidar = A · P_i · Tr` with A = [[1,0,0],[0,0,1],[0,−1,0]].
+pub fn kitti_enu_from_lidar(p_world_from_cam0: &Pose, tr_cam0_from_lidar: &Pose) -> Pose {
+    let a = Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0);
+    let a = Isometry3::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(a)),
+    );
+    a * p_world_from_cam0 * tr_cam0_from_lidar
+}
+
 fn parse_numbers(path: &Path, line_no: usize, line: &str) -> Result<Vec<f64>, ReadError> {
     line.split_whitespace()
         .map(|t| t.parse::<f64>().map_err(|_| ReadError::at_line(path, line_no, format!("'{t}' is not a number"))))

@@ -1,0 +1,218 @@
+//! `objloc map build` and `objloc upload`: an operator's map, from a dataset
+//! folder and its poses to keyframes on a server.
+//!
+//! A map file is JSON lines, one keyframe a line, in the shape of the HTTP
+//! upload (`POST /v1/keyframes`): `{"id", "lat", "lon", "height_m",
+//! "q_wxyz", "objects": [{"x", "y", "z", "class"}]}`. Uploads are resumable:
+//! acknowledged ids are appended to `MAP.acked` and not sent again.
+
+use std::collections::HashSet;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use objloc_client::ObjlocClient;
+use objloc_core::codec::{encode, Codec, CompactParams};
+use objloc_core::io::{kitti_enu_from_lidar, read_calib_tr, read_poses, Dataset};
+use objloc_core::{Class, Object, ObjectSet};
+use objloc_proto::v1 as pb;
+use objloc_server::tiles::Enu;
+use serde::{Deserialize, Serialize};
+
+/// One object of a map file.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MapObject {
+    x: f32,
+    y: f32,
+    z: f32,
+    class: u16,
+}
+
+/// One keyframe of a map file.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MapKeyframe {
+    id: u64,
+    lat: f64,
+    lon: f64,
+    height_m: f64,
+    q_wxyz: [f64; 4],
+    objects: Vec<MapObject>,
+}
+
+/// Arguments of `objloc map build`.
+#[derive(clap::Args)]
+pub struct BuildArgs {
+    /// Dataset folder (frames/NNNNNN.csv).
+    #[arg(long)]
+    dataset: PathBuf,
+    /// KITTI poses file (cam0, one line per frame).
+    #[arg(long)]
+    poses: PathBuf,
+    /// KITTI calibration with the velodyne→cam0 `Tr` line.
+    #[arg(long)]
+    calib: PathBuf,
+    /// Key of the `Tr_<key>:` line in a shared calibration file (plain `Tr:` when absent).
+    #[arg(long)]
+    calib_key: Option<String>,
+    /// WGS84 "LAT,LON" of frame 0's LiDAR; frame 0's forward is taken as north.
+    #[arg(long)]
+    origin: String,
+    /// Keep one keyframe per this much travel, metres.
+    #[arg(long, default_value_t = 2.0)]
+    min_spacing_m: f64,
+    /// Output map file.
+    #[arg(short = 'o', long, default_value = "map.jsonl")]
+    output: PathBuf,
+}
+
+/// Runs `objloc map build`.
+pub fn build(args: BuildArgs) -> Result<()> {
+    let (lat0, lon0) = crate::localize::parse_lat_lon(&args.origin)?;
+    let origin = Enu { lat0, lon0 };
+    let poses = read_poses(&args.poses)?;
+    let tr = read_calib_tr(&args.calib, args.calib_key.as_deref())?;
+    let frames = Dataset::read_all_frames(&args.dataset)?;
+    let mut out = std::io::BufWriter::new(
+        std::fs::File::create(&args.output).with_context(|| format!("creating {}", args.output.display()))?,
+    );
+    let (mut kept, mut last): (usize, Option<nalgebra::Vector3<f64>>) = (0, None);
+    for (frame, set) in &frames {
+        let p = poses
+            .get(*frame as usize)
+            .with_context(|| format!("frame {frame}: no line {} in {}", frame + 1, args.poses.display()))?;
+        let t = kitti_enu_from_lidar(p, &tr);
+        let pos = t.translation.vector;
+        if last.is_some_and(|l| (l - pos).xy().norm() < args.min_spacing_m) {
+            continue;
+        }
+        last = Some(pos);
+        let (lat, lon) = origin.to_geodetic(pos.x, pos.y);
+        let q = t.rotation.quaternion();
+        let k = MapKeyframe {
+            id: u64::from(*frame),
+            lat,
+            lon,
+            height_m: pos.z,
+            q_wxyz: [q.w, q.i, q.j, q.k],
+            objects: set
+                .objects
+                .iter()
+                .map(|o| MapObject { x: o.position_m[0], y: o.position_m[1], z: o.position_m[2], class: o.class.id() })
+                .collect(),
+        };
+        serde_json::to_writer(&mut out, &k)?;
+        out.write_all(b"\n")?;
+        kept += 1;
+    }
+    out.flush()?;
+    println!(
+        "{kept} keyframes of {} frames (one per {} m) → {}",
+        frames.len(),
+        args.min_spacing_m,
+        args.output.display()
+    );
+    Ok(())
+}
+
+/// Arguments of `objloc upload`.
+#[derive(clap::Args)]
+pub struct UploadArgs {
+    /// gRPC endpoint.
+    #[arg(long)]
+    server: String,
+    /// Write token.
+    #[arg(long, env = "OBJLOC_TOKEN")]
+    token: String,
+    /// Map file from `objloc map build`.
+    map: PathBuf,
+    /// Keyframes per request.
+    #[arg(long, default_value_t = 50)]
+    batch: usize,
+}
+
+fn acked_path(map: &Path) -> PathBuf {
+    let mut p = map.as_os_str().to_owned();
+    p.push(".acked");
+    PathBuf::from(p)
+}
+
+/// Runs `objloc upload`.
+pub fn upload(args: UploadArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&args.map).with_context(|| format!("reading {}", args.map.display()))?;
+    let mut keyframes = Vec::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let k: MapKeyframe =
+            serde_json::from_str(line).with_context(|| format!("{} line {}", args.map.display(), i + 1))?;
+        keyframes.push(k);
+    }
+    let acked_file = acked_path(&args.map);
+    let acked: HashSet<u64> = std::fs::read_to_string(&acked_file)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| l.trim().parse().ok())
+        .collect();
+    let todo: Vec<&MapKeyframe> = keyframes.iter().filter(|k| !acked.contains(&k.id)).collect();
+    if todo.is_empty() {
+        println!("all {} keyframes already acknowledged ({})", keyframes.len(), acked_file.display());
+        return Ok(());
+    }
+    let mut messages = Vec::with_capacity(todo.len());
+    for k in &todo {
+        let mut objects = Vec::with_capacity(k.objects.len());
+        for (j, o) in k.objects.iter().enumerate() {
+            let class = Class::from_raw_label(o.class)
+                .with_context(|| format!("keyframe {}: object {j}: unknown class {}", k.id, o.class))?;
+            objects.push(Object { position_m: [o.x, o.y, o.z], class });
+        }
+        let payload = encode(&ObjectSet::new(objects), Codec::Compact(CompactParams::default()))
+            .with_context(|| format!("keyframe {}", k.id))?;
+        let [qw, qx, qy, qz] = k.q_wxyz;
+        messages.push(pb::Keyframe {
+            id: k.id,
+            objects: Some(pb::ObjectSet { payload: payload.into() }),
+            lat: k.lat,
+            lon: k.lon,
+            height_m: k.height_m,
+            qw,
+            qx,
+            qy,
+            qz,
+        });
+    }
+    if args.batch == 0 {
+        bail!("--batch must be ≥ 1");
+    }
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    rt.block_on(async {
+        let mut client =
+            ObjlocClient::connect(&args.server, Duration::from_secs(30)).await?.with_token(args.token.clone());
+        let bar = ProgressBar::new(messages.len() as u64);
+        bar.set_style(
+            ProgressStyle::with_template("upload [{bar:40}] {pos}/{len} keyframes, {eta} left")
+                .expect("static template"),
+        );
+        let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&acked_file)?;
+        let (mut stored, mut unchanged) = (0, 0);
+        for chunk in messages.chunks(args.batch) {
+            let r = client.upload(chunk.to_vec()).await?;
+            stored += r.stored;
+            unchanged += r.unchanged;
+            for id in &r.acknowledged {
+                writeln!(log, "{id}")?;
+            }
+            log.flush()?;
+            bar.inc(chunk.len() as u64);
+        }
+        bar.finish_and_clear();
+        println!(
+            "uploaded {} keyframes: {stored} stored, {unchanged} unchanged ({} already acknowledged before)",
+            messages.len(),
+            acked.len()
+        );
+        anyhow::Ok(())
+    })
+}
