@@ -26,6 +26,44 @@ pub struct Args {
 
 const PAPER_RAW_SCAN_BYTES: f64 = 120_000.0 * 12.0;
 
+/// Request sizes as sent: the gRPC message (protobuf) plus its 5-byte
+/// length prefix, and HTTP bodies (JSON, or the encoded set as
+/// octet-stream, with the fix in the URL). HTTP/2 and HTTP/1.1 headers come on
+/// top (HPACK makes repeated gRPC headers a few bytes after the first call).
+fn wire_sizes(frames: &std::collections::BTreeMap<u32, objloc_core::ObjectSet>) -> Result<serde_json::Value> {
+    use prost::Message;
+    let fix = objloc_proto::v1::GpsFix { lat: 49.011_25, lon: 8.423_3, accuracy_m: Some(10.0), heading_deg: None };
+    let (mut g13, mut gc, mut json_body, mut octet) = (0usize, 0usize, 0usize, 0usize);
+    for (f, set) in frames {
+        let id = format!("scan-{f:06}");
+        g13 += objloc_client::ObjlocClient::localize_request(set, Codec::Wire13, fix, id.clone())?.encoded_len() + 5;
+        let compact = objloc_client::ObjlocClient::localize_request(
+            set,
+            Codec::Compact(CompactParams::default()),
+            fix,
+            id.clone(),
+        )?;
+        gc += compact.encoded_len() + 5;
+        octet += compact.objects.map_or(0, |o| o.payload.len());
+        let objects: Vec<_> = set
+            .objects
+            .iter()
+            .map(|o| json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
+            .collect();
+        json_body += serde_json::to_vec(
+            &json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 10, "request_id": id, "objects": objects}),
+        )?
+        .len();
+    }
+    let n = frames.len().max(1) as f64;
+    Ok(json!({
+        "grpc_wire13": g13 as f64 / n,
+        "grpc_compact": gc as f64 / n,
+        "http_octet_stream_compact_body": octet as f64 / n,
+        "http_json_body": json_body as f64 / n,
+    }))
+}
+
 /// Runs `objloc bench-bandwidth`.
 pub fn run(args: Args) -> Result<()> {
     let frames = Dataset::read_all_frames(&args.dataset)?;
@@ -82,11 +120,16 @@ pub fn run(args: Args) -> Result<()> {
     }
     println!("{:<14} {:>10} {:>12.0}   (the paper's 13 B/object, no header)", "paper", 13, 13.0 * mean_objects);
     println!("{:<14} {:>10} {:>12.0}   ({raw_what})", "raw scan", "", raw_mean);
+    let wire = wire_sizes(&frames)?;
+    println!("on the wire, per localisation request (mean over the frames, GPS fix and request id included):");
+    for (k, v) in wire.as_object().expect("object") {
+        println!("  {k:<34} {:>8.0} B", v.as_f64().unwrap_or(0.0));
+    }
     if let Some(path) = &args.json {
         let v = json!({
             "scans": scans, "objects_per_scan_mean": mean_objects, "objects_per_scan_max": max_objects,
             "codecs": codecs, "raw_scan_bytes_mean": raw_mean, "raw_scan_bytes_what": raw_what,
-            "paper_bytes_per_object": 13,
+            "paper_bytes_per_object": 13, "wire_request_bytes_mean": wire,
         });
         crate::write_json(path, &v)?;
     }

@@ -50,6 +50,7 @@ const DEMO_TOKEN: &str = "objloc-demo-token";
 
 struct Row {
     bytes: usize,
+    response_bytes: usize,
     latency_ms: f64,
     status: String,
     error: Option<PoseError>,
@@ -131,7 +132,14 @@ async fn run_async(args: Args) -> Result<()> {
             error.map_or("—".into(), |e| format!("{:.3}", e.rte_planar_m)),
             error.map_or("—".into(), |e| format!("{:.2}", e.rre_yaw_deg)),
         );
-        rows.push(Row { bytes: a.request_bytes, latency_ms, status, error, estimate_enu });
+        rows.push(Row {
+            bytes: a.request_bytes,
+            response_bytes: a.response_bytes,
+            latency_ms,
+            status,
+            error,
+            estimate_enu,
+        });
     }
     let _ = stop.send(());
     server.await??;
@@ -151,6 +159,7 @@ async fn run_async(args: Args) -> Result<()> {
         "rr_planar_2m_5deg": within(2.0, 5.0),
         "rte_planar_m_median": median(&errors.iter().map(|e| e.rte_planar_m).collect::<Vec<_>>()),
         "bytes_per_query_mean": rows.iter().map(|r| r.bytes).sum::<usize>() as f64 / n as f64,
+        "bytes_per_response_mean": rows.iter().map(|r| r.response_bytes).sum::<usize>() as f64 / n as f64,
         "latency_ms_p50": median(&lat),
         "latency_ms_p99": percentile(&lat, 99.0),
         "codec": codec.name(),

@@ -4,11 +4,11 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
-use objloc_core::io::pose_from_row_major;
-use objloc_core::metrics::{median, pose_error};
+use anyhow::Result;
+use objloc_core::io::read_transform;
+use objloc_core::metrics::{centroid_agreement_m, pose_error};
 use objloc_core::registration::{register, GeometricMatcher, PreparedSet, RegistrationParams};
-use objloc_core::{ObjectSet, Pose};
+use objloc_core::Pose;
 
 use crate::extract::{extract_scan, labels_beside, load_params};
 use crate::{ClassesArg, LabelFormatArg};
@@ -37,37 +37,6 @@ pub struct Args {
     /// Yaw applied to the query, degrees.
     #[arg(long, default_value_t = 0.0)]
     yaw_deg: f64,
-}
-
-/// Reads a ground-truth transform file (`#` comments allowed).
-pub fn read_transform(path: &PathBuf) -> Result<Pose> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let v: Vec<f64> = text
-        .lines()
-        .filter(|l| !l.trim_start().starts_with('#'))
-        .flat_map(str::split_whitespace)
-        .map(str::parse)
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("{}: not a list of numbers", path.display()))?;
-    pose_from_row_major(&v).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
-}
-
-/// Median distance of each mapped query centroid to the nearest same-class
-/// source centroid (the data README's agreement measure).
-pub fn centroid_agreement_m(src: &ObjectSet, que: &ObjectSet, t_src_from_que: &Pose) -> f64 {
-    let moved = que.transformed(t_src_from_que);
-    let d: Vec<f64> = moved
-        .objects
-        .iter()
-        .filter_map(|q| {
-            src.objects
-                .iter()
-                .filter(|s| s.class == q.class)
-                .map(|s| (s.point() - q.point()).norm())
-                .min_by(f64::total_cmp)
-        })
-        .collect();
-    median(&d)
 }
 
 /// Runs `objloc register-scans`.

@@ -65,6 +65,25 @@ pub fn recall(errors: &[PoseError], total: usize, planar: bool) -> [f64; 3] {
     })
 }
 
+/// Median distance of each mapped query centroid to the nearest same-class
+/// source centroid under `t_src_from_que`: how well two views' objects agree
+/// (the data README's residual measure).
+pub fn centroid_agreement_m(src: &crate::ObjectSet, que: &crate::ObjectSet, t_src_from_que: &Pose) -> f64 {
+    let moved = que.transformed(t_src_from_que);
+    let d: Vec<f64> = moved
+        .objects
+        .iter()
+        .filter_map(|q| {
+            src.objects
+                .iter()
+                .filter(|s| s.class == q.class)
+                .map(|s| (s.point() - q.point()).norm())
+                .min_by(f64::total_cmp)
+        })
+        .collect();
+    median(&d)
+}
+
 /// Median of `v` (NaN when empty).
 pub fn median(v: &[f64]) -> f64 {
     percentile(v, 50.0)

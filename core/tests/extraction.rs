@@ -6,37 +6,8 @@ mod common;
 
 use objloc_core::dbscan::{dbscan_grid, dbscan_plain};
 use objloc_core::extract::{extract_objects, ExtractParams};
-use objloc_core::metrics::median;
-use objloc_core::{Class, ClassFilter, ObjectSet, Pose};
-
-fn read_gt(rel: &str) -> Pose {
-    let text = std::fs::read_to_string(common::fixtures().join("scans").join(rel)).unwrap();
-    let v: Vec<f64> = text
-        .lines()
-        .filter(|l| !l.starts_with('#'))
-        .flat_map(str::split_whitespace)
-        .map(|t| t.parse().unwrap())
-        .collect();
-    objloc_core::io::pose_from_row_major(&v).unwrap()
-}
-
-/// Median distance of each mapped query centroid to the nearest same-class
-/// source centroid.
-fn agreement_m(src: &ObjectSet, que: &ObjectSet, t_src_from_que: &Pose) -> f64 {
-    let moved = que.transformed(t_src_from_que);
-    let d: Vec<f64> = moved
-        .objects
-        .iter()
-        .filter_map(|q| {
-            src.objects
-                .iter()
-                .filter(|s| s.class == q.class)
-                .map(|s| (s.point() - q.point()).norm())
-                .min_by(f64::total_cmp)
-        })
-        .collect();
-    median(&d)
-}
+use objloc_core::metrics::centroid_agreement_m;
+use objloc_core::{Class, ClassFilter};
 
 fn centroids(points: &[[f32; 3]], labels: &[Option<u32>], min_points: usize) -> Vec<[f64; 3]> {
     let n = labels.iter().flatten().max().map_or(0, |m| *m as usize + 1);
@@ -138,14 +109,14 @@ fn revisit_centroids_agree_under_ground_truth() {
     // kitti08 720 ↔ 1500, reverse revisit, ICP-refined ground truth.
     let a = common::objects("kitti08", "000720", &all);
     let b = common::objects("kitti08", "001500", &all);
-    let refined = agreement_m(&a, &b, &read_gt("kitti08/T_720_1500_icp_refined.txt"));
-    let kitti = agreement_m(&a, &b, &read_gt("kitti08/T_720_1500_kitti_gt.txt"));
+    let refined = centroid_agreement_m(&a, &b, &common::read_gt("kitti08/T_720_1500_icp_refined.txt"));
+    let kitti = centroid_agreement_m(&a, &b, &common::read_gt("kitti08/T_720_1500_kitti_gt.txt"));
     eprintln!("kitti08 720↔1500: median nearest same-class distance {refined:.3} m refined, {kitti:.3} m KITTI poses");
     assert!(refined < 1.3, "refined {refined:.3}");
     // kitti00 52 ↔ 4501 under the KITTI poses.
     let c = common::objects("kitti00", "000052", &all);
     let d = common::objects("kitti00", "004501", &all);
-    let k00 = agreement_m(&c, &d, &read_gt("kitti00/T_52_4501_kitti_gt.txt"));
+    let k00 = centroid_agreement_m(&c, &d, &common::read_gt("kitti00/T_52_4501_kitti_gt.txt"));
     eprintln!("kitti00 52↔4501: {k00:.3} m");
     assert!(k00 < 0.7, "kitti00 {k00:.3}");
 }

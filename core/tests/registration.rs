@@ -16,17 +16,6 @@ fn yaw(deg: f64) -> Pose {
     Pose::new(Vector3::zeros(), Vector3::z() * deg.to_radians())
 }
 
-fn read_gt(rel: &str) -> Pose {
-    let text = std::fs::read_to_string(common::fixtures().join("scans").join(rel)).unwrap();
-    let v: Vec<f64> = text
-        .lines()
-        .filter(|l| !l.starts_with('#'))
-        .flat_map(str::split_whitespace)
-        .map(|t| t.parse().unwrap())
-        .collect();
-    objloc_core::io::pose_from_row_major(&v).unwrap()
-}
-
 /// Registers `que` against `src` with the query turned by `yaw_deg`; returns
 /// the error against `t_src_from_que`, or the reason it did not localise.
 fn run(
@@ -53,7 +42,7 @@ fn run(
 fn raw_reverse_revisit_kitti08_forward_and_inverse() {
     let p = ExtractParams::default();
     let (a, b) = (common::objects("kitti08", "000720", &p), common::objects("kitti08", "001500", &p));
-    let gt = read_gt("kitti08/T_720_1500_icp_refined.txt");
+    let gt = common::read_gt("kitti08/T_720_1500_icp_refined.txt");
     for yaw_deg in [0.0, 77.0, -140.0, 179.0] {
         let (rte, rre, rte_xy, _) = run(&a, &b, &gt, yaw_deg).unwrap();
         // Measured: 0.12 m / 0.34° (planar 0.10 m) for the static set.
@@ -69,7 +58,7 @@ fn raw_revisit_kitti00_and_predicted_labels() {
     let (a, b) = (common::objects("kitti00", "000052", &all), common::objects("kitti00", "004501", &all));
     // Ground truth from the unrefined KITTI 00 poses, ~1 m off vertically
     // at revisits: judge in the plane. Measured 0.06 m / 0.53° yaw.
-    let (_, _, rte_xy, yaw_err) = run(&a, &b, &read_gt("kitti00/T_52_4501_kitti_gt.txt"), 33.0).unwrap();
+    let (_, _, rte_xy, yaw_err) = run(&a, &b, &common::read_gt("kitti00/T_52_4501_kitti_gt.txt"), 33.0).unwrap();
     assert!(rte_xy < 0.2 && yaw_err < 1.0, "kitti00: {rte_xy:.3} m {yaw_err:.3}°");
     // Network-predicted labels (0–18 training ids, auto-detected), 11 m apart.
     // Measured against the KITTI poses: 1.44 m planar, 0.9° yaw — the poses,
@@ -77,7 +66,8 @@ fn raw_revisit_kitti00_and_predicted_labels() {
     let p = ExtractParams::default();
     let (c, d) =
         (common::objects("kitti00-predicted", "000000", &p), common::objects("kitti00-predicted", "004413", &p));
-    let (_, _, rte_xy, yaw_err) = run(&c, &d, &read_gt("kitti00-predicted/T_0_4413_kitti_gt.txt"), -60.0).unwrap();
+    let (_, _, rte_xy, yaw_err) =
+        run(&c, &d, &common::read_gt("kitti00-predicted/T_0_4413_kitti_gt.txt"), -60.0).unwrap();
     assert!(rte_xy < 2.0 && yaw_err < 2.0, "predicted: {rte_xy:.3} m {yaw_err:.3}°");
 }
 

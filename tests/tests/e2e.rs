@@ -5,6 +5,7 @@
 use std::net::SocketAddr;
 use std::sync::Arc;
 
+use objloc_client::keyframe_message;
 use objloc_core::codec::{encode, Codec, CompactParams};
 use objloc_core::io::pose_from_row_major;
 use objloc_core::metrics::pose_error;
@@ -73,22 +74,7 @@ fn with_token<T>(msg: T, token: &str) -> tonic::Request<T> {
 fn pb_keyframes(demo: &Demo) -> Vec<pb::UploadRequest> {
     demo.keyframes()
         .chunks(60)
-        .map(|c| pb::UploadRequest {
-            keyframes: c
-                .iter()
-                .map(|k| pb::Keyframe {
-                    id: k.id,
-                    objects: Some(pb::ObjectSet { payload: k.objects.clone().into() }),
-                    lat: k.lat,
-                    lon: k.lon,
-                    height_m: k.height_m,
-                    qw: k.q_wxyz[0],
-                    qx: k.q_wxyz[1],
-                    qy: k.q_wxyz[2],
-                    qz: k.q_wxyz[3],
-                })
-                .collect(),
-        })
+        .map(|c| pb::UploadRequest { keyframes: c.iter().map(keyframe_message).collect() })
         .collect()
 }
 
@@ -380,5 +366,32 @@ async fn every_route_of_the_openapi_document_answers() {
         }
     }
     assert_eq!(http.get(s.url("/healthz")).send().await.unwrap().text().await.unwrap(), "ok");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_vehicle_streams_queries_and_gets_one_answer_each() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = Demo::load();
+    let s = Server::start(dir.path(), |_| {}).await;
+    upload_demo(&s, &demo).await;
+    let reqs: Vec<pb::LocalizeRequest> = demo
+        .queries
+        .iter()
+        .enumerate()
+        .take(20)
+        .map(|(i, q)| localize_req(q, i, Codec::Compact(CompactParams::default())))
+        .collect();
+    let mut answers = s.localizer().await.localize_stream(futures::stream::iter(reqs)).await.unwrap().into_inner();
+    let mut n = 0;
+    while let Some(r) = answers.message().await.unwrap() {
+        let q = &demo.queries[n];
+        assert_eq!(r.request_id, format!("q{}", q.frame), "answers come back in order");
+        assert_eq!(r.status, pb::localize_response::Status::Localised as i32, "{}", r.reason);
+        let (dxy, dyaw) = check(&demo, q, &r.t_keyframe_from_vehicle, r.keyframe);
+        assert!(dxy < 0.5 && dyaw < 2.0, "stream query {}: {dxy:.2} m {dyaw:.2}°", q.frame);
+        n += 1;
+    }
+    assert_eq!(n, 20);
     s.stop().await;
 }

@@ -175,6 +175,20 @@ pub fn kitti_enu_from_lidar(p_world_from_cam0: &Pose, tr_cam0_from_lidar: &Pose)
     a * p_world_from_cam0 * tr_cam0_from_lidar
 }
 
+/// Reads a transform file: 16 (or 12) numbers, row-major, `#` lines ignored
+/// (the layout of the shared `T_*.txt` ground-truth files).
+///
+/// # Errors
+/// An unreadable file, a non-number, or not a rigid transform.
+pub fn read_transform(path: &Path) -> Result<Pose, ReadError> {
+    let text = read_text(path)?;
+    let mut v = Vec::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim_start().starts_with('#')) {
+        v.extend(parse_numbers(path, i + 1, line)?);
+    }
+    pose_from_row_major(&v).map_err(|e| ReadError::whole(path, e))
+}
+
 fn parse_numbers(path: &Path, line_no: usize, line: &str) -> Result<Vec<f64>, ReadError> {
     line.split_whitespace()
         .map(|t| t.parse::<f64>().map_err(|_| ReadError::at_line(path, line_no, format!("'{t}' is not a number"))))

@@ -12,7 +12,7 @@ pub use dataset::{
 };
 pub use kitti::{
     kitti_enu_from_lidar, parse_labels, parse_scan, pose_from_row_major, pose_to_row_major, read_calib_tr, read_labels,
-    read_poses, read_scan, LabelFormat, Labels, Scan,
+    read_poses, read_scan, read_transform, LabelFormat, Labels, Scan,
 };
 
 use std::path::{Path, PathBuf};

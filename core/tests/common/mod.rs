@@ -31,3 +31,8 @@ pub fn objects(seq: &str, frame: &str, params: &ExtractParams) -> ObjectSet {
     let (s, l) = scan(seq, frame);
     extract_objects(&s, &l, params)
 }
+
+/// A fixture ground-truth transform, e.g. `"kitti08/T_720_1500_icp_refined.txt"`.
+pub fn read_gt(rel: &str) -> objloc_core::Pose {
+    objloc_core::io::read_transform(&fixtures().join("scans").join(rel)).unwrap()
+}
