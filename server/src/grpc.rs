@@ -87,13 +87,13 @@ impl pb::map_admin_server::MapAdmin for GrpcApi {
         request: Request<Streaming<pb::UploadRequest>>,
     ) -> Result<Response<pb::UploadResponse>, Status> {
         let start = Instant::now();
-        self.service.authorize_write(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let actor = self.service.authorize_write(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
         let mut stream = request.into_inner();
         let mut keyframes = Vec::new();
         while let Some(msg) = stream.next().await {
             keyframes.extend(msg?.keyframes.into_iter().map(convert::keyframe_input));
         }
-        let r = self.service.upload(keyframes).await.map_err(|e| e.to_status());
+        let r = self.service.upload(&actor, keyframes).await.map_err(|e| e.to_status());
         observe("upload", start, r.is_ok());
         let o = r?;
         Ok(Response::new(pb::UploadResponse { stored: o.stored, unchanged: o.unchanged, acknowledged: o.acknowledged }))
@@ -122,9 +122,9 @@ impl pb::map_admin_server::MapAdmin for GrpcApi {
         &self,
         request: Request<pb::DeleteTileRequest>,
     ) -> Result<Response<pb::DeleteTileResponse>, Status> {
-        self.service.authorize_write(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let actor = self.service.authorize_write(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
         let key = TileKey::parse(&request.get_ref().key).map_err(Status::invalid_argument)?;
-        let deleted = self.service.delete_tile(key).map_err(|e| e.to_status())?;
+        let deleted = self.service.delete_tile(&actor, key).map_err(|e| e.to_status())?;
         Ok(Response::new(pb::DeleteTileResponse { deleted }))
     }
 

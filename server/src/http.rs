@@ -186,7 +186,7 @@ pub struct JsonUpload {
 async fn upload(State(s): State<HttpState>, headers: HeaderMap, body: Bytes) -> Response {
     let start = Instant::now();
     let r: Result<_, ServiceError> = async {
-        s.service.authorize_write(authorization(&headers))?;
+        let actor = s.service.authorize_write(authorization(&headers))?;
         let req: JsonUpload =
             serde_json::from_slice(&body).map_err(|e| ServiceError::InvalidArgument(format!("JSON body: {e}")))?;
         let mut kfs = Vec::with_capacity(req.keyframes.len());
@@ -204,7 +204,7 @@ async fn upload(State(s): State<HttpState>, headers: HeaderMap, body: Bytes) -> 
                 q_wxyz: k.q_wxyz,
             });
         }
-        s.service.upload(kfs).await
+        s.service.upload(&actor, kfs).await
     }
     .await;
     let resp = match r {
@@ -258,9 +258,9 @@ async fn delete_tile(
     headers: HeaderMap,
     Path(key): Path<String>,
 ) -> Result<Json<serde_json::Value>, ServiceError> {
-    s.service.authorize_write(authorization(&headers))?;
+    let actor = s.service.authorize_write(authorization(&headers))?;
     let key = TileKey::parse(&key).map_err(ServiceError::InvalidArgument)?;
-    let deleted = s.service.delete_tile(key)?;
+    let deleted = s.service.delete_tile(&actor, key)?;
     Ok(Json(serde_json::json!({"deleted": deleted})))
 }
 

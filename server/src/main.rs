@@ -87,7 +87,10 @@ async fn main() -> anyhow::Result<()> {
     let service = Arc::new(Service::new(Arc::new(store), settings.clone()).map_err(|e| anyhow::anyhow!("{e}"))?);
     if args.demo {
         let demo = objloc_server::demo::Demo::load();
-        let o = service.upload(demo.keyframes()).await.map_err(|e| anyhow::anyhow!("loading the demo map: {e}"))?;
+        let o = service
+            .upload(&objloc_server::service::Actor::system("demo"), demo.keyframes())
+            .await
+            .map_err(|e| anyhow::anyhow!("loading the demo map: {e}"))?;
         tracing::info!(stored = o.stored, unchanged = o.unchanged, "demo map loaded (KITTI 00, first drive)");
     }
     tracing::info!(grpc = %grpc.local_addr()?, http = %http.local_addr()?, data = %settings.data_dir.display(), "objloc-server listening");

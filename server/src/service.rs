@@ -145,6 +145,18 @@ pub struct CachedKeyframe {
     pub prepared: PreparedSet,
 }
 
+/// Who made a write, for the audit log: a fingerprint of the token (never
+/// the token itself), or a named internal actor.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Actor(pub String);
+
+impl Actor {
+    /// An internal actor (e.g. the demo loader).
+    pub fn system(name: &str) -> Actor {
+        Actor(format!("system:{name}"))
+    }
+}
+
 /// Decoded tiles, bounded by keyframe count; the oldest tile goes first.
 #[derive(Default)]
 struct TileCache {
@@ -206,7 +218,7 @@ impl Service {
     /// # Errors
     /// [`ServiceError::Unauthenticated`] when missing or wrong, or when the
     /// server has no tokens (writes are then disabled).
-    pub fn authorize_write(&self, authorization: Option<&str>) -> Result<(), ServiceError> {
+    pub fn authorize_write(&self, authorization: Option<&str>) -> Result<Actor, ServiceError> {
         if self.settings.tokens.is_empty() {
             return Err(ServiceError::Unauthenticated("this server has no write tokens configured"));
         }
@@ -214,7 +226,9 @@ impl Service {
             .and_then(|h| h.strip_prefix("Bearer "))
             .ok_or(ServiceError::Unauthenticated("missing 'authorization: Bearer <token>'"))?;
         if self.settings.tokens.iter().any(|t| ct_eq(t.as_bytes(), token.as_bytes())) {
-            Ok(())
+            let fp =
+                token.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+            Ok(Actor(format!("token:{:08x}", fp >> 32)))
         } else {
             Err(ServiceError::Unauthenticated("wrong token"))
         }
@@ -226,7 +240,7 @@ impl Service {
     /// As [`Service::authorize_write`] when `auth_reads` is set.
     pub fn authorize_read(&self, authorization: Option<&str>) -> Result<(), ServiceError> {
         if self.settings.auth_reads {
-            self.authorize_write(authorization)
+            self.authorize_write(authorization).map(|_| ())
         } else {
             Ok(())
         }
@@ -463,7 +477,11 @@ impl Service {
     ///
     /// # Errors
     /// Any invalid keyframe (nothing is written then), or a store failure.
-    pub async fn upload(self: &Arc<Self>, keyframes: Vec<KeyframeInput>) -> Result<UploadOutcome, ServiceError> {
+    pub async fn upload(
+        self: &Arc<Self>,
+        actor: &Actor,
+        keyframes: Vec<KeyframeInput>,
+    ) -> Result<UploadOutcome, ServiceError> {
         if keyframes.len() > self.settings.max_keyframes_per_upload {
             return Err(ServiceError::InvalidArgument(format!(
                 "{} keyframes exceed the limit of {} per upload",
@@ -507,11 +525,31 @@ impl Service {
             self.invalidate(t);
         }
         metrics::counter!("objloc_keyframes_stored_total").increment(u64::from(outcome.stored));
+        self.audit(
+            actor,
+            "upload",
+            serde_json::json!({"keyframes": keyframes.len(), "stored": outcome.stored, "unchanged": outcome.unchanged}),
+        );
         Ok(UploadOutcome {
             stored: outcome.stored,
             unchanged: outcome.unchanged,
             acknowledged: keyframes.iter().map(|k| k.id).collect(),
         })
+    }
+
+    /// Appends one JSON line to `<data_dir>/audit.log` (append-only; a failure
+    /// to write it is logged, never hidden).
+    fn audit(&self, actor: &Actor, op: &str, detail: serde_json::Value) {
+        use std::io::Write as _;
+        let ts = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+        let line = serde_json::json!({"ts": ts, "actor": actor.0, "op": op, "detail": detail});
+        let path = self.settings.data_dir.join("audit.log");
+        let written =
+            std::fs::OpenOptions::new().create(true).append(true).open(&path).and_then(|mut f| writeln!(f, "{line}"));
+        if let Err(e) = written {
+            tracing::error!(path = %path.display(), error = %e, "cannot append to the audit log");
+        }
+        tracing::info!(actor = %actor.0, op, %detail, "audit");
     }
 
     /// Totals per tile.
@@ -539,9 +577,10 @@ impl Service {
     ///
     /// # Errors
     /// Unknown tile or store failure.
-    pub fn delete_tile(&self, key: TileKey) -> Result<u32, ServiceError> {
+    pub fn delete_tile(&self, actor: &Actor, key: TileKey) -> Result<u32, ServiceError> {
         let n = self.store.delete_tile(key)?;
         self.invalidate(key);
+        self.audit(actor, "delete_tile", serde_json::json!({"tile": key.to_string(), "deleted": n}));
         if n == 0 {
             return Err(ServiceError::NotFound(format!("tile {key}")));
         }

@@ -276,6 +276,11 @@ async fn writes_need_the_token_and_bad_requests_change_nothing() {
     assert_eq!(r["deleted"].as_u64().unwrap(), n);
     assert_eq!(http.get(s.url(&format!("/v1/tiles/{key}"))).send().await.unwrap().status(), 404);
     assert_eq!(http.get(s.url("/v1/tiles/garbage")).send().await.unwrap().status(), 400);
+    // Writes, and only writes, are in the append-only audit log; tokens are not.
+    let audit = std::fs::read_to_string(dir.path().join("audit.log")).unwrap();
+    let ops: Vec<serde_json::Value> = audit.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(ops.iter().map(|o| o["op"].as_str().unwrap()).collect::<Vec<_>>(), ["upload", "delete_tile"]);
+    assert!(!audit.contains(TOKEN));
     s.stop().await;
 }
 
