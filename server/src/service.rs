@@ -357,6 +357,16 @@ impl Service {
         answer.times.total_ms = ms(start) + answer.times.decode_ms;
         let status = if answer.localised { "localised" } else { "not_localised" };
         metrics::counter!("objloc_localisations_total", "status" => status).increment(1);
+        metrics::histogram!("objloc_register_seconds").record(answer.times.register_ms * 1e-3);
+        tracing::debug!(
+            request_id = %answer.request_id,
+            status,
+            reason = answer.reason.as_deref().unwrap_or(""),
+            inliers = answer.inliers,
+            keyframes_tried = answer.keyframes_tried,
+            total_ms = answer.times.total_ms,
+            "localize"
+        );
         Ok(answer)
     }
 
