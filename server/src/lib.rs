@@ -63,7 +63,12 @@ pub async fn run(
     let api = grpc::GrpcApi { service: Arc::clone(&service) };
     let max = service.settings().max_request_bytes + 4096;
     let mut grpc_rx = rx.clone();
+    // The standard gRPC health service (grpc.health.v1), for load balancers.
+    let (health_reporter, health) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<LocalizerServer<grpc::GrpcApi>>().await;
+    health_reporter.set_serving::<MapAdminServer<grpc::GrpcApi>>().await;
     let grpc_server = tonic::transport::Server::builder()
+        .add_service(health)
         .add_service(LocalizerServer::new(api.clone()).max_decoding_message_size(max))
         .add_service(MapAdminServer::new(api).max_decoding_message_size(64 << 20))
         .serve_with_incoming_shutdown(nodelay(grpc), async move {

@@ -371,6 +371,14 @@ async fn every_route_of_the_openapi_document_answers() {
         }
     }
     assert_eq!(http.get(s.url("/healthz")).send().await.unwrap().text().await.unwrap(), "ok");
+    // The standard gRPC health service answers for both services.
+    let channel = Channel::from_shared(format!("http://{}", s.grpc)).unwrap().connect().await.unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    for service in ["objloc.v1.Localizer", "objloc.v1.MapAdmin"] {
+        let r =
+            health.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap().into_inner();
+        assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32, "{service}");
+    }
     s.stop().await;
 }
 
