@@ -38,6 +38,10 @@ pub struct Args {
     /// Codec of the query sets.
     #[arg(long, value_enum, default_value = "compact")]
     codec: crate::localize::CodecArg,
+    /// Keep every Nth map keyframe (the bundled map has one per 2 m): measures
+    /// what sparser maps cost in recall.
+    #[arg(long, default_value_t = 1)]
+    map_every: usize,
     /// Write the summary as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -81,7 +85,7 @@ async fn run_async(args: Args) -> Result<()> {
     let demo = Demo::load();
     let mut client =
         ObjlocClient::connect(&format!("http://{grpc_addr}"), Duration::from_secs(5)).await?.with_token(DEMO_TOKEN);
-    let keyframes = demo.keyframes();
+    let keyframes: Vec<_> = demo.keyframes().into_iter().step_by(args.map_every.max(1)).collect();
     let bar = ProgressBar::new(keyframes.len() as u64);
     bar.set_style(
         ProgressStyle::with_template("upload map [{bar:40}] {pos}/{len} keyframes").expect("static template"),
