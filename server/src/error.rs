@@ -23,6 +23,9 @@ pub enum ServiceError {
     /// Too many requests in flight.
     #[error("overloaded: {0} localisations in flight, retry later")]
     Overloaded(usize),
+    /// The client exceeded its request rate.
+    #[error("rate limit of {0} requests/s exceeded, retry later")]
+    RateLimited(f64),
     /// The request ran past its deadline.
     #[error("deadline of {0} ms exceeded")]
     DeadlineExceeded(u64),
@@ -48,7 +51,7 @@ impl ServiceError {
             ServiceError::Unauthenticated(_) => tonic::Status::unauthenticated(msg),
             ServiceError::NotFound(_) => tonic::Status::not_found(msg),
             ServiceError::LabelSetMismatch(_) => tonic::Status::failed_precondition(msg),
-            ServiceError::Overloaded(_) => tonic::Status::resource_exhausted(msg),
+            ServiceError::Overloaded(_) | ServiceError::RateLimited(_) => tonic::Status::resource_exhausted(msg),
             ServiceError::DeadlineExceeded(_) => tonic::Status::deadline_exceeded(msg),
             ServiceError::Store(_) => tonic::Status::internal(msg),
         }
@@ -63,6 +66,7 @@ impl ServiceError {
             ServiceError::NotFound(_) => StatusCode::NOT_FOUND,
             ServiceError::LabelSetMismatch(_) => StatusCode::CONFLICT,
             ServiceError::Overloaded(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ServiceError::RateLimited(_) => StatusCode::TOO_MANY_REQUESTS,
             ServiceError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
             ServiceError::Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -77,6 +81,7 @@ impl ServiceError {
             ServiceError::NotFound(_) => "not_found",
             ServiceError::LabelSetMismatch(_) => "label_set_mismatch",
             ServiceError::Overloaded(_) => "overloaded",
+            ServiceError::RateLimited(_) => "rate_limited",
             ServiceError::DeadlineExceeded(_) => "deadline_exceeded",
             ServiceError::Store(_) => "internal",
         }

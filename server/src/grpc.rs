@@ -9,7 +9,7 @@ use objloc_proto::v1 as pb;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::convert;
-use crate::service::{Fix, LocalizeInput, Service};
+use crate::service::{client_key, Fix, LocalizeInput, Service};
 use crate::tiles::TileKey;
 
 /// The gRPC face of the service.
@@ -32,7 +32,7 @@ fn observe(route: &'static str, start: Instant, ok: bool) {
 }
 
 impl GrpcApi {
-    async fn localize_one(&self, req: pb::LocalizeRequest) -> Result<pb::LocalizeResponse, Status> {
+    async fn localize_one(&self, req: pb::LocalizeRequest, client: String) -> Result<pb::LocalizeResponse, Status> {
         let start = Instant::now();
         let fix = req.fix.ok_or_else(|| Status::invalid_argument("missing fix"))?;
         let payload = req.objects.map(|o| o.payload).unwrap_or_default();
@@ -43,6 +43,7 @@ impl GrpcApi {
             request_id: req.request_id,
             timestamp_ns: req.timestamp_ns,
             decode_ms: start.elapsed().as_secs_f64() * 1e3,
+            client,
         };
         let answer = self.service.localize(input).await.map_err(|e| e.to_status())?;
         Ok(convert::localize_response(&answer, start.elapsed().as_secs_f64() * 1e3))
@@ -54,7 +55,8 @@ impl pb::localizer_server::Localizer for GrpcApi {
     async fn localize(&self, request: Request<pb::LocalizeRequest>) -> Result<Response<pb::LocalizeResponse>, Status> {
         let start = Instant::now();
         self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
-        let r = self.localize_one(request.into_inner()).await;
+        let client = client_key(bearer(&request).as_deref(), request.remote_addr());
+        let r = self.localize_one(request.into_inner(), client).await;
         observe("localize", start, r.is_ok());
         r.map(Response::new)
     }
@@ -66,12 +68,13 @@ impl pb::localizer_server::Localizer for GrpcApi {
         request: Request<Streaming<pb::LocalizeRequest>>,
     ) -> Result<Response<Self::LocalizeStreamStream>, Status> {
         self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let client = client_key(bearer(&request).as_deref(), request.remote_addr());
         let api = self.clone();
         let out = request.into_inner().then(move |item| {
-            let api = api.clone();
+            let (api, client) = (api.clone(), client.clone());
             async move {
                 let start = Instant::now();
-                let r = api.localize_one(item?).await;
+                let r = api.localize_one(item?, client).await;
                 observe("localize_stream", start, r.is_ok());
                 r
             }

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, Path, Query, State};
+use axum::extract::{ConnectInfo, DefaultBodyLimit, Path, Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -16,7 +16,7 @@ use serde::Deserialize;
 
 use crate::convert;
 use crate::error::ServiceError;
-use crate::service::{Fix, KeyframeInput, LocalizeInput, Service};
+use crate::service::{client_key, Fix, KeyframeInput, LocalizeInput, Service};
 use crate::tiles::TileKey;
 
 /// Shared state of the HTTP routes.
@@ -104,12 +104,14 @@ fn parse_query_f64(q: &HashMap<String, String>, key: &str) -> Result<Option<f64>
 
 async fn localize(
     State(s): State<HttpState>,
+    ConnectInfo(peer): ConnectInfo<std::net::SocketAddr>,
     headers: HeaderMap,
     Query(q): Query<HashMap<String, String>>,
     body: Bytes,
 ) -> Response {
     let start = Instant::now();
-    let r = localize_inner(&s, &headers, &q, &body, start).await;
+    let client = client_key(authorization(&headers), Some(peer));
+    let r = localize_inner(&s, &headers, &q, &body, start, client).await;
     let resp = match r {
         Ok(v) => (StatusCode::OK, Json(v)).into_response(),
         Err(e) => e.into_response(),
@@ -124,6 +126,7 @@ async fn localize_inner(
     q: &HashMap<String, String>,
     body: &[u8],
     start: Instant,
+    client: String,
 ) -> Result<serde_json::Value, ServiceError> {
     s.service.authorize_read(authorization(headers))?;
     let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
@@ -143,6 +146,7 @@ async fn localize_inner(
             request_id: q.get("request_id").cloned().unwrap_or_default(),
             timestamp_ns: None,
             decode_ms: start.elapsed().as_secs_f64() * 1e3,
+            client,
         }
     } else if content_type.starts_with("application/json") {
         let req: JsonLocalize =
@@ -153,6 +157,7 @@ async fn localize_inner(
             request_id: req.request_id,
             timestamp_ns: req.timestamp_ns,
             decode_ms: start.elapsed().as_secs_f64() * 1e3,
+            client,
         }
     } else {
         return Err(ServiceError::InvalidArgument(format!(

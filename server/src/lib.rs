@@ -76,7 +76,8 @@ pub async fn run(
         });
     let state = http::HttpState { service, metrics: metrics_handle() };
     let mut http_rx = rx;
-    let http_server = axum::serve(http, http::router(state)).with_graceful_shutdown(async move {
+    let app = http::router(state).into_make_service_with_connect_info::<std::net::SocketAddr>();
+    let http_server = axum::serve(http, app).with_graceful_shutdown(async move {
         let _ = http_rx.wait_for(|s| *s).await;
     });
     tokio::spawn(async move {

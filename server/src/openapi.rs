@@ -14,6 +14,7 @@ pub fn document() -> Value {
         "401": {"description": "missing or wrong bearer token"},
         "409": {"description": "label set differs from the map's"},
         "413": {"description": "body too large"},
+        "429": {"description": "client over its rate limit"},
         "503": {"description": "overloaded"}
     });
     let answer = json!({"type": "object", "properties": {

@@ -42,6 +42,26 @@ pub struct LocalizeInput {
     pub timestamp_ns: Option<i64>,
     /// Time spent decoding, ms.
     pub decode_ms: f64,
+    /// Who is asking, for rate limits: see [`client_key`].
+    pub client: String,
+}
+
+/// The rate-limit key of a request: a fingerprint of its bearer token when it
+/// has one, else the peer address.
+pub fn client_key(authorization: Option<&str>, peer: Option<std::net::SocketAddr>) -> String {
+    match authorization.and_then(|h| h.strip_prefix("Bearer ")) {
+        Some(t) => format!("token:{:08x}", fingerprint(t) >> 32),
+        None => peer.map_or_else(|| "unknown".to_string(), |p| format!("peer:{}", p.ip())),
+    }
+}
+
+fn fingerprint(token: &str) -> u64 {
+    token.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+}
+
+struct Bucket {
+    tokens: f64,
+    last: Instant,
 }
 
 /// Server time per stage, ms.
@@ -173,6 +193,7 @@ pub struct Service {
     in_flight: Arc<Semaphore>,
     matcher: GeometricMatcher,
     params: RegistrationParams,
+    buckets: Mutex<HashMap<String, Bucket>>,
 }
 
 fn ct_eq(a: &[u8], b: &[u8]) -> bool {
@@ -205,6 +226,7 @@ impl Service {
             cache: Mutex::new(TileCache::default()),
             matcher: GeometricMatcher::default(),
             params,
+            buckets: Mutex::new(HashMap::new()),
         })
     }
 
@@ -244,6 +266,31 @@ impl Service {
         } else {
             Ok(())
         }
+    }
+
+    /// Takes one request from `client`'s token bucket.
+    ///
+    /// # Errors
+    /// [`ServiceError::RateLimited`] when the bucket is empty.
+    pub fn check_rate(&self, client: &str) -> Result<(), ServiceError> {
+        let (rate, burst) = (self.settings.rate_limit_per_s, self.settings.rate_limit_burst);
+        if rate <= 0.0 {
+            return Ok(());
+        }
+        let now = Instant::now();
+        let mut buckets = self.buckets.lock().expect("rate-limit lock");
+        if buckets.len() > 100_000 {
+            buckets.clear(); // bounded memory under a flood of peers
+        }
+        let b = buckets.entry(client.to_string()).or_insert(Bucket { tokens: burst, last: now });
+        b.tokens = (b.tokens + now.duration_since(b.last).as_secs_f64() * rate).min(burst);
+        b.last = now;
+        if b.tokens < 1.0 {
+            metrics::counter!("objloc_rate_limited_total").increment(1);
+            return Err(ServiceError::RateLimited(rate));
+        }
+        b.tokens -= 1.0;
+        Ok(())
     }
 
     fn map_label_set(&self) -> Result<Option<u16>, ServiceError> {
@@ -332,6 +379,7 @@ impl Service {
     /// Invalid fix, overload, deadline or store failure. "Not localised" is an answer.
     pub async fn localize(self: &Arc<Self>, input: LocalizeInput) -> Result<LocalizeAnswer, ServiceError> {
         Self::check_fix(&input.fix)?;
+        self.check_rate(&input.client)?;
         let start = Instant::now();
         let permit = self
             .in_flight

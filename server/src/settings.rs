@@ -37,6 +37,11 @@ pub struct Settings {
     pub max_keyframes_tried: usize,
     /// Decoded keyframes kept in memory.
     pub cache_keyframes: usize,
+    /// Requests per second allowed per client (token fingerprint, else peer
+    /// address); 0 turns rate limiting off.
+    pub rate_limit_per_s: f64,
+    /// Burst allowance of the rate limit, requests.
+    pub rate_limit_burst: f64,
 }
 
 impl Default for Settings {
@@ -56,6 +61,8 @@ impl Default for Settings {
             search_margin_m: 5.0,
             max_keyframes_tried: 3,
             cache_keyframes: 10_000,
+            rate_limit_per_s: 0.0,
+            rate_limit_burst: 50.0,
         }
     }
 }
@@ -80,6 +87,9 @@ impl Settings {
         }
         if !(self.default_accuracy_m > 0.0 && self.search_margin_m >= 0.0) {
             return Err("default_accuracy_m must be > 0 and search_margin_m ≥ 0".into());
+        }
+        if !(self.rate_limit_per_s >= 0.0 && self.rate_limit_burst >= 1.0) {
+            return Err("rate_limit_per_s must be ≥ 0 and rate_limit_burst ≥ 1".into());
         }
         if self.tokens.iter().any(|t| t.len() < 8) {
             return Err("tokens must be at least 8 characters".into());

@@ -408,3 +408,39 @@ async fn a_vehicle_streams_queries_and_gets_one_answer_each() {
     assert_eq!(n, 20);
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn clients_over_their_rate_are_refused_quickly() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = Demo::load();
+    let s = Server::start(dir.path(), |st| {
+        st.rate_limit_per_s = 2.0;
+        st.rate_limit_burst = 5.0;
+    })
+    .await;
+    upload_demo(&s, &demo).await;
+    let mut client = s.localizer().await;
+    let mut codes = Vec::new();
+    for i in 0..12 {
+        match client.localize(localize_req(&demo.queries[i], i, Codec::Wire13)).await {
+            Ok(_) => codes.push(tonic::Code::Ok),
+            Err(e) => codes.push(e.code()),
+        }
+    }
+    let ok = codes.iter().filter(|c| **c == tonic::Code::Ok).count();
+    assert!((5..=7).contains(&ok), "{codes:?}");
+    assert!(codes.iter().all(|c| *c == tonic::Code::Ok || *c == tonic::Code::ResourceExhausted), "{codes:?}");
+    // HTTP shares the budget of the same peer: 429 with a reason.
+    let q = &demo.queries[0];
+    let r = reqwest::Client::new()
+        .post(s.url("/v1/localize"))
+        .json(
+            &serde_json::json!({"lat": q.lat, "lon": q.lon, "objects": [{"x": 1.0, "y": 2.0, "z": 0.0, "class": 80}]}),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 429);
+    assert!(r.text().await.unwrap().contains("rate_limited"));
+    s.stop().await;
+}
