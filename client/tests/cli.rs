@@ -188,3 +188,20 @@ fn demo_runs_the_whole_system_on_real_data() {
     assert!(v["bytes_per_query_mean"].as_f64().unwrap() < 400.0);
     assert!(std::fs::metadata(&png).unwrap().len() > 10_000);
 }
+
+#[test]
+fn a_reader_that_stops_early_is_not_a_crash() {
+    let ds = fixtures().join("objects/kitti07");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_objloc"))
+        .args(["bench-bandwidth", "--dataset", ds.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Close the read end before the child has printed anything (it first
+    // reads 165 frames): every println! of the child then meets a broken pipe.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{:?}", out.status);
+}
