@@ -90,7 +90,7 @@ impl ExtractParams {
     /// A stable 64-bit fingerprint (FNV-1a of the canonical JSON form).
     pub fn fingerprint(&self) -> u64 {
         let json = serde_json_canonical(self);
-        json.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+        crate::hash::fnv1a64(json.as_bytes())
     }
 
     fn settings_for(&self, class: Class) -> Option<&ClassClustering> {

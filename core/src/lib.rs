@@ -13,5 +13,6 @@ pub use class::{Class, ClassFilter, LABEL_SET_VERSION};
 pub use object::{Object, ObjectSet, Pose};
 pub mod degrade;
 pub mod fixtures;
+pub mod hash;
 pub mod metrics;
 pub mod registration;

@@ -9,7 +9,6 @@
 
 use std::collections::HashMap;
 
-use nalgebra::Matrix4;
 use objloc_core::codec::{encode, Codec};
 use objloc_core::io::{kitti_enu_from_lidar, pose_from_row_major};
 use objloc_core::{Class, Object, ObjectSet, Pose};
@@ -151,11 +150,6 @@ impl Demo {
         let pair = self.poses.get(&query.pair_frame)?;
         Some(k.inverse() * pair * query.t_pair_from_query)
     }
-}
-
-/// A 4×4 matrix of a pose (for callers that print it).
-pub fn matrix(p: &Pose) -> Matrix4<f64> {
-    p.to_homogeneous()
 }
 
 #[cfg(test)]

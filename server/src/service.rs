@@ -50,13 +50,14 @@ pub struct LocalizeInput {
 /// has one, else the peer address.
 pub fn client_key(authorization: Option<&str>, peer: Option<std::net::SocketAddr>) -> String {
     match authorization.and_then(|h| h.strip_prefix("Bearer ")) {
-        Some(t) => format!("token:{:08x}", fingerprint(t) >> 32),
+        Some(t) => token_id(t),
         None => peer.map_or_else(|| "unknown".to_string(), |p| format!("peer:{}", p.ip())),
     }
 }
 
-fn fingerprint(token: &str) -> u64 {
-    token.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+/// The id of a token in logs, audit records and rate limits (never the token).
+fn token_id(token: &str) -> String {
+    format!("token:{:08x}", objloc_core::hash::fnv1a64(token.as_bytes()) >> 32)
 }
 
 struct Bucket {
@@ -248,9 +249,7 @@ impl Service {
             .and_then(|h| h.strip_prefix("Bearer "))
             .ok_or(ServiceError::Unauthenticated("missing 'authorization: Bearer <token>'"))?;
         if self.settings.tokens.iter().any(|t| ct_eq(t.as_bytes(), token.as_bytes())) {
-            let fp =
-                token.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
-            Ok(Actor(format!("token:{:08x}", fp >> 32)))
+            Ok(Actor(token_id(token)))
         } else {
             Err(ServiceError::Unauthenticated("wrong token"))
         }

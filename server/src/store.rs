@@ -12,6 +12,7 @@
 use std::path::Path;
 
 use nalgebra::{Quaternion, Translation3, UnitQuaternion};
+use objloc_core::hash::fnv1a64;
 use objloc_core::Pose;
 
 use crate::tiles::TileKey;
@@ -146,10 +147,6 @@ fn decode_record(key: &[u8], v: &[u8]) -> Result<StoredKeyframe, StoreError> {
     })
 }
 
-fn fnv1a(b: &[u8]) -> u64 {
-    b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, x| (h ^ u64::from(*x)).wrapping_mul(0x0100_0000_01b3))
-}
-
 fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
@@ -211,7 +208,7 @@ impl SledStore {
             }
         }
         out.extend_from_slice(&n.to_le_bytes());
-        let sum = fnv1a(&out);
+        let sum = fnv1a64(&out);
         out.extend_from_slice(&sum.to_le_bytes());
         std::fs::write(path, out).map_err(|e| StoreError::Engine(format!("{}: {e}", path.display())))?;
         Ok(n)
@@ -231,7 +228,7 @@ impl SledStore {
             return Err(bad("not an objloc map export"));
         }
         let (body, tail) = bytes.split_at(bytes.len() - 8);
-        if fnv1a(body).to_le_bytes() != tail {
+        if fnv1a64(body).to_le_bytes() != tail {
             return Err(bad("checksum mismatch: truncated or corrupt"));
         }
         let count = u64::from_le_bytes(body[body.len() - 8..].try_into().expect("8 bytes"));

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use super::{pose_from_row_major, pose_to_row_major, read_text, ReadError};
+use super::{pose_from_row_major, read_text, ReadError};
 use crate::class::Class;
 use crate::object::{Object, ObjectSet, Pose};
 
@@ -199,10 +199,4 @@ pub fn read_pairs_csv(path: &Path) -> Result<Vec<Pair>, ReadError> {
         pairs.push(Pair { src_frame, que_frame, dist_xz_m, t_src_from_que });
     }
     Ok(pairs)
-}
-
-/// A pair line in the layout [`read_pairs_csv`] reads.
-pub fn pair_line(pair: &Pair) -> String {
-    let t: Vec<String> = pose_to_row_major(&pair.t_src_from_que).iter().map(|v| format!("{v:.6}")).collect();
-    format!("{},{},{:.3},{}", pair.src_frame, pair.que_frame, pair.dist_xz_m, t.join(" "))
 }

@@ -7,9 +7,7 @@
 mod dataset;
 mod kitti;
 
-pub use dataset::{
-    frame_path, pair_line, read_frame_csv, read_pairs_csv, write_frame_csv, Dataset, Pair, FRAME_CSV_HEADER,
-};
+pub use dataset::{frame_path, read_frame_csv, read_pairs_csv, write_frame_csv, Dataset, Pair, FRAME_CSV_HEADER};
 pub use kitti::{
     kitti_enu_from_lidar, parse_labels, parse_scan, pose_from_row_major, pose_to_row_major, read_calib_tr, read_labels,
     read_poses, read_scan, read_transform, LabelFormat, Labels, Scan,
