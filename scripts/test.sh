@@ -4,4 +4,8 @@
 # build with `cargo bench`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# The learned matcher's tests run the real ONNX Runtime: its library comes
+# from the onnxruntime wheel on PyPI (no PyTorch needed).
+ORT_DYLIB_PATH="$(./scripts/setup-ort.sh)"
+export ORT_DYLIB_PATH
 cargo test --release --workspace --locked "$@"

@@ -18,10 +18,12 @@ use objloc_core::registration::{
     register, Estimator, GeometricMatcher, IcpMode, Matcher, PreparedSet, RegistrationParams,
 };
 use objloc_core::{ClassFilter, Pose};
+use objloc_learned::{LearnedMatcher, LearnedModel, Mode};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde_json::json;
+use std::sync::Arc;
 
 use crate::ClassesArg;
 
@@ -110,6 +112,12 @@ pub struct Args {
     /// Rival support ratio that makes an answer ambiguous (default: the library's).
     #[arg(long)]
     ambiguity_ratio: Option<f64>,
+    /// ONNX model of the learned/hybrid matchers (default: the one built in).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Learned-matcher parameters as JSON (LearnedParams: top_k_svd, top_k_ransac, hybrid_candidates).
+    #[arg(long)]
+    learned_params: Option<PathBuf>,
     /// Write one CSV line per pair (outcome, errors, inliers, inliers under ground truth).
     #[arg(long)]
     pairs_out: Option<PathBuf>,
@@ -145,11 +153,24 @@ fn yaw_pose(yaw: f64) -> Pose {
 
 /// Runs `objloc eval`.
 pub fn run(args: Args) -> Result<()> {
-    let matcher: Box<dyn Matcher> = match args.matcher {
-        MatcherArg::Geometric => Box::new(GeometricMatcher::new(read_json_or_default(args.matcher_params.as_ref())?)),
-        MatcherArg::Learned | MatcherArg::Hybrid => {
-            bail!("the {:?} matcher is not in this build yet: only --matcher geometric is available", args.matcher)
+    let geometric = GeometricMatcher::new(read_json_or_default(args.matcher_params.as_ref())?);
+    let learned = |mode| -> Result<Arc<LearnedMatcher>> {
+        let model = match &args.model {
+            Some(p) => LearnedModel::from_file(p),
+            None => LearnedModel::bundled(),
         }
+        .context("the learned matcher")?;
+        let params = read_json_or_default(args.learned_params.as_ref())?;
+        Ok(Arc::new(LearnedMatcher::new(Arc::new(model), mode, params, geometric.clone())))
+    };
+    let learned_matcher = match args.matcher {
+        MatcherArg::Geometric => None,
+        MatcherArg::Learned => Some(learned(Mode::Learned)?),
+        MatcherArg::Hybrid => Some(learned(Mode::Hybrid)?),
+    };
+    let matcher: Arc<dyn Matcher> = match &learned_matcher {
+        Some(m) => m.clone(),
+        None => Arc::new(geometric.clone()),
     };
     let degrade = args.degrade.as_deref().map(Degrade::parse).transpose().map_err(anyhow::Error::msg)?;
     let dataset = Dataset::open(&args.dataset, &args.pairs)?;
@@ -224,6 +245,9 @@ pub fn run(args: Args) -> Result<()> {
             .collect()
     });
     bar.finish_and_clear();
+    if let Some(e) = learned_matcher.and_then(|m| m.last_error()) {
+        bail!("the learned matcher failed during the run (no hypotheses for those pairs): {e}");
+    }
     let wall_s = started.elapsed().as_secs_f64();
     let summary = summarise(&args, &dataset, filter, &results, degrade, wall_s);
     print_table(&summary);

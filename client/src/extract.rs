@@ -89,6 +89,10 @@ pub fn run(args: Args) -> Result<()> {
     let set = extract_scan(&args.scan, &args.labels, args.label_format, &params)?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
     println!("{} objects from {} ({ms:.1} ms including reading)", set.len(), args.scan.display());
+    println!(
+        "extraction fingerprint {:016x} (give it to `objloc map build --extraction-fingerprint`)",
+        params.fingerprint()
+    );
     for (class, n) in set.class_counts() {
         println!("  {:<14} {n}", class.name());
     }

@@ -116,6 +116,7 @@ impl ObjlocClient {
             fix: Some(fix),
             request_id,
             timestamp_ns: None,
+            extraction_fingerprint: None,
         })
     }
 
@@ -186,5 +187,6 @@ pub fn keyframe_message(k: &objloc_server::service::KeyframeInput) -> pb::Keyfra
         qx: k.q_wxyz[1],
         qy: k.q_wxyz[2],
         qz: k.q_wxyz[3],
+        extraction_fingerprint: k.extraction_fingerprint,
     }
 }

@@ -75,9 +75,13 @@ pub fn parse_lat_lon(s: &str) -> Result<(f64, f64)> {
 
 /// Runs `objloc localize`.
 pub fn run(args: Args) -> Result<()> {
-    let set = match (&args.scan, &args.labels, &args.objects) {
-        (Some(s), Some(l), None) => extract_scan(s, l, LabelFormatArg::Auto, &load_params(None, args.classes)?)?,
-        (None, None, Some(o)) => objloc_core::io::read_frame_csv(o)?,
+    // A scan extracted here has a known fingerprint; a CSV of objects, unknown.
+    let (set, fingerprint) = match (&args.scan, &args.labels, &args.objects) {
+        (Some(s), Some(l), None) => {
+            let params = load_params(None, args.classes)?;
+            (extract_scan(s, l, LabelFormatArg::Auto, &params)?, Some(params.fingerprint()))
+        }
+        (None, None, Some(o)) => (objloc_core::io::read_frame_csv(o)?, None),
         _ => bail!("give --scan and --labels, or --objects"),
     };
     let (lat, lon) = parse_lat_lon(&args.gps)?;
@@ -85,7 +89,8 @@ pub fn run(args: Args) -> Result<()> {
     rt.block_on(async {
         let mut client = ObjlocClient::connect(&args.server, Duration::from_millis(args.deadline_ms)).await?;
         let fix = pb::GpsFix { lat, lon, accuracy_m: args.accuracy_m, heading_deg: None };
-        let req = ObjlocClient::localize_request(&set, args.codec.codec(), fix, "cli".into())?;
+        let mut req = ObjlocClient::localize_request(&set, args.codec.codec(), fix, "cli".into())?;
+        req.extraction_fingerprint = fingerprint;
         let t = Instant::now();
         let a = client.localize(req).await?;
         let r = &a.response;

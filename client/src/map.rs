@@ -40,6 +40,9 @@ struct MapKeyframe {
     lon: f64,
     height_m: f64,
     q_wxyz: [f64; 4],
+    /// Extraction-parameter fingerprint (16 hex digits), when known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    extraction_fingerprint: Option<String>,
     objects: Vec<MapObject>,
 }
 
@@ -67,6 +70,11 @@ pub struct BuildArgs {
     /// Output map file.
     #[arg(short = 'o', long, default_value = "map.jsonl")]
     output: PathBuf,
+    /// Fingerprint (16 hex digits, as `objloc extract` prints it) of the
+    /// extraction parameters that made the frames; recorded in the map so the
+    /// server refuses queries extracted differently. Unknown when absent.
+    #[arg(long)]
+    extraction_fingerprint: Option<String>,
 }
 
 /// Runs `objloc map build`.
@@ -98,6 +106,7 @@ pub fn build(args: BuildArgs) -> Result<()> {
             lon,
             height_m: pos.z,
             q_wxyz: [q.w, q.i, q.j, q.k],
+            extraction_fingerprint: args.extraction_fingerprint.clone(),
             objects: set
                 .objects
                 .iter()
@@ -181,6 +190,12 @@ pub fn upload(args: UploadArgs) -> Result<()> {
             qx,
             qy,
             qz,
+            extraction_fingerprint: k
+                .extraction_fingerprint
+                .as_deref()
+                .map(|f| u64::from_str_radix(f, 16))
+                .transpose()
+                .with_context(|| format!("keyframe {}: extraction_fingerprint is not 16 hex digits", k.id))?,
         });
     }
     if args.batch == 0 {

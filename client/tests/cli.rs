@@ -160,12 +160,48 @@ fn extract_writes_each_format_and_refuses_bad_files() {
 }
 
 #[test]
-fn unavailable_matcher_and_bad_degrade_are_clear_errors() {
+fn the_learned_matchers_run_and_their_missing_parts_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
     let ds = fixtures().join("objects/kitti07");
-    let out = objloc(&["eval", "--dataset", ds.to_str().unwrap(), "--matcher", "learned"]);
+    let ds = ds.to_str().unwrap();
+    // The real ONNX Runtime (scripts/test.sh sets ORT_DYLIB_PATH) on test-split pairs.
+    for matcher in ["learned", "hybrid"] {
+        let j = dir.path().join(format!("{matcher}.json"));
+        let out = objloc(&[
+            "eval",
+            "--dataset",
+            ds,
+            "--pairs",
+            "pairs_test.csv",
+            "--matcher",
+            matcher,
+            "--estimator",
+            "ransac",
+            "--limit",
+            "24",
+            "--json",
+            j.to_str().unwrap(),
+        ]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v = json(&j);
+        assert_eq!(v["matcher"], matcher);
+        assert!(v["rr"]["3d"]["0.5m_5deg"].as_f64().unwrap() >= 90.0, "{matcher}: {v}");
+    }
+    // No runtime library: the message says what to install.
+    let out = Command::new(env!("CARGO_BIN_EXE_objloc"))
+        .args(["eval", "--dataset", ds, "--matcher", "learned", "--limit", "2"])
+        .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
+        .output()
+        .unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("only --matcher geometric"));
-    let out = objloc(&["eval", "--dataset", ds.to_str().unwrap(), "--degrade", "dropout=0.3,noise=1"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/libonnxruntime.so") && err.contains("setup-ort.sh"), "{err}");
+    // No model file: named.
+    let out =
+        objloc(&["eval", "--dataset", ds, "--matcher", "hybrid", "--model", "/nonexistent/m.onnx", "--limit", "2"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/m.onnx"));
+    let out = objloc(&["eval", "--dataset", ds, "--degrade", "dropout=0.3,noise=1"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown degrade key 'noise'"));
 }
 

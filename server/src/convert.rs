@@ -41,6 +41,7 @@ pub fn localize_response(a: &LocalizeAnswer, server_ms: f64) -> pb::LocalizeResp
         request_id: a.request_id.clone(),
         timestamp_ns: a.timestamp_ns,
         keyframes_tried: a.keyframes_tried,
+        used_prior: a.used_prior,
     }
 }
 
@@ -78,6 +79,7 @@ pub fn keyframe_input(k: pb::Keyframe) -> KeyframeInput {
         lon: k.lon,
         height_m: k.height_m,
         q_wxyz: [k.qw, k.qx, k.qy, k.qz],
+        extraction_fingerprint: k.extraction_fingerprint,
     }
 }
 
@@ -106,6 +108,6 @@ pub fn stats(s: &Stats) -> pb::StatsResponse {
         keyframes: s.keyframes,
         bytes: s.bytes,
         label_set_version: u32::from(s.label_set_version),
-        extraction_fingerprint: String::new(),
+        extraction_fingerprint: s.extraction_fingerprint.map(|f| format!("{f:016x}")).unwrap_or_default(),
     }
 }

@@ -137,6 +137,9 @@ impl Demo {
                     lon,
                     height_m: p.z,
                     q_wxyz: [q.w, q.i, q.j, q.k],
+                    // The demo's objects come from the shared data (GOSMatch's
+                    // clustering), not from `objloc extract`: no fingerprint.
+                    extraction_fingerprint: None,
                 }
             })
             .collect()

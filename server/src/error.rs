@@ -20,6 +20,9 @@ pub enum ServiceError {
     /// The set's label set differs from the map's.
     #[error("label set mismatch: {0}")]
     LabelSetMismatch(String),
+    /// The set was extracted with other parameters than the map.
+    #[error("extraction parameters mismatch: {0}")]
+    ExtractionMismatch(String),
     /// Too many requests in flight.
     #[error("overloaded: {0} localisations in flight, retry later")]
     Overloaded(usize),
@@ -50,7 +53,9 @@ impl ServiceError {
             ServiceError::InvalidArgument(_) | ServiceError::TooLarge { .. } => tonic::Status::invalid_argument(msg),
             ServiceError::Unauthenticated(_) => tonic::Status::unauthenticated(msg),
             ServiceError::NotFound(_) => tonic::Status::not_found(msg),
-            ServiceError::LabelSetMismatch(_) => tonic::Status::failed_precondition(msg),
+            ServiceError::LabelSetMismatch(_) | ServiceError::ExtractionMismatch(_) => {
+                tonic::Status::failed_precondition(msg)
+            }
             ServiceError::Overloaded(_) | ServiceError::RateLimited(_) => tonic::Status::resource_exhausted(msg),
             ServiceError::DeadlineExceeded(_) => tonic::Status::deadline_exceeded(msg),
             ServiceError::Store(_) => tonic::Status::internal(msg),
@@ -64,7 +69,7 @@ impl ServiceError {
             ServiceError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ServiceError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
             ServiceError::NotFound(_) => StatusCode::NOT_FOUND,
-            ServiceError::LabelSetMismatch(_) => StatusCode::CONFLICT,
+            ServiceError::LabelSetMismatch(_) | ServiceError::ExtractionMismatch(_) => StatusCode::CONFLICT,
             ServiceError::Overloaded(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::RateLimited(_) => StatusCode::TOO_MANY_REQUESTS,
             ServiceError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
@@ -80,6 +85,7 @@ impl ServiceError {
             ServiceError::Unauthenticated(_) => "unauthenticated",
             ServiceError::NotFound(_) => "not_found",
             ServiceError::LabelSetMismatch(_) => "label_set_mismatch",
+            ServiceError::ExtractionMismatch(_) => "extraction_mismatch",
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::RateLimited(_) => "rate_limited",
             ServiceError::DeadlineExceeded(_) => "deadline_exceeded",

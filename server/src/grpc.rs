@@ -9,7 +9,7 @@ use objloc_proto::v1 as pb;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::convert;
-use crate::service::{client_key, Fix, LocalizeInput, Service};
+use crate::service::{client_key, Fix, LocalizeInput, Prior, Service};
 use crate::tiles::TileKey;
 
 /// The gRPC face of the service.
@@ -32,7 +32,14 @@ fn observe(route: &'static str, start: Instant, ok: bool) {
 }
 
 impl GrpcApi {
-    async fn localize_one(&self, req: pb::LocalizeRequest, client: String) -> Result<pb::LocalizeResponse, Status> {
+    /// One localisation; `prior` is a stream's previous position. Returns the
+    /// answer and the prior it gives the next query of a stream.
+    async fn localize_one(
+        &self,
+        req: pb::LocalizeRequest,
+        client: String,
+        prior: Option<Prior>,
+    ) -> Result<(pb::LocalizeResponse, Option<Prior>), Status> {
         let start = Instant::now();
         let fix = req.fix.ok_or_else(|| Status::invalid_argument("missing fix"))?;
         let payload = req.objects.map(|o| o.payload).unwrap_or_default();
@@ -42,11 +49,13 @@ impl GrpcApi {
             fix: Fix { lat: fix.lat, lon: fix.lon, accuracy_m: fix.accuracy_m, heading_deg: fix.heading_deg },
             request_id: req.request_id,
             timestamp_ns: req.timestamp_ns,
+            extraction_fingerprint: req.extraction_fingerprint,
             decode_ms: start.elapsed().as_secs_f64() * 1e3,
             client,
+            prior,
         };
         let answer = self.service.localize(input).await.map_err(|e| e.to_status())?;
-        Ok(convert::localize_response(&answer, start.elapsed().as_secs_f64() * 1e3))
+        Ok((convert::localize_response(&answer, start.elapsed().as_secs_f64() * 1e3), answer.prior(prior)))
     }
 }
 
@@ -56,7 +65,7 @@ impl pb::localizer_server::Localizer for GrpcApi {
         let start = Instant::now();
         self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
         let client = client_key(bearer(&request).as_deref(), request.remote_addr());
-        let r = self.localize_one(request.into_inner(), client).await;
+        let r = self.localize_one(request.into_inner(), client, None).await.map(|(answer, _)| answer);
         observe("localize", start, r.is_ok());
         r.map(Response::new)
     }
@@ -70,13 +79,21 @@ impl pb::localizer_server::Localizer for GrpcApi {
         self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
         let client = client_key(bearer(&request).as_deref(), request.remote_addr());
         let api = self.clone();
+        // The stream's last localised position; `then` runs one item at a
+        // time, so the lock is never contended.
+        let last = std::sync::Arc::new(std::sync::Mutex::new(None::<Prior>));
         let out = request.into_inner().then(move |item| {
-            let (api, client) = (api.clone(), client.clone());
+            let (api, client, last) = (api.clone(), client.clone(), last.clone());
             async move {
                 let start = Instant::now();
-                let r = api.localize_one(item?, client).await;
+                let prior = *last.lock().expect("prior lock");
+                let r = api.localize_one(item?, client, prior).await;
                 observe("localize_stream", start, r.is_ok());
-                r
+                let (answer, next) = r?;
+                if next.is_some() {
+                    *last.lock().expect("prior lock") = next;
+                }
+                Ok(answer)
             }
         });
         Ok(Response::new(Box::pin(out)))

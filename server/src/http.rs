@@ -47,6 +47,23 @@ fn observe(route: &'static str, start: Instant, status: StatusCode) {
         .record(start.elapsed().as_secs_f64());
 }
 
+/// Runs every request inside a span carrying its request id (the client's
+/// `x-request-id`, else a new one), so each log line of the request names it;
+/// the id is echoed in the response's `x-request-id`.
+async fn request_span(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    use tracing::Instrument as _;
+    let id = crate::service::request_id_or_new(req.headers().get(REQUEST_ID).and_then(|v| v.to_str().ok()));
+    let span = tracing::info_span!("http", method = %req.method(), path = %req.uri().path(), request_id = %id);
+    let mut response = next.run(req).instrument(span).await;
+    if let Ok(v) = header::HeaderValue::from_str(&id) {
+        response.headers_mut().insert(REQUEST_ID, v);
+    }
+    response
+}
+
+/// Header naming a request in logs (both transports).
+pub const REQUEST_ID: &str = "x-request-id";
+
 /// The router.
 pub fn router(state: HttpState) -> Router {
     let limit = state.service.settings().max_request_bytes;
@@ -60,6 +77,7 @@ pub fn router(state: HttpState) -> Router {
         .route("/metrics", get(render_metrics))
         .route("/openapi.json", get(|| async { Json(crate::openapi::document()) }))
         .layer(DefaultBodyLimit::max(limit))
+        .layer(axum::middleware::from_fn(request_span))
         .with_state(state)
 }
 
@@ -85,7 +103,19 @@ pub struct JsonLocalize {
     #[serde(default)]
     request_id: String,
     timestamp_ns: Option<i64>,
+    /// 16 hex digits (see the proto's `extraction_fingerprint`).
+    extraction_fingerprint: Option<String>,
     objects: Vec<JsonObject>,
+}
+
+/// An extraction fingerprint in its text form: 16 hex digits.
+fn parse_fingerprint(text: Option<&str>) -> Result<Option<u64>, ServiceError> {
+    text.map(|t| {
+        u64::from_str_radix(t, 16).map_err(|_| {
+            ServiceError::InvalidArgument(format!("extraction_fingerprint '{t}' is not 16 hexadecimal digits"))
+        })
+    })
+    .transpose()
 }
 
 fn json_set(service: &Service, objects: &[JsonObject]) -> Result<objloc_core::ObjectSet, ServiceError> {
@@ -145,8 +175,10 @@ async fn localize_inner(
             },
             request_id: q.get("request_id").cloned().unwrap_or_default(),
             timestamp_ns: None,
+            extraction_fingerprint: parse_fingerprint(q.get("extraction_fingerprint").map(String::as_str))?,
             decode_ms: start.elapsed().as_secs_f64() * 1e3,
             client,
+            prior: None,
         }
     } else if content_type.starts_with("application/json") {
         let req: JsonLocalize =
@@ -156,8 +188,10 @@ async fn localize_inner(
             fix: Fix { lat: req.lat, lon: req.lon, accuracy_m: req.accuracy_m, heading_deg: req.heading_deg },
             request_id: req.request_id,
             timestamp_ns: req.timestamp_ns,
+            extraction_fingerprint: parse_fingerprint(req.extraction_fingerprint.as_deref())?,
             decode_ms: start.elapsed().as_secs_f64() * 1e3,
             client,
+            prior: None,
         }
     } else {
         return Err(ServiceError::InvalidArgument(format!(
@@ -178,6 +212,8 @@ pub struct JsonKeyframe {
     height_m: f64,
     /// Rotation ENU-from-LiDAR, (w, x, y, z).
     q_wxyz: [f64; 4],
+    /// 16 hex digits (see the proto's `extraction_fingerprint`).
+    extraction_fingerprint: Option<String>,
     objects: Vec<JsonObject>,
 }
 
@@ -207,6 +243,7 @@ async fn upload(State(s): State<HttpState>, headers: HeaderMap, body: Bytes) -> 
                 lon: k.lon,
                 height_m: k.height_m,
                 q_wxyz: k.q_wxyz,
+                extraction_fingerprint: parse_fingerprint(k.extraction_fingerprint.as_deref())?,
             });
         }
         s.service.upload(&actor, kfs).await

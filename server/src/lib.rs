@@ -14,6 +14,7 @@ pub mod service;
 pub mod settings;
 pub mod store;
 pub mod tiles;
+pub mod tls;
 
 use std::future::Future;
 use std::sync::{Arc, OnceLock};
@@ -59,6 +60,10 @@ pub async fn run(
     service: Arc<Service>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
+    let tls = match (&service.settings().tls_cert, &service.settings().tls_key) {
+        (Some(c), Some(k)) => Some(tls::TlsFiles::load(c, k)?),
+        _ => None,
+    };
     let (tx, rx) = tokio::sync::watch::channel(false);
     let api = grpc::GrpcApi { service: Arc::clone(&service) };
     let max = service.settings().max_request_bytes + 4096;
@@ -67,19 +72,45 @@ pub async fn run(
     let (health_reporter, health) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<LocalizerServer<grpc::GrpcApi>>().await;
     health_reporter.set_serving::<MapAdminServer<grpc::GrpcApi>>().await;
-    let grpc_server = tonic::transport::Server::builder()
+    // Server reflection (grpcurl, Postman list and call the services without the .proto).
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(objloc_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(t) = &tls {
+        builder = builder.tls_config(t.grpc())?;
+    }
+    let grpc_server = builder
+        .trace_fn(|req| {
+            // One span per call, named by the caller's x-request-id metadata or a new id.
+            let id = service::request_id_or_new(req.headers().get(http::REQUEST_ID).and_then(|v| v.to_str().ok()));
+            tracing::info_span!("grpc", path = %req.uri().path(), request_id = %id)
+        })
         .add_service(health)
+        .add_service(reflection)
         .add_service(LocalizerServer::new(api.clone()).max_decoding_message_size(max))
         .add_service(MapAdminServer::new(api).max_decoding_message_size(64 << 20))
         .serve_with_incoming_shutdown(nodelay(grpc), async move {
             let _ = grpc_rx.wait_for(|s| *s).await;
         });
     let state = http::HttpState { service, metrics: metrics_handle() };
-    let mut http_rx = rx;
-    let app = http::router(state).into_make_service_with_connect_info::<std::net::SocketAddr>();
-    let http_server = axum::serve(http, app).with_graceful_shutdown(async move {
-        let _ = http_rx.wait_for(|s| *s).await;
-    });
+    let router = http::router(state);
+    let http_server = async move {
+        match tls {
+            Some(t) => tls::serve_https(http, router, t.acceptor()?, rx).await?,
+            None => {
+                let mut http_rx = rx;
+                let app = router.into_make_service_with_connect_info::<std::net::SocketAddr>();
+                axum::serve(http, app)
+                    .with_graceful_shutdown(async move {
+                        let _ = http_rx.wait_for(|s| *s).await;
+                    })
+                    .await?;
+            }
+        }
+        anyhow::Ok(())
+    };
     tokio::spawn(async move {
         shutdown.await;
         let _ = tx.send(true);

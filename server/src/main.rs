@@ -31,6 +31,15 @@ struct Args {
     /// TOML settings file (keys of Settings); flags and env override it.
     #[arg(long, env = "OBJLOC_CONFIG")]
     config: Option<PathBuf>,
+    /// Matcher: geometric, learned or hybrid [default: geometric].
+    #[arg(long, env = "OBJLOC_MATCHER", value_enum)]
+    matcher: Option<objloc_server::settings::MatcherKind>,
+    /// TLS certificate chain (PEM) for gRPC and HTTP; needs --tls-key.
+    #[arg(long, env = "OBJLOC_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM); needs --tls-cert.
+    #[arg(long, env = "OBJLOC_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
     /// Load the bundled demo map (real KITTI 00 keyframes) into the store at start.
     #[arg(long)]
     demo: bool,
@@ -60,6 +69,12 @@ async fn main() -> anyhow::Result<()> {
     }
     if let Some(a) = args.http {
         settings.http_addr = a;
+    }
+    if let Some(m) = args.matcher {
+        settings.matcher = m;
+    }
+    if args.tls_cert.is_some() {
+        (settings.tls_cert, settings.tls_key) = (args.tls_cert, args.tls_key);
     }
     settings.tokens.extend(args.tokens);
     if let Ok(env_tokens) = std::env::var("OBJLOC_TOKENS") {

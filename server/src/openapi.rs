@@ -38,12 +38,15 @@ pub fn document() -> Value {
                     {"name": "lat", "in": "query", "schema": {"type": "number"}, "description": "octet-stream bodies only"},
                     {"name": "lon", "in": "query", "schema": {"type": "number"}},
                     {"name": "accuracy_m", "in": "query", "schema": {"type": "number"}},
-                    {"name": "heading_deg", "in": "query", "schema": {"type": "number"}}],
+                    {"name": "heading_deg", "in": "query", "schema": {"type": "number"}},
+                    {"name": "request_id", "in": "query", "schema": {"type": "string"}},
+                    {"name": "extraction_fingerprint", "in": "query", "schema": {"type": "string"}},
+                    {"name": "x-request-id", "in": "header", "schema": {"type": "string"}, "description": "names the request in the server's logs; echoed"}],
                 "requestBody": {"required": true, "content": {
                     "application/json": {"schema": {"type": "object", "required": ["lat", "lon", "objects"], "additionalProperties": false, "properties": {
                         "lat": {"type": "number"}, "lon": {"type": "number"}, "accuracy_m": {"type": "number", "nullable": true},
                         "heading_deg": {"type": "number", "nullable": true}, "request_id": {"type": "string"},
-                        "timestamp_ns": {"type": "integer", "nullable": true}, "objects": {"type": "array", "items": object}}}},
+                        "timestamp_ns": {"type": "integer", "nullable": true}, "extraction_fingerprint": {"type": "string", "pattern": "^[0-9a-f]{16}$", "nullable": true, "description": "extraction-parameter fingerprint; checked against the map's when both are known (409 extraction_mismatch)"}, "objects": {"type": "array", "items": object}}}},
                     "application/octet-stream": {"schema": {"type": "string", "format": "binary", "description": "encoded object set (core/src/codec)"}}}},
                 "responses": {"200": {"description": "an answer (localised or not)", "content": {"application/json": {"schema": answer}}}}
             }},
@@ -53,6 +56,7 @@ pub fn document() -> Value {
                     "keyframes": {"type": "array", "items": {"type": "object", "required": ["id", "lat", "lon", "height_m", "q_wxyz", "objects"], "additionalProperties": false, "properties": {
                         "id": {"type": "integer"}, "lat": {"type": "number"}, "lon": {"type": "number"}, "height_m": {"type": "number"},
                         "q_wxyz": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4, "description": "rotation ENU-from-LiDAR"},
+                        "extraction_fingerprint": {"type": "string", "pattern": "^[0-9a-f]{16}$", "nullable": true, "description": "extraction-parameter fingerprint; checked against the map's when both are known (409 extraction_mismatch)"},
                         "objects": {"type": "array", "items": object}}}}}}}}},
                 "responses": {"200": {"description": "stored"}}
             }},

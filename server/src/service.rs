@@ -7,12 +7,13 @@ use std::time::Instant;
 
 use nalgebra::{Matrix3, Matrix6, Quaternion, Translation3, UnitQuaternion, Vector3};
 use objloc_core::codec::{decode, encode, Codec, CodecError, CompactParams};
-use objloc_core::registration::{register, GeometricMatcher, PreparedSet, RegistrationParams};
+use objloc_core::registration::{register, GeometricMatcher, Matcher, PreparedSet, RegistrationParams};
 use objloc_core::{Class, Object, ObjectSet, Pose, LABEL_SET_VERSION};
+use objloc_learned::{LearnedMatcher, LearnedModel, LearnedParams, Mode};
 use tokio::sync::Semaphore;
 
 use crate::error::ServiceError;
-use crate::settings::Settings;
+use crate::settings::{MatcherKind, Settings};
 use crate::store::{MapStore, StoredKeyframe, TileStats};
 use crate::tiles::{valid_lat_lon, Enu, TileKey};
 
@@ -44,7 +45,59 @@ pub struct LocalizeInput {
     pub decode_ms: f64,
     /// Who is asking, for rate limits: see [`client_key`].
     pub client: String,
+    /// Fingerprint of the extraction parameters, when the vehicle says.
+    pub extraction_fingerprint: Option<u64>,
+    /// A stream's previous localised position, if any.
+    pub prior: Option<Prior>,
 }
+
+/// Where a stream's previous answer put the vehicle, and how it was moving.
+#[derive(Debug, Clone, Copy)]
+pub struct Prior {
+    /// WGS84 latitude.
+    pub lat: f64,
+    /// WGS84 longitude.
+    pub lon: f64,
+    /// When it was answered (server clock).
+    pub at: Instant,
+    /// The query's own timestamp, when it had one (vehicle clock).
+    pub timestamp_ns: Option<i64>,
+    /// Velocity east, north (m/s) from the stream's last two answers.
+    pub velocity_en: Option<(f64, f64)>,
+}
+
+impl Prior {
+    /// Seconds from this prior to a query stamped `timestamp_ns`: the
+    /// vehicle's clock when both sides have one, else the server's.
+    fn age_s(&self, timestamp_ns: Option<i64>) -> f64 {
+        match (self.timestamp_ns, timestamp_ns) {
+            (Some(a), Some(b)) if b > a => (b - a) as f64 * 1e-9,
+            _ => self.at.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// The prior a new answer at (lat, lon) makes, with the velocity from this one.
+    pub fn next(previous: Option<Prior>, lat: f64, lon: f64, timestamp_ns: Option<i64>) -> Prior {
+        let mut p = Prior { lat, lon, at: Instant::now(), timestamp_ns, velocity_en: None };
+        if let Some(prev) = previous {
+            let dt = prev.age_s(timestamp_ns);
+            if dt > 1e-3 && dt <= PRIOR_MAX_AGE_S {
+                let (e, n) = Enu { lat0: prev.lat, lon0: prev.lon }.to_enu(lat, lon);
+                p.velocity_en = Some((e / dt, n / dt));
+            }
+        }
+        p
+    }
+}
+
+/// A prior older than this is ignored, seconds.
+const PRIOR_MAX_AGE_S: f64 = 5.0;
+/// Position uncertainty of a localised answer, metres.
+const PRIOR_SIGMA_M: f64 = 1.0;
+/// Growth of the prior's uncertainty per second without a velocity (m/s:
+/// urban speeds) and with one (m/s²·s: what braking or turning changes).
+const PRIOR_DRIFT_M_S: f64 = 15.0;
+const PRIOR_DRIFT_WITH_VELOCITY_M_S: f64 = 3.0;
 
 /// The rate-limit key of a request: a fingerprint of its bearer token when it
 /// has one, else the peer address.
@@ -115,6 +168,16 @@ pub struct LocalizeAnswer {
     pub request_id: String,
     /// Echoed.
     pub timestamp_ns: Option<i64>,
+    /// Whether keyframes were searched around a stream's prior.
+    pub used_prior: bool,
+}
+
+impl LocalizeAnswer {
+    /// The prior this answer gives the next query of a stream (`previous`:
+    /// the stream's prior before it), if it localised.
+    pub fn prior(&self, previous: Option<Prior>) -> Option<Prior> {
+        self.localised.then(|| Prior::next(previous, self.lat, self.lon, self.timestamp_ns))
+    }
 }
 
 /// One keyframe of an upload.
@@ -132,6 +195,8 @@ pub struct KeyframeInput {
     pub height_m: f64,
     /// Rotation ENU-from-LiDAR (w, x, y, z).
     pub q_wxyz: [f64; 4],
+    /// Fingerprint of the extraction parameters, when the uploader says.
+    pub extraction_fingerprint: Option<u64>,
 }
 
 /// What an upload did.
@@ -156,6 +221,8 @@ pub struct Stats {
     pub bytes: u64,
     /// The map's label-set version (0: empty map).
     pub label_set_version: u16,
+    /// The map's extraction-parameter fingerprint, once recorded.
+    pub extraction_fingerprint: Option<u64>,
 }
 
 /// A decoded keyframe, ready to register against.
@@ -192,10 +259,23 @@ pub struct Service {
     settings: Settings,
     cache: Mutex<TileCache>,
     in_flight: Arc<Semaphore>,
-    matcher: GeometricMatcher,
+    matcher: Arc<dyn Matcher>,
     params: RegistrationParams,
     buckets: Mutex<HashMap<String, Bucket>>,
 }
+
+/// A request id for logs: the caller's (trimmed to 64 printable characters)
+/// or a new process-unique one.
+pub fn request_id_or_new(given: Option<&str>) -> String {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    match given.map(|g| g.chars().filter(|c| c.is_ascii_graphic()).take(64).collect::<String>()) {
+        Some(g) if !g.is_empty() => g,
+        _ => format!("srv-{:x}-{}", std::process::id(), NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)),
+    }
+}
+
+/// Meta key of the map's extraction-parameter fingerprint (u64, little-endian).
+const FINGERPRINT_KEY: &str = "extraction_fingerprint";
 
 fn ct_eq(a: &[u8], b: &[u8]) -> bool {
     // Constant time in the content; the length of a token is not a secret.
@@ -212,6 +292,18 @@ pub fn heading_deg(t_enu_from_x: &Pose) -> f64 {
     (90.0 - v.y.atan2(v.x).to_degrees()).rem_euclid(360.0)
 }
 
+/// The matcher `kind` names; the learned ones load the bundled model into
+/// ONNX Runtime now, so a missing runtime fails at start with what to install.
+fn build_matcher(kind: MatcherKind) -> Result<Arc<dyn Matcher>, ServiceError> {
+    let mode = match kind {
+        MatcherKind::Geometric => return Ok(Arc::new(GeometricMatcher::default())),
+        MatcherKind::Learned => Mode::Learned,
+        MatcherKind::Hybrid => Mode::Hybrid,
+    };
+    let model = LearnedModel::bundled().map_err(|e| ServiceError::InvalidArgument(format!("matcher: {e}")))?;
+    Ok(Arc::new(LearnedMatcher::new(Arc::new(model), mode, LearnedParams::default(), GeometricMatcher::default())))
+}
+
 impl Service {
     /// A service over `store`.
     ///
@@ -220,15 +312,21 @@ impl Service {
     pub fn new(store: Arc<dyn MapStore>, settings: Settings) -> Result<Service, ServiceError> {
         settings.validate().map_err(ServiceError::InvalidArgument)?;
         let params = RegistrationParams { max_objects: settings.max_objects, ..RegistrationParams::default() };
+        let matcher = build_matcher(settings.matcher)?;
         Ok(Service {
             store,
             in_flight: Arc::new(Semaphore::new(settings.max_in_flight)),
             settings,
             cache: Mutex::new(TileCache::default()),
-            matcher: GeometricMatcher::default(),
+            matcher,
             params,
             buckets: Mutex::new(HashMap::new()),
         })
+    }
+
+    /// The matcher's name (`geometric`, `learned`, `hybrid`).
+    pub fn matcher_name(&self) -> &'static str {
+        self.matcher.name()
     }
 
     /// The settings.
@@ -290,6 +388,22 @@ impl Service {
         }
         b.tokens -= 1.0;
         Ok(())
+    }
+
+    /// The map's extraction-parameter fingerprint, once an upload recorded one.
+    pub fn map_fingerprint(&self) -> Result<Option<u64>, ServiceError> {
+        Ok(self.store.meta(FINGERPRINT_KEY)?.and_then(|v| v.try_into().ok()).map(u64::from_le_bytes))
+    }
+
+    /// Refuses objects extracted with other parameters than the map's (both known).
+    fn check_fingerprint(&self, given: Option<u64>, what: &str) -> Result<(), ServiceError> {
+        match (given, self.map_fingerprint()?) {
+            (Some(g), Some(m)) if g != m => Err(ServiceError::ExtractionMismatch(format!(
+                "{what} was extracted with parameters {g:016x}, the map with {m:016x}: \
+                 extract with the map's parameters or rebuild the map"
+            ))),
+            _ => Ok(()),
+        }
     }
 
     fn map_label_set(&self) -> Result<Option<u16>, ServiceError> {
@@ -379,6 +493,7 @@ impl Service {
     pub async fn localize(self: &Arc<Self>, input: LocalizeInput) -> Result<LocalizeAnswer, ServiceError> {
         Self::check_fix(&input.fix)?;
         self.check_rate(&input.client)?;
+        self.check_fingerprint(input.extraction_fingerprint, "the query")?;
         let start = Instant::now();
         let permit = self
             .in_flight
@@ -387,9 +502,12 @@ impl Service {
             .map_err(|_| ServiceError::Overloaded(self.settings.max_in_flight))?;
         let this = Arc::clone(self);
         let deadline = std::time::Duration::from_millis(self.settings.deadline_ms);
-        // Matching and ICP are CPU work: on the blocking pool, bounded by the semaphore.
+        // Matching and ICP are CPU work: on the blocking pool, bounded by the
+        // semaphore, inside the request's span so its log lines carry the id.
+        let span = tracing::info_span!("localize", client_request_id = %input.request_id);
         let job = tokio::task::spawn_blocking(move || {
             let _permit = permit;
+            let _in = span.enter();
             this.localize_blocking(input)
         });
         let mut answer = match tokio::time::timeout(deadline, job).await {
@@ -406,7 +524,7 @@ impl Service {
         metrics::counter!("objloc_localisations_total", "status" => status).increment(1);
         metrics::histogram!("objloc_register_seconds").record(answer.times.register_ms * 1e-3);
         tracing::debug!(
-            request_id = %answer.request_id,
+            client_request_id = %answer.request_id,
             status,
             reason = answer.reason.as_deref().unwrap_or(""),
             inliers = answer.inliers,
@@ -421,15 +539,41 @@ impl Service {
         let t_lookup = Instant::now();
         let fix = input.fix;
         let radius = fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m) + self.settings.search_margin_m;
-        let here = Enu { lat0: fix.lat, lon0: fix.lon };
+        // A fresh prior (a stream's last localised position, carried forward
+        // by its velocity) is fused with the fix, each weighted by 1/σ²:
+        // keyframes around the prediction are searched too, and all are
+        // ranked by their distance to the fused position.
+        let fix_sigma = fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m);
+        let prior =
+            input.prior.map(|p| (p, p.age_s(input.timestamp_ns))).filter(|(_, age)| *age <= PRIOR_MAX_AGE_S).map(
+                |(p, age)| {
+                    let (ve, vn) = p.velocity_en.unwrap_or((0.0, 0.0));
+                    let drift = if p.velocity_en.is_some() { PRIOR_DRIFT_WITH_VELOCITY_M_S } else { PRIOR_DRIFT_M_S };
+                    let (lat, lon) = Enu { lat0: p.lat, lon0: p.lon }.to_geodetic(ve * age, vn * age);
+                    (lat, lon, PRIOR_SIGMA_M + drift * age)
+                },
+            );
+        let mut areas = vec![(fix.lat, fix.lon, radius)];
+        let mut rank = Enu { lat0: fix.lat, lon0: fix.lon };
+        if let Some((lat, lon, sigma)) = prior {
+            areas.push((lat, lon, 3.0 * sigma + self.settings.search_margin_m));
+            let w = fix_sigma.powi(2) / (fix_sigma.powi(2) + sigma.powi(2)); // weight of the prediction
+            let (e, n) = Enu { lat0: fix.lat, lon0: fix.lon }.to_enu(lat, lon);
+            let (lat0, lon0) = rank.to_geodetic(w * e, w * n);
+            rank = Enu { lat0, lon0 };
+        }
         let mut near: Vec<(f64, TileKey, Arc<Vec<CachedKeyframe>>, usize)> = Vec::new();
-        for tile in TileKey::within(fix.lat, fix.lon, radius) {
-            let kfs = self.cached_tile(tile)?;
-            for (i, k) in kfs.iter().enumerate() {
-                let (e, n) = here.to_enu(k.stored.lat, k.stored.lon);
-                let d = e.hypot(n);
-                if d <= radius {
-                    near.push((d, tile, Arc::clone(&kfs), i));
+        for (lat, lon, r) in areas {
+            let centre = Enu { lat0: lat, lon0: lon };
+            for tile in TileKey::within(lat, lon, r) {
+                let kfs = self.cached_tile(tile)?;
+                for (i, k) in kfs.iter().enumerate() {
+                    let (e, n) = centre.to_enu(k.stored.lat, k.stored.lon);
+                    let seen = near.iter().any(|(_, t, _, j)| *t == tile && *j == i);
+                    if e.hypot(n) <= r && !seen {
+                        let (e, n) = rank.to_enu(k.stored.lat, k.stored.lon);
+                        near.push((e.hypot(n), tile, Arc::clone(&kfs), i));
+                    }
                 }
             }
         }
@@ -439,6 +583,7 @@ impl Service {
             request_id: input.request_id,
             timestamp_ns: input.timestamp_ns,
             times: Times { decode_ms: input.decode_ms, lookup_ms: ms(t_lookup), ..Times::default() },
+            used_prior: prior.is_some(),
             ..LocalizeAnswer::default()
         };
         if near.is_empty() {
@@ -451,7 +596,7 @@ impl Service {
         for (_, tile, kfs, i) in &near {
             let kf = &kfs[*i];
             answer.keyframes_tried += 1;
-            let reg = register(&query, &kf.prepared, &self.matcher, &self.params);
+            let reg = register(&query, &kf.prepared, self.matcher.as_ref(), &self.params);
             let better = best
                 .as_ref()
                 .is_none_or(|(b, _, _)| reg.is_localised() || (!b.is_localised() && reg.inliers > b.inliers));
@@ -547,7 +692,16 @@ impl Service {
             )));
         }
         let mut records = Vec::with_capacity(keyframes.len());
+        // One fingerprint per batch, agreeing with the map's.
+        let batch_fingerprint = keyframes.iter().find_map(|k| k.extraction_fingerprint);
         for (i, k) in keyframes.iter().enumerate() {
+            if k.extraction_fingerprint.is_some_and(|f| Some(f) != batch_fingerprint) {
+                return Err(ServiceError::ExtractionMismatch(format!(
+                    "keyframe {} (#{i}) was extracted with other parameters than the rest of the upload",
+                    k.id
+                )));
+            }
+            self.check_fingerprint(k.extraction_fingerprint, &format!("keyframe {} (#{i})", k.id))?;
             let at = |m: String| ServiceError::InvalidArgument(format!("keyframe {} (#{i}): {m}", k.id));
             if !valid_lat_lon(k.lat, k.lon) || !k.height_m.is_finite() {
                 return Err(at(format!("lat {} lon {} height {} is not a valid position", k.lat, k.lon, k.height_m)));
@@ -573,6 +727,11 @@ impl Service {
         let outcome = tokio::task::spawn_blocking(move || -> Result<_, ServiceError> {
             if store.meta("label_set_version")?.is_none() && !records.is_empty() {
                 store.set_meta("label_set_version", &LABEL_SET_VERSION.to_le_bytes())?;
+            }
+            if let Some(f) = batch_fingerprint.filter(|_| !records.is_empty()) {
+                if store.meta(FINGERPRINT_KEY)?.is_none() {
+                    store.set_meta(FINGERPRINT_KEY, &f.to_le_bytes())?;
+                }
             }
             Ok(store.put(&records)?)
         })
@@ -655,6 +814,7 @@ impl Service {
             keyframes: tiles.iter().map(|t| u64::from(t.keyframes)).sum(),
             bytes: tiles.iter().map(|t| t.bytes).sum(),
             label_set_version: self.map_label_set()?.unwrap_or(0),
+            extraction_fingerprint: self.map_fingerprint()?,
         };
         metrics::gauge!("objloc_store_keyframes").set(s.keyframes as f64);
         metrics::gauge!("objloc_store_bytes").set(s.bytes as f64);

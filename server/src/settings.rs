@@ -42,6 +42,27 @@ pub struct Settings {
     pub rate_limit_per_s: f64,
     /// Burst allowance of the rate limit, requests.
     pub rate_limit_burst: f64,
+    /// Correspondence search: `geometric` (learning-free), `learned` (the
+    /// paper's network on ONNX Runtime) or `hybrid` (learned scores checked by
+    /// the geometric consistency graph).
+    pub matcher: MatcherKind,
+    /// TLS certificate chain (PEM) for both transports; with `tls_key`.
+    pub tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM); with `tls_cert`.
+    pub tls_key: Option<PathBuf>,
+}
+
+/// Which matcher the server localises with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum MatcherKind {
+    /// Signatures + consistency graph + maximum clique.
+    #[default]
+    Geometric,
+    /// The learned network, top-k scores.
+    Learned,
+    /// Learned scores verified by the consistency graph.
+    Hybrid,
 }
 
 impl Default for Settings {
@@ -63,6 +84,9 @@ impl Default for Settings {
             cache_keyframes: 10_000,
             rate_limit_per_s: 0.0,
             rate_limit_burst: 50.0,
+            matcher: MatcherKind::Geometric,
+            tls_cert: None,
+            tls_key: None,
         }
     }
 }
@@ -90,6 +114,9 @@ impl Settings {
         }
         if !(self.rate_limit_per_s >= 0.0 && self.rate_limit_burst >= 1.0) {
             return Err("rate_limit_per_s must be ≥ 0 and rate_limit_burst ≥ 1".into());
+        }
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            return Err("tls_cert and tls_key go together: give both or neither".into());
         }
         if self.tokens.iter().any(|t| t.len() < 8) {
             return Err("tokens must be at least 8 characters".into());

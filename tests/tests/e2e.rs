@@ -2,86 +2,18 @@
 //! sled store, the bundled real KITTI demo map uploaded over gRPC, real
 //! queries localised over gRPC and HTTP and checked against ground truth.
 
-use std::net::SocketAddr;
+mod common;
+
 use std::sync::Arc;
 
-use objloc_client::keyframe_message;
+use common::{pb_keyframes, upload_demo, with_token, Server, TOKEN};
 use objloc_core::codec::{encode, Codec, CompactParams};
 use objloc_core::io::pose_from_row_major;
 use objloc_core::metrics::pose_error;
 use objloc_proto::v1 as pb;
 use objloc_proto::v1::localizer_client::LocalizerClient;
-use objloc_proto::v1::map_admin_client::MapAdminClient;
 use objloc_server::demo::{Demo, DemoQuery};
-use objloc_server::service::Service;
-use objloc_server::settings::Settings;
-use objloc_server::store::SledStore;
 use tonic::transport::Channel;
-
-const TOKEN: &str = "e2e-secret-token";
-
-struct Server {
-    grpc: SocketAddr,
-    http: SocketAddr,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    task: tokio::task::JoinHandle<()>,
-}
-
-impl Server {
-    async fn start(dir: &std::path::Path, tweak: impl FnOnce(&mut Settings)) -> Server {
-        let mut settings = Settings { data_dir: dir.to_owned(), tokens: vec![TOKEN.into()], ..Settings::default() };
-        tweak(&mut settings);
-        let store = SledStore::open(dir).unwrap();
-        let service = Arc::new(Service::new(Arc::new(store), settings).unwrap());
-        let g = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let h = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let (grpc, http) = (g.local_addr().unwrap(), h.local_addr().unwrap());
-        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-        let task = tokio::spawn(async move {
-            objloc_server::run(g, h, service, async move {
-                let _ = rx.await;
-            })
-            .await
-            .unwrap();
-        });
-        Server { grpc, http, stop: Some(tx), task }
-    }
-
-    async fn stop(mut self) {
-        let _ = self.stop.take().unwrap().send(());
-        self.task.await.unwrap();
-    }
-
-    async fn localizer(&self) -> LocalizerClient<Channel> {
-        LocalizerClient::connect(format!("http://{}", self.grpc)).await.unwrap()
-    }
-
-    async fn admin(&self) -> MapAdminClient<Channel> {
-        MapAdminClient::connect(format!("http://{}", self.grpc)).await.unwrap()
-    }
-
-    fn url(&self, path: &str) -> String {
-        format!("http://{}{path}", self.http)
-    }
-}
-
-fn with_token<T>(msg: T, token: &str) -> tonic::Request<T> {
-    let mut r = tonic::Request::new(msg);
-    r.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
-    r
-}
-
-fn pb_keyframes(demo: &Demo) -> Vec<pb::UploadRequest> {
-    demo.keyframes()
-        .chunks(60)
-        .map(|c| pb::UploadRequest { keyframes: c.iter().map(keyframe_message).collect() })
-        .collect()
-}
-
-async fn upload_demo(s: &Server, demo: &Demo) -> pb::UploadResponse {
-    let req = with_token(futures::stream::iter(pb_keyframes(demo)), TOKEN);
-    s.admin().await.upload_keyframes(req).await.unwrap().into_inner()
-}
 
 /// A GPS fix a few metres off the truth (deterministic per query).
 fn fix_of(q: &DemoQuery, i: usize) -> pb::GpsFix {
@@ -97,6 +29,7 @@ fn localize_req(q: &DemoQuery, i: usize, codec: Codec) -> pb::LocalizeRequest {
         fix: Some(fix_of(q, i)),
         request_id: format!("q{}", q.frame),
         timestamp_ns: Some(i as i64),
+        extraction_fingerprint: None,
     }
 }
 
@@ -379,6 +312,29 @@ async fn every_route_of_the_openapi_document_answers() {
             health.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap().into_inner();
         assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32, "{service}");
     }
+    // gRPC server reflection lists our services (what grpcurl asks first).
+    use tonic_reflection::pb::v1::{
+        server_reflection_client::ServerReflectionClient, server_reflection_request, server_reflection_response,
+        ServerReflectionRequest,
+    };
+    let channel = Channel::from_shared(format!("http://{}", s.grpc)).unwrap().connect().await.unwrap();
+    let ask = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(server_reflection_request::MessageRequest::ListServices(String::new())),
+    };
+    let mut answers = ServerReflectionClient::new(channel)
+        .server_reflection_info(futures::stream::iter([ask]))
+        .await
+        .unwrap()
+        .into_inner();
+    let answer = answers.message().await.unwrap().unwrap();
+    let Some(server_reflection_response::MessageResponse::ListServicesResponse(list)) = answer.message_response else {
+        panic!("reflection answered {answer:?}");
+    };
+    let names: Vec<&str> = list.service.iter().map(|s| s.name.as_str()).collect();
+    for service in ["objloc.v1.Localizer", "objloc.v1.MapAdmin", "grpc.health.v1.Health"] {
+        assert!(names.contains(&service), "{service} not in {names:?}");
+    }
     s.stop().await;
 }
 
@@ -442,5 +398,99 @@ async fn clients_over_their_rate_are_refused_quickly() {
         .unwrap();
     assert_eq!(r.status(), 429);
     assert!(r.text().await.unwrap().contains("rate_limited"));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_map_records_its_extraction_fingerprint_and_refuses_other_extractions() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = Demo::load();
+    let s = Server::start(dir.path(), |_| {}).await;
+    let (ours, theirs) = (0x0123_4567_89ab_cdef_u64, 0xfeed_0000_0000_0001_u64);
+    let mut reqs = pb_keyframes(&demo);
+    for k in reqs.iter_mut().flat_map(|r| r.keyframes.iter_mut()) {
+        k.extraction_fingerprint = Some(ours);
+    }
+    let mut admin = s.admin().await;
+    admin.upload_keyframes(with_token(futures::stream::iter(reqs), TOKEN)).await.unwrap();
+    let stats = admin.stats(pb::StatsRequest {}).await.unwrap().into_inner();
+    assert_eq!(stats.extraction_fingerprint, "0123456789abcdef");
+
+    // A keyframe extracted otherwise is refused and nothing changes.
+    let mut other = pb_keyframes(&demo).remove(0);
+    other.keyframes.truncate(1);
+    other.keyframes[0].id = 999_999;
+    other.keyframes[0].extraction_fingerprint = Some(theirs);
+    let err = admin.upload_keyframes(with_token(futures::stream::iter([other]), TOKEN)).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::FailedPrecondition, "{err}");
+    assert!(err.message().contains("feed000000000001") && err.message().contains("0123456789abcdef"), "{err}");
+    assert_eq!(admin.stats(pb::StatsRequest {}).await.unwrap().into_inner().keyframes, stats.keyframes);
+
+    // Queries: the map's fingerprint or none are served; another is refused, over gRPC and HTTP.
+    let q = &demo.queries[0];
+    let mut localizer = s.localizer().await;
+    for (fp, ok) in [(Some(ours), true), (None, true), (Some(theirs), false)] {
+        let mut req = localize_req(q, 0, Codec::Compact(CompactParams::default()));
+        req.extraction_fingerprint = fp;
+        let r = localizer.localize(req).await;
+        assert_eq!(r.is_ok(), ok, "{fp:?}: {r:?}");
+        if let Err(e) = r {
+            assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        }
+    }
+    let body = encode(&q.objects, Codec::Compact(CompactParams::default())).unwrap();
+    let url = s.url(&format!("/v1/localize?lat={}&lon={}&extraction_fingerprint={theirs:016x}", q.lat, q.lon));
+    let r = reqwest::Client::new()
+        .post(url)
+        .header("content-type", "application/octet-stream")
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    assert_eq!(r.json::<serde_json::Value>().await.unwrap()["error"], "extraction_mismatch");
+    s.stop().await;
+}
+
+/// With a biased GPS (15 m off, as in an urban canyon) and one keyframe tried
+/// per query, a stream that ranks keyframes around its previous answers
+/// localises more of the second drive than independent calls do.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_uses_its_previous_pose_as_a_prior() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = Demo::load();
+    let s = Server::start(dir.path(), |st| st.max_keyframes_tried = 1).await;
+    upload_demo(&s, &demo).await;
+    let biased = |i: usize, q: &DemoQuery| {
+        let mut r = localize_req(q, i, Codec::Compact(CompactParams::default()));
+        let (lat, lon) = objloc_server::tiles::Enu { lat0: q.lat, lon0: q.lon }.to_geodetic(12.0, -9.0);
+        r.fix = Some(pb::GpsFix { lat, lon, accuracy_m: Some(20.0), heading_deg: None });
+        r.timestamp_ns = Some(i64::from(q.frame) * 100_000_000); // KITTI's 10 Hz
+        r
+    };
+    let good = |r: &pb::LocalizeResponse, q: &DemoQuery| {
+        r.status == pb::localize_response::Status::Localised as i32 && {
+            let (dxy, dyaw) = check(&demo, q, &r.t_keyframe_from_vehicle, r.keyframe);
+            dxy < 0.5 && dyaw < 2.0
+        }
+    };
+    let mut localizer = s.localizer().await;
+    let mut unary = 0;
+    for (i, q) in demo.queries.iter().enumerate() {
+        let r = localizer.localize(biased(i, q)).await.unwrap().into_inner();
+        assert!(!r.used_prior);
+        unary += usize::from(good(&r, q));
+    }
+    let reqs: Vec<_> = demo.queries.iter().enumerate().map(|(i, q)| biased(i, q)).collect();
+    let mut answers = localizer.localize_stream(futures::stream::iter(reqs)).await.unwrap().into_inner();
+    let (mut streamed, mut with_prior, mut n) = (0, 0, 0);
+    while let Some(r) = answers.message().await.unwrap() {
+        streamed += usize::from(good(&r, &demo.queries[n]));
+        with_prior += usize::from(r.used_prior);
+        n += 1;
+    }
+    println!("biased GPS, 1 keyframe tried: unary {unary}/{n}, stream {streamed}/{n} ({with_prior} with a prior)");
+    assert!(with_prior > n / 2, "{with_prior}/{n} answers used a prior");
+    assert!(streamed > unary, "stream {streamed} vs unary {unary}");
     s.stop().await;
 }

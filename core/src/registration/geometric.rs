@@ -71,7 +71,7 @@ impl GeometricMatcher {
     }
 
     /// Same-class candidates, best signature matches first per query object.
-    fn candidates(&self, q: &PreparedSet, m: &PreparedSet) -> Vec<Correspondence> {
+    pub fn candidates(&self, q: &PreparedSet, m: &PreparedSet) -> Vec<Correspondence> {
         let p = &self.params;
         let mut all = Vec::new();
         for i in 0..q.len() {
@@ -121,6 +121,15 @@ impl Matcher for GeometricMatcher {
 
     fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Matches {
         let candidates = self.candidates(query, map);
+        self.hypotheses_from(query, map, &candidates)
+    }
+}
+
+impl GeometricMatcher {
+    /// Pose hypotheses from given candidate correspondences: the consistency
+    /// graph and clique search of this matcher over candidates proposed by
+    /// anyone (the hybrid matcher passes the learned network's best scores).
+    pub fn hypotheses_from(&self, query: &PreparedSet, map: &PreparedSet, candidates: &[Correspondence]) -> Matches {
         let n = candidates.len();
         let mut g = BitGraph::new(n);
         for a in 0..n {

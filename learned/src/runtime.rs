@@ -1,0 +1,89 @@
+//! Finding and loading the ONNX Runtime shared library (ort `load-dynamic`).
+//!
+//! The library comes from the `onnxruntime` wheel on PyPI, which ships
+//! `onnxruntime/capi/libonnxruntime.so.<version>`; `scripts/setup-ort.sh`
+//! installs it into `.ort/venv`. Looked up, in order: `$ORT_DYLIB_PATH`;
+//! `.ort/venv` in the working directory or above the running executable
+//! (a `target/…/objloc` inside the repository); the `python3` on `PATH`.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use crate::LearnedError;
+
+/// The ONNX Runtime release the model was exported and tested with.
+pub const ORT_VERSION: &str = "1.32.0";
+
+/// What a user is told to do when the library is missing.
+pub fn install_hint() -> String {
+    format!(
+        "install it with `./scripts/setup-ort.sh` (pip install onnxruntime=={ORT_VERSION} into .ort/venv) \
+         or point ORT_DYLIB_PATH at libonnxruntime.so"
+    )
+}
+
+/// The ONNX Runtime library this process would load.
+pub fn find_library() -> Result<PathBuf, LearnedError> {
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
+        let p = PathBuf::from(p);
+        return if p.is_file() {
+            Ok(p)
+        } else {
+            Err(LearnedError::Runtime(format!("ORT_DYLIB_PATH={} is not a file; {}", p.display(), install_hint())))
+        };
+    }
+    let mut roots: Vec<PathBuf> = std::env::current_dir().into_iter().collect();
+    if let Ok(exe) = std::env::current_exe() {
+        roots.extend(exe.ancestors().skip(1).map(Path::to_path_buf));
+    }
+    for root in roots {
+        let lib = root.join(".ort").join("venv").join("lib");
+        if let Some(found) = std::fs::read_dir(&lib).ok().and_then(|rd| {
+            rd.flatten().find_map(|py| capi_library(&py.path().join("site-packages").join("onnxruntime")))
+        }) {
+            return Ok(found);
+        }
+    }
+    if let Some(found) = python_onnxruntime_dir().and_then(|d| capi_library(&d)) {
+        return Ok(found);
+    }
+    Err(LearnedError::Runtime(format!(
+        "the ONNX Runtime library (libonnxruntime.so) was not found; {}",
+        install_hint()
+    )))
+}
+
+/// `onnxruntime/capi/libonnxruntime.so.*` under a package folder.
+fn capi_library(package: &Path) -> Option<PathBuf> {
+    let mut found: Vec<PathBuf> = std::fs::read_dir(package.join("capi"))
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("libonnxruntime.so")))
+        .collect();
+    found.sort();
+    found.pop()
+}
+
+fn python_onnxruntime_dir() -> Option<PathBuf> {
+    let out = std::process::Command::new("python3")
+        .args(["-c", "import onnxruntime, os; print(os.path.dirname(onnxruntime.__file__))"])
+        .stderr(std::process::Stdio::null())
+        .output()
+        .ok()?;
+    out.status.success().then(|| PathBuf::from(String::from_utf8_lossy(&out.stdout).trim()))
+}
+
+/// Loads ONNX Runtime once per process and returns its environment (ort
+/// allows one; it panics on a library it cannot load, so the file is
+/// checked first). The environment lives as long as the process.
+pub fn init() -> Result<&'static ort::environment::Environment, LearnedError> {
+    static ENV: OnceLock<Result<ort::environment::Environment, String>> = OnceLock::new();
+    let r = ENV.get_or_init(|| {
+        let path = find_library().map_err(|e| e.to_string())?;
+        let builder =
+            ort::init_from(&path).map_err(|e| format!("loading {}: {e}; {}", path.display(), install_hint()))?;
+        builder.with_name("objloc").build().map_err(|e| format!("starting ONNX Runtime from {}: {e}", path.display()))
+    });
+    r.as_ref().map_err(|e| LearnedError::Runtime(e.clone()))
+}

@@ -1,0 +1,129 @@
+//! Optional TLS for both transports (rustls with the ring provider), for
+//! vehicles on public networks: a PEM certificate chain and private key
+//! named in the settings (`tls_cert`, `tls_key`). gRPC gets it from tonic;
+//! HTTP is served by our own accept loop over tokio-rustls + hyper, with the
+//! same graceful shutdown and peer address as the plain server.
+
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{bail, Context};
+use axum::extract::ConnectInfo;
+use axum::Router;
+use hyper_util::rt::{TokioExecutor, TokioIo};
+use tokio::net::TcpListener;
+use tokio_rustls::rustls;
+use tokio_rustls::rustls::pki_types::pem::PemObject;
+use tokio_rustls::rustls::pki_types::{CertificateDer, PrivateKeyDer};
+use tokio_rustls::TlsAcceptor;
+
+/// A certificate chain and its key, read and checked.
+#[derive(Clone)]
+pub struct TlsFiles {
+    cert_pem: Vec<u8>,
+    key_pem: Vec<u8>,
+}
+
+impl TlsFiles {
+    /// Reads and checks `cert` (PEM chain) and `key` (PEM private key).
+    ///
+    /// # Errors
+    /// A file that cannot be read, holds no certificate / key, or a key that
+    /// does not fit the certificate — each naming the file.
+    pub fn load(cert: &Path, key: &Path) -> anyhow::Result<TlsFiles> {
+        let cert_pem = std::fs::read(cert).with_context(|| format!("TLS certificate {}", cert.display()))?;
+        let key_pem = std::fs::read(key).with_context(|| format!("TLS key {}", key.display()))?;
+        let files = TlsFiles { cert_pem, key_pem };
+        let chain = files.chain().with_context(|| format!("TLS certificate {}", cert.display()))?;
+        if chain.is_empty() {
+            bail!("TLS certificate {}: no PEM certificate in it", cert.display());
+        }
+        PrivateKeyDer::from_pem_slice(&files.key_pem)
+            .with_context(|| format!("TLS key {}: no PEM private key in it", key.display()))?;
+        files.server_config().with_context(|| format!("TLS key {} does not fit {}", key.display(), cert.display()))?;
+        Ok(files)
+    }
+
+    fn chain(&self) -> Result<Vec<CertificateDer<'static>>, rustls::pki_types::pem::Error> {
+        CertificateDer::pem_slice_iter(&self.cert_pem).collect()
+    }
+
+    fn server_config(&self) -> anyhow::Result<rustls::ServerConfig> {
+        let key = PrivateKeyDer::from_pem_slice(&self.key_pem)?;
+        // ring, as tonic's `tls-ring` uses; rustls marks it deprecated as it has
+        // no post-quantum key exchange (aws-lc-rs would need a C toolchain build).
+        #[allow(deprecated)]
+        let provider = Arc::new(rustls::crypto::ring::default_provider());
+        let mut config = rustls::ServerConfig::builder_with_provider(provider)
+            .with_safe_default_protocol_versions()?
+            .with_no_client_auth()
+            .with_single_cert(self.chain()?, key)?;
+        config.alpn_protocols = vec![b"h2".to_vec(), b"http/1.1".to_vec()];
+        Ok(config)
+    }
+
+    /// tonic's server TLS settings.
+    pub fn grpc(&self) -> tonic::transport::ServerTlsConfig {
+        tonic::transport::ServerTlsConfig::new()
+            .identity(tonic::transport::Identity::from_pem(&self.cert_pem, &self.key_pem))
+    }
+
+    /// The acceptor of the HTTPS loop.
+    ///
+    /// # Errors
+    /// Invalid files (checked by [`TlsFiles::load`] already).
+    pub fn acceptor(&self) -> anyhow::Result<TlsAcceptor> {
+        Ok(TlsAcceptor::from(Arc::new(self.server_config()?)))
+    }
+}
+
+/// Serves `app` over TLS on `listener` until `shutdown` turns true, then
+/// stops accepting and lets open connections finish their requests.
+pub async fn serve_https(
+    listener: TcpListener,
+    app: Router,
+    acceptor: TlsAcceptor,
+    mut shutdown: tokio::sync::watch::Receiver<bool>,
+) -> std::io::Result<()> {
+    let mut connections = tokio::task::JoinSet::new();
+    loop {
+        let (tcp, peer) = tokio::select! {
+            _ = async { shutdown.wait_for(|s| *s).await.is_ok() } => break,
+            accepted = listener.accept() => match accepted {
+                Ok(a) => a,
+                Err(e) => {
+                    tracing::warn!(error = %e, "accept failed");
+                    continue;
+                }
+            },
+        };
+        let _ = tcp.set_nodelay(true);
+        let (acceptor, app, mut stop) = (acceptor.clone(), app.clone(), shutdown.clone());
+        connections.spawn(async move {
+            let tls = match acceptor.accept(tcp).await {
+                Ok(t) => t,
+                Err(e) => {
+                    tracing::debug!(%peer, error = %e, "TLS handshake failed");
+                    return;
+                }
+            };
+            let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
+                req.extensions_mut().insert(ConnectInfo::<SocketAddr>(peer));
+                tower::ServiceExt::oneshot(app.clone(), req.map(axum::body::Body::new))
+            });
+            let builder = hyper_util::server::conn::auto::Builder::new(TokioExecutor::new());
+            let conn = builder.serve_connection_with_upgrades(TokioIo::new(tls), service);
+            tokio::pin!(conn);
+            tokio::select! {
+                _ = conn.as_mut() => {}
+                _ = async { stop.wait_for(|s| *s).await.is_ok() } => {
+                    conn.as_mut().graceful_shutdown();
+                    let _ = conn.await;
+                }
+            }
+        });
+    }
+    while connections.join_next().await.is_some() {}
+    Ok(())
+}
