@@ -5,11 +5,15 @@
 #      queries localised over gRPC (GPS fix = truth + 3 m noise, no heading),
 #      each scored against the refined ground truth; map/estimate plot.
 #   2. the bandwidth table (wire13 vs compact vs a raw scan),
-#   3. registration recall on the bundled kitti07 / kitti00 pairs, with CDF plots.
+#   3. registration recall on the bundled kitti07 / kitti00 pairs, with CDF plots,
+#   4. the learned matcher (ONNX Runtime) beside the geometric one on the
+#      fixtures' share of the test split (places the network never saw).
 # Outputs (JSON, PNG) go to ./out/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release --locked -p objloc-client -p objloc-server
+ORT_DYLIB_PATH="$(./scripts/setup-ort.sh)"   # the onnxruntime wheel from PyPI (learned matcher)
+export ORT_DYLIB_PATH
 bin=target/release/objloc
 fx=tests/fixtures
 mkdir -p out
@@ -25,5 +29,14 @@ for set in "kitti07 pairs.csv" "kitti00 pairs_near.csv" "kitti00 pairs_far.csv";
   echo; echo "## Registration: $ds/$pairs (random yaw per query)"
   $bin eval --dataset $fx/objects/$ds --pairs "$pairs" --threads 2 \
     --json "out/eval_${ds}_${pairs%.csv}.json" --plot "out/eval_${ds}_${pairs%.csv}.png"
+done
+for set in "kitti07 pairs_test.csv" "kitti00 pairs_far_test.csv"; do
+  read -r ds pairs <<<"$set"
+  for m in "geometric svd" "learned ransac" "hybrid ransac"; do
+    read -r matcher estimator <<<"$m"
+    echo; echo "## Test split: $ds/$pairs, matcher $matcher ($estimator)"
+    $bin eval --dataset $fx/objects/$ds --pairs "$pairs" --matcher "$matcher" --estimator "$estimator" --threads 2 \
+      --json "out/eval_${ds}_${pairs%.csv}_${matcher}.json"
+  done
 done
 echo; echo "results in out/ (JSON + PNG)"

@@ -1,13 +1,18 @@
 #!/usr/bin/env bash
 # Installs ONNX Runtime's shared library for the learned matcher: the
-# `onnxruntime` wheel from PyPI (it ships capi/libonnxruntime.so.*) in a
-# virtualenv at .ort/venv, where objloc-learned looks for it. Idempotent.
+# `onnxruntime` wheel from PyPI (it ships capi/libonnxruntime.so.*), unpacked
+# with pip into .ort/pkgs (no virtualenv, no dependencies: only the library is
+# used, by objloc-learned through ort's load-dynamic). Idempotent.
 # Prints the library path (export it as ORT_DYLIB_PATH to use it elsewhere).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ORT_VERSION=1.32.0
-if ! .ort/venv/bin/python -c "import onnxruntime as o; assert o.__version__ == '$ORT_VERSION'" 2>/dev/null; then
-  python3 -m venv .ort/venv
-  .ort/venv/bin/pip install --quiet --disable-pip-version-check "onnxruntime==$ORT_VERSION"
+target=.ort/pkgs
+find_lib() { ls "$target"/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | sort | tail -n 1; }
+if [ ! -f "$target/onnxruntime-$ORT_VERSION.dist-info/METADATA" ] || [ -z "$(find_lib)" ]; then
+  rm -rf "$target"
+  PIP_ROOT_USER_ACTION=ignore python3 -m pip install --quiet --disable-pip-version-check --no-deps --target "$target" "onnxruntime==$ORT_VERSION" >&2
 fi
-.ort/venv/bin/python -c "import onnxruntime, glob, os; print(sorted(glob.glob(os.path.join(os.path.dirname(onnxruntime.__file__), 'capi', 'libonnxruntime.so.*')))[-1])"
+lib=$(find_lib)
+[ -n "$lib" ] || { echo "onnxruntime $ORT_VERSION installed no libonnxruntime.so under $target" >&2; exit 1; }
+echo "$PWD/$lib"

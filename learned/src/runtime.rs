@@ -2,8 +2,8 @@
 //!
 //! The library comes from the `onnxruntime` wheel on PyPI, which ships
 //! `onnxruntime/capi/libonnxruntime.so.<version>`; `scripts/setup-ort.sh`
-//! installs it into `.ort/venv`. Looked up, in order: `$ORT_DYLIB_PATH`;
-//! `.ort/venv` in the working directory or above the running executable
+//! unpacks it into `.ort/pkgs`. Looked up, in order: `$ORT_DYLIB_PATH`;
+//! `.ort/pkgs` in the working directory or above the running executable
 //! (a `target/…/objloc` inside the repository); the `python3` on `PATH`.
 
 use std::path::{Path, PathBuf};
@@ -17,7 +17,7 @@ pub const ORT_VERSION: &str = "1.32.0";
 /// What a user is told to do when the library is missing.
 pub fn install_hint() -> String {
     format!(
-        "install it with `./scripts/setup-ort.sh` (pip install onnxruntime=={ORT_VERSION} into .ort/venv) \
+        "install it with `./scripts/setup-ort.sh` (pip install onnxruntime=={ORT_VERSION} into .ort/pkgs) \
          or point ORT_DYLIB_PATH at libonnxruntime.so"
     )
 }
@@ -37,10 +37,7 @@ pub fn find_library() -> Result<PathBuf, LearnedError> {
         roots.extend(exe.ancestors().skip(1).map(Path::to_path_buf));
     }
     for root in roots {
-        let lib = root.join(".ort").join("venv").join("lib");
-        if let Some(found) = std::fs::read_dir(&lib).ok().and_then(|rd| {
-            rd.flatten().find_map(|py| capi_library(&py.path().join("site-packages").join("onnxruntime")))
-        }) {
+        if let Some(found) = capi_library(&root.join(".ort").join("pkgs").join("onnxruntime")) {
             return Ok(found);
         }
     }
