@@ -19,11 +19,16 @@ pub struct LearnedParams {
     pub top_k_ransac: usize,
     /// Best-scored correspondences the hybrid passes to the consistency graph.
     pub hybrid_candidates: usize,
+    /// Rank mutual best matches (each the other's highest same-class score)
+    /// before the rest, instead of by score alone. On by default: chosen on
+    /// the validation pairs (training side), +3 points at 0.5 m/5° on the
+    /// 2–10 m and 10–20 m ones with RANSAC, never worse.
+    pub mutual_first: bool,
 }
 
 impl Default for LearnedParams {
     fn default() -> Self {
-        LearnedParams { top_k_svd: 15, top_k_ransac: 60, hybrid_candidates: 48 }
+        LearnedParams { top_k_svd: 15, top_k_ransac: 60, hybrid_candidates: 48, mutual_first: true }
     }
 }
 
@@ -59,13 +64,23 @@ impl LearnedMatcher {
 
     /// Same-class correspondences, best score first (ties by index).
     pub fn ranked(&self, query: &PreparedSet, map: &PreparedSet, scores: &Scores) -> Vec<Correspondence> {
-        let mut all: Vec<Correspondence> = (0..query.len())
+        let all: Vec<Correspondence> = (0..query.len())
             .flat_map(|i| (0..map.len()).map(move |j| (i, j)))
             .filter(|&(i, j)| query.classes[i] == map.classes[j])
             .map(|(i, j)| Correspondence { query: i as u32, map: j as u32, score: scores.get(i, j) })
             .collect();
-        all.sort_by(|a, b| b.score.total_cmp(&a.score).then((a.query, a.map).cmp(&(b.query, b.map))));
-        all
+        let mutual = |c: &Correspondence| {
+            let best_of_row = all.iter().filter(|o| o.query == c.query).all(|o| o.score <= c.score);
+            let best_of_col = all.iter().filter(|o| o.map == c.map).all(|o| o.score <= c.score);
+            self.params.mutual_first && best_of_row && best_of_col
+        };
+        let flags: Vec<bool> = all.iter().map(mutual).collect();
+        let mut order: Vec<usize> = (0..all.len()).collect();
+        order.sort_by(|&a, &b| {
+            let (x, y) = (&all[a], &all[b]);
+            flags[b].cmp(&flags[a]).then(y.score.total_cmp(&x.score)).then((x.query, x.map).cmp(&(y.query, y.map)))
+        });
+        order.into_iter().map(|i| all[i]).collect()
     }
 }
 

@@ -108,7 +108,7 @@ async fn main() -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("loading the demo map: {e}"))?;
         tracing::info!(stored = o.stored, unchanged = o.unchanged, "demo map loaded (KITTI 00, first drive)");
     }
-    tracing::info!(grpc = %grpc.local_addr()?, http = %http.local_addr()?, data = %settings.data_dir.display(), "objloc-server listening");
+    tracing::info!(grpc = %grpc.local_addr()?, http = %http.local_addr()?, data = %settings.data_dir.display(), matcher = ?settings.matcher, tls = settings.tls_cert.is_some(), "objloc-server listening");
     objloc_server::run(grpc, http, service, shutdown_signal()).await?;
     tracing::info!("stopped; store flushed");
     Ok(())

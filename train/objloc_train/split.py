@@ -1,5 +1,6 @@
-"""Writes the test side of the place-disjoint split as pair files that
-`objloc eval --pairs` reads (train/split/*.csv; rules in data.py).
+"""Writes the test side of the place-disjoint split, and the validation pairs
+held out of training, as pair files that `objloc eval --pairs` reads
+(train/split/*_{test,val}.csv; rules in data.py).
 
     python -m objloc_train.split --shared ../../shared/data --out split --fixtures ../tests/fixtures/objects
 
@@ -31,6 +32,10 @@ def main(argv=None):
             side = pair_side(ds, s, q, sides)
             if side:
                 kept[side].append(line)
+        # Validation = every 10th training pair (train.hold_out): for choosing
+        # settings without looking at the test side.
+        with open(os.path.join(args.out, f"{ds}_{name}_val.csv"), "w") as f:
+            f.write("\n".join([header] + kept["train"][::10]) + "\n")
         path = os.path.join(args.out, f"{ds}_{name}_test.csv")
         with open(path, "w") as f:
             f.write("\n".join([header] + kept["test"]) + "\n")
