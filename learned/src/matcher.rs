@@ -69,12 +69,18 @@ impl LearnedMatcher {
             .filter(|&(i, j)| query.classes[i] == map.classes[j])
             .map(|(i, j)| Correspondence { query: i as u32, map: j as u32, score: scores.get(i, j) })
             .collect();
-        let mutual = |c: &Correspondence| {
-            let best_of_row = all.iter().filter(|o| o.query == c.query).all(|o| o.score <= c.score);
-            let best_of_col = all.iter().filter(|o| o.map == c.map).all(|o| o.score <= c.score);
-            self.params.mutual_first && best_of_row && best_of_col
-        };
-        let flags: Vec<bool> = all.iter().map(mutual).collect();
+        // Each query object's and each map object's best same-class score.
+        let (mut row_best, mut col_best) = (vec![f32::MIN; query.len()], vec![f32::MIN; map.len()]);
+        for c in &all {
+            row_best[c.query as usize] = row_best[c.query as usize].max(c.score);
+            col_best[c.map as usize] = col_best[c.map as usize].max(c.score);
+        }
+        let flags: Vec<bool> = all
+            .iter()
+            .map(|c| {
+                self.params.mutual_first && c.score >= row_best[c.query as usize] && c.score >= col_best[c.map as usize]
+            })
+            .collect();
         let mut order: Vec<usize> = (0..all.len()).collect();
         order.sort_by(|&a, &b| {
             let (x, y) = (&all[a], &all[b]);

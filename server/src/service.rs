@@ -397,8 +397,9 @@ impl Service {
 
     /// Refuses objects extracted with other parameters than the map's (both known).
     fn check_fingerprint(&self, given: Option<u64>, what: &str) -> Result<(), ServiceError> {
-        match (given, self.map_fingerprint()?) {
-            (Some(g), Some(m)) if g != m => Err(ServiceError::ExtractionMismatch(format!(
+        let Some(g) = given else { return Ok(()) }; // unknown: nothing to check, no store read
+        match self.map_fingerprint()? {
+            Some(m) if g != m => Err(ServiceError::ExtractionMismatch(format!(
                 "{what} was extracted with parameters {g:016x}, the map with {m:016x}: \
                  extract with the map's parameters or rebuild the map"
             ))),
