@@ -494,3 +494,30 @@ async fn a_stream_uses_its_previous_pose_as_a_prior() {
     assert!(streamed > unary, "stream {streamed} vs unary {unary}");
     s.stop().await;
 }
+
+/// The server localises with the learned network too (ONNX Runtime in the
+/// server process; `scripts/test.sh` installs the library).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_server_localises_with_the_learned_and_hybrid_matchers() {
+    use objloc_server::settings::MatcherKind;
+    let demo = Demo::load();
+    for kind in [MatcherKind::Learned, MatcherKind::Hybrid] {
+        let dir = tempfile::tempdir().unwrap();
+        let s = Server::start(dir.path(), |st| st.matcher = kind).await;
+        upload_demo(&s, &demo).await;
+        let mut localizer = s.localizer().await;
+        let (mut good, mut n) = (0, 0);
+        for (i, q) in demo.queries.iter().enumerate().step_by(6) {
+            let r = localizer.localize(localize_req(q, i, Codec::Compact(CompactParams::default()))).await.unwrap();
+            let r = r.into_inner();
+            n += 1;
+            if r.status == pb::localize_response::Status::Localised as i32 {
+                let (dxy, dyaw) = check(&demo, q, &r.t_keyframe_from_vehicle, r.keyframe);
+                good += usize::from(dxy < 0.5 && dyaw < 2.0);
+            }
+        }
+        println!("{kind:?}: {good}/{n} demo queries within 0.5 m / 2°");
+        assert!(good * 10 >= n * 8, "{kind:?}: {good}/{n}");
+        s.stop().await;
+    }
+}
