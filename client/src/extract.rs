@@ -90,8 +90,8 @@ pub fn run(args: Args) -> Result<()> {
     let ms = t.elapsed().as_secs_f64() * 1e3;
     println!("{} objects from {} ({ms:.1} ms including reading)", set.len(), args.scan.display());
     println!(
-        "extraction fingerprint {:016x} (give it to `objloc map build --extraction-fingerprint`)",
-        params.fingerprint()
+        "extraction fingerprint {} (give it to `objloc map build --extraction-fingerprint`)",
+        ExtractParams::fingerprint_text(params.fingerprint())
     );
     for (class, n) in set.class_counts() {
         println!("  {:<14} {n}", class.name());

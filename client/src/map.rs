@@ -15,6 +15,7 @@ use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use objloc_client::ObjlocClient;
 use objloc_core::codec::{encode, Codec, CompactParams};
+use objloc_core::extract::ExtractParams;
 use objloc_core::io::{kitti_enu_from_lidar, read_calib_tr, read_poses, Dataset};
 use objloc_core::{Class, Object, ObjectSet};
 use objloc_proto::v1 as pb;
@@ -193,9 +194,9 @@ pub fn upload(args: UploadArgs) -> Result<()> {
             extraction_fingerprint: k
                 .extraction_fingerprint
                 .as_deref()
-                .map(|f| u64::from_str_radix(f, 16))
+                .map(ExtractParams::parse_fingerprint)
                 .transpose()
-                .with_context(|| format!("keyframe {}: extraction_fingerprint is not 16 hex digits", k.id))?,
+                .map_err(|e| anyhow::anyhow!("keyframe {}: {e}", k.id))?,
         });
     }
     if args.batch == 0 {

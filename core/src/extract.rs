@@ -93,6 +93,20 @@ impl ExtractParams {
         crate::hash::fnv1a64(json.as_bytes())
     }
 
+    /// A fingerprint's text form (16 hex digits), as maps, JSON bodies and the CLI write it.
+    pub fn fingerprint_text(fingerprint: u64) -> String {
+        format!("{fingerprint:016x}")
+    }
+
+    /// Parses a fingerprint's text form.
+    ///
+    /// # Errors
+    /// Text that is not hexadecimal, named in the message.
+    pub fn parse_fingerprint(text: &str) -> Result<u64, String> {
+        u64::from_str_radix(text, 16)
+            .map_err(|_| format!("extraction_fingerprint '{text}' is not 16 hexadecimal digits"))
+    }
+
     fn settings_for(&self, class: Class) -> Option<&ClassClustering> {
         self.classes.keeps(class).then(|| self.clustering.get(class.name())).flatten()
     }

@@ -9,7 +9,7 @@ pub mod model;
 pub mod runtime;
 
 pub use matcher::{net_input, LearnedMatcher, LearnedParams, Mode};
-pub use model::{LearnedModel, NetInput, Scores, BUNDLED_META, BUNDLED_MODEL};
+pub use model::{LearnedModel, NetInput, Scores, BUNDLED_MODEL};
 
 /// What can go wrong with the learned matcher.
 #[derive(Debug, thiserror::Error)]

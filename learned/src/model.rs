@@ -15,8 +15,6 @@ use crate::{runtime, LearnedError};
 
 /// The shipped model, compiled in so a binary needs no model path.
 pub static BUNDLED_MODEL: &[u8] = include_bytes!("../model/matcher.onnx");
-/// Its training metadata (data, split, commit, metrics), as written by `train/`.
-pub static BUNDLED_META: &str = include_str!("../model/matcher.json");
 
 /// Input and output names of the exported graph (train/objloc_train/export.py).
 const INPUTS: [&str; 4] = ["xyz_a", "cls_a", "xyz_b", "cls_b"];

@@ -1,5 +1,6 @@
 //! Conversions between domain types and wire types, at the edge.
 
+use objloc_core::extract::ExtractParams;
 use objloc_core::io::pose_to_row_major;
 use objloc_proto::v1 as pb;
 
@@ -108,6 +109,6 @@ pub fn stats(s: &Stats) -> pb::StatsResponse {
         keyframes: s.keyframes,
         bytes: s.bytes,
         label_set_version: u32::from(s.label_set_version),
-        extraction_fingerprint: s.extraction_fingerprint.map(|f| format!("{f:016x}")).unwrap_or_default(),
+        extraction_fingerprint: s.extraction_fingerprint.map(ExtractParams::fingerprint_text).unwrap_or_default(),
     }
 }

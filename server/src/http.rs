@@ -14,6 +14,8 @@ use axum::{Json, Router};
 use metrics_exporter_prometheus::PrometheusHandle;
 use serde::Deserialize;
 
+use objloc_core::extract::ExtractParams;
+
 use crate::convert;
 use crate::error::ServiceError;
 use crate::service::{client_key, Fix, KeyframeInput, LocalizeInput, Service};
@@ -110,12 +112,7 @@ pub struct JsonLocalize {
 
 /// An extraction fingerprint in its text form: 16 hex digits.
 fn parse_fingerprint(text: Option<&str>) -> Result<Option<u64>, ServiceError> {
-    text.map(|t| {
-        u64::from_str_radix(t, 16).map_err(|_| {
-            ServiceError::InvalidArgument(format!("extraction_fingerprint '{t}' is not 16 hexadecimal digits"))
-        })
-    })
-    .transpose()
+    text.map(ExtractParams::parse_fingerprint).transpose().map_err(ServiceError::InvalidArgument)
 }
 
 fn json_set(service: &Service, objects: &[JsonObject]) -> Result<objloc_core::ObjectSet, ServiceError> {

@@ -98,7 +98,7 @@ pub async fn run(
     let router = http::router(state);
     let http_server = async move {
         match tls {
-            Some(t) => tls::serve_https(http, router, t.acceptor()?, rx).await?,
+            Some(t) => tls::serve_https(http, router, t.acceptor(), rx).await?,
             None => {
                 let mut http_rx = rx;
                 let app = router.into_make_service_with_connect_info::<std::net::SocketAddr>();

@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use nalgebra::{Matrix3, Matrix6, Quaternion, Translation3, UnitQuaternion, Vector3};
 use objloc_core::codec::{decode, encode, Codec, CodecError, CompactParams};
+use objloc_core::extract::ExtractParams;
 use objloc_core::registration::{register, GeometricMatcher, Matcher, PreparedSet, RegistrationParams};
 use objloc_core::{Class, Object, ObjectSet, Pose, LABEL_SET_VERSION};
 use objloc_learned::{LearnedMatcher, LearnedModel, LearnedParams, Mode};
@@ -74,6 +75,19 @@ impl Prior {
             (Some(a), Some(b)) if b > a => (b - a) as f64 * 1e-9,
             _ => self.at.elapsed().as_secs_f64(),
         }
+    }
+
+    /// Where the vehicle should be at a query stamped `timestamp_ns`, and how
+    /// sure that is: (lat, lon, σ metres); `None` once the prior is too old.
+    fn predict(&self, timestamp_ns: Option<i64>) -> Option<(f64, f64, f64)> {
+        let age = self.age_s(timestamp_ns);
+        if age > PRIOR_MAX_AGE_S {
+            return None;
+        }
+        let (ve, vn) = self.velocity_en.unwrap_or((0.0, 0.0));
+        let drift = if self.velocity_en.is_some() { PRIOR_DRIFT_WITH_VELOCITY_M_S } else { PRIOR_DRIFT_M_S };
+        let (lat, lon) = Enu { lat0: self.lat, lon0: self.lon }.to_geodetic(ve * age, vn * age);
+        Some((lat, lon, PRIOR_SIGMA_M + drift * age))
     }
 
     /// The prior a new answer at (lat, lon) makes, with the velocity from this one.
@@ -324,11 +338,6 @@ impl Service {
         })
     }
 
-    /// The matcher's name (`geometric`, `learned`, `hybrid`).
-    pub fn matcher_name(&self) -> &'static str {
-        self.matcher.name()
-    }
-
     /// The settings.
     pub fn settings(&self) -> &Settings {
         &self.settings
@@ -400,8 +409,10 @@ impl Service {
         let Some(g) = given else { return Ok(()) }; // unknown: nothing to check, no store read
         match self.map_fingerprint()? {
             Some(m) if g != m => Err(ServiceError::ExtractionMismatch(format!(
-                "{what} was extracted with parameters {g:016x}, the map with {m:016x}: \
-                 extract with the map's parameters or rebuild the map"
+                "{what} was extracted with parameters {}, the map with {}: \
+                 extract with the map's parameters or rebuild the map",
+                ExtractParams::fingerprint_text(g),
+                ExtractParams::fingerprint_text(m)
             ))),
             _ => Ok(()),
         }
@@ -539,21 +550,13 @@ impl Service {
     fn localize_blocking(&self, input: LocalizeInput) -> Result<LocalizeAnswer, ServiceError> {
         let t_lookup = Instant::now();
         let fix = input.fix;
-        let radius = fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m) + self.settings.search_margin_m;
+        let fix_sigma = fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m);
+        let radius = fix_sigma + self.settings.search_margin_m;
         // A fresh prior (a stream's last localised position, carried forward
         // by its velocity) is fused with the fix, each weighted by 1/σ²:
         // keyframes around the prediction are searched too, and all are
         // ranked by their distance to the fused position.
-        let fix_sigma = fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m);
-        let prior =
-            input.prior.map(|p| (p, p.age_s(input.timestamp_ns))).filter(|(_, age)| *age <= PRIOR_MAX_AGE_S).map(
-                |(p, age)| {
-                    let (ve, vn) = p.velocity_en.unwrap_or((0.0, 0.0));
-                    let drift = if p.velocity_en.is_some() { PRIOR_DRIFT_WITH_VELOCITY_M_S } else { PRIOR_DRIFT_M_S };
-                    let (lat, lon) = Enu { lat0: p.lat, lon0: p.lon }.to_geodetic(ve * age, vn * age);
-                    (lat, lon, PRIOR_SIGMA_M + drift * age)
-                },
-            );
+        let prior = input.prior.and_then(|p| p.predict(input.timestamp_ns));
         let mut areas = vec![(fix.lat, fix.lon, radius)];
         let mut rank = Enu { lat0: fix.lat, lon0: fix.lon };
         if let Some((lat, lon, sigma)) = prior {
@@ -693,8 +696,9 @@ impl Service {
             )));
         }
         let mut records = Vec::with_capacity(keyframes.len());
-        // One fingerprint per batch, agreeing with the map's.
-        let batch_fingerprint = keyframes.iter().find_map(|k| k.extraction_fingerprint);
+        // One fingerprint per batch (the first keyframe that names one), agreeing with the map's.
+        let first = keyframes.iter().position(|k| k.extraction_fingerprint.is_some());
+        let batch_fingerprint = first.and_then(|i| keyframes[i].extraction_fingerprint);
         for (i, k) in keyframes.iter().enumerate() {
             if k.extraction_fingerprint.is_some_and(|f| Some(f) != batch_fingerprint) {
                 return Err(ServiceError::ExtractionMismatch(format!(
@@ -702,7 +706,10 @@ impl Service {
                     k.id
                 )));
             }
-            self.check_fingerprint(k.extraction_fingerprint, &format!("keyframe {} (#{i})", k.id))?;
+            // The rest agree with this one: one store read per upload.
+            if first == Some(i) {
+                self.check_fingerprint(batch_fingerprint, &format!("keyframe {} (#{i})", k.id))?;
+            }
             let at = |m: String| ServiceError::InvalidArgument(format!("keyframe {} (#{i}): {m}", k.id));
             if !valid_lat_lon(k.lat, k.lon) || !k.height_m.is_finite() {
                 return Err(at(format!("lat {} lon {} height {} is not a valid position", k.lat, k.lon, k.height_m)));

@@ -18,11 +18,13 @@ use tokio_rustls::rustls::pki_types::pem::PemObject;
 use tokio_rustls::rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use tokio_rustls::TlsAcceptor;
 
-/// A certificate chain and its key, read and checked.
+/// A certificate chain and its key, read and checked once: the PEM text for
+/// tonic, the parsed server configuration for the HTTPS loop.
 #[derive(Clone)]
 pub struct TlsFiles {
     cert_pem: Vec<u8>,
     key_pem: Vec<u8>,
+    config: Arc<rustls::ServerConfig>,
 }
 
 impl TlsFiles {
@@ -34,33 +36,17 @@ impl TlsFiles {
     pub fn load(cert: &Path, key: &Path) -> anyhow::Result<TlsFiles> {
         let cert_pem = std::fs::read(cert).with_context(|| format!("TLS certificate {}", cert.display()))?;
         let key_pem = std::fs::read(key).with_context(|| format!("TLS key {}", key.display()))?;
-        let files = TlsFiles { cert_pem, key_pem };
-        let chain = files.chain().with_context(|| format!("TLS certificate {}", cert.display()))?;
+        let chain: Vec<CertificateDer<'static>> = CertificateDer::pem_slice_iter(&cert_pem)
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("TLS certificate {}", cert.display()))?;
         if chain.is_empty() {
             bail!("TLS certificate {}: no PEM certificate in it", cert.display());
         }
-        PrivateKeyDer::from_pem_slice(&files.key_pem)
+        let key_der = PrivateKeyDer::from_pem_slice(&key_pem)
             .with_context(|| format!("TLS key {}: no PEM private key in it", key.display()))?;
-        files.server_config().with_context(|| format!("TLS key {} does not fit {}", key.display(), cert.display()))?;
-        Ok(files)
-    }
-
-    fn chain(&self) -> Result<Vec<CertificateDer<'static>>, rustls::pki_types::pem::Error> {
-        CertificateDer::pem_slice_iter(&self.cert_pem).collect()
-    }
-
-    fn server_config(&self) -> anyhow::Result<rustls::ServerConfig> {
-        let key = PrivateKeyDer::from_pem_slice(&self.key_pem)?;
-        // ring, as tonic's `tls-ring` uses; rustls marks it deprecated as it has
-        // no post-quantum key exchange (aws-lc-rs would need a C toolchain build).
-        #[allow(deprecated)]
-        let provider = Arc::new(rustls::crypto::ring::default_provider());
-        let mut config = rustls::ServerConfig::builder_with_provider(provider)
-            .with_safe_default_protocol_versions()?
-            .with_no_client_auth()
-            .with_single_cert(self.chain()?, key)?;
-        config.alpn_protocols = vec![b"h2".to_vec(), b"http/1.1".to_vec()];
-        Ok(config)
+        let config = server_config(chain, key_der)
+            .with_context(|| format!("TLS key {} does not fit {}", key.display(), cert.display()))?;
+        Ok(TlsFiles { cert_pem, key_pem, config: Arc::new(config) })
     }
 
     /// tonic's server TLS settings.
@@ -70,12 +56,25 @@ impl TlsFiles {
     }
 
     /// The acceptor of the HTTPS loop.
-    ///
-    /// # Errors
-    /// Invalid files (checked by [`TlsFiles::load`] already).
-    pub fn acceptor(&self) -> anyhow::Result<TlsAcceptor> {
-        Ok(TlsAcceptor::from(Arc::new(self.server_config()?)))
+    pub fn acceptor(&self) -> TlsAcceptor {
+        TlsAcceptor::from(Arc::clone(&self.config))
     }
+}
+
+fn server_config(
+    chain: Vec<CertificateDer<'static>>,
+    key: PrivateKeyDer<'static>,
+) -> anyhow::Result<rustls::ServerConfig> {
+    // ring, as tonic's `tls-ring` uses; rustls marks it deprecated as it has
+    // no post-quantum key exchange (aws-lc-rs would need a C toolchain build).
+    #[allow(deprecated)]
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let mut config = rustls::ServerConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()?
+        .with_no_client_auth()
+        .with_single_cert(chain, key)?;
+    config.alpn_protocols = vec![b"h2".to_vec(), b"http/1.1".to_vec()];
+    Ok(config)
 }
 
 /// Serves `app` over TLS on `listener` until `shutdown` turns true, then
