@@ -4,6 +4,8 @@
 //! Gaussian noise σ = `jitter_m` to every coordinate; add spurious objects
 //! (a fraction of the original count) uniformly inside the set's bounding
 //! box, with classes drawn from the set's classes.
+//! `train/objloc_train/data.py::degrade` mirrors this for training the
+//! learned matcher: change both together.
 
 use rand::seq::SliceRandom;
 use rand::Rng;
