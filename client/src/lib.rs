@@ -175,8 +175,8 @@ impl ObjlocClient {
     }
 }
 
-/// The wire form of a server-side keyframe input.
-pub fn keyframe_message(k: &objloc_server::service::KeyframeInput) -> pb::Keyframe {
+/// The wire form of an uploaded keyframe.
+pub fn keyframe_message(k: &objloc_core::keyframe::KeyframeUpload) -> pb::Keyframe {
     pb::Keyframe {
         id: k.id,
         objects: Some(pb::ObjectSet { payload: k.objects.clone().into() }),

@@ -35,7 +35,7 @@ fn bench_register(c: &mut Criterion) {
                     b.iter(|| {
                         let (map, ObjectsKey(q)) = &cases[i % cases.len()];
                         i += 1;
-                        register(&PreparedSet::new(q), map, &matcher, &params)
+                        register(&PreparedSet::new(q), map, &matcher, &params).expect("geometric")
                     })
                 },
             );

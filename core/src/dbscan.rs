@@ -15,6 +15,8 @@
 
 use std::collections::HashMap;
 
+use rustc_hash::FxHashMap;
+
 use kiddo::{KdTree, SquaredEuclidean};
 
 /// Cluster label per point: `Some(cluster)` or `None` for noise.
@@ -45,26 +47,9 @@ fn neighbour_offsets() -> Vec<CellKey> {
     out
 }
 
-/// FNV-style multiplicative hash for cell keys: the default SipHash costs
-/// more than the rest of a lookup here, and keys are not attacker-chosen.
-#[derive(Default)]
-struct CellHasher(u64);
-
-impl std::hash::Hasher for CellHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        for b in bytes {
-            self.0 = (self.0.rotate_left(5) ^ u64::from(*b)).wrapping_mul(0x517c_c1b7_2722_0a95);
-        }
-    }
-    fn write_i32(&mut self, v: i32) {
-        self.0 = (self.0.rotate_left(5) ^ (v as u32 as u64)).wrapping_mul(0x517c_c1b7_2722_0a95);
-    }
-}
-
-type CellMap = HashMap<CellKey, u32, std::hash::BuildHasherDefault<CellHasher>>;
+/// Cell keys are small integers and not attacker-chosen: FxHash (rustc's
+/// hasher) instead of SipHash, which costs more than the rest of a lookup here.
+type CellMap = FxHashMap<CellKey, u32>;
 
 struct Grid {
     side: f32,
@@ -100,8 +85,7 @@ impl Grid {
         }
         // Cells are sorted by (x, y, z): each (x, y) column is a contiguous run,
         // so a neighbourhood is 25 column lookups and short z scans.
-        let mut columns: HashMap<(i32, i32), (u32, u32), std::hash::BuildHasherDefault<CellHasher>> =
-            HashMap::default();
+        let mut columns: FxHashMap<(i32, i32), (u32, u32)> = FxHashMap::default();
         for (c, k) in grid.keys.iter().enumerate() {
             columns.entry((k.0, k.1)).and_modify(|r| r.1 = c as u32 + 1).or_insert((c as u32, c as u32 + 1));
         }

@@ -1,5 +1,5 @@
 //! The query-degradation model of `objloc eval --degrade` (fixed in
-//! `DESIGN.md`), applied in this order: drop a fraction of the objects;
+//! `docs/design.md`), applied in this order: drop a fraction of the objects;
 //! relabel a fraction of the rest to another class present in the set; add
 //! Gaussian noise σ = `jitter_m` to every coordinate; add spurious objects
 //! (a fraction of the original count) uniformly inside the set's bounding

@@ -44,7 +44,7 @@ pub struct ExtractParams {
 impl Default for ExtractParams {
     /// SGPR's radii and sizes (trunk/pole/sign 0.2 m, fence and vehicles 0.5 m,
     /// ground classes, building and vegetation 2 m), with the minimum sizes of
-    /// the issue; see `core/EXTRACTION.md` for what was measured.
+    /// the issue; see `docs/extraction.md` for what was measured.
     fn default() -> Self {
         let c = |eps_m, min_points| ClassClustering { eps_m, min_points, voxel_m: eps_m / 3.0, max_extent_m: None };
         let mut clustering = BTreeMap::new();

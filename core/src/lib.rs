@@ -6,7 +6,9 @@ pub mod class;
 pub mod codec;
 pub mod dbscan;
 pub mod extract;
+pub mod geo;
 pub mod io;
+pub mod keyframe;
 pub mod object;
 
 pub use class::{Class, ClassFilter, LABEL_SET_VERSION};

@@ -40,7 +40,22 @@ pub fn pose_error(estimate: &Pose, truth: &Pose) -> PoseError {
 /// The paper's three recall thresholds (metres, degrees) and their JSON keys.
 pub const THRESHOLDS: [(f64, f64, &str); 3] = [(0.3, 1.0, "0.3m_1deg"), (0.5, 5.0, "0.5m_5deg"), (2.0, 5.0, "2m_5deg")];
 
+/// The wrong-answer rule, defined once: a localised answer farther than
+/// this from the truth (metres, degrees) is a confident wrong answer.
+pub const WRONG_ANSWER_M_DEG: (f64, f64) = (2.0, 5.0);
+
 impl PoseError {
+    /// A confident wrong answer in 3-D ([`WRONG_ANSWER_M_DEG`]; `eval`'s `wrong_confident`).
+    pub fn is_wrong_3d(&self) -> bool {
+        !self.within_3d(WRONG_ANSWER_M_DEG.0, WRONG_ANSWER_M_DEG.1)
+    }
+
+    /// A confident wrong answer in the ground plane (`eval-map`, the demo
+    /// and the end-to-end tests, whose ground truth is planar).
+    pub fn is_wrong_planar(&self) -> bool {
+        !self.within_planar(WRONG_ANSWER_M_DEG.0, WRONG_ANSWER_M_DEG.1)
+    }
+
     /// Within (rte, rre) in 3-D.
     pub fn within_3d(&self, rte_m: f64, rre_deg: f64) -> bool {
         self.rte_3d_m <= rte_m && self.rre_3d_deg <= rre_deg

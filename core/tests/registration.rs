@@ -30,7 +30,8 @@ fn run(
         &PreparedSet::new(src),
         &GeometricMatcher::default(),
         &RegistrationParams::default(),
-    );
+    )
+    .expect("the geometric matcher cannot fail");
     if let Some(r) = reg.not_localised {
         return Err(r);
     }

@@ -55,7 +55,7 @@ fn bench(c: &mut Criterion) {
                 b.iter(|| {
                     let (q, m) = &cases[i % cases.len()];
                     i += 1;
-                    register(q, m, &matcher, &params)
+                    register(q, m, &matcher, &params).expect("inference")
                 })
             },
         );

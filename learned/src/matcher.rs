@@ -2,9 +2,11 @@
 //! correspondences (the paper's section III-C), optionally verified by the
 //! geometric matcher's consistency graph (`hybrid`).
 
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
-use objloc_core::registration::{Correspondence, GeometricMatcher, Hypothesis, Matcher, Matches, PreparedSet};
+use objloc_core::registration::{
+    Correspondence, GeometricMatcher, Hypothesis, MatchError, Matcher, Matches, PreparedSet,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::model::{LearnedModel, NetInput, Scores};
@@ -48,18 +50,12 @@ pub struct LearnedMatcher {
     /// Its parameters.
     pub params: LearnedParams,
     geometric: GeometricMatcher,
-    last_error: Mutex<Option<String>>,
 }
 
 impl LearnedMatcher {
     /// A matcher over `model`; `geometric` is used by [`Mode::Hybrid`] only.
     pub fn new(model: Arc<LearnedModel>, mode: Mode, params: LearnedParams, geometric: GeometricMatcher) -> Self {
-        LearnedMatcher { model, mode, params, geometric, last_error: Mutex::new(None) }
-    }
-
-    /// The last inference error (a failed inference yields no hypotheses).
-    pub fn last_error(&self) -> Option<String> {
-        self.last_error.lock().expect("error slot poisoned").clone()
+        LearnedMatcher { model, mode, params, geometric }
     }
 
     /// Same-class correspondences, best score first (ties by index).
@@ -106,17 +102,15 @@ impl Matcher for LearnedMatcher {
         }
     }
 
-    fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Matches {
+    fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Result<Matches, MatchError> {
         if query.len() < 3 || map.len() < 3 {
-            return Matches::default();
+            return Ok(Matches::default());
         }
-        let scores = match self.model.scores(&net_input(query), &net_input(map)) {
-            Ok(s) => s,
-            Err(e) => {
-                *self.last_error.lock().expect("error slot poisoned") = Some(e.to_string());
-                return Matches::default();
-            }
-        };
+        // A failed inference is the caller's error, never "no matches".
+        let scores = self
+            .model
+            .scores(&net_input(query), &net_input(map))
+            .map_err(|e| MatchError { matcher: self.name(), detail: e.to_string() })?;
         let mut ranked = self.ranked(query, map, &scores);
         match self.mode {
             Mode::Learned => {
@@ -124,7 +118,7 @@ impl Matcher for LearnedMatcher {
                 ranked.truncate(self.params.top_k_svd.max(self.params.top_k_ransac));
                 let core = ranked.iter().take(self.params.top_k_svd).copied().collect();
                 let pool = ranked.into_iter().take(self.params.top_k_ransac).collect();
-                Matches { hypotheses: vec![Hypothesis { core, pool }], candidates, ..Matches::default() }
+                Ok(Matches { hypotheses: vec![Hypothesis { core, pool }], candidates, ..Matches::default() })
             }
             Mode::Hybrid => {
                 // The geometric matcher's own candidates plus the network's
@@ -137,7 +131,7 @@ impl Matcher for LearnedMatcher {
                     .take(self.params.hybrid_candidates)
                     .collect();
                 candidates.extend(extra);
-                self.geometric.hypotheses_from(query, map, &candidates)
+                Ok(self.geometric.hypotheses_from(query, map, &candidates))
             }
         }
     }

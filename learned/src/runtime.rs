@@ -2,9 +2,13 @@
 //!
 //! The library comes from the `onnxruntime` wheel on PyPI, which ships
 //! `onnxruntime/capi/libonnxruntime.so.<version>`; `scripts/setup-ort.sh`
-//! unpacks it into `.ort/pkgs`. Looked up, in order: `$ORT_DYLIB_PATH`;
-//! `.ort/pkgs` in the working directory or above the running executable
-//! (a `target/…/objloc` inside the repository); the `python3` on `PATH`.
+//! unpacks it into `.ort/pkgs`. Looked up, in order:
+//! 1. the library a setting names ([`use_library`]: `--ort-library` of the
+//!    server and the CLI, `ort_library` in the server's TOML);
+//! 2. `$ORT_DYLIB_PATH`;
+//! 3. `.ort/pkgs` in the working directory or any folder above it, or above
+//!    the running executable (a `target/…/objloc` inside the repository);
+//! 4. an `onnxruntime` wheel installed for the `python3` on `PATH`.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -22,17 +26,32 @@ pub fn install_hint() -> String {
     )
 }
 
+static CHOSEN: OnceLock<PathBuf> = OnceLock::new();
+
+/// Names the library to load (step 1 of the search order). Call it before
+/// the first model is loaded; later calls are ignored (one runtime per process).
+pub fn use_library(path: &Path) {
+    let _ = CHOSEN.set(path.to_path_buf());
+}
+
+fn must_exist(p: PathBuf, what: &str) -> Result<PathBuf, LearnedError> {
+    if p.is_file() {
+        Ok(p)
+    } else {
+        Err(LearnedError::Runtime(format!("{what} {} is not a file; {}", p.display(), install_hint())))
+    }
+}
+
 /// The ONNX Runtime library this process would load.
 pub fn find_library() -> Result<PathBuf, LearnedError> {
-    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
-        let p = PathBuf::from(p);
-        return if p.is_file() {
-            Ok(p)
-        } else {
-            Err(LearnedError::Runtime(format!("ORT_DYLIB_PATH={} is not a file; {}", p.display(), install_hint())))
-        };
+    if let Some(p) = CHOSEN.get() {
+        return must_exist(p.clone(), "the ONNX Runtime library");
     }
-    let mut roots: Vec<PathBuf> = std::env::current_dir().into_iter().collect();
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
+        return must_exist(PathBuf::from(p), "ORT_DYLIB_PATH =");
+    }
+    let mut roots: Vec<PathBuf> =
+        std::env::current_dir().map(|d| d.ancestors().map(Path::to_path_buf).collect()).unwrap_or_default();
     if let Ok(exe) = std::env::current_exe() {
         roots.extend(exe.ancestors().skip(1).map(Path::to_path_buf));
     }

@@ -75,12 +75,13 @@ fn learned_and_hybrid_localise_real_revisits() {
         for p in &pairs {
             let q = PreparedSet::new(&ds.frames[&p.que_frame]);
             let m = PreparedSet::new(&ds.frames[&p.src_frame]);
-            let reg = register(&q, &m, &matcher, &RegistrationParams { estimator, ..RegistrationParams::default() });
+            // An inference failure is an error here, never a silent miss.
+            let reg = register(&q, &m, &matcher, &RegistrationParams { estimator, ..RegistrationParams::default() })
+                .expect("inference runs");
             if let Some(t) = reg.t_map_from_query.filter(|_| reg.is_localised()) {
                 good += usize::from(pose_error(&t, &p.t_src_from_que).within_3d(0.5, 5.0));
             }
         }
-        assert!(matcher.last_error().is_none(), "{:?}", matcher.last_error());
         println!("{mode:?}: {good}/{} kitti07 revisits within 0.5 m / 5°", pairs.len());
         assert!(good * 10 >= pairs.len() * 9, "{mode:?}: only {good}/{}", pairs.len());
     }

@@ -1,10 +1,12 @@
-//! Conversions between domain types and wire types, at the edge.
+//! Conversions between the service's types and the protobuf messages, at
+//! the gRPC edge (the JSON ones are in json.rs).
 
 use objloc_core::extract::ExtractParams;
 use objloc_core::io::pose_to_row_major;
 use objloc_proto::v1 as pb;
 
-use crate::service::{KeyframeInput, LocalizeAnswer, Stats};
+use crate::json::object_count;
+use crate::service::{Fix, KeyframeRequest, LocalizeAnswer, LocalizeRequest, ObjectsPayload, Prior, Stats};
 use crate::store::{StoredKeyframe, TileStats};
 
 /// Row-major 4×4 of a pose, or empty.
@@ -12,8 +14,20 @@ pub fn pose16(p: Option<&objloc_core::Pose>) -> Vec<f64> {
     p.map(|p| pose_to_row_major(p).to_vec()).unwrap_or_default()
 }
 
+/// A localisation request (a stream's `prior` with it).
+pub fn localize_request(req: pb::LocalizeRequest, prior: Option<Prior>) -> LocalizeRequest {
+    LocalizeRequest {
+        objects: ObjectsPayload::Encoded(req.objects.map(|o| o.payload).unwrap_or_default()),
+        fix: req.fix.map(|f| Fix { lat: f.lat, lon: f.lon, accuracy_m: f.accuracy_m, heading_deg: f.heading_deg }),
+        request_id: req.request_id,
+        timestamp_ns: req.timestamp_ns,
+        extraction_fingerprint: req.extraction_fingerprint,
+        prior,
+    }
+}
+
 /// The gRPC response of an answer.
-pub fn localize_response(a: &LocalizeAnswer, server_ms: f64) -> pb::LocalizeResponse {
+pub fn localize_response(a: &LocalizeAnswer) -> pb::LocalizeResponse {
     pb::LocalizeResponse {
         status: if a.localised {
             pb::localize_response::Status::Localised
@@ -32,7 +46,7 @@ pub fn localize_response(a: &LocalizeAnswer, server_ms: f64) -> pb::LocalizeResp
         rmse_m: if a.rmse_m.is_finite() { a.rmse_m } else { 0.0 },
         keyframe: a.keyframe.unwrap_or(0),
         tile: a.tile.map(|t| t.to_string()).unwrap_or_default(),
-        server_ms,
+        server_ms: a.times.total_ms,
         times: Some(pb::StageTimes {
             decode_ms: a.times.decode_ms,
             lookup_ms: a.times.lookup_ms,
@@ -46,36 +60,11 @@ pub fn localize_response(a: &LocalizeAnswer, server_ms: f64) -> pb::LocalizeResp
     }
 }
 
-/// The JSON answer (keys fixed in DESIGN.md).
-pub fn localize_json(a: &LocalizeAnswer, server_ms: f64) -> serde_json::Value {
-    let opt16 = |p: Option<&objloc_core::Pose>| p.map(|p| serde_json::json!(pose_to_row_major(p).to_vec()));
-    serde_json::json!({
-        "status": if a.localised { "localised" } else { "not_localised" },
-        "reason": a.reason,
-        "t_keyframe_from_vehicle": opt16(a.t_keyframe_from_vehicle.as_ref()),
-        "t_tile_from_vehicle": opt16(a.t_tile_from_vehicle.as_ref()),
-        "lat": a.localised.then_some(a.lat),
-        "lon": a.localised.then_some(a.lon),
-        "heading_deg": a.localised.then_some(a.heading_deg),
-        "covariance": a.covariance.map(|c| c.transpose().iter().copied().collect::<Vec<f64>>()),
-        "confidence": a.confidence,
-        "inliers": a.inliers,
-        "rmse_m": a.rmse_m.is_finite().then_some(a.rmse_m),
-        "keyframe": a.keyframe,
-        "tile": a.tile.map(|t| t.to_string()),
-        "keyframes_tried": a.keyframes_tried,
-        "server_ms": server_ms,
-        "times": a.times,
-        "request_id": a.request_id,
-        "timestamp_ns": a.timestamp_ns,
-    })
-}
-
 /// A keyframe of an upload.
-pub fn keyframe_input(k: pb::Keyframe) -> KeyframeInput {
-    KeyframeInput {
+pub fn keyframe_request(k: pb::Keyframe) -> KeyframeRequest {
+    KeyframeRequest {
         id: k.id,
-        objects: k.objects.map(|o| o.payload.to_vec()).unwrap_or_default(),
+        objects: ObjectsPayload::Encoded(k.objects.map(|o| o.payload).unwrap_or_default()),
         lat: k.lat,
         lon: k.lon,
         height_m: k.height_m,
@@ -92,12 +81,11 @@ pub fn tile_summary(t: &TileStats) -> pb::TileSummary {
 
 /// A keyframe summary on the wire.
 pub fn keyframe_summary(k: &StoredKeyframe) -> pb::KeyframeSummary {
-    let objects = objloc_core::codec::decode_header(&k.objects).map(|(h, _)| h.count as u32).unwrap_or(0);
     pb::KeyframeSummary {
         id: k.id,
         lat: k.lat,
         lon: k.lon,
-        objects,
+        objects: object_count(k),
         t_tile_from_keyframe: pose16(Some(&k.t_tile_from_keyframe)),
     }
 }

@@ -1,12 +1,25 @@
-//! The service's error enum and its one mapping per transport (gRPC codes,
-//! HTTP statuses), both exhaustive.
+//! The server's errors and their one mapping per transport (gRPC codes,
+//! HTTP statuses), both exhaustive. [`StartupError`] is what stops a server
+//! from starting; [`ServiceError`] is what one request can fail with.
 
 use axum::http::StatusCode;
 
 use crate::store::StoreError;
 
-/// Why a request failed. "Not localised" is not here: it is an answer.
+/// Why the server cannot start: bad settings, a matcher that does not load,
+/// unusable TLS files. Never a request's fault.
 #[derive(Debug, thiserror::Error)]
+pub enum StartupError {
+    /// A setting is out of range (named).
+    #[error("settings: {0}")]
+    Settings(String),
+    /// The matcher (e.g. the learned model or ONNX Runtime) cannot be loaded.
+    #[error("matcher: {0}")]
+    Matcher(String),
+}
+
+/// Why a request failed. "Not localised" is not here: it is an answer.
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum ServiceError {
     /// The request is malformed or out of range (named in the message).
     #[error("invalid request: {0}")]
@@ -43,22 +56,23 @@ pub enum ServiceError {
     /// The store failed.
     #[error("{0}")]
     Store(#[from] StoreError),
+    /// The server failed (a matcher's inference, a panicked or cancelled
+    /// blocking task): not the caller's fault.
+    #[error("internal error: {0}")]
+    Internal(String),
 }
 
 impl ServiceError {
-    /// The gRPC status.
-    pub fn to_status(&self) -> tonic::Status {
-        let msg = self.to_string();
+    /// The gRPC code.
+    pub fn grpc_code(&self) -> tonic::Code {
         match self {
-            ServiceError::InvalidArgument(_) | ServiceError::TooLarge { .. } => tonic::Status::invalid_argument(msg),
-            ServiceError::Unauthenticated(_) => tonic::Status::unauthenticated(msg),
-            ServiceError::NotFound(_) => tonic::Status::not_found(msg),
-            ServiceError::LabelSetMismatch(_) | ServiceError::ExtractionMismatch(_) => {
-                tonic::Status::failed_precondition(msg)
-            }
-            ServiceError::Overloaded(_) | ServiceError::RateLimited(_) => tonic::Status::resource_exhausted(msg),
-            ServiceError::DeadlineExceeded(_) => tonic::Status::deadline_exceeded(msg),
-            ServiceError::Store(_) => tonic::Status::internal(msg),
+            ServiceError::InvalidArgument(_) | ServiceError::TooLarge { .. } => tonic::Code::InvalidArgument,
+            ServiceError::Unauthenticated(_) => tonic::Code::Unauthenticated,
+            ServiceError::NotFound(_) => tonic::Code::NotFound,
+            ServiceError::LabelSetMismatch(_) | ServiceError::ExtractionMismatch(_) => tonic::Code::FailedPrecondition,
+            ServiceError::Overloaded(_) | ServiceError::RateLimited(_) => tonic::Code::ResourceExhausted,
+            ServiceError::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
+            ServiceError::Store(_) | ServiceError::Internal(_) => tonic::Code::Internal,
         }
     }
 
@@ -73,7 +87,7 @@ impl ServiceError {
             ServiceError::Overloaded(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::RateLimited(_) => StatusCode::TOO_MANY_REQUESTS,
             ServiceError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
-            ServiceError::Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            ServiceError::Store(_) | ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
 
@@ -89,7 +103,42 @@ impl ServiceError {
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::RateLimited(_) => "rate_limited",
             ServiceError::DeadlineExceeded(_) => "deadline_exceeded",
-            ServiceError::Store(_) => "internal",
+            ServiceError::Store(_) | ServiceError::Internal(_) => "internal",
         }
+    }
+}
+
+impl From<ServiceError> for tonic::Status {
+    fn from(e: ServiceError) -> tonic::Status {
+        tonic::Status::new(e.grpc_code(), e.to_string())
+    }
+}
+
+/// The JSON body of every HTTP error (`{"error": kind, "message": …}`).
+#[derive(Debug, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+pub struct ErrorBody {
+    /// [`ServiceError::kind`].
+    pub error: String,
+    /// What went wrong, for a person.
+    pub message: String,
+}
+
+impl axum::response::IntoResponse for ServiceError {
+    fn into_response(self) -> axum::response::Response {
+        let body = ErrorBody { error: self.kind().to_string(), message: self.to_string() };
+        (self.http_status(), axum::Json(body)).into_response()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn internal_failures_are_not_the_callers() {
+        let e = ServiceError::Internal("matcher learned failed: onnx".into());
+        assert_eq!(e.grpc_code(), tonic::Code::Internal);
+        assert_eq!(e.http_status(), StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(tonic::Status::from(ServiceError::InvalidArgument("x".into())).code(), tonic::Code::InvalidArgument);
     }
 }

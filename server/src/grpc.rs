@@ -1,5 +1,8 @@
-//! gRPC: each method converts, calls the service, converts back.
+//! gRPC: each method converts the message into the service's terms, calls
+//! it, and converts back — inside [`observed`], the one wrapper that times,
+//! counts and maps errors (error.rs) for every RPC.
 
+use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
@@ -9,8 +12,9 @@ use objloc_proto::v1 as pb;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::convert;
-use crate::service::{client_key, Fix, LocalizeInput, Prior, Service};
-use crate::tiles::TileKey;
+use crate::error::ServiceError;
+use crate::service::observe;
+use crate::service::{Caller, Prior, Service};
 
 /// The gRPC face of the service.
 #[derive(Clone)]
@@ -19,16 +23,19 @@ pub struct GrpcApi {
     pub service: Arc<Service>,
 }
 
-fn bearer<T>(r: &Request<T>) -> Option<String> {
-    r.metadata().get("authorization").and_then(|v| v.to_str().ok()).map(str::to_string)
+fn caller<T>(r: &Request<T>) -> Caller {
+    Caller {
+        authorization: r.metadata().get("authorization").and_then(|v| v.to_str().ok()).map(str::to_string),
+        peer: r.remote_addr(),
+    }
 }
 
-fn observe(route: &'static str, start: Instant, ok: bool) {
-    let outcome = if ok { "ok" } else { "error" };
-    metrics::counter!("objloc_requests_total", "transport" => "grpc", "route" => route, "outcome" => outcome)
-        .increment(1);
-    metrics::histogram!("objloc_request_seconds", "transport" => "grpc", "route" => route)
-        .record(start.elapsed().as_secs_f64());
+/// Runs one RPC (or one stream item): times and counts it, maps its error.
+async fn observed<T>(route: &'static str, call: impl Future<Output = Result<T, ServiceError>>) -> Result<T, Status> {
+    let start = Instant::now();
+    let r = call.await;
+    observe::record("grpc", route, r.is_ok(), start.elapsed());
+    r.map_err(Status::from)
 }
 
 impl GrpcApi {
@@ -36,38 +43,21 @@ impl GrpcApi {
     /// answer and the prior it gives the next query of a stream.
     async fn localize_one(
         &self,
+        caller: &Caller,
         req: pb::LocalizeRequest,
-        client: String,
         prior: Option<Prior>,
-    ) -> Result<(pb::LocalizeResponse, Option<Prior>), Status> {
-        let start = Instant::now();
-        let fix = req.fix.ok_or_else(|| Status::invalid_argument("missing fix"))?;
-        let payload = req.objects.map(|o| o.payload).unwrap_or_default();
-        let objects = self.service.decode_objects(&payload).map_err(|e| e.to_status())?;
-        let input = LocalizeInput {
-            objects,
-            fix: Fix { lat: fix.lat, lon: fix.lon, accuracy_m: fix.accuracy_m, heading_deg: fix.heading_deg },
-            request_id: req.request_id,
-            timestamp_ns: req.timestamp_ns,
-            extraction_fingerprint: req.extraction_fingerprint,
-            decode_ms: start.elapsed().as_secs_f64() * 1e3,
-            client,
-            prior,
-        };
-        let answer = self.service.localize(input).await.map_err(|e| e.to_status())?;
-        Ok((convert::localize_response(&answer, start.elapsed().as_secs_f64() * 1e3), answer.prior(prior)))
+    ) -> Result<(pb::LocalizeResponse, Option<Prior>), ServiceError> {
+        let answer = self.service.localize(caller, convert::localize_request(req, prior)).await?;
+        Ok((convert::localize_response(&answer), answer.prior(prior)))
     }
 }
 
 #[tonic::async_trait]
 impl pb::localizer_server::Localizer for GrpcApi {
     async fn localize(&self, request: Request<pb::LocalizeRequest>) -> Result<Response<pb::LocalizeResponse>, Status> {
-        let start = Instant::now();
-        self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
-        let client = client_key(bearer(&request).as_deref(), request.remote_addr());
-        let r = self.localize_one(request.into_inner(), client, None).await.map(|(answer, _)| answer);
-        observe("localize", start, r.is_ok());
-        r.map(Response::new)
+        let caller = caller(&request);
+        let answer = observed("localize", self.localize_one(&caller, request.into_inner(), None)).await?;
+        Ok(Response::new(answer.0))
     }
 
     type LocalizeStreamStream = Pin<Box<dyn Stream<Item = Result<pb::LocalizeResponse, Status>> + Send>>;
@@ -76,20 +66,17 @@ impl pb::localizer_server::Localizer for GrpcApi {
         &self,
         request: Request<Streaming<pb::LocalizeRequest>>,
     ) -> Result<Response<Self::LocalizeStreamStream>, Status> {
-        self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
-        let client = client_key(bearer(&request).as_deref(), request.remote_addr());
+        let caller = caller(&request);
         let api = self.clone();
         // The stream's last localised position; `then` runs one item at a
         // time, so the lock is never contended.
-        let last = std::sync::Arc::new(std::sync::Mutex::new(None::<Prior>));
+        let last = Arc::new(std::sync::Mutex::new(None::<Prior>));
         let out = request.into_inner().then(move |item| {
-            let (api, client, last) = (api.clone(), client.clone(), last.clone());
+            let (api, caller, last) = (api.clone(), caller.clone(), last.clone());
             async move {
-                let start = Instant::now();
+                let item = item?;
                 let prior = *last.lock().expect("prior lock");
-                let r = api.localize_one(item?, client, prior).await;
-                observe("localize_stream", start, r.is_ok());
-                let (answer, next) = r?;
+                let (answer, next) = observed("localize_stream", api.localize_one(&caller, item, prior)).await?;
                 if next.is_some() {
                     *last.lock().expect("prior lock") = next;
                 }
@@ -106,51 +93,62 @@ impl pb::map_admin_server::MapAdmin for GrpcApi {
         &self,
         request: Request<Streaming<pb::UploadRequest>>,
     ) -> Result<Response<pb::UploadResponse>, Status> {
-        let start = Instant::now();
-        let actor = self.service.authorize_write(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
+        let caller = caller(&request);
         let mut stream = request.into_inner();
-        let mut keyframes = Vec::new();
-        while let Some(msg) = stream.next().await {
-            keyframes.extend(msg?.keyframes.into_iter().map(convert::keyframe_input));
-        }
-        let r = self.service.upload(&actor, keyframes).await.map_err(|e| e.to_status());
-        observe("upload", start, r.is_ok());
-        let o = r?;
-        Ok(Response::new(pb::UploadResponse { stored: o.stored, unchanged: o.unchanged, acknowledged: o.acknowledged }))
+        observed("upload", async {
+            let mut keyframes = Vec::new();
+            while let Some(msg) = stream.next().await {
+                let msg = msg.map_err(|s| ServiceError::InvalidArgument(format!("upload stream: {}", s.message())))?;
+                keyframes.extend(msg.keyframes.into_iter().map(convert::keyframe_request));
+            }
+            let o = self.service.upload(&caller, keyframes).await?;
+            Ok(Response::new(pb::UploadResponse {
+                stored: o.stored,
+                unchanged: o.unchanged,
+                acknowledged: o.acknowledged,
+            }))
+        })
+        .await
     }
 
     async fn list_tiles(
         &self,
         request: Request<pb::ListTilesRequest>,
     ) -> Result<Response<pb::ListTilesResponse>, Status> {
-        self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
-        let tiles = self.service.tiles().map_err(|e| e.to_status())?;
-        Ok(Response::new(pb::ListTilesResponse { tiles: tiles.iter().map(convert::tile_summary).collect() }))
+        observed("list_tiles", async {
+            let tiles = self.service.tiles(&caller(&request))?;
+            Ok(Response::new(pb::ListTilesResponse { tiles: tiles.iter().map(convert::tile_summary).collect() }))
+        })
+        .await
     }
 
     async fn get_tile(&self, request: Request<pb::GetTileRequest>) -> Result<Response<pb::GetTileResponse>, Status> {
-        self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
-        let key = TileKey::parse(&request.get_ref().key).map_err(Status::invalid_argument)?;
-        let (stats, kfs) = self.service.tile(key).map_err(|e| e.to_status())?;
-        Ok(Response::new(pb::GetTileResponse {
-            tile: Some(convert::tile_summary(&stats)),
-            keyframes: kfs.iter().map(convert::keyframe_summary).collect(),
-        }))
+        observed("get_tile", async {
+            let d = self.service.tile(&caller(&request), &request.get_ref().key)?;
+            Ok(Response::new(pb::GetTileResponse {
+                tile: Some(convert::tile_summary(&d.stats)),
+                keyframes: d.keyframes.iter().map(convert::keyframe_summary).collect(),
+            }))
+        })
+        .await
     }
 
     async fn delete_tile(
         &self,
         request: Request<pb::DeleteTileRequest>,
     ) -> Result<Response<pb::DeleteTileResponse>, Status> {
-        let actor = self.service.authorize_write(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
-        let key = TileKey::parse(&request.get_ref().key).map_err(Status::invalid_argument)?;
-        let deleted = self.service.delete_tile(&actor, key).map_err(|e| e.to_status())?;
-        Ok(Response::new(pb::DeleteTileResponse { deleted }))
+        observed("delete_tile", async {
+            let deleted = self.service.delete_tile(&caller(&request), &request.get_ref().key)?;
+            Ok(Response::new(pb::DeleteTileResponse { deleted }))
+        })
+        .await
     }
 
     async fn stats(&self, request: Request<pb::StatsRequest>) -> Result<Response<pb::StatsResponse>, Status> {
-        self.service.authorize_read(bearer(&request).as_deref()).map_err(|e| e.to_status())?;
-        let s = self.service.stats().map_err(|e| e.to_status())?;
-        Ok(Response::new(convert::stats(&s)))
+        observed("stats", async {
+            let s = self.service.stats(&caller(&request))?;
+            Ok(Response::new(convert::stats(&s)))
+        })
+        .await
     }
 }

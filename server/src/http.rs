@@ -1,25 +1,29 @@
-//! HTTP (axum): the routes fixed in DESIGN.md; each handler converts, calls
-//! the service, converts back. Errors are JSON `{"error": kind, "message": …}`.
+//! HTTP (axum): the routes fixed in the design notes; each handler converts
+//! the request into the service's terms, calls it, and converts back.
+//! Errors are JSON `{"error": kind, "message": …}` (error.rs); every route
+//! is timed and counted by one middleware (`observe_route`).
 
 use std::collections::HashMap;
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
 
-use axum::body::Bytes;
-use axum::extract::{ConnectInfo, DefaultBodyLimit, Path, Query, State};
-use axum::http::{header, HeaderMap, StatusCode};
+use axum::body::{Body, Bytes};
+use axum::extract::{ConnectInfo, DefaultBodyLimit, MatchedPath, Path, Query, Request, State};
+use axum::http::{header, HeaderMap};
+use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use metrics_exporter_prometheus::PrometheusHandle;
-use serde::Deserialize;
-
 use objloc_core::extract::ExtractParams;
 
-use crate::convert;
 use crate::error::ServiceError;
-use crate::service::{client_key, Fix, KeyframeInput, LocalizeInput, Service};
-use crate::tiles::TileKey;
+use crate::json::{
+    DeletedJson, LocalizeBody, LocalizeJson, ReadyJson, TileDetailJson, TileJson, TileListJson, UploadBody, UploadJson,
+};
+use crate::service::observe::{self, REQUEST_ID};
+use crate::service::{Caller, Fix, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service};
 
 /// Shared state of the HTTP routes.
 #[derive(Clone)]
@@ -30,31 +34,40 @@ pub struct HttpState {
     pub metrics: PrometheusHandle,
 }
 
-impl IntoResponse for ServiceError {
-    fn into_response(self) -> Response {
-        (self.http_status(), Json(serde_json::json!({"error": self.kind(), "message": self.to_string()})))
-            .into_response()
-    }
+/// The router.
+pub fn router(state: HttpState) -> Router {
+    Router::new()
+        .route("/v1/localize", post(localize))
+        .route("/v1/keyframes", post(upload))
+        .route("/v1/tiles", get(list_tiles))
+        .route("/v1/tiles/{key}", get(get_tile).delete(delete_tile))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(ready))
+        .route("/metrics", get(render_metrics))
+        .route("/openapi.json", get(openapi))
+        // Bodies are read by `read_body` against the service's limit, so an
+        // oversized one gets the JSON error shape like every other error.
+        .layer(DefaultBodyLimit::disable())
+        .layer(axum::middleware::from_fn(observe_route))
+        .layer(axum::middleware::from_fn(request_span))
+        .with_state(state)
 }
 
-fn authorization(h: &HeaderMap) -> Option<&str> {
-    h.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok())
-}
-
-fn observe(route: &'static str, start: Instant, status: StatusCode) {
-    let outcome = if status.is_success() { "ok" } else { "error" };
-    metrics::counter!("objloc_requests_total", "transport" => "http", "route" => route, "outcome" => outcome)
-        .increment(1);
-    metrics::histogram!("objloc_request_seconds", "transport" => "http", "route" => route)
-        .record(start.elapsed().as_secs_f64());
+/// Times and counts every route (the one observe wrapper of HTTP).
+async fn observe_route(path: Option<MatchedPath>, req: Request, next: Next) -> Response {
+    let start = Instant::now();
+    let route = path.as_ref().map_or("unmatched", MatchedPath::as_str).to_string();
+    let response = next.run(req).await;
+    observe::record("http", &route, response.status().is_success(), start.elapsed());
+    response
 }
 
 /// Runs every request inside a span carrying its request id (the client's
 /// `x-request-id`, else a new one), so each log line of the request names it;
 /// the id is echoed in the response's `x-request-id`.
-async fn request_span(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+async fn request_span(req: Request, next: Next) -> Response {
     use tracing::Instrument as _;
-    let id = crate::service::request_id_or_new(req.headers().get(REQUEST_ID).and_then(|v| v.to_str().ok()));
+    let id = observe::request_id_or_new(req.headers().get(REQUEST_ID).and_then(|v| v.to_str().ok()));
     let span = tracing::info_span!("http", method = %req.method(), path = %req.uri().path(), request_id = %id);
     let mut response = next.run(req).instrument(span).await;
     if let Ok(v) = header::HeaderValue::from_str(&id) {
@@ -63,64 +76,28 @@ async fn request_span(req: axum::extract::Request, next: axum::middleware::Next)
     response
 }
 
-/// Header naming a request in logs (both transports).
-pub const REQUEST_ID: &str = "x-request-id";
-
-/// The router.
-pub fn router(state: HttpState) -> Router {
-    let limit = state.service.settings().max_request_bytes;
-    Router::new()
-        .route("/v1/localize", post(localize))
-        .route("/v1/keyframes", post(upload))
-        .route("/v1/tiles", get(list_tiles))
-        .route("/v1/tiles/{key}", get(get_tile).delete(delete_tile))
-        .route("/healthz", get(|| async { "ok" }))
-        .route("/readyz", get(ready))
-        .route("/metrics", get(render_metrics))
-        .route("/openapi.json", get(|| async { Json(crate::openapi::document()) }))
-        .layer(DefaultBodyLimit::max(limit))
-        .layer(axum::middleware::from_fn(request_span))
-        .with_state(state)
+fn caller(headers: &HeaderMap, peer: Option<SocketAddr>) -> Caller {
+    Caller { authorization: headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).map(str::to_string), peer }
 }
 
-/// One object of a JSON request.
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct JsonObject {
-    x: f64,
-    y: f64,
-    z: f64,
-    /// SemanticKITTI id.
-    class: u16,
+/// The body, refused past `limit` bytes without reading further.
+async fn read_body(body: Body, limit: usize) -> Result<Bytes, ServiceError> {
+    axum::body::to_bytes(body, limit.saturating_add(1))
+        .await
+        .map_err(|_| ServiceError::TooLarge { size: limit + 1, limit })
+        .and_then(|b| if b.len() > limit { Err(ServiceError::TooLarge { size: b.len(), limit }) } else { Ok(b) })
 }
 
-/// JSON body of `POST /v1/localize`.
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct JsonLocalize {
-    lat: f64,
-    lon: f64,
-    accuracy_m: Option<f64>,
-    heading_deg: Option<f64>,
-    #[serde(default)]
-    request_id: String,
-    timestamp_ns: Option<i64>,
-    /// 16 hex digits (see the proto's `extraction_fingerprint`).
-    extraction_fingerprint: Option<String>,
-    objects: Vec<JsonObject>,
+fn json_body<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ServiceError> {
+    serde_json::from_slice(bytes).map_err(|e| ServiceError::InvalidArgument(format!("JSON body: {e}")))
 }
 
 /// An extraction fingerprint in its text form: 16 hex digits.
-fn parse_fingerprint(text: Option<&str>) -> Result<Option<u64>, ServiceError> {
+fn fingerprint(text: Option<&str>) -> Result<Option<u64>, ServiceError> {
     text.map(ExtractParams::parse_fingerprint).transpose().map_err(ServiceError::InvalidArgument)
 }
 
-fn json_set(service: &Service, objects: &[JsonObject]) -> Result<objloc_core::ObjectSet, ServiceError> {
-    let raw: Vec<([f64; 3], u16)> = objects.iter().map(|o| ([o.x, o.y, o.z], o.class)).collect();
-    service.objects_from_json(&raw)
-}
-
-fn parse_query_f64(q: &HashMap<String, String>, key: &str) -> Result<Option<f64>, ServiceError> {
+fn query_f64(q: &HashMap<String, String>, key: &str) -> Result<Option<f64>, ServiceError> {
     q.get(key)
         .map(|v| {
             v.parse::<f64>()
@@ -129,190 +106,221 @@ fn parse_query_f64(q: &HashMap<String, String>, key: &str) -> Result<Option<f64>
         .transpose()
 }
 
-async fn localize(
-    State(s): State<HttpState>,
-    ConnectInfo(peer): ConnectInfo<std::net::SocketAddr>,
-    headers: HeaderMap,
-    Query(q): Query<HashMap<String, String>>,
-    body: Bytes,
-) -> Response {
-    let start = Instant::now();
-    let client = client_key(authorization(&headers), Some(peer));
-    let r = localize_inner(&s, &headers, &q, &body, start, client).await;
-    let resp = match r {
-        Ok(v) => (StatusCode::OK, Json(v)).into_response(),
-        Err(e) => e.into_response(),
-    };
-    observe("localize", start, resp.status());
-    resp
+/// Query parameters of `POST /v1/localize`, read for `application/octet-stream`
+/// bodies only (a JSON body carries its own fix).
+#[derive(utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[allow(dead_code)] // documents the parameters; read from a map to name bad values
+struct LocalizeParams {
+    /// WGS84 degrees (octet-stream bodies: required).
+    lat: Option<f64>,
+    /// WGS84 degrees (octet-stream bodies: required).
+    lon: Option<f64>,
+    /// Fix accuracy (1σ), metres.
+    accuracy_m: Option<f64>,
+    /// Compass heading, degrees.
+    heading_deg: Option<f64>,
+    /// Echoed in the answer.
+    request_id: Option<String>,
+    /// 16 hex digits.
+    extraction_fingerprint: Option<String>,
 }
 
-async fn localize_inner(
-    s: &HttpState,
-    headers: &HeaderMap,
-    q: &HashMap<String, String>,
-    body: &[u8],
-    start: Instant,
-    client: String,
-) -> Result<serde_json::Value, ServiceError> {
-    s.service.authorize_read(authorization(headers))?;
+/// The request from an octet-stream body and the fix in the query string.
+fn octet_request(q: &HashMap<String, String>, body: Bytes) -> Result<LocalizeRequest, ServiceError> {
+    let required = |key: &str| {
+        query_f64(q, key)?.ok_or_else(|| ServiceError::InvalidArgument(format!("missing query parameter {key}")))
+    };
+    Ok(LocalizeRequest {
+        fix: Some(Fix {
+            lat: required("lat")?,
+            lon: required("lon")?,
+            accuracy_m: query_f64(q, "accuracy_m")?,
+            heading_deg: query_f64(q, "heading_deg")?,
+        }),
+        objects: ObjectsPayload::Encoded(body),
+        request_id: q.get("request_id").cloned().unwrap_or_default(),
+        timestamp_ns: None,
+        extraction_fingerprint: fingerprint(q.get("extraction_fingerprint").map(String::as_str))?,
+        prior: None,
+    })
+}
+
+fn json_request(b: LocalizeBody) -> Result<LocalizeRequest, ServiceError> {
+    Ok(LocalizeRequest {
+        fix: Some(Fix { lat: b.lat, lon: b.lon, accuracy_m: b.accuracy_m, heading_deg: b.heading_deg }),
+        extraction_fingerprint: fingerprint(b.extraction_fingerprint.as_deref())?,
+        objects: ObjectsPayload::Json(b.objects),
+        request_id: b.request_id,
+        timestamp_ns: b.timestamp_ns,
+        prior: None,
+    })
+}
+
+/// Localise a vehicle from its object set and a rough GPS fix.
+#[utoipa::path(post, path = "/v1/localize", tag = "localisation",
+    params(LocalizeParams, ("x-request-id" = Option<String>, Header, description = "names the request in the server's logs; echoed")),
+    request_body(description = "JSON with the fix and the objects, or an encoded object set (core/src/codec) with the fix in the query string", content(
+        (LocalizeBody = "application/json"),
+        (Vec<u8> = "application/octet-stream")
+    )),
+    responses(
+        (status = 200, description = "an answer, localised or not", body = LocalizeJson),
+        (status = 400, description = "invalid request", body = crate::error::ErrorBody),
+        (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody),
+        (status = 409, description = "label set or extraction parameters differ from the map's", body = crate::error::ErrorBody),
+        (status = 413, description = "body too large", body = crate::error::ErrorBody),
+        (status = 429, description = "over the client's rate limit", body = crate::error::ErrorBody),
+        (status = 503, description = "too many localisations in flight", body = crate::error::ErrorBody),
+        (status = 504, description = "past the deadline", body = crate::error::ErrorBody),
+    ))]
+async fn localize(
+    State(s): State<HttpState>,
+    ConnectInfo(peer): ConnectInfo<SocketAddr>,
+    headers: HeaderMap,
+    Query(q): Query<HashMap<String, String>>,
+    body: Body,
+) -> Result<Json<LocalizeJson>, ServiceError> {
+    let body = read_body(body, s.service.settings().max_request_bytes).await?;
     let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
-    let input = if content_type.starts_with("application/octet-stream") {
-        let lat = parse_query_f64(q, "lat")?
-            .ok_or_else(|| ServiceError::InvalidArgument("missing query parameter lat".into()))?;
-        let lon = parse_query_f64(q, "lon")?
-            .ok_or_else(|| ServiceError::InvalidArgument("missing query parameter lon".into()))?;
-        LocalizeInput {
-            objects: s.service.decode_objects(body)?,
-            fix: Fix {
-                lat,
-                lon,
-                accuracy_m: parse_query_f64(q, "accuracy_m")?,
-                heading_deg: parse_query_f64(q, "heading_deg")?,
-            },
-            request_id: q.get("request_id").cloned().unwrap_or_default(),
-            timestamp_ns: None,
-            extraction_fingerprint: parse_fingerprint(q.get("extraction_fingerprint").map(String::as_str))?,
-            decode_ms: start.elapsed().as_secs_f64() * 1e3,
-            client,
-            prior: None,
-        }
+    let request = if content_type.starts_with("application/octet-stream") {
+        octet_request(&q, body)?
     } else if content_type.starts_with("application/json") {
-        let req: JsonLocalize =
-            serde_json::from_slice(body).map_err(|e| ServiceError::InvalidArgument(format!("JSON body: {e}")))?;
-        LocalizeInput {
-            objects: json_set(&s.service, &req.objects)?,
-            fix: Fix { lat: req.lat, lon: req.lon, accuracy_m: req.accuracy_m, heading_deg: req.heading_deg },
-            request_id: req.request_id,
-            timestamp_ns: req.timestamp_ns,
-            extraction_fingerprint: parse_fingerprint(req.extraction_fingerprint.as_deref())?,
-            decode_ms: start.elapsed().as_secs_f64() * 1e3,
-            client,
-            prior: None,
-        }
+        json_request(json_body(&body)?)?
     } else {
         return Err(ServiceError::InvalidArgument(format!(
             "Content-Type '{content_type}': use application/json or application/octet-stream"
         )));
     };
-    let answer = s.service.localize(input).await?;
-    Ok(convert::localize_json(&answer, start.elapsed().as_secs_f64() * 1e3))
+    let answer = s.service.localize(&caller(&headers, Some(peer)), request).await?;
+    Ok(Json(LocalizeJson::from(&answer)))
 }
 
-/// One keyframe of `POST /v1/keyframes`.
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct JsonKeyframe {
-    id: u64,
-    lat: f64,
-    lon: f64,
-    height_m: f64,
-    /// Rotation ENU-from-LiDAR, (w, x, y, z).
-    q_wxyz: [f64; 4],
-    /// 16 hex digits (see the proto's `extraction_fingerprint`).
-    extraction_fingerprint: Option<String>,
-    objects: Vec<JsonObject>,
-}
-
-/// Body of `POST /v1/keyframes`.
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct JsonUpload {
-    keyframes: Vec<JsonKeyframe>,
-}
-
-async fn upload(State(s): State<HttpState>, headers: HeaderMap, body: Bytes) -> Response {
-    let start = Instant::now();
-    let r: Result<_, ServiceError> = async {
-        let actor = s.service.authorize_write(authorization(&headers))?;
-        let req: JsonUpload =
-            serde_json::from_slice(&body).map_err(|e| ServiceError::InvalidArgument(format!("JSON body: {e}")))?;
-        let mut kfs = Vec::with_capacity(req.keyframes.len());
-        for k in &req.keyframes {
-            let set = json_set(&s.service, &k.objects)
-                .map_err(|e| ServiceError::InvalidArgument(format!("keyframe {}: {e}", k.id)))?;
-            let objects = objloc_core::codec::encode(&set, objloc_core::codec::Codec::Wire13)
-                .map_err(|e| ServiceError::InvalidArgument(format!("keyframe {}: {e}", k.id)))?;
-            kfs.push(KeyframeInput {
+/// Upload map keyframes (atomic, durable, idempotent).
+#[utoipa::path(post, path = "/v1/keyframes", tag = "map", security(("bearer" = [])),
+    request_body(content = UploadBody, content_type = "application/json"),
+    responses(
+        (status = 200, description = "stored", body = UploadJson),
+        (status = 400, description = "invalid keyframe (nothing stored)", body = crate::error::ErrorBody),
+        (status = 401, description = "missing or wrong token", body = crate::error::ErrorBody),
+        (status = 409, description = "label set or extraction parameters differ from the map's", body = crate::error::ErrorBody),
+        (status = 413, description = "body too large", body = crate::error::ErrorBody),
+    ))]
+async fn upload(
+    State(s): State<HttpState>,
+    ConnectInfo(peer): ConnectInfo<SocketAddr>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Json<UploadJson>, ServiceError> {
+    let caller = caller(&headers, Some(peer));
+    let body = read_body(body, s.service.settings().max_upload_bytes).await?;
+    let req: UploadBody = json_body(&body)?;
+    let keyframes = req
+        .keyframes
+        .into_iter()
+        .map(|k| {
+            Ok(KeyframeRequest {
                 id: k.id,
-                objects,
+                extraction_fingerprint: fingerprint(k.extraction_fingerprint.as_deref())?,
+                objects: ObjectsPayload::Json(k.objects),
                 lat: k.lat,
                 lon: k.lon,
                 height_m: k.height_m,
                 q_wxyz: k.q_wxyz,
-                extraction_fingerprint: parse_fingerprint(k.extraction_fingerprint.as_deref())?,
-            });
-        }
-        s.service.upload(&actor, kfs).await
-    }
-    .await;
-    let resp = match r {
-        Ok(o) => {
-            Json(serde_json::json!({"stored": o.stored, "unchanged": o.unchanged, "acknowledged": o.acknowledged}))
-                .into_response()
-        }
-        Err(e) => e.into_response(),
-    };
-    observe("upload", start, resp.status());
-    resp
-}
-
-async fn list_tiles(State(s): State<HttpState>, headers: HeaderMap) -> Result<Json<serde_json::Value>, ServiceError> {
-    s.service.authorize_read(authorization(&headers))?;
-    let tiles: Vec<_> = s
-        .service
-        .tiles()?
-        .iter()
-        .map(|t| {
-            let (lat, lon) = t.key.centre();
-            serde_json::json!({"key": t.key.to_string(), "keyframes": t.keyframes, "bytes": t.bytes, "lat": lat, "lon": lon})
+            })
         })
-        .collect();
-    Ok(Json(serde_json::json!({"tiles": tiles})))
+        .collect::<Result<Vec<_>, ServiceError>>()?;
+    Ok(Json(s.service.upload(&caller, keyframes).await?))
 }
 
+/// List tiles.
+#[utoipa::path(get, path = "/v1/tiles", tag = "map", responses(
+    (status = 200, description = "every tile", body = TileListJson),
+    (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody),
+))]
+async fn list_tiles(
+    State(s): State<HttpState>,
+    ConnectInfo(peer): ConnectInfo<SocketAddr>,
+    headers: HeaderMap,
+) -> Result<Json<TileListJson>, ServiceError> {
+    let tiles = s.service.tiles(&caller(&headers, Some(peer)))?;
+    Ok(Json(TileListJson { tiles: tiles.iter().map(TileJson::from).collect() }))
+}
+
+/// One tile's keyframes.
+#[utoipa::path(get, path = "/v1/tiles/{key}", tag = "map",
+    params(("key" = String, Path, description = "tile key z-x-y (or z/x/y), zoom 17")),
+    responses(
+        (status = 200, description = "the tile", body = TileDetailJson),
+        (status = 400, description = "malformed key", body = crate::error::ErrorBody),
+        (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody),
+        (status = 404, description = "no such tile", body = crate::error::ErrorBody),
+    ))]
 async fn get_tile(
     State(s): State<HttpState>,
+    ConnectInfo(peer): ConnectInfo<SocketAddr>,
     headers: HeaderMap,
     Path(key): Path<String>,
-) -> Result<Json<serde_json::Value>, ServiceError> {
-    s.service.authorize_read(authorization(&headers))?;
-    let key = TileKey::parse(&key).map_err(ServiceError::InvalidArgument)?;
-    let (stats, kfs) = s.service.tile(key)?;
-    let (lat, lon) = key.centre();
-    let kfs: Vec<_> = kfs
-        .iter()
-        .map(|k| {
-            let summary = convert::keyframe_summary(k);
-            serde_json::json!({"id": k.id, "lat": k.lat, "lon": k.lon, "objects": summary.objects, "t_tile_from_keyframe": summary.t_tile_from_keyframe})
-        })
-        .collect();
-    Ok(Json(
-        serde_json::json!({"key": key.to_string(), "keyframes": stats.keyframes, "bytes": stats.bytes, "lat": lat, "lon": lon, "keyframe_list": kfs}),
-    ))
+) -> Result<Json<TileDetailJson>, ServiceError> {
+    let detail = s.service.tile(&caller(&headers, Some(peer)), &key)?;
+    Ok(Json(TileDetailJson::from(&detail)))
 }
 
+/// Delete a tile.
+#[utoipa::path(delete, path = "/v1/tiles/{key}", tag = "map", security(("bearer" = [])),
+    params(("key" = String, Path, description = "tile key z-x-y (or z/x/y), zoom 17")),
+    responses(
+        (status = 200, description = "deleted", body = DeletedJson),
+        (status = 400, description = "malformed key", body = crate::error::ErrorBody),
+        (status = 401, description = "missing or wrong token", body = crate::error::ErrorBody),
+        (status = 404, description = "no such tile", body = crate::error::ErrorBody),
+    ))]
 async fn delete_tile(
     State(s): State<HttpState>,
+    ConnectInfo(peer): ConnectInfo<SocketAddr>,
     headers: HeaderMap,
     Path(key): Path<String>,
-) -> Result<Json<serde_json::Value>, ServiceError> {
-    let actor = s.service.authorize_write(authorization(&headers))?;
-    let key = TileKey::parse(&key).map_err(ServiceError::InvalidArgument)?;
-    let deleted = s.service.delete_tile(&actor, key)?;
-    Ok(Json(serde_json::json!({"deleted": deleted})))
+) -> Result<Json<DeletedJson>, ServiceError> {
+    let deleted = s.service.delete_tile(&caller(&headers, Some(peer)), &key)?;
+    Ok(Json(DeletedJson { deleted }))
 }
 
+/// Liveness.
+#[utoipa::path(get, path = "/healthz", tag = "operations", responses(
+    (status = 200, description = "the process answers", body = String, content_type = "text/plain")))]
+async fn healthz() -> &'static str {
+    "ok"
+}
+
+/// Readiness: the store answers.
+#[utoipa::path(get, path = "/readyz", tag = "operations", responses(
+    (status = 200, description = "ready", body = ReadyJson),
+    (status = 503, description = "not ready (the reason inside)", body = ReadyJson)))]
 async fn ready(State(s): State<HttpState>) -> Response {
-    match s.service.stats() {
-        Ok(st) => {
-            Json(serde_json::json!({"ready": true, "keyframes": st.keyframes, "tiles": st.tiles})).into_response()
-        }
-        Err(e) => (StatusCode::SERVICE_UNAVAILABLE, e.to_string()).into_response(),
-    }
+    let r = s.service.readiness();
+    let status = if r.ready { axum::http::StatusCode::OK } else { axum::http::StatusCode::SERVICE_UNAVAILABLE };
+    (status, Json(r)).into_response()
 }
 
+/// Prometheus metrics.
+#[utoipa::path(get, path = "/metrics", tag = "operations", responses(
+    (status = 200, description = "Prometheus text exposition", body = String, content_type = "text/plain")))]
 async fn render_metrics(State(s): State<HttpState>) -> Response {
-    let _ = s.service.stats(); // refresh the store gauges
+    s.service.refresh_gauges();
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s.metrics.render()).into_response()
+}
+
+/// This document.
+#[utoipa::path(get, path = "/openapi.json", tag = "operations", responses(
+    (status = 200, description = "the OpenAPI document", body = Object)))]
+async fn openapi() -> Json<utoipa::openapi::OpenApi> {
+    Json(crate::openapi::document())
+}
+
+/// The OpenAPI path items of these routes (collected by `openapi.rs`).
+pub mod paths {
+    pub use super::{
+        __path_delete_tile, __path_get_tile, __path_healthz, __path_list_tiles, __path_localize, __path_openapi,
+        __path_ready, __path_render_metrics, __path_upload,
+    };
 }

@@ -5,10 +5,10 @@
 //! future, so tests bind port 0 and own the server's lifetime.
 
 pub mod convert;
-pub mod demo;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod json;
 pub mod openapi;
 pub mod service;
 pub mod settings;
@@ -84,13 +84,15 @@ pub async fn run(
     let grpc_server = builder
         .trace_fn(|req| {
             // One span per call, named by the caller's x-request-id metadata or a new id.
-            let id = service::request_id_or_new(req.headers().get(http::REQUEST_ID).and_then(|v| v.to_str().ok()));
+            let id = service::observe::request_id_or_new(
+                req.headers().get(service::observe::REQUEST_ID).and_then(|v| v.to_str().ok()),
+            );
             tracing::info_span!("grpc", path = %req.uri().path(), request_id = %id)
         })
         .add_service(health)
         .add_service(reflection)
         .add_service(LocalizerServer::new(api.clone()).max_decoding_message_size(max))
-        .add_service(MapAdminServer::new(api).max_decoding_message_size(64 << 20))
+        .add_service(MapAdminServer::new(api).max_decoding_message_size(service.settings().max_upload_bytes))
         .serve_with_incoming_shutdown(nodelay(grpc), async move {
             let _ = grpc_rx.wait_for(|s| *s).await;
         });

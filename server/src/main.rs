@@ -1,6 +1,7 @@
 //! `objloc-server`: the map server binary.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 use std::sync::Arc;
 
 use anyhow::Context;
@@ -34,6 +35,10 @@ struct Args {
     /// Matcher: geometric, learned or hybrid [default: geometric].
     #[arg(long, env = "OBJLOC_MATCHER", value_enum)]
     matcher: Option<objloc_server::settings::MatcherKind>,
+    /// The ONNX Runtime library (libonnxruntime.so) for --matcher learned|hybrid
+    /// [default: ORT_DYLIB_PATH, else .ort/ from scripts/setup-ort.sh, else the python3 wheel].
+    #[arg(long, env = "OBJLOC_ORT_LIBRARY")]
+    ort_library: Option<PathBuf>,
     /// TLS certificate chain (PEM) for gRPC and HTTP; needs --tls-key.
     #[arg(long, env = "OBJLOC_TLS_CERT", requires = "tls_key")]
     tls_cert: Option<PathBuf>,
@@ -51,12 +56,26 @@ struct Args {
     import: Option<PathBuf>,
 }
 
+/// Start-up failures print one line (`objloc-server: what: why`), and a
+/// backtrace only when RUST_BACKTRACE asks for one.
 #[tokio::main]
-async fn main() -> anyhow::Result<()> {
+async fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .init();
-    let args = Args::parse();
+    match serve(Args::parse()).await {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("objloc-server: {e:#}");
+            if std::env::var_os("RUST_BACKTRACE").is_some_and(|v| v != "0") {
+                eprintln!("{}", e.backtrace());
+            }
+            ExitCode::FAILURE
+        }
+    }
+}
+
+async fn serve(args: Args) -> anyhow::Result<()> {
     let mut settings = match &args.config {
         Some(p) => Settings::from_toml_file(p).map_err(anyhow::Error::msg)?,
         None => Settings::default(),
@@ -72,6 +91,9 @@ async fn main() -> anyhow::Result<()> {
     }
     if let Some(m) = args.matcher {
         settings.matcher = m;
+    }
+    if args.ort_library.is_some() {
+        settings.ort_library = args.ort_library;
     }
     if args.tls_cert.is_some() {
         (settings.tls_cert, settings.tls_key) = (args.tls_cert, args.tls_key);
@@ -99,16 +121,17 @@ async fn main() -> anyhow::Result<()> {
     let http = tokio::net::TcpListener::bind(&settings.http_addr)
         .await
         .with_context(|| format!("binding HTTP {}", settings.http_addr))?;
-    let service = Arc::new(Service::new(Arc::new(store), settings.clone()).map_err(|e| anyhow::anyhow!("{e}"))?);
+    let service = Arc::new(Service::new(Arc::new(store), settings.clone())?);
     if args.demo {
-        let demo = objloc_server::demo::Demo::load();
+        let demo = objloc_demo::Demo::load();
+        let keyframes = demo.keyframes().into_iter().map(Into::into).collect();
         let o = service
-            .upload(&objloc_server::service::Actor::system("demo"), demo.keyframes())
+            .upload_as(&objloc_server::service::Actor::system("demo"), keyframes)
             .await
             .map_err(|e| anyhow::anyhow!("loading the demo map: {e}"))?;
         tracing::info!(stored = o.stored, unchanged = o.unchanged, "demo map loaded (KITTI 00, first drive)");
     }
-    tracing::info!(grpc = %grpc.local_addr()?, http = %http.local_addr()?, data = %settings.data_dir.display(), matcher = ?settings.matcher, tls = settings.tls_cert.is_some(), "objloc-server listening");
+    tracing::info!(grpc = %grpc.local_addr()?, http = %http.local_addr()?, data = %settings.data_dir.display(), matcher = service.matcher_name(), tls = settings.tls_cert.is_some(), "objloc-server listening");
     objloc_server::run(grpc, http, service, shutdown_signal()).await?;
     tracing::info!("stopped; store flushed");
     Ok(())

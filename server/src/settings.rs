@@ -21,7 +21,10 @@ pub struct Settings {
     pub auth_reads: bool,
     /// Largest request body, bytes.
     pub max_request_bytes: usize,
-    /// Most objects in one query or keyframe set.
+    /// Largest upload body (HTTP) or message (gRPC), bytes.
+    pub max_upload_bytes: usize,
+    /// Most objects in one query or keyframe set (default: registration's
+    /// `max_objects`, its one definition).
     pub max_objects: usize,
     /// Most keyframes in one upload request.
     pub max_keyframes_per_upload: usize,
@@ -46,6 +49,13 @@ pub struct Settings {
     /// paper's network on ONNX Runtime) or `hybrid` (learned scores checked by
     /// the geometric consistency graph).
     pub matcher: MatcherKind,
+    /// σ of a fix's heading, degrees: an answer whose heading differs from
+    /// the fix's by more than 3σ is refused ("heading disagrees").
+    pub heading_sigma_deg: f64,
+    /// The ONNX Runtime library for the learned matchers (else the search
+    /// order of objloc-learned's runtime: ORT_DYLIB_PATH, `.ort/`, the
+    /// python3 wheel).
+    pub ort_library: Option<PathBuf>,
     /// TLS certificate chain (PEM) for both transports; with `tls_key`.
     pub tls_cert: Option<PathBuf>,
     /// TLS private key (PEM); with `tls_cert`.
@@ -74,7 +84,8 @@ impl Default for Settings {
             tokens: Vec::new(),
             auth_reads: false,
             max_request_bytes: 1 << 20,
-            max_objects: 2_000,
+            max_upload_bytes: 64 << 20,
+            max_objects: objloc_core::registration::RegistrationParams::default().max_objects,
             max_keyframes_per_upload: 10_000,
             max_in_flight: 64,
             deadline_ms: 2_000,
@@ -85,6 +96,8 @@ impl Default for Settings {
             rate_limit_per_s: 0.0,
             rate_limit_burst: 50.0,
             matcher: MatcherKind::Geometric,
+            heading_sigma_deg: 30.0,
+            ort_library: None,
             tls_cert: None,
             tls_key: None,
         }
@@ -114,6 +127,12 @@ impl Settings {
         }
         if !(self.rate_limit_per_s >= 0.0 && self.rate_limit_burst >= 1.0) {
             return Err("rate_limit_per_s must be ≥ 0 and rate_limit_burst ≥ 1".into());
+        }
+        if !(self.heading_sigma_deg.is_finite() && self.heading_sigma_deg > 0.0) {
+            return Err("heading_sigma_deg must be > 0".into());
+        }
+        if self.max_request_bytes == 0 || self.max_upload_bytes == 0 {
+            return Err("max_request_bytes and max_upload_bytes must be ≥ 1".into());
         }
         if self.tls_cert.is_some() != self.tls_key.is_some() {
             return Err("tls_cert and tls_key go together: give both or neither".into());

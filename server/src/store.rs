@@ -37,7 +37,7 @@ pub struct StoredKeyframe {
 }
 
 /// Store failures (I/O, corruption); expected outcomes are not errors.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum StoreError {
     /// The engine failed.
     #[error("store: {0}")]

@@ -4,9 +4,9 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use objloc_server::demo::Demo;
+use objloc_core::geo::TileKey;
+use objloc_demo::Demo;
 use objloc_server::store::{MapStore, SledStore};
-use objloc_server::tiles::TileKey;
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()

@@ -10,15 +10,16 @@ use common::{pb_keyframes, upload_demo, with_token, Server, TOKEN};
 use objloc_core::codec::{encode, Codec, CompactParams};
 use objloc_core::io::pose_from_row_major;
 use objloc_core::metrics::pose_error;
+use objloc_core::metrics::WRONG_ANSWER_M_DEG;
+use objloc_demo::{Demo, DemoQuery};
 use objloc_proto::v1 as pb;
 use objloc_proto::v1::localizer_client::LocalizerClient;
-use objloc_server::demo::{Demo, DemoQuery};
 use tonic::transport::Channel;
 
 /// A GPS fix a few metres off the truth (deterministic per query).
 fn fix_of(q: &DemoQuery, i: usize) -> pb::GpsFix {
     let (de, dn) = (((i * 37) % 7) as f64 - 3.0, ((i * 53) % 7) as f64 - 3.0);
-    let enu = objloc_server::tiles::Enu { lat0: q.lat, lon0: q.lon };
+    let enu = objloc_core::geo::Enu { lat0: q.lat, lon0: q.lon };
     let (lat, lon) = enu.to_geodetic(de, dn);
     pb::GpsFix { lat, lon, accuracy_m: Some(10.0), heading_deg: None }
 }
@@ -66,7 +67,7 @@ async fn upload_then_localise_real_queries_over_grpc_and_http() {
             let (dxy, dyaw) = check(&demo, q, &r.t_keyframe_from_vehicle, r.keyframe);
             if dxy < 0.5 && dyaw < 2.0 {
                 good += 1;
-            } else if dxy > 2.0 || dyaw > 5.0 {
+            } else if dxy > WRONG_ANSWER_M_DEG.0 || dyaw > WRONG_ANSWER_M_DEG.1 {
                 wrong += 1;
             }
         } else {
@@ -463,7 +464,7 @@ async fn a_stream_uses_its_previous_pose_as_a_prior() {
     upload_demo(&s, &demo).await;
     let biased = |i: usize, q: &DemoQuery| {
         let mut r = localize_req(q, i, Codec::Compact(CompactParams::default()));
-        let (lat, lon) = objloc_server::tiles::Enu { lat0: q.lat, lon0: q.lon }.to_geodetic(12.0, -9.0);
+        let (lat, lon) = objloc_core::geo::Enu { lat0: q.lat, lon0: q.lon }.to_geodetic(12.0, -9.0);
         r.fix = Some(pb::GpsFix { lat, lon, accuracy_m: Some(20.0), heading_deg: None });
         r.timestamp_ns = Some(i64::from(q.frame) * 100_000_000); // KITTI's 10 Hz
         r

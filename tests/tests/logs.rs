@@ -9,8 +9,8 @@ use std::sync::{Arc, Mutex};
 
 use common::{with_token, Server, TOKEN};
 use objloc_core::codec::{encode, Codec, CompactParams};
+use objloc_demo::Demo;
 use objloc_proto::v1 as pb;
-use objloc_server::demo::Demo;
 
 #[derive(Clone, Default)]
 struct Captured(Arc<Mutex<Vec<u8>>>);

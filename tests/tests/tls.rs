@@ -8,8 +8,8 @@ use std::sync::Arc;
 
 use common::{pb_keyframes, with_token, Server, TOKEN};
 use objloc_core::codec::{encode, Codec, CompactParams};
+use objloc_demo::Demo;
 use objloc_proto::v1 as pb;
-use objloc_server::demo::Demo;
 use objloc_server::service::Service;
 use objloc_server::settings::Settings;
 use objloc_server::store::SledStore;

@@ -1,4 +1,4 @@
-//! The dataset layout `objloc eval` reads (fixed in `DESIGN.md`):
+//! The dataset layout `objloc eval` reads (fixed in `docs/design.md`):
 //! `frames/NNNNNN.csv` object sets and pair files of ground-truth transforms.
 
 use std::collections::BTreeMap;
@@ -181,22 +181,54 @@ pub fn read_pairs_csv(path: &Path) -> Result<Vec<Pair>, ReadError> {
         let dist_xz_m = f[2]
             .parse::<f64>()
             .map_err(|_| ReadError::at_line(path, line_no, format!("dist_xz_m '{}' is not a number", f[2])))?;
-        let numbers: Vec<f64> = f[3]
-            .split_whitespace()
-            .map(|t| {
-                t.parse::<f64>().map_err(|_| ReadError::at_line(path, line_no, format!("T holds '{t}', not a number")))
-            })
-            .collect::<Result<_, _>>()?;
-        if numbers.len() != 16 {
-            return Err(ReadError::at_line(
-                path,
-                line_no,
-                format!("T has {} numbers, expected 16 (4×4 row-major)", numbers.len()),
-            ));
-        }
-        let t_src_from_que =
-            pose_from_row_major(&numbers).map_err(|e| ReadError::at_line(path, line_no, format!("T: {e}")))?;
+        let t_src_from_que = parse_t16(path, line_no, f[3])?;
         pairs.push(Pair { src_frame, que_frame, dist_xz_m, t_src_from_que });
     }
     Ok(pairs)
+}
+
+/// One `T` field: 16 space-separated numbers, a 4×4 row-major rigid transform.
+fn parse_t16(path: &Path, line_no: usize, field: &str) -> Result<Pose, ReadError> {
+    let numbers: Vec<f64> = field
+        .split_whitespace()
+        .map(|t| {
+            t.parse::<f64>().map_err(|_| ReadError::at_line(path, line_no, format!("T holds '{t}', not a number")))
+        })
+        .collect::<Result<_, _>>()?;
+    if numbers.len() != 16 {
+        return Err(ReadError::at_line(
+            path,
+            line_no,
+            format!("T has {} numbers, expected 16 (4×4 row-major)", numbers.len()),
+        ));
+    }
+    pose_from_row_major(&numbers).map_err(|e| ReadError::at_line(path, line_no, format!("T: {e}")))
+}
+
+/// Reads a dataset's optional `poses.csv`: one header line (skipped), then
+/// `frame, T` per line, T mapping that frame's LiDAR points into the
+/// folder's world frame (metres, z up; x, y east and north of a fixed origin).
+///
+/// # Errors
+/// When a line lacks fields, a field does not parse, or a frame repeats.
+pub fn read_poses_csv(path: &Path) -> Result<BTreeMap<u32, Pose>, ReadError> {
+    let text = read_text(path)?;
+    let mut poses = BTreeMap::new();
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let line_no = i + 1;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        if f.len() < 2 {
+            return Err(ReadError::at_line(path, line_no, format!("expected 2 fields (frame, T), found {}", f.len())));
+        }
+        let frame = f[0]
+            .parse::<u32>()
+            .map_err(|_| ReadError::at_line(path, line_no, format!("frame '{}' is not a frame number", f[0])))?;
+        if poses.insert(frame, parse_t16(path, line_no, f[1])?).is_some() {
+            return Err(ReadError::at_line(path, line_no, format!("frame {frame} has a second pose")));
+        }
+    }
+    Ok(poses)
 }

@@ -1,5 +1,5 @@
 //! Readers for the files objloc consumes: KITTI scans, labels, poses and
-//! calibration, and the frames/pairs dataset layout of `DESIGN.md`.
+//! calibration, and the frames/pairs dataset layout of `docs/design.md`.
 //!
 //! Every reader reports *where* a file is wrong (path, byte offset or line)
 //! and *what* is wrong, so a user can fix the file without a debugger.
@@ -7,7 +7,9 @@
 mod dataset;
 mod kitti;
 
-pub use dataset::{frame_path, read_frame_csv, read_pairs_csv, write_frame_csv, Dataset, Pair, FRAME_CSV_HEADER};
+pub use dataset::{
+    frame_path, read_frame_csv, read_pairs_csv, read_poses_csv, write_frame_csv, Dataset, Pair, FRAME_CSV_HEADER,
+};
 pub use kitti::{
     kitti_enu_from_lidar, parse_labels, parse_scan, pose_from_row_major, pose_to_row_major, read_calib_tr, read_labels,
     read_poses, read_scan, read_transform, LabelFormat, Labels, Scan,

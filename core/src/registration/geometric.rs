@@ -6,21 +6,8 @@
 use serde::{Deserialize, Serialize};
 
 use super::clique::{max_clique, BitGraph};
-use super::matcher::{Correspondence, Hypothesis, Matcher, Matches};
+use super::matcher::{Correspondence, Hypothesis, MatchError, Matcher, Matches};
 use super::prepared::{signature_similarity, PreparedSet};
-use crate::class::Class;
-
-/// How far a class's centroid may move between two views of the same object,
-/// metres: compact objects (poles) barely move, large ones (a building seen
-/// from two places) a lot.
-pub fn centroid_sigma_m(class: Class) -> f64 {
-    match class.name() {
-        "pole" | "trunk" | "traffic-sign" => 0.15,
-        "car" | "truck" | "other-vehicle" | "bicycle" | "motorcycle" | "person" | "bicyclist" | "motorcyclist" => 0.3,
-        "fence" => 0.5,
-        _ => 0.8,
-    }
-}
 
 /// Parameters of [`GeometricMatcher`].
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -119,9 +106,9 @@ impl Matcher for GeometricMatcher {
         "geometric"
     }
 
-    fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Matches {
+    fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Result<Matches, MatchError> {
         let candidates = self.candidates(query, map);
-        self.hypotheses_from(query, map, &candidates)
+        Ok(self.hypotheses_from(query, map, &candidates))
     }
 }
 

@@ -9,10 +9,8 @@
 use nalgebra::{Matrix6, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::geometric::centroid_sigma_m;
 use super::kabsch::{kabsch_planar_weighted, kabsch_weighted};
 use super::prepared::PreparedSet;
-use crate::class::Class;
 use crate::object::Pose;
 
 /// Parameters of [`refine_icp`].
@@ -31,6 +29,12 @@ pub struct IcpParams {
     pub mode: IcpMode,
     /// In [`IcpMode::Auto`], the fewest last-gate correspondences for the 6-DoF polish.
     pub full_dof_min_correspondences: usize,
+    /// An object of centroid σ weighs `(reference_sigma_m / σ)²`: 1 for the
+    /// most compact classes (poles, trunks, signs), less for large structures.
+    pub reference_sigma_m: f64,
+    /// Scale of the Cauchy kernel as a fraction of the stage's gate: a
+    /// residual of `cauchy_scale_of_gate · gate` weighs ½.
+    pub cauchy_scale_of_gate: f64,
 }
 
 /// Which degrees of freedom ICP solves.
@@ -55,18 +59,16 @@ impl Default for IcpParams {
             rotation_eps_rad: 1e-5,
             mode: IcpMode::Auto,
             full_dof_min_correspondences: 16,
+            reference_sigma_m: 0.15,
+            cauchy_scale_of_gate: 0.5,
         }
     }
 }
 
-/// How much a class's centroid is trusted in ICP: compact objects pin the
+/// How much an object's centroid is trusted in ICP: compact objects pin the
 /// pose; large structures' centroids shift with the viewpoint.
-pub fn class_weight(class: Class) -> f64 {
-    weight_of_sigma(centroid_sigma_m(class))
-}
-
-fn weight_of_sigma(sigma_m: f64) -> f64 {
-    (0.15 / sigma_m).powi(2)
+fn weight_of_sigma(sigma_m: f64, params: &IcpParams) -> f64 {
+    (params.reference_sigma_m / sigma_m).powi(2)
 }
 
 /// ICP's answer.
@@ -76,6 +78,9 @@ pub struct IcpResult {
     pub pose: Pose,
     /// Iterations run over all stages.
     pub iterations: usize,
+    /// Whether the last stage stopped because an update fell below the
+    /// `*_eps` thresholds (not at its iteration cap or for want of pairs).
+    pub converged: bool,
     /// Correspondences within the last gate.
     pub correspondences: usize,
     /// Weighted RMS residual of those, metres.
@@ -88,14 +93,14 @@ pub struct IcpResult {
 
 type Pairs = Vec<(Point3<f64>, Point3<f64>, f64)>;
 
-fn associate(query: &PreparedSet, map: &PreparedSet, pose: &Pose, gate_m: f64) -> Pairs {
+fn associate(query: &PreparedSet, map: &PreparedSet, pose: &Pose, gate_m: f64, params: &IcpParams) -> Pairs {
     let mut pairs = Vec::with_capacity(query.len());
     for ((p, c), sigma) in query.points.iter().zip(&query.classes).zip(&query.sigma_m) {
         let moved = pose * p;
         if let Some((j, d)) = map.nearest_of_class(*c, &moved) {
             if d <= gate_m {
-                let robust = 1.0 / (1.0 + (d / (0.5 * gate_m)).powi(2));
-                pairs.push((*p, map.points[j], weight_of_sigma(*sigma) * robust));
+                let robust = 1.0 / (1.0 + (d / (params.cauchy_scale_of_gate * gate_m)).powi(2));
+                pairs.push((*p, map.points[j], weight_of_sigma(*sigma, params) * robust));
             }
         }
     }
@@ -106,21 +111,33 @@ fn associate(query: &PreparedSet, map: &PreparedSet, pose: &Pose, gate_m: f64) -
 pub fn refine_icp(query: &PreparedSet, map: &PreparedSet, initial: &Pose, params: &IcpParams) -> IcpResult {
     let mut pose = *initial;
     let mut iterations = 0;
+    let mut converged = false;
     let planar = params.mode != IcpMode::Full;
     for &gate in &params.gates_m {
-        iterations += run_stage(query, map, &mut pose, gate, planar, params);
+        let (n, c) = run_stage(query, map, &mut pose, gate, planar, params);
+        iterations += n;
+        converged = c;
     }
-    let last_gate = params.gates_m.last().copied().unwrap_or(0.5);
+    let last_gate = params.gates_m.last().copied().unwrap_or(IcpParams::default().gates_m[2]);
     if params.mode == IcpMode::Auto
-        && associate(query, map, &pose, last_gate).len() >= params.full_dof_min_correspondences
+        && associate(query, map, &pose, last_gate, params).len() >= params.full_dof_min_correspondences
     {
-        iterations += run_stage(query, map, &mut pose, last_gate, false, params);
+        let (n, c) = run_stage(query, map, &mut pose, last_gate, false, params);
+        iterations += n;
+        converged = c;
     }
-    let pairs = associate(query, map, &pose, last_gate);
+    let pairs = associate(query, map, &pose, last_gate, params);
     let wsum: f64 = pairs.iter().map(|p| p.2).sum();
     let sse: f64 = pairs.iter().map(|(q, m, w)| w * (pose * q - m).norm_squared()).sum();
     let rmse_m = if wsum > 0.0 { (sse / wsum).sqrt() } else { f64::NAN };
-    IcpResult { pose, iterations, correspondences: pairs.len(), rmse_m, covariance: covariance(&pairs, &pose) }
+    IcpResult {
+        pose,
+        iterations,
+        converged,
+        correspondences: pairs.len(),
+        rmse_m,
+        covariance: covariance(&pairs, &pose),
+    }
 }
 
 fn run_stage(
@@ -130,20 +147,20 @@ fn run_stage(
     gate: f64,
     planar: bool,
     params: &IcpParams,
-) -> usize {
+) -> (usize, bool) {
     for it in 1..=params.max_iterations_per_stage {
-        let pairs = associate(query, map, pose, gate);
+        let pairs = associate(query, map, pose, gate, params);
         let next = if planar { kabsch_planar_planar_from(&pairs, pose) } else { kabsch_weighted(&pairs) };
-        let Some(next) = next else { return it };
+        let Some(next) = next else { return (it, false) };
         let delta = pose.inverse() * next;
         *pose = next;
         if delta.translation.vector.norm() < params.translation_eps_m
             && delta.rotation.angle() < params.rotation_eps_rad
         {
-            return it;
+            return (it, true);
         }
     }
-    params.max_iterations_per_stage
+    (params.max_iterations_per_stage, false)
 }
 
 /// Planar update keeping the current roll/pitch: the query points are first
@@ -177,14 +194,15 @@ fn covariance(pairs: &Pairs, pose: &Pose) -> Option<Matrix6<f64>> {
     cov.iter().all(|v| v.is_finite()).then_some(cov)
 }
 
-/// Points of `query` with a same-class map object within `0.3 m + σ(class)`
-/// under `pose`: the support a pose has.
-pub fn count_inliers(query: &PreparedSet, map: &PreparedSet, pose: &Pose) -> usize {
+/// Points of `query` with a same-class map object within `base_m + σ` (σ:
+/// the object's centroid noise) under `pose`: the support a pose has.
+pub fn count_inliers(query: &PreparedSet, map: &PreparedSet, pose: &Pose, base_m: f64) -> usize {
     query
         .points
         .iter()
         .zip(&query.classes)
-        .filter(|(p, c)| map.nearest_of_class(**c, &(pose * *p)).is_some_and(|(_, d)| d <= 0.3 + centroid_sigma_m(**c)))
+        .zip(&query.sigma_m)
+        .filter(|((p, c), sigma)| map.nearest_of_class(**c, &(pose * *p)).is_some_and(|(_, d)| d <= base_m + **sigma))
         .count()
 }
 

@@ -44,6 +44,21 @@ pub trait Matcher: Send + Sync {
     /// Short name, as on the command line.
     fn name(&self) -> &'static str;
 
-    /// Correspondences of `query` objects to `map` objects.
-    fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Matches;
+    /// Correspondences of `query` objects to `map` objects. Finding none is
+    /// an empty [`Matches`], not an error.
+    ///
+    /// # Errors
+    /// The matcher itself failed (e.g. a network's inference): the caller
+    /// must see that as a failure, never as "no consistent matches".
+    fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Result<Matches, MatchError>;
+}
+
+/// A matcher that failed to run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("matcher {matcher} failed: {detail}")]
+pub struct MatchError {
+    /// [`Matcher::name`] of the one that failed.
+    pub matcher: &'static str,
+    /// What went wrong.
+    pub detail: String,
 }

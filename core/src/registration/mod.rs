@@ -13,14 +13,16 @@ mod geometric;
 mod icp;
 mod kabsch;
 mod matcher;
+mod noise;
 mod prepared;
 mod ransac;
 
 pub use clique::{max_clique, BitGraph, CliqueSearch};
-pub use geometric::{centroid_sigma_m, GeometricMatcher, GeometricParams};
-pub use icp::{class_weight, count_inliers, refine_icp, yaw_rad, IcpMode, IcpParams, IcpResult};
+pub use geometric::{GeometricMatcher, GeometricParams};
+pub use icp::{count_inliers, refine_icp, yaw_rad, IcpMode, IcpParams, IcpResult};
 pub use kabsch::{kabsch_level, kabsch_planar_weighted, kabsch_weighted, tilt_deg};
-pub use matcher::{Correspondence, Hypothesis, Matcher, Matches};
+pub use matcher::{Correspondence, Hypothesis, MatchError, Matcher, Matches};
+pub use noise::{centroid_sigma_m, CentroidNoise};
 pub use prepared::{signature_similarity, PreparedSet, Signature};
 pub use ransac::{estimate_pose_ransac, RansacParams, RansacResult};
 
@@ -75,8 +77,19 @@ pub struct RegistrationParams {
     pub rival_distance_m: f64,
     /// …or degrees.
     pub rival_angle_deg: f64,
-    /// Larger sets are refused (bounded work per request).
+    /// Larger sets are refused (bounded work per request). The one
+    /// definition of the object limit: the server's settings default to it.
     pub max_objects: usize,
+    /// A query object is an inlier of a pose when a same-class map object
+    /// lies within this + its class's centroid σ, metres.
+    pub inlier_base_m: f64,
+    /// A hypothesis whose consistent core is below this × `ambiguity_ratio` ×
+    /// the best refined support so far cannot reach the ambiguity ratio
+    /// after ICP in practice: its ICP is skipped.
+    pub rival_core_skip_ratio: f64,
+    /// Centroid noise per class (the matcher's slack, ICP's weights, the
+    /// inlier radius).
+    pub centroid_noise: CentroidNoise,
     /// Seed of RANSAC's RNG.
     pub seed: u64,
     /// The sensor is kept level (a ground vehicle): initial poses are fitted in
@@ -99,6 +112,9 @@ impl Default for RegistrationParams {
             rival_distance_m: 1.0,
             rival_angle_deg: 5.0,
             max_objects: 2_000,
+            inlier_base_m: 0.3,
+            rival_core_skip_ratio: 0.5,
+            centroid_noise: CentroidNoise::default(),
             seed: 0,
             gravity_aligned: true,
             max_tilt_deg: 10.0,
@@ -241,28 +257,55 @@ pub fn confidence(inliers: usize, rival_inliers: usize, min_inliers: usize) -> f
     support * distinct
 }
 
+impl RegistrationParams {
+    /// Sanity checks.
+    ///
+    /// # Errors
+    /// The first parameter out of range, named.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.max_objects == 0 {
+            return Err("max_objects must be ≥ 1".into());
+        }
+        if !(self.inlier_base_m.is_finite() && self.inlier_base_m >= 0.0) {
+            return Err(format!("inlier_base_m = {} must be finite and ≥ 0", self.inlier_base_m));
+        }
+        if !(0.0..=1.0).contains(&self.min_inlier_fraction) || !(0.0..=1.0).contains(&self.ambiguity_ratio) {
+            return Err("min_inlier_fraction and ambiguity_ratio must be in [0, 1]".into());
+        }
+        if self.icp.gates_m.is_empty() || self.icp.gates_m.iter().any(|g| !(g.is_finite() && *g > 0.0)) {
+            return Err("icp.gates_m must be a non-empty list of positive gates".into());
+        }
+        self.centroid_noise.validate()
+    }
+}
+
 fn poses_differ(a: &Pose, b: &Pose, params: &RegistrationParams) -> bool {
     let d = a.inverse() * b;
     d.translation.vector.norm() > params.rival_distance_m || d.rotation.angle().to_degrees() > params.rival_angle_deg
 }
 
-/// Registers a query set against a map set (both prepared).
+/// Registers a query set against a map set (both prepared; `prepare_ms` is
+/// the query's preparation time, taken from it).
+///
+/// # Errors
+/// The matcher failed to run ([`MatchError`]); every expected outcome,
+/// "not localised" included, is an `Ok` [`Registration`].
 pub fn register(
     query: &PreparedSet,
     map: &PreparedSet,
     matcher: &dyn Matcher,
     params: &RegistrationParams,
-) -> Registration {
+) -> Result<Registration, MatchError> {
     let start = Instant::now();
     if query.is_empty() || map.is_empty() {
-        return Registration::refused(NotLocalised::EmptyInput, start);
+        return Ok(Registration::refused(NotLocalised::EmptyInput, start));
     }
     let objects = query.len().max(map.len());
     if objects > params.max_objects {
-        return Registration::refused(NotLocalised::TooManyObjects { objects, limit: params.max_objects }, start);
+        return Ok(Registration::refused(NotLocalised::TooManyObjects { objects, limit: params.max_objects }, start));
     }
     let t_match = Instant::now();
-    let matches = matcher.match_objects(query, map);
+    let matches = matcher.match_objects(query, map)?;
     let match_ms = ms_since(t_match);
 
     let t_est = Instant::now();
@@ -272,7 +315,7 @@ pub fn register(
         // A rival whose consistent core is well below the best pose's support
         // cannot reach the ambiguity ratio after ICP in practice: skip its ICP.
         let best_so_far = refined.iter().map(|r| r.0).max().unwrap_or(0);
-        if (hyp.core.len() as f64) < 0.5 * params.ambiguity_ratio * best_so_far as f64 {
+        if (hyp.core.len() as f64) < params.rival_core_skip_ratio * params.ambiguity_ratio * best_so_far as f64 {
             continue;
         }
         let initial = match params.estimator {
@@ -306,7 +349,7 @@ pub fn register(
         if params.gravity_aligned && tilt_deg(&icp.pose) > params.max_tilt_deg {
             continue;
         }
-        let inliers = count_inliers(query, map, &icp.pose);
+        let inliers = count_inliers(query, map, &icp.pose, params.inlier_base_m);
         refined.push((inliers, icp, hyp.core.len()));
     }
     refined.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.rmse_m.total_cmp(&b.1.rmse_m)));
@@ -316,7 +359,7 @@ pub fn register(
     out.hypotheses = matches.hypotheses.len();
     out.candidates = matches.candidates;
     out.search_truncated = matches.truncated;
-    out.times = StageTimes { prepare_ms: 0.0, match_ms, estimate_ms, total_ms: 0.0 };
+    out.times = StageTimes { prepare_ms: query.prepare_ms, match_ms, estimate_ms, total_ms: 0.0 };
     if let Some((inliers, best, size)) = refined.first() {
         let rival_inliers = refined[1..]
             .iter()
@@ -343,5 +386,5 @@ pub fn register(
         };
     }
     out.times.total_ms = ms_since(start);
-    out
+    Ok(out)
 }

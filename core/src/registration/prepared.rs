@@ -5,7 +5,9 @@
 
 use nalgebra::Point3;
 
-use super::geometric::centroid_sigma_m;
+use std::time::Instant;
+
+use super::noise::CentroidNoise;
 use crate::class::Class;
 use crate::object::ObjectSet;
 
@@ -26,7 +28,7 @@ pub struct PreparedSet {
     pub classes: Vec<Class>,
     /// Per-object neighbourhood signature.
     pub signatures: Vec<Signature>,
-    /// Per-object centroid uncertainty, metres ([`centroid_sigma_m`] of its class).
+    /// Per-object centroid uncertainty, metres (its class's σ in [`CentroidNoise`]).
     pub sigma_m: Vec<f64>,
     /// Row-major n×n matrix of pairwise distances, metres.
     pub distances_m: Vec<f32>,
@@ -35,11 +37,19 @@ pub struct PreparedSet {
     /// tree panics on construction when more than a bucket of objects share
     /// one coordinate value, which hostile or quantised input can do.
     by_class: Vec<(Class, Vec<u32>)>,
+    /// Time preparing took, milliseconds (reported as `prepare_ms`).
+    pub prepare_ms: f64,
 }
 
 impl PreparedSet {
-    /// Prepares `set`.
+    /// Prepares `set` with the standard centroid noise table.
     pub fn new(set: &ObjectSet) -> PreparedSet {
+        PreparedSet::with_noise(set, CentroidNoise::standard())
+    }
+
+    /// Prepares `set`, each object's σ from `noise`.
+    pub fn with_noise(set: &ObjectSet, noise: &CentroidNoise) -> PreparedSet {
+        let start = Instant::now();
         let points: Vec<Point3<f64>> = set.objects.iter().map(|o| o.point()).collect();
         let classes: Vec<Class> = set.objects.iter().map(|o| o.class).collect();
         let mut by_class: Vec<(Class, Vec<u32>)> = Vec::new();
@@ -70,8 +80,9 @@ impl PreparedSet {
                 s
             })
             .collect();
-        let sigma_m = classes.iter().map(|c| centroid_sigma_m(*c)).collect();
-        PreparedSet { points, classes, signatures, sigma_m, distances_m, by_class }
+        let sigma_m = classes.iter().map(|c| noise.sigma_m(*c)).collect();
+        let prepare_ms = start.elapsed().as_secs_f64() * 1e3;
+        PreparedSet { points, classes, signatures, sigma_m, distances_m, by_class, prepare_ms }
     }
 
     /// Number of objects.

@@ -6,10 +6,10 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 
 use objloc_client::keyframe_message;
+use objloc_demo::Demo;
 use objloc_proto::v1 as pb;
 use objloc_proto::v1::localizer_client::LocalizerClient;
 use objloc_proto::v1::map_admin_client::MapAdminClient;
-use objloc_server::demo::Demo;
 use objloc_server::service::Service;
 use objloc_server::settings::Settings;
 use objloc_server::store::SledStore;

@@ -1,5 +1,7 @@
 //! `objloc bench-load`: a bounded, loopback load test of `Localize` over
-//! gRPC with the bundled demo queries (they match `objloc-server --demo`).
+//! gRPC — with the bundled demo queries (they match `objloc-server --demo`),
+//! or with every frame of a dataset folder, each with a fix made from the
+//! folder's `poses.csv` (its world x, y as east, north of `--origin`).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -8,10 +10,40 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
 use objloc_client::ObjlocClient;
+use objloc_core::geo::Enu;
+use objloc_core::io::{read_poses_csv, Dataset};
 use objloc_core::metrics::percentile;
+use objloc_core::ObjectSet;
+use objloc_demo::{Demo, DEMO_ORIGIN};
 use objloc_proto::v1 as pb;
-use objloc_server::demo::Demo;
 use serde_json::json;
+
+/// Every frame of `dir` with the WGS84 fix of its `poses.csv` pose (x, y
+/// east, north of `origin`), or `origin` itself without a `poses.csv`.
+fn dataset_queries(dir: &std::path::Path, origin: (f64, f64)) -> Result<Vec<(ObjectSet, f64, f64)>> {
+    let frames = Dataset::read_all_frames(dir)?;
+    let poses_path = dir.join("poses.csv");
+    let poses = if poses_path.is_file() { Some(read_poses_csv(&poses_path)?) } else { None };
+    let enu = Enu { lat0: origin.0, lon0: origin.1 };
+    let mut out = Vec::with_capacity(frames.len());
+    for (frame, set) in frames {
+        let (lat, lon) = match &poses {
+            None => origin,
+            Some(p) => match p.get(&frame) {
+                Some(t) => enu.to_geodetic(t.translation.x, t.translation.y),
+                None => continue, // no pose, no fix: skipped
+            },
+        };
+        out.push((set, lat, lon));
+    }
+    println!(
+        "{} queries from {} (fixes {})",
+        out.len(),
+        dir.display(),
+        if poses.is_some() { "from poses.csv" } else { "all at --origin: no poses.csv" }
+    );
+    Ok(out)
+}
 
 /// Arguments of `objloc bench-load`.
 #[derive(clap::Args)]
@@ -19,9 +51,16 @@ pub struct Args {
     /// gRPC endpoint of a server holding the demo map (`objloc-server --demo`).
     #[arg(long)]
     server: String,
-    /// Query folder (only the bundled demo queries are supported today).
+    /// Query folder (`frames/*.csv`; fixes from its `poses.csv` when present,
+    /// else every fix is `--origin`) [default: the bundled demo queries].
     #[arg(long)]
     dataset: Option<PathBuf>,
+    /// WGS84 "lat,lon" of a dataset's world origin [default: the demo map's origin].
+    #[arg(long)]
+    origin: Option<String>,
+    /// Fix accuracy sent with each query, metres.
+    #[arg(long, default_value_t = 10.0)]
+    accuracy_m: f64,
     /// Clients sending at once.
     #[arg(long, default_value_t = 16)]
     concurrency: usize,
@@ -41,25 +80,25 @@ pub struct Args {
 
 /// Runs `objloc bench-load`.
 pub fn run(args: Args) -> Result<()> {
-    if args.dataset.is_some() {
-        bail!("--dataset: only the bundled demo queries are supported so far (they need GPS fixes); omit it");
-    }
     if !(args.server.contains("127.0.0.1") || args.server.contains("localhost") || args.server.contains("[::1]")) {
         bail!("bench-load only targets loopback servers ({} is not)", args.server);
     }
-    let demo = Demo::load();
     let codec = args.codec.codec();
+    let queries = match &args.dataset {
+        None => Demo::load().queries.into_iter().map(|q| (q.objects, q.lat, q.lon)).collect(),
+        Some(dir) => {
+            let origin = args.origin.as_deref().map(crate::localize::parse_lat_lon).transpose()?;
+            dataset_queries(dir, origin.unwrap_or(DEMO_ORIGIN))?
+        }
+    };
+    if queries.is_empty() {
+        bail!("no queries to send");
+    }
+    let fix = |lat, lon| pb::GpsFix { lat, lon, accuracy_m: Some(args.accuracy_m), heading_deg: None };
     let reqs: Arc<Vec<pb::LocalizeRequest>> = Arc::new(
-        demo.queries
+        queries
             .iter()
-            .map(|q| {
-                ObjlocClient::localize_request(
-                    &q.objects,
-                    codec,
-                    pb::GpsFix { lat: q.lat, lon: q.lon, accuracy_m: Some(10.0), heading_deg: None },
-                    String::new(),
-                )
-            })
+            .map(|(set, lat, lon)| ObjlocClient::localize_request(set, codec, fix(*lat, *lon), String::new()))
             .collect::<Result<_, _>>()?,
     );
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;

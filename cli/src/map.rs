@@ -16,10 +16,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 use objloc_client::ObjlocClient;
 use objloc_core::codec::{encode, Codec, CompactParams};
 use objloc_core::extract::ExtractParams;
+use objloc_core::geo::Enu;
 use objloc_core::io::{kitti_enu_from_lidar, read_calib_tr, read_poses, Dataset};
 use objloc_core::{Class, Object, ObjectSet};
 use objloc_proto::v1 as pb;
-use objloc_server::tiles::Enu;
 use serde::{Deserialize, Serialize};
 
 /// One object of a map file.

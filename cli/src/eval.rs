@@ -1,5 +1,5 @@
 //! `objloc eval`: registration measured the paper's way on a dataset folder
-//! (contract in `DESIGN.md`): seeded random yaw per query, optional
+//! (contract in `docs/design.md`): seeded random yaw per query, optional
 //! degradation, RR at three thresholds in 3-D and in the plane, latency on
 //! one thread.
 
@@ -15,14 +15,14 @@ use objloc_core::degrade::Degrade;
 use objloc_core::io::Dataset;
 use objloc_core::metrics::{median, percentile, pose_error, recall, PoseError, THRESHOLDS};
 use objloc_core::registration::{
-    register, Estimator, GeometricMatcher, IcpMode, Matcher, PreparedSet, RegistrationParams,
+    register, Estimator, GeometricMatcher, IcpMode, MatchError, Matcher, PreparedSet, RegistrationParams,
 };
 use objloc_core::{ClassFilter, Pose};
 use objloc_learned::{LearnedMatcher, LearnedModel, Mode};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use serde_json::json;
+use serde::Serialize;
 use std::sync::Arc;
 
 use crate::ClassesArg;
@@ -195,8 +195,10 @@ pub fn run(args: Args) -> Result<()> {
     if pairs.is_empty() {
         bail!("{}: no pairs", args.pairs.display());
     }
+    params.validate().map_err(anyhow::Error::msg)?;
+    let noise = params.centroid_noise.clone();
     let maps: BTreeMap<u32, PreparedSet> =
-        dataset.frames.iter().map(|(f, s)| (*f, PreparedSet::new(&s.filtered(filter)))).collect();
+        dataset.frames.iter().map(|(f, s)| (*f, PreparedSet::with_noise(&s.filtered(filter), &noise))).collect();
 
     let bar = ProgressBar::new(pairs.len() as u64);
     bar.set_style(
@@ -205,7 +207,7 @@ pub fn run(args: Args) -> Result<()> {
     bar.set_message(format!("eval {}", dataset.pairs_file));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.max(1)).build().context("thread pool")?;
     let started = Instant::now();
-    let results: Vec<PairResult> = pool.install(|| {
+    let results: Result<Vec<PairResult>, MatchError> = pool.install(|| {
         pairs
             .par_iter()
             .map(|(index, pair)| {
@@ -222,34 +224,31 @@ pub fn run(args: Args) -> Result<()> {
                 let mut p = params.clone();
                 p.seed = rng.random();
                 let t = Instant::now();
-                let q = PreparedSet::new(&query);
-                let reg = register(&q, &maps[&pair.src_frame], matcher.as_ref(), &p);
+                let q = PreparedSet::with_noise(&query, &noise);
+                let reg = register(&q, &maps[&pair.src_frame], matcher.as_ref(), &p)?;
                 let ms = t.elapsed().as_secs_f64() * 1e3;
-                let mut times = reg.times;
-                times.prepare_ms = ms - times.total_ms;
+                let times = reg.times;
                 bar.inc(1);
                 let map = &maps[&pair.src_frame];
-                PairResult {
+                Ok(PairResult {
                     inliers: reg.inliers,
                     rival_inliers: reg.rival_inliers,
                     hypothesis_size: reg.hypothesis_size,
-                    gt_inliers: objloc_core::registration::count_inliers(&q, map, &truth),
+                    gt_inliers: objloc_core::registration::count_inliers(&q, map, &truth, p.inlier_base_m),
                     sizes: (q.len(), map.len()),
                     times,
                     localised: reg.is_localised(),
                     reason: reg.not_localised.as_ref().map(reason_kind),
                     error: reg.t_map_from_query.map(|e| pose_error(&e, &truth)),
                     ms,
-                }
+                })
             })
             .collect()
     });
     bar.finish_and_clear();
-    if let Some(e) = learned_matcher.and_then(|m| m.last_error()) {
-        bail!("the learned matcher failed during the run (no hypotheses for those pairs): {e}");
-    }
+    let results = results.context("registration failed (no result is reported for a run with failures)")?;
     let wall_s = started.elapsed().as_secs_f64();
-    let summary = summarise(&args, &dataset, filter, &results, degrade, wall_s);
+    let summary = summarise(&args, matcher.name(), &dataset, filter, &results, degrade, wall_s);
     print_table(&summary);
     if let Some(path) = &args.plot {
         let localised: Vec<PoseError> = results.iter().filter(|r| r.localised).filter_map(|r| r.error).collect();
@@ -257,12 +256,12 @@ pub fn run(args: Args) -> Result<()> {
             path,
             &localised,
             results.len(),
-            &format!("{} · {}", summary["dataset"].as_str().unwrap_or(""), dataset.pairs_file),
+            &format!("{} · {}", summary.dataset, dataset.pairs_file),
         )?;
         println!("plot: {}", path.display());
     }
     if let Some(path) = &args.json {
-        crate::write_json(path, &summary)?;
+        crate::write_json(path, &serde_json::to_value(&summary)?)?;
     }
     if let Some(path) = &args.pairs_out {
         write_pairs_out(path, &pairs, &results)?;
@@ -311,108 +310,199 @@ fn reason_kind(r: &objloc_core::registration::NotLocalised) -> String {
     serde_json::to_value(r).ok().and_then(|v| v["kind"].as_str().map(String::from)).unwrap_or_default()
 }
 
+/// Recall in percent at the paper's three thresholds (JSON keys fixed).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Recall {
+    /// At 0.3 m / 1°.
+    #[serde(rename = "0.3m_1deg")]
+    pub at_0_3m_1deg: f64,
+    /// At 0.5 m / 5°.
+    #[serde(rename = "0.5m_5deg")]
+    pub at_0_5m_5deg: f64,
+    /// At 2 m / 5°.
+    #[serde(rename = "2m_5deg")]
+    pub at_2m_5deg: f64,
+}
+
+impl Recall {
+    /// Percentages of `total` pairs (rounded to 0.01), `errors` of the localised ones.
+    pub fn of(errors: &[PoseError], total: usize, planar: bool) -> Recall {
+        let r = recall(errors, total, planar).map(|v| (v * 100.0).round() / 100.0);
+        debug_assert_eq!(THRESHOLDS.map(|t| t.2), ["0.3m_1deg", "0.5m_5deg", "2m_5deg"]);
+        Recall { at_0_3m_1deg: r[0], at_0_5m_5deg: r[1], at_2m_5deg: r[2] }
+    }
+}
+
+/// Recall in 3-D and in the ground plane.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct RecallTable {
+    /// RTE ‖t̂ − t‖, RRE geodesic.
+    #[serde(rename = "3d")]
+    pub three_d: Recall,
+    /// RTE on x, y; RRE on yaw.
+    pub planar: Recall,
+}
+
+/// Stage medians, ms.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct StageMedians {
+    /// Preparing the query set.
+    pub prepare_query: f64,
+    /// Matching.
+    #[serde(rename = "match")]
+    pub matching: f64,
+    /// Initial estimates and ICP.
+    pub estimate_and_icp: f64,
+}
+
+/// The `objloc eval` summary: the JSON keys of the design notes, and more.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalSummary {
+    /// The dataset folder's name.
+    pub dataset: String,
+    /// The pair file.
+    pub pairs_file: String,
+    /// `geometric`, `learned` or `hybrid`.
+    pub matcher: String,
+    /// `svd` or `ransac`.
+    pub estimator: String,
+    /// `static` or `all`.
+    pub classes: String,
+    /// The query corruption, if any.
+    pub degrade: Option<Degrade>,
+    /// Whether each query got a random yaw.
+    pub perturb_yaw: bool,
+    /// ICP mode.
+    pub icp: String,
+    /// The run's seed.
+    pub seed: u64,
+    /// Pairs evaluated.
+    pub pairs: usize,
+    /// Pairs answered with a pose.
+    pub localised: usize,
+    /// Pairs refused.
+    pub not_localised: usize,
+    /// Refusals by reason.
+    pub not_localised_by_reason: BTreeMap<String, usize>,
+    /// Localised but wrong (the wrong-answer rule of `objloc_core::metrics`).
+    pub wrong_confident: usize,
+    /// Registration recall.
+    pub rr: RecallTable,
+    /// Medians over the localised pairs.
+    pub rte_m_median: f64,
+    /// …
+    pub rre_deg_median: f64,
+    /// …
+    pub rte_planar_m_median: f64,
+    /// …
+    pub rre_yaw_deg_median: f64,
+    /// One registration on one thread, ms.
+    pub ms_per_pair_median: f64,
+    /// …
+    pub ms_per_pair_p99: f64,
+    /// …
+    pub ms_per_pair_max: f64,
+    /// Stage medians.
+    pub stage_ms_median: StageMedians,
+    /// Threads used.
+    pub threads: usize,
+    /// Wall time of the run, s.
+    pub wall_s: f64,
+}
+
 fn summarise(
     args: &Args,
+    matcher: &str,
     dataset: &Dataset,
     filter: ClassFilter,
     results: &[PairResult],
     degrade: Option<Degrade>,
     wall_s: f64,
-) -> serde_json::Value {
+) -> EvalSummary {
     let localised: Vec<PoseError> = results.iter().filter(|r| r.localised).filter_map(|r| r.error).collect();
-    let wrong_confident = localised.iter().filter(|e| !e.within_3d(2.0, 5.0)).count();
     let total = results.len();
-    let rr = |planar: bool| {
-        let r = recall(&localised, total, planar);
-        let mut m = serde_json::Map::new();
-        for (v, (_, _, key)) in r.iter().zip(THRESHOLDS) {
-            m.insert(key.into(), json!((v * 100.0).round() / 100.0));
-        }
-        serde_json::Value::Object(m)
-    };
     let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
     for r in results.iter().filter_map(|r| r.reason.clone()) {
         *reasons.entry(r).or_default() += 1;
     }
     let ms: Vec<f64> = results.iter().map(|r| r.ms).collect();
-    let name = args
+    let stage = |f: fn(&PairResult) -> f64| median(&results.iter().map(f).collect::<Vec<_>>());
+    let over = |f: fn(&PoseError) -> f64| median(&localised.iter().map(f).collect::<Vec<_>>());
+    let dataset_name = args
         .dataset
         .canonicalize()
         .ok()
         .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
         .unwrap_or_else(|| args.dataset.display().to_string());
-    json!({
-        "dataset": name,
-        "pairs_file": dataset.pairs_file,
-        "matcher": format!("{:?}", args.matcher).to_lowercase(),
-        "estimator": format!("{:?}", args.estimator).to_lowercase(),
-        "classes": filter.as_str(),
-        "degrade": degrade.map(|d| serde_json::to_value(d).unwrap_or_default()),
-        "perturb_yaw": !args.no_perturb,
-        "icp": format!("{:?}", args.icp).to_lowercase(),
-        "seed": args.seed,
-        "pairs": total,
-        "localised": localised.len(),
-        "not_localised": total - localised.len(),
-        "not_localised_by_reason": reasons,
-        "wrong_confident": wrong_confident,
-        "rr": {"3d": rr(false), "planar": rr(true)},
-        "rte_m_median": median(&localised.iter().map(|e| e.rte_3d_m).collect::<Vec<_>>()),
-        "rre_deg_median": median(&localised.iter().map(|e| e.rre_3d_deg).collect::<Vec<_>>()),
-        "rte_planar_m_median": median(&localised.iter().map(|e| e.rte_planar_m).collect::<Vec<_>>()),
-        "rre_yaw_deg_median": median(&localised.iter().map(|e| e.rre_yaw_deg).collect::<Vec<_>>()),
-        "ms_per_pair_median": median(&ms),
-        "ms_per_pair_p99": percentile(&ms, 99.0),
-        "ms_per_pair_max": ms.iter().copied().fold(0.0, f64::max),
-        "stage_ms_median": {
-            "prepare_query": median(&results.iter().map(|r| r.times.prepare_ms).collect::<Vec<_>>()),
-            "match": median(&results.iter().map(|r| r.times.match_ms).collect::<Vec<_>>()),
-            "estimate_and_icp": median(&results.iter().map(|r| r.times.estimate_ms).collect::<Vec<_>>()),
+    EvalSummary {
+        dataset: dataset_name,
+        pairs_file: dataset.pairs_file.clone(),
+        matcher: matcher.to_string(),
+        estimator: format!("{:?}", args.estimator).to_lowercase(),
+        classes: filter.as_str().to_string(),
+        degrade,
+        perturb_yaw: !args.no_perturb,
+        icp: format!("{:?}", args.icp).to_lowercase(),
+        seed: args.seed,
+        pairs: total,
+        localised: localised.len(),
+        not_localised: total - localised.len(),
+        not_localised_by_reason: reasons,
+        wrong_confident: localised.iter().filter(|e| e.is_wrong_3d()).count(),
+        rr: RecallTable { three_d: Recall::of(&localised, total, false), planar: Recall::of(&localised, total, true) },
+        rte_m_median: over(|e| e.rte_3d_m),
+        rre_deg_median: over(|e| e.rre_3d_deg),
+        rte_planar_m_median: over(|e| e.rte_planar_m),
+        rre_yaw_deg_median: over(|e| e.rre_yaw_deg),
+        ms_per_pair_median: median(&ms),
+        ms_per_pair_p99: percentile(&ms, 99.0),
+        ms_per_pair_max: ms.iter().copied().fold(0.0, f64::max),
+        stage_ms_median: StageMedians {
+            prepare_query: stage(|r| r.times.prepare_ms),
+            matching: stage(|r| r.times.match_ms),
+            estimate_and_icp: stage(|r| r.times.estimate_ms),
         },
-        "threads": args.threads,
-        "wall_s": wall_s,
-    })
+        threads: args.threads,
+        wall_s,
+    }
 }
 
-fn print_table(s: &serde_json::Value) {
+fn print_table(s: &EvalSummary) {
     println!(
         "{} / {}: {} pairs, matcher {}, estimator {}, classes {}{}",
-        s["dataset"].as_str().unwrap_or(""),
-        s["pairs_file"].as_str().unwrap_or(""),
-        s["pairs"],
-        s["matcher"].as_str().unwrap_or(""),
-        s["estimator"].as_str().unwrap_or(""),
-        s["classes"].as_str().unwrap_or(""),
-        if s["degrade"].is_null() { String::new() } else { format!(", degraded {}", s["degrade"]) },
+        s.dataset,
+        s.pairs_file,
+        s.pairs,
+        s.matcher,
+        s.estimator,
+        s.classes,
+        s.degrade
+            .as_ref()
+            .map_or(String::new(), |d| format!(", degraded {}", serde_json::to_string(d).unwrap_or_default())),
     );
     println!("{:<28} {:>10} {:>10} {:>10}", "registration recall (%)", "0.3m/1°", "0.5m/5°", "2m/5°");
-    for (label, key) in [("objloc 3-D", "3d"), ("objloc planar (x,y; yaw)", "planar")] {
-        let r = &s["rr"][key];
-        println!("{label:<28} {:>10} {:>10} {:>10}", r["0.3m_1deg"], r["0.5m_5deg"], r["2m_5deg"]);
+    for (label, r) in [("objloc 3-D", s.rr.three_d), ("objloc planar (x,y; yaw)", s.rr.planar)] {
+        println!("{label:<28} {:>10} {:>10} {:>10}", r.at_0_3m_1deg, r.at_0_5m_5deg, r.at_2m_5deg);
     }
     println!("{:<28} {:>10} {:>10} {:>10}", "paper (KITTI 08 revisits)", 87.5, 99.8, "—");
     println!(
         "localised {} · not localised {} {} · wrong-confident {}",
-        s["localised"], s["not_localised"], s["not_localised_by_reason"], s["wrong_confident"]
+        s.localised,
+        s.not_localised,
+        serde_json::to_string(&s.not_localised_by_reason).unwrap_or_default(),
+        s.wrong_confident
     );
     println!(
         "median RTE {:.3} m (planar {:.3}) · RRE {:.3}° (yaw {:.3}°)",
-        s["rte_m_median"].as_f64().unwrap_or(f64::NAN),
-        s["rte_planar_m_median"].as_f64().unwrap_or(f64::NAN),
-        s["rre_deg_median"].as_f64().unwrap_or(f64::NAN),
-        s["rre_yaw_deg_median"].as_f64().unwrap_or(f64::NAN),
+        s.rte_m_median, s.rte_planar_m_median, s.rre_deg_median, s.rre_yaw_deg_median
     );
     println!(
         "ms/pair (one registration, one thread): median {:.3} · p99 {:.3} · max {:.3}   (paper: 20 ms)",
-        s["ms_per_pair_median"].as_f64().unwrap_or(f64::NAN),
-        s["ms_per_pair_p99"].as_f64().unwrap_or(f64::NAN),
-        s["ms_per_pair_max"].as_f64().unwrap_or(f64::NAN),
+        s.ms_per_pair_median, s.ms_per_pair_p99, s.ms_per_pair_max
     );
-    let st = &s["stage_ms_median"];
+    let st = &s.stage_ms_median;
     println!(
         "stage medians: prepare query {:.3} · match {:.3} · estimate+ICP {:.3} ms",
-        st["prepare_query"].as_f64().unwrap_or(f64::NAN),
-        st["match"].as_f64().unwrap_or(f64::NAN),
-        st["estimate_and_icp"].as_f64().unwrap_or(f64::NAN),
+        st.prepare_query, st.matching, st.estimate_and_icp
     );
 }

@@ -13,8 +13,8 @@ use objloc_core::codec::{encode, Codec};
 use objloc_core::io::{kitti_enu_from_lidar, pose_from_row_major};
 use objloc_core::{Class, Object, ObjectSet, Pose};
 
-use crate::service::KeyframeInput;
-use crate::tiles::Enu;
+use objloc_core::geo::Enu;
+use objloc_core::keyframe::KeyframeUpload;
 
 /// WGS84 of the demo map's origin (KITTI 00, frame 0), degrees: a documented
 /// stand-in near the KITTI recording area in Karlsruhe (the raw OXTS fix is
@@ -121,7 +121,7 @@ impl Demo {
     }
 
     /// The map keyframes as an upload.
-    pub fn keyframes(&self) -> Vec<KeyframeInput> {
+    pub fn keyframes(&self) -> Vec<KeyframeUpload> {
         let origin = Enu { lat0: DEMO_ORIGIN.0, lon0: DEMO_ORIGIN.1 };
         self.map
             .iter()
@@ -130,7 +130,7 @@ impl Demo {
                 let p = t.translation.vector;
                 let (lat, lon) = origin.to_geodetic(p.x, p.y);
                 let q = t.rotation.quaternion();
-                KeyframeInput {
+                KeyframeUpload {
                     id: u64::from(*frame),
                     objects: encode(set, Codec::Wire13).expect("bundled demo data encodes"),
                     lat,

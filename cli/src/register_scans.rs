@@ -53,7 +53,7 @@ pub fn run(args: Args) -> Result<()> {
         &PreparedSet::new(&src),
         &GeometricMatcher::default(),
         &RegistrationParams::default(),
-    );
+    )?;
     match (reg.t_map_from_query, &reg.not_localised) {
         (Some(t), None) => {
             let e = pose_error(&t, &(gt * yaw.inverse()));

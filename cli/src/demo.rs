@@ -12,16 +12,15 @@ use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use objloc_client::{keyframe_message, ObjlocClient};
 use objloc_core::degrade::gaussian;
+use objloc_core::geo::Enu;
 use objloc_core::io::pose_from_row_major;
 use objloc_core::metrics::{median, percentile, pose_error, PoseError};
+use objloc_demo::{Demo, DEMO_ORIGIN};
 use objloc_proto::v1 as pb;
-use objloc_server::demo::{Demo, DEMO_ORIGIN};
 use objloc_server::service::Service;
 use objloc_server::settings::Settings;
 use objloc_server::store::SledStore;
-use objloc_server::tiles::Enu;
 use rand::SeedableRng;
-use serde_json::json;
 
 /// Arguments of `objloc demo`.
 #[derive(clap::Args)]
@@ -152,36 +151,36 @@ async fn run_async(args: Args) -> Result<()> {
     let localised = rows.iter().filter(|r| r.status == "localised").count();
     let errors: Vec<PoseError> = rows.iter().filter_map(|r| r.error).collect();
     let within = |t: f64, d: f64| errors.iter().filter(|e| e.within_planar(t, d)).count() as f64 * 100.0 / n as f64;
-    let wrong = errors.iter().filter(|e| !e.within_3d(2.0, 5.0)).count();
+    let wrong = errors.iter().filter(|e| e.is_wrong_3d()).count();
     let lat: Vec<f64> = rows.iter().map(|r| r.latency_ms).collect();
-    let summary = json!({
-        "queries": n,
-        "localised": localised,
-        "wrong_confident": wrong,
-        "rr_planar_0.3m_1deg": within(0.3, 1.0),
-        "rr_planar_0.5m_5deg": within(0.5, 5.0),
-        "rr_planar_2m_5deg": within(2.0, 5.0),
-        "rte_planar_m_median": median(&errors.iter().map(|e| e.rte_planar_m).collect::<Vec<_>>()),
-        "bytes_per_query_mean": rows.iter().map(|r| r.bytes).sum::<usize>() as f64 / n as f64,
-        "bytes_per_response_mean": rows.iter().map(|r| r.response_bytes).sum::<usize>() as f64 / n as f64,
-        "latency_ms_p50": median(&lat),
-        "latency_ms_p99": percentile(&lat, 99.0),
-        "codec": codec.name(),
-        "gps_noise_m": args.gps_noise_m,
-        "map_keyframes": stats.keyframes,
-        "map_tiles": stats.tiles,
-        "map_bytes_per_keyframe": stats.bytes as f64 / stats.keyframes.max(1) as f64,
-    });
+    let summary = DemoSummary {
+        queries: n,
+        localised,
+        wrong_confident: wrong,
+        rr_planar_0_3m_1deg: within(0.3, 1.0),
+        rr_planar_0_5m_5deg: within(0.5, 5.0),
+        rr_planar_2m_5deg: within(2.0, 5.0),
+        rte_planar_m_median: median(&errors.iter().map(|e| e.rte_planar_m).collect::<Vec<_>>()),
+        bytes_per_query_mean: rows.iter().map(|r| r.bytes).sum::<usize>() as f64 / n as f64,
+        bytes_per_response_mean: rows.iter().map(|r| r.response_bytes).sum::<usize>() as f64 / n as f64,
+        latency_ms_p50: median(&lat),
+        latency_ms_p99: percentile(&lat, 99.0),
+        codec: codec.name().to_string(),
+        gps_noise_m: args.gps_noise_m,
+        map_keyframes: stats.keyframes,
+        map_tiles: stats.tiles,
+        map_bytes_per_keyframe: stats.bytes as f64 / stats.keyframes.max(1) as f64,
+    };
     println!(
         "\n{localised}/{n} localised · planar RR 0.5 m/5° {:.1} % · wrong-confident {wrong} · {:.0} B/query ({}) · latency p50 {:.2} ms, p99 {:.2} ms (loopback gRPC, client-measured)",
         within(0.5, 5.0),
-        summary["bytes_per_query_mean"].as_f64().unwrap_or(0.0),
+        summary.bytes_per_query_mean,
         codec.name(),
-        summary["latency_ms_p50"].as_f64().unwrap_or(0.0),
-        summary["latency_ms_p99"].as_f64().unwrap_or(0.0),
+        summary.latency_ms_p50,
+        summary.latency_ms_p99,
     );
     if let Some(p) = &args.json {
-        crate::write_json(p, &summary)?;
+        crate::write_json(p, &serde_json::to_value(&summary)?)?;
     }
     if let Some(p) = &args.plot {
         let map_points: Vec<(f64, f64)> = demo
@@ -206,4 +205,44 @@ async fn run_async(args: Args) -> Result<()> {
         println!("plot: {}", p.display());
     }
     Ok(())
+}
+
+/// The `objloc demo` summary (keys of the design notes, and more).
+#[derive(Debug, serde::Serialize)]
+pub struct DemoSummary {
+    /// Queries sent.
+    pub queries: usize,
+    /// Answered with a pose.
+    pub localised: usize,
+    /// Localised but wrong (`objloc_core::metrics`' rule).
+    pub wrong_confident: usize,
+    /// Planar recall at 0.3 m / 1°, % of queries.
+    #[serde(rename = "rr_planar_0.3m_1deg")]
+    pub rr_planar_0_3m_1deg: f64,
+    /// At 0.5 m / 5°.
+    #[serde(rename = "rr_planar_0.5m_5deg")]
+    pub rr_planar_0_5m_5deg: f64,
+    /// At 2 m / 5°.
+    #[serde(rename = "rr_planar_2m_5deg")]
+    pub rr_planar_2m_5deg: f64,
+    /// Median planar error of the localised, m.
+    pub rte_planar_m_median: f64,
+    /// Request message bytes (protobuf + gRPC frame).
+    pub bytes_per_query_mean: f64,
+    /// Response message bytes.
+    pub bytes_per_response_mean: f64,
+    /// Client-measured round trip, ms.
+    pub latency_ms_p50: f64,
+    /// …
+    pub latency_ms_p99: f64,
+    /// Query codec.
+    pub codec: String,
+    /// σ of the simulated GPS noise, m.
+    pub gps_noise_m: f64,
+    /// Map size.
+    pub map_keyframes: u64,
+    /// …
+    pub map_tiles: u64,
+    /// Stored bytes per keyframe.
+    pub map_bytes_per_keyframe: f64,
 }

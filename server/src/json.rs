@@ -1,0 +1,255 @@
+//! The JSON bodies of the HTTP API (keys fixed in the design notes,
+//! `docs/design.md`). The OpenAPI document is generated from these types
+//! (`openapi.rs`), so it cannot drift from what the server sends.
+
+use objloc_core::io::pose_to_row_major;
+use objloc_core::Pose;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::service::{JsonObject, LocalizeAnswer, Readiness, TileDetail, Times, UploadOutcome};
+use crate::store::{StoredKeyframe, TileStats};
+
+/// Body of `POST /v1/localize` (JSON).
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LocalizeBody {
+    /// WGS84 degrees.
+    #[schema(minimum = -85.05112878, maximum = 85.05112878)]
+    pub lat: f64,
+    /// WGS84 degrees.
+    #[schema(minimum = -180.0, maximum = 180.0)]
+    pub lon: f64,
+    /// Fix accuracy (1σ), metres; the server's default when absent.
+    #[schema(exclusive_minimum = 0.0, maximum = 1000.0)]
+    pub accuracy_m: Option<f64>,
+    /// Compass heading of the vehicle, degrees clockwise from north; answers
+    /// that contradict it are refused.
+    #[schema(minimum = 0.0, exclusive_maximum = 360.0)]
+    pub heading_deg: Option<f64>,
+    /// Echoed in the answer.
+    #[serde(default)]
+    pub request_id: String,
+    /// The vehicle's timestamp, echoed.
+    pub timestamp_ns: Option<i64>,
+    /// Extraction-parameter fingerprint (16 hex digits); checked against the
+    /// map's when both are known (409 `extraction_mismatch`).
+    #[schema(pattern = "^[0-9a-f]{16}$")]
+    pub extraction_fingerprint: Option<String>,
+    /// The vehicle's objects, its LiDAR frame.
+    pub objects: Vec<JsonObject>,
+}
+
+/// Localised or not.
+#[derive(Debug, Clone, Copy, Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum AnswerStatus {
+    /// A pose.
+    Localised,
+    /// No pose; `reason` says why.
+    NotLocalised,
+}
+
+/// The answer of `POST /v1/localize`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct LocalizeJson {
+    /// Localised or not.
+    pub status: AnswerStatus,
+    /// Why not localised.
+    pub reason: Option<String>,
+    /// Vehicle pose in the matched keyframe's LiDAR frame, 4×4 row-major.
+    pub t_keyframe_from_vehicle: Option<Vec<f64>>,
+    /// Vehicle pose in the tile's ENU frame, 4×4 row-major.
+    pub t_tile_from_vehicle: Option<Vec<f64>>,
+    /// WGS84 of the vehicle.
+    pub lat: Option<f64>,
+    /// WGS84 of the vehicle.
+    pub lon: Option<f64>,
+    /// Compass heading of the vehicle's x axis, degrees clockwise from north.
+    pub heading_deg: Option<f64>,
+    /// 6×6 row-major over x, y, z, roll, pitch, yaw (tile frame), m² and rad².
+    pub covariance: Option<Vec<f64>>,
+    /// 0–1.
+    pub confidence: f64,
+    /// Query objects explained by the pose.
+    pub inliers: u32,
+    /// ICP residual, metres.
+    pub rmse_m: Option<f64>,
+    /// Matched keyframe.
+    pub keyframe: Option<u64>,
+    /// Its tile (`z-x-y`).
+    pub tile: Option<String>,
+    /// Keyframes registered against.
+    pub keyframes_tried: u32,
+    /// Server time, ms.
+    pub server_ms: f64,
+    /// Server time per stage.
+    pub times: Times,
+    /// The client's request id, echoed.
+    pub request_id: String,
+    /// The client's timestamp, echoed.
+    pub timestamp_ns: Option<i64>,
+}
+
+fn pose16(p: Option<&Pose>) -> Option<Vec<f64>> {
+    p.map(|p| pose_to_row_major(p).to_vec())
+}
+
+impl From<&LocalizeAnswer> for LocalizeJson {
+    fn from(a: &LocalizeAnswer) -> Self {
+        LocalizeJson {
+            status: if a.localised { AnswerStatus::Localised } else { AnswerStatus::NotLocalised },
+            reason: a.reason.clone(),
+            t_keyframe_from_vehicle: pose16(a.t_keyframe_from_vehicle.as_ref()),
+            t_tile_from_vehicle: pose16(a.t_tile_from_vehicle.as_ref()),
+            lat: a.localised.then_some(a.lat),
+            lon: a.localised.then_some(a.lon),
+            heading_deg: a.localised.then_some(a.heading_deg),
+            covariance: a.covariance.map(|c| c.transpose().iter().copied().collect()),
+            confidence: a.confidence,
+            inliers: a.inliers,
+            rmse_m: a.rmse_m.is_finite().then_some(a.rmse_m),
+            keyframe: a.keyframe,
+            tile: a.tile.map(|t| t.to_string()),
+            keyframes_tried: a.keyframes_tried,
+            server_ms: a.times.total_ms,
+            times: a.times,
+            request_id: a.request_id.clone(),
+            timestamp_ns: a.timestamp_ns,
+        }
+    }
+}
+
+/// One keyframe of `POST /v1/keyframes`.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct KeyframeJson {
+    /// Unique id.
+    pub id: u64,
+    /// WGS84 of the LiDAR origin.
+    #[schema(minimum = -85.05112878, maximum = 85.05112878)]
+    pub lat: f64,
+    /// WGS84 of the LiDAR origin.
+    #[schema(minimum = -180.0, maximum = 180.0)]
+    pub lon: f64,
+    /// Height, metres.
+    pub height_m: f64,
+    /// Rotation ENU-from-LiDAR, (w, x, y, z), unit norm.
+    pub q_wxyz: [f64; 4],
+    /// Extraction-parameter fingerprint (16 hex digits).
+    #[schema(pattern = "^[0-9a-f]{16}$")]
+    pub extraction_fingerprint: Option<String>,
+    /// The keyframe's objects, its LiDAR frame.
+    pub objects: Vec<JsonObject>,
+}
+
+/// Body of `POST /v1/keyframes`.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct UploadBody {
+    /// The keyframes, stored atomically.
+    pub keyframes: Vec<KeyframeJson>,
+}
+
+/// The answer of an upload.
+pub type UploadJson = UploadOutcome;
+
+/// One tile in `GET /v1/tiles`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct TileJson {
+    /// `z-x-y`.
+    pub key: String,
+    /// Keyframes in it.
+    pub keyframes: u32,
+    /// Bytes of their records.
+    pub bytes: u64,
+    /// WGS84 of its centre.
+    pub lat: f64,
+    /// WGS84 of its centre.
+    pub lon: f64,
+}
+
+impl From<&TileStats> for TileJson {
+    fn from(t: &TileStats) -> Self {
+        let (lat, lon) = t.key.centre();
+        TileJson { key: t.key.to_string(), keyframes: t.keyframes, bytes: t.bytes, lat, lon }
+    }
+}
+
+/// `GET /v1/tiles`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct TileListJson {
+    /// Every tile, in key order.
+    pub tiles: Vec<TileJson>,
+}
+
+/// One keyframe in `GET /v1/tiles/{key}`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct KeyframeSummaryJson {
+    /// Id.
+    pub id: u64,
+    /// WGS84 of the LiDAR origin.
+    pub lat: f64,
+    /// WGS84 of the LiDAR origin.
+    pub lon: f64,
+    /// Objects in its set.
+    pub objects: u32,
+    /// Pose of its LiDAR frame in the tile's ENU frame, 4×4 row-major.
+    pub t_tile_from_keyframe: Vec<f64>,
+}
+
+/// Objects in an encoded set (0 if its header does not parse).
+pub fn object_count(k: &StoredKeyframe) -> u32 {
+    objloc_core::codec::decode_header(&k.objects).map(|(h, _)| h.count as u32).unwrap_or(0)
+}
+
+/// `GET /v1/tiles/{key}`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct TileDetailJson {
+    /// `z-x-y`.
+    pub key: String,
+    /// Keyframes in it.
+    pub keyframes: u32,
+    /// Bytes of their records.
+    pub bytes: u64,
+    /// WGS84 of its centre.
+    pub lat: f64,
+    /// WGS84 of its centre.
+    pub lon: f64,
+    /// Its keyframes.
+    pub keyframe_list: Vec<KeyframeSummaryJson>,
+}
+
+impl From<&TileDetail> for TileDetailJson {
+    fn from(d: &TileDetail) -> Self {
+        let t = TileJson::from(&d.stats);
+        TileDetailJson {
+            key: t.key,
+            keyframes: t.keyframes,
+            bytes: t.bytes,
+            lat: t.lat,
+            lon: t.lon,
+            keyframe_list: d
+                .keyframes
+                .iter()
+                .map(|k| KeyframeSummaryJson {
+                    id: k.id,
+                    lat: k.lat,
+                    lon: k.lon,
+                    objects: object_count(k),
+                    t_tile_from_keyframe: pose_to_row_major(&k.t_tile_from_keyframe).to_vec(),
+                })
+                .collect(),
+        }
+    }
+}
+
+/// `DELETE /v1/tiles/{key}`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct DeletedJson {
+    /// Keyframes removed.
+    pub deleted: u32,
+}
+
+/// `GET /readyz`.
+pub type ReadyJson = Readiness;

@@ -1,0 +1,117 @@
+//! Map administration: list tiles, read one, delete one (token), totals,
+//! and readiness. Tile keys arrive as text and are parsed here, once.
+
+use objloc_core::geo::TileKey;
+
+use super::answer::Stats;
+use super::auth::Caller;
+use super::Service;
+use crate::error::ServiceError;
+use crate::store::{encode_record, StoredKeyframe, TileStats};
+
+/// One tile and its keyframes.
+pub struct TileDetail {
+    /// Totals.
+    pub stats: TileStats,
+    /// Its keyframes, as stored.
+    pub keyframes: Vec<StoredKeyframe>,
+}
+
+/// Whether the server can answer, and what it serves.
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct Readiness {
+    /// The store answered.
+    pub ready: bool,
+    /// Keyframes in the map (0 when not ready).
+    pub keyframes: u64,
+    /// Tiles in the map.
+    pub tiles: u64,
+    /// The matcher localisations use.
+    pub matcher: String,
+    /// Why not ready.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+fn parse_key(text: &str) -> Result<TileKey, ServiceError> {
+    TileKey::parse(text).map_err(ServiceError::InvalidArgument)
+}
+
+impl Service {
+    /// Totals per tile.
+    ///
+    /// # Errors
+    /// Auth (when reads need a token) or store failure.
+    pub fn tiles(&self, caller: &Caller) -> Result<Vec<TileStats>, ServiceError> {
+        self.auth.read(caller)?;
+        Ok(self.store.tiles()?)
+    }
+
+    /// One tile's keyframes; `key` in its text form (`17-68645-45215`).
+    ///
+    /// # Errors
+    /// Auth, a malformed key, an unknown tile or store failure.
+    pub fn tile(&self, caller: &Caller, key: &str) -> Result<TileDetail, ServiceError> {
+        self.auth.read(caller)?;
+        let key = parse_key(key)?;
+        let keyframes = self.store.tile(key)?;
+        if keyframes.is_empty() {
+            return Err(ServiceError::NotFound(format!("tile {key}")));
+        }
+        let bytes = keyframes.iter().map(|k| encode_record(k).len() as u64).sum();
+        Ok(TileDetail { stats: TileStats { key, keyframes: keyframes.len() as u32, bytes }, keyframes })
+    }
+
+    /// Deletes a tile; returns the keyframes removed.
+    ///
+    /// # Errors
+    /// A missing or wrong token, a malformed key, an unknown tile or store failure.
+    pub fn delete_tile(&self, caller: &Caller, key: &str) -> Result<u32, ServiceError> {
+        let actor = self.auth.write(caller)?;
+        let key = parse_key(key)?;
+        let n = self.store.delete_tile(key)?;
+        self.cache.invalidate(key);
+        self.audit.record(&actor, "delete_tile", serde_json::json!({"tile": key.to_string(), "deleted": n}));
+        if n == 0 {
+            return Err(ServiceError::NotFound(format!("tile {key}")));
+        }
+        Ok(n)
+    }
+
+    /// Map totals (and the store gauges refreshed).
+    ///
+    /// # Errors
+    /// Auth or store failure.
+    pub fn stats(&self, caller: &Caller) -> Result<Stats, ServiceError> {
+        self.auth.read(caller)?;
+        self.totals()
+    }
+
+    fn totals(&self) -> Result<Stats, ServiceError> {
+        let tiles = self.store.tiles()?;
+        let s = Stats {
+            tiles: tiles.len() as u64,
+            keyframes: tiles.iter().map(|t| u64::from(t.keyframes)).sum(),
+            bytes: tiles.iter().map(|t| t.bytes).sum(),
+            label_set_version: self.map_label_set()?.unwrap_or(0),
+            extraction_fingerprint: self.map_fingerprint()?,
+        };
+        metrics::gauge!("objloc_store_keyframes").set(s.keyframes as f64);
+        metrics::gauge!("objloc_store_bytes").set(s.bytes as f64);
+        Ok(s)
+    }
+
+    /// Readiness: the store answers (no token needed: load balancers ask).
+    pub fn readiness(&self) -> Readiness {
+        let matcher = self.matcher_name().to_string();
+        match self.totals() {
+            Ok(s) => Readiness { ready: true, keyframes: s.keyframes, tiles: s.tiles, matcher, reason: None },
+            Err(e) => Readiness { ready: false, keyframes: 0, tiles: 0, matcher, reason: Some(e.to_string()) },
+        }
+    }
+
+    /// Refreshes the store gauges (before `/metrics` renders).
+    pub fn refresh_gauges(&self) {
+        let _ = self.totals();
+    }
+}

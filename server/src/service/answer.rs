@@ -1,0 +1,95 @@
+//! What the service answers, before a transport converts it.
+
+use nalgebra::Matrix6;
+use objloc_core::geo::TileKey;
+use objloc_core::Pose;
+
+use super::prior::Prior;
+
+/// Server time per stage, ms.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize, utoipa::ToSchema)]
+pub struct Times {
+    /// Decoding and checking the set.
+    pub decode_ms: f64,
+    /// Finding the keyframes near the fix.
+    pub lookup_ms: f64,
+    /// Registration against them.
+    pub register_ms: f64,
+    /// Whole request, from the service's first step to its answer.
+    pub total_ms: f64,
+}
+
+/// The answer to a localisation.
+#[derive(Debug, Clone, Default)]
+pub struct LocalizeAnswer {
+    /// Localised or not.
+    pub localised: bool,
+    /// Why not.
+    pub reason: Option<String>,
+    /// Vehicle pose in the matched keyframe's LiDAR frame.
+    pub t_keyframe_from_vehicle: Option<Pose>,
+    /// Vehicle pose in the tile's ENU frame.
+    pub t_tile_from_vehicle: Option<Pose>,
+    /// WGS84 of the vehicle.
+    pub lat: f64,
+    /// WGS84 of the vehicle.
+    pub lon: f64,
+    /// Compass heading of the vehicle's x axis, degrees clockwise from north.
+    pub heading_deg: f64,
+    /// 6×6 over (x, y, z, roll, pitch, yaw) in the tile frame.
+    pub covariance: Option<Matrix6<f64>>,
+    /// 0–1.
+    pub confidence: f64,
+    /// Inliers.
+    pub inliers: u32,
+    /// ICP residual, m.
+    pub rmse_m: f64,
+    /// Matched keyframe.
+    pub keyframe: Option<u64>,
+    /// Its tile.
+    pub tile: Option<TileKey>,
+    /// Keyframes registered against.
+    pub keyframes_tried: u32,
+    /// Stage times.
+    pub times: Times,
+    /// Echoed.
+    pub request_id: String,
+    /// Echoed.
+    pub timestamp_ns: Option<i64>,
+    /// Whether keyframes were searched around a stream's prior.
+    pub used_prior: bool,
+}
+
+impl LocalizeAnswer {
+    /// The prior this answer gives the next query of a stream (`previous`:
+    /// the stream's prior before it), if it localised.
+    pub fn prior(&self, previous: Option<Prior>) -> Option<Prior> {
+        self.localised.then(|| Prior::next(previous, self.lat, self.lon, self.timestamp_ns))
+    }
+}
+
+/// What an upload did.
+#[derive(Debug, Clone, Default, serde::Serialize, utoipa::ToSchema)]
+pub struct UploadOutcome {
+    /// Keyframes written (new or changed).
+    pub stored: u32,
+    /// Identical re-uploads.
+    pub unchanged: u32,
+    /// Every id of the request (durable).
+    pub acknowledged: Vec<u64>,
+}
+
+/// Map totals.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct Stats {
+    /// Tiles.
+    pub tiles: u64,
+    /// Keyframes.
+    pub keyframes: u64,
+    /// Record bytes.
+    pub bytes: u64,
+    /// The map's label-set version (0: empty map).
+    pub label_set_version: u16,
+    /// The map's extraction-parameter fingerprint, once recorded.
+    pub extraction_fingerprint: Option<u64>,
+}

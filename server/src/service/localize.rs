@@ -1,0 +1,306 @@
+//! Localisation: `select_keyframes → register_best → answer`.
+//!
+//! The fix (fused with a stream's prior, when it has a fresh one) names the
+//! keyframes to try, nearest first; the query is registered against each
+//! until one localises; the best registration becomes the answer in the
+//! tile's frame and in WGS84.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use nalgebra::{Matrix3, Matrix6, UnitQuaternion, Vector3};
+use objloc_core::geo::{Enu, TileKey};
+use objloc_core::registration::{register, PreparedSet, Registration};
+use objloc_core::{ObjectSet, Pose};
+
+use super::answer::{LocalizeAnswer, Times};
+use super::auth::Caller;
+use super::request::{Fix, LocalizeRequest};
+use super::tile_cache::{CachedKeyframe, CachedTile};
+use super::{ms, validate, Service};
+use crate::error::ServiceError;
+
+/// A keyframe selected for a query: its tile, the tile's decoded keyframes
+/// and its index there, and its distance to the best position guess.
+struct Candidate {
+    distance_m: f64,
+    tile: TileKey,
+    keyframes: CachedTile,
+    index: usize,
+}
+
+impl Candidate {
+    fn keyframe(&self) -> &CachedKeyframe {
+        &self.keyframes[self.index]
+    }
+}
+
+/// What the blocking part of a localisation works on.
+struct Query {
+    objects: ObjectSet,
+    fix: Fix,
+    prior: Option<super::prior::Prior>,
+    timestamp_ns: Option<i64>,
+}
+
+impl Service {
+    /// Localises a vehicle.
+    ///
+    /// # Errors
+    /// Auth, rate limit, an invalid fix or set, overload, deadline, a store
+    /// or matcher failure. "Not localised" is an answer.
+    pub async fn localize(
+        self: &Arc<Self>,
+        caller: &Caller,
+        request: LocalizeRequest,
+    ) -> Result<LocalizeAnswer, ServiceError> {
+        let start = Instant::now();
+        self.auth.read(caller)?;
+        self.rate.check(&caller.client_key())?;
+        let fix = validate::fix(request.fix)?;
+        let objects = validate::object_set(&request.objects, &self.set_limits()?)?;
+        self.check_fingerprint(request.extraction_fingerprint, "the query")?;
+        let decode_ms = ms(start);
+        let permit = self
+            .in_flight
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| ServiceError::Overloaded(self.settings.max_in_flight))?;
+        let this = Arc::clone(self);
+        let query = Query { objects, fix, prior: request.prior, timestamp_ns: request.timestamp_ns };
+        // Matching and ICP are CPU work: on the blocking pool, bounded by the
+        // semaphore, inside the request's span so its log lines carry the id.
+        let span = tracing::info_span!("localize", client_request_id = %request.request_id);
+        let job = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            let _in = span.enter();
+            this.localize_blocking(query)
+        });
+        let deadline = Duration::from_millis(self.settings.deadline_ms);
+        let mut answer = match tokio::time::timeout(deadline, job).await {
+            Err(_) => return Err(ServiceError::DeadlineExceeded(self.settings.deadline_ms)),
+            Ok(Err(join)) => return Err(ServiceError::Internal(format!("localisation task failed: {join}"))),
+            Ok(Ok(r)) => r.inspect_err(|e| {
+                if matches!(e, ServiceError::Internal(_)) {
+                    metrics::counter!("objloc_matcher_failures_total").increment(1);
+                }
+            })?,
+        };
+        answer.request_id = request.request_id;
+        answer.timestamp_ns = request.timestamp_ns;
+        answer.times.decode_ms = decode_ms;
+        answer.times.total_ms = ms(start);
+        let status = if answer.localised { "localised" } else { "not_localised" };
+        metrics::counter!("objloc_localisations_total", "status" => status).increment(1);
+        metrics::histogram!("objloc_register_seconds").record(answer.times.register_ms * 1e-3);
+        tracing::debug!(
+            client_request_id = %answer.request_id,
+            status,
+            reason = answer.reason.as_deref().unwrap_or(""),
+            inliers = answer.inliers,
+            keyframes_tried = answer.keyframes_tried,
+            total_ms = answer.times.total_ms,
+            "localize"
+        );
+        Ok(answer)
+    }
+
+    fn localize_blocking(&self, query: Query) -> Result<LocalizeAnswer, ServiceError> {
+        let t_lookup = Instant::now();
+        let (candidates, radius_m, used_prior) = self.select_keyframes(&query)?;
+        let mut answer = LocalizeAnswer {
+            times: Times { lookup_ms: ms(t_lookup), ..Times::default() },
+            used_prior,
+            ..LocalizeAnswer::default()
+        };
+        if candidates.is_empty() {
+            answer.reason = Some(format!("no map keyframe within {radius_m:.0} m of the fix"));
+            return Ok(answer);
+        }
+        let t_register = Instant::now();
+        let (registration, best, tried) = self.register_best(&query.objects, &candidates)?;
+        answer.times.register_ms = ms(t_register);
+        answer.keyframes_tried = tried;
+        self.answer(&mut answer, &registration, best, query.fix.heading_deg);
+        Ok(answer)
+    }
+
+    /// The keyframes to try, nearest first (at most `max_keyframes_tried`):
+    /// those within the fix's accuracy + margin, and, with a fresh stream
+    /// prior, those around its prediction too. Returns them, the fix's search
+    /// radius and whether a prior was used.
+    fn select_keyframes(&self, query: &Query) -> Result<(Vec<Candidate>, f64, bool), ServiceError> {
+        let fix = query.fix;
+        let fix_sigma = fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m);
+        let radius_m = fix_sigma + self.settings.search_margin_m;
+        // A fresh prior (a stream's last localised position, carried forward
+        // by its velocity) is fused with the fix, each weighted by 1/σ²:
+        // keyframes around the prediction are searched too, and all are
+        // ranked by their distance to the fused position.
+        let prediction = query.prior.and_then(|p| p.predict(query.timestamp_ns));
+        let mut areas = vec![(fix.lat, fix.lon, radius_m)];
+        let mut rank = Enu { lat0: fix.lat, lon0: fix.lon };
+        if let Some(p) = prediction {
+            areas.push((p.lat, p.lon, 3.0 * p.sigma_m + self.settings.search_margin_m));
+            let w = fix_sigma.powi(2) / (fix_sigma.powi(2) + p.sigma_m.powi(2)); // weight of the prediction
+            let (e, n) = Enu { lat0: fix.lat, lon0: fix.lon }.to_enu(p.lat, p.lon);
+            let (lat0, lon0) = rank.to_geodetic(w * e, w * n);
+            rank = Enu { lat0, lon0 };
+        }
+        let mut near: Vec<Candidate> = Vec::new();
+        for (lat, lon, r) in areas {
+            let centre = Enu { lat0: lat, lon0: lon };
+            for tile in TileKey::within(lat, lon, r) {
+                let keyframes = self.cached_tile(tile)?;
+                for (index, k) in keyframes.iter().enumerate() {
+                    let (e, n) = centre.to_enu(k.stored.lat, k.stored.lon);
+                    let seen = near.iter().any(|c| c.tile == tile && c.index == index);
+                    if e.hypot(n) <= r && !seen {
+                        let (e, n) = rank.to_enu(k.stored.lat, k.stored.lon);
+                        near.push(Candidate { distance_m: e.hypot(n), tile, keyframes: Arc::clone(&keyframes), index });
+                    }
+                }
+            }
+        }
+        near.sort_by(|a, b| a.distance_m.total_cmp(&b.distance_m));
+        near.truncate(self.settings.max_keyframes_tried);
+        Ok((near, radius_m, prediction.is_some()))
+    }
+
+    /// Registers the query against the candidates in order and stops at the
+    /// first that localises; otherwise keeps the one with the most inliers.
+    /// Returns the registration, its candidate and how many were tried.
+    ///
+    /// # Errors
+    /// The matcher failed ([`ServiceError::Internal`]).
+    fn register_best<'a>(
+        &self,
+        objects: &ObjectSet,
+        candidates: &'a [Candidate],
+    ) -> Result<(Registration, &'a Candidate, u32), ServiceError> {
+        let query = PreparedSet::with_noise(objects, &self.params.centroid_noise);
+        let mut best: Option<(Registration, &Candidate)> = None;
+        let mut tried = 0;
+        for c in candidates {
+            tried += 1;
+            let reg = register(&query, &c.keyframe().prepared, self.matcher.as_ref(), &self.params)
+                .map_err(|e| ServiceError::Internal(e.to_string()))?;
+            let done = reg.is_localised();
+            let better = best.as_ref().is_none_or(|(b, _)| done || (!b.is_localised() && reg.inliers > b.inliers));
+            if better {
+                best = Some((reg, c));
+            }
+            if done {
+                break;
+            }
+        }
+        let (reg, c) = best.expect("candidates is not empty");
+        Ok((reg, c, tried))
+    }
+
+    /// Fills `answer` from the chosen registration: the pose in the
+    /// keyframe's and the tile's frames, WGS84, heading and covariance — or
+    /// the reason it did not localise (a fix heading it contradicts included).
+    fn answer(&self, answer: &mut LocalizeAnswer, reg: &Registration, best: &Candidate, fix_heading: Option<f64>) {
+        let kf = best.keyframe();
+        answer.inliers = reg.inliers as u32;
+        answer.rmse_m = reg.rmse_m;
+        answer.confidence = reg.confidence;
+        answer.keyframe = Some(kf.stored.id);
+        answer.tile = Some(best.tile);
+        let (Some(t_kf_from_vehicle), None) = (reg.t_map_from_query, &reg.not_localised) else {
+            answer.reason = Some(reg.not_localised.as_ref().map_or("no pose".to_string(), |r| r.to_string()));
+            return;
+        };
+        let t_tile_from_vehicle = kf.stored.t_tile_from_keyframe * t_kf_from_vehicle;
+        let heading = heading_deg(&t_tile_from_vehicle);
+        if let Some(h) = fix_heading {
+            let off = angle_between_deg(h, heading);
+            let gate = 3.0 * self.settings.heading_sigma_deg;
+            if off > gate {
+                answer.reason = Some(format!(
+                    "the pose's heading {heading:.1}° is {off:.1}° from the fix's {h:.1}° (more than 3σ = {gate:.0}°)"
+                ));
+                return;
+            }
+        }
+        let p = t_tile_from_vehicle.translation.vector;
+        let (lat, lon) = best.tile.enu().to_geodetic(p.x, p.y);
+        answer.localised = true;
+        answer.t_keyframe_from_vehicle = Some(t_kf_from_vehicle);
+        answer.t_tile_from_vehicle = Some(t_tile_from_vehicle);
+        answer.lat = lat;
+        answer.lon = lon;
+        answer.heading_deg = heading;
+        answer.covariance = reg.covariance.map(|c| rotate_covariance(&c, &kf.stored.t_tile_from_keyframe.rotation));
+    }
+
+    /// A tile's decoded keyframes, from the cache or the store.
+    fn cached_tile(&self, tile: TileKey) -> Result<CachedTile, ServiceError> {
+        self.cache.get_or_load(tile, || {
+            let mut keyframes = Vec::new();
+            for stored in self.store.tile(tile)? {
+                let set = objloc_core::codec::decode(&stored.objects).map_err(|e| {
+                    ServiceError::Store(crate::store::StoreError::Corrupt {
+                        key: format!("{tile}/{}", stored.id),
+                        detail: e.to_string(),
+                    })
+                })?;
+                let prepared = PreparedSet::with_noise(&set, &self.params.centroid_noise);
+                keyframes.push(CachedKeyframe { prepared, stored });
+            }
+            Ok(keyframes)
+        })
+    }
+}
+
+/// Compass heading (clockwise from north) of a pose's x axis in ENU.
+pub fn heading_deg(t_enu_from_x: &Pose) -> f64 {
+    let v = t_enu_from_x.rotation * Vector3::x();
+    (90.0 - v.y.atan2(v.x).to_degrees()).rem_euclid(360.0)
+}
+
+/// The smaller angle between two compass headings, degrees in [0, 180].
+fn angle_between_deg(a: f64, b: f64) -> f64 {
+    let d = (a - b).rem_euclid(360.0);
+    d.min(360.0 - d)
+}
+
+/// Expresses a keyframe-frame covariance (translation, rotation blocks) in the tile frame.
+fn rotate_covariance(c: &Matrix6<f64>, r_tile_from_keyframe: &UnitQuaternion<f64>) -> Matrix6<f64> {
+    let r: Matrix3<f64> = *r_tile_from_keyframe.to_rotation_matrix().matrix();
+    let mut big = Matrix6::zeros();
+    big.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    big.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
+    big * c * big.transpose()
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::Translation3;
+
+    use super::*;
+
+    #[test]
+    fn headings_are_compass_degrees() {
+        let east = Pose::identity();
+        assert!((heading_deg(&east) - 90.0).abs() < 1e-9);
+        let north = Pose::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2),
+        );
+        assert!(heading_deg(&north).abs() < 1e-9 || (heading_deg(&north) - 360.0).abs() < 1e-9);
+        assert_eq!(angle_between_deg(350.0, 10.0), 20.0);
+        assert_eq!(angle_between_deg(90.0, 270.0), 180.0);
+    }
+
+    #[test]
+    fn covariance_turns_with_the_keyframe() {
+        let mut c = Matrix6::zeros();
+        c[(0, 0)] = 4.0; // σx = 2 m in the keyframe frame
+        c[(1, 1)] = 1.0;
+        let quarter = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
+        let t = rotate_covariance(&c, &quarter);
+        assert!((t[(1, 1)] - 4.0).abs() < 1e-9 && (t[(0, 0)] - 1.0).abs() < 1e-9);
+    }
+}

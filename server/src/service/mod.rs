@@ -1,0 +1,164 @@
+//! The service every transport calls: each operation written once, in its
+//! own file, taking a transport-neutral request and doing decoding,
+//! validation, auth, limits and metrics itself.
+//!
+//! - [`localize`](Service::localize) (`localize.rs`): `select_keyframes →
+//!   register_best → answer`;
+//! - [`upload`](Service::upload) (`upload.rs`);
+//! - tiles, one tile, delete, stats, readiness (`admin.rs`);
+//!
+//! and the parts they share: `auth.rs` (tokens, caller ids), `rate_limit.rs`,
+//! `tile_cache.rs`, `prior.rs` (a stream's prior), `audit.rs`,
+//! `validate.rs` (the checks of every request's content), `observe.rs`
+//! (request ids, the one timing/metrics wrapper).
+
+mod admin;
+pub mod answer;
+pub mod audit;
+pub mod auth;
+mod localize;
+pub mod observe;
+pub mod prior;
+pub mod rate_limit;
+pub mod request;
+pub mod tile_cache;
+mod upload;
+pub mod validate;
+
+use std::sync::Arc;
+
+use objloc_core::extract::ExtractParams;
+use objloc_core::registration::{GeometricMatcher, Matcher, RegistrationParams};
+use objloc_learned::{LearnedMatcher, LearnedModel, LearnedParams, Mode};
+use tokio::sync::Semaphore;
+
+pub use admin::{Readiness, TileDetail};
+pub use answer::{LocalizeAnswer, Stats, Times, UploadOutcome};
+pub use auth::{Actor, Caller};
+pub use prior::Prior;
+pub use request::{Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload};
+
+use crate::error::{ServiceError, StartupError};
+use crate::settings::{MatcherKind, Settings};
+use crate::store::MapStore;
+use audit::AuditLog;
+use auth::Auth;
+use rate_limit::RateLimiter;
+use tile_cache::TileCache;
+use validate::SetLimits;
+
+/// Meta key of the map's extraction-parameter fingerprint (u64, little-endian).
+const FINGERPRINT_KEY: &str = "extraction_fingerprint";
+/// Meta key of the map's label-set version (u16, little-endian).
+const LABEL_SET_KEY: &str = "label_set_version";
+
+/// The service every transport calls.
+pub struct Service {
+    store: Arc<dyn MapStore>,
+    settings: Settings,
+    params: RegistrationParams,
+    matcher: Arc<dyn Matcher>,
+    auth: Auth,
+    rate: RateLimiter,
+    cache: TileCache,
+    audit: AuditLog,
+    in_flight: Arc<Semaphore>,
+}
+
+/// The matcher `kind` names; the learned ones load the model into ONNX
+/// Runtime now, so a missing runtime fails at start with what to install.
+fn build_matcher(settings: &Settings) -> Result<Arc<dyn Matcher>, StartupError> {
+    let mode = match settings.matcher {
+        MatcherKind::Geometric => return Ok(Arc::new(GeometricMatcher::default())),
+        MatcherKind::Learned => Mode::Learned,
+        MatcherKind::Hybrid => Mode::Hybrid,
+    };
+    if let Some(lib) = &settings.ort_library {
+        objloc_learned::runtime::use_library(lib);
+    }
+    let model = LearnedModel::bundled().map_err(|e| StartupError::Matcher(e.to_string()))?;
+    Ok(Arc::new(LearnedMatcher::new(Arc::new(model), mode, LearnedParams::default(), GeometricMatcher::default())))
+}
+
+impl Service {
+    /// A service over `store`.
+    ///
+    /// # Errors
+    /// Settings out of range, or a matcher that cannot be loaded.
+    pub fn new(store: Arc<dyn MapStore>, settings: Settings) -> Result<Service, StartupError> {
+        settings.validate().map_err(StartupError::Settings)?;
+        let params = RegistrationParams { max_objects: settings.max_objects, ..RegistrationParams::default() };
+        params.validate().map_err(StartupError::Settings)?;
+        let matcher = build_matcher(&settings)?;
+        Ok(Service {
+            store,
+            params,
+            matcher,
+            auth: Auth::new(settings.tokens.clone(), settings.auth_reads),
+            rate: RateLimiter::new(settings.rate_limit_per_s, settings.rate_limit_burst),
+            cache: TileCache::new(settings.cache_keyframes as u64),
+            audit: AuditLog::new(settings.data_dir.join("audit.log")),
+            in_flight: Arc::new(Semaphore::new(settings.max_in_flight)),
+            settings,
+        })
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+
+    /// The matcher's name (`geometric`, `learned`, `hybrid`).
+    pub fn matcher_name(&self) -> &'static str {
+        self.matcher.name()
+    }
+
+    /// The map's extraction-parameter fingerprint, once an upload recorded one.
+    ///
+    /// # Errors
+    /// Store failure.
+    pub fn map_fingerprint(&self) -> Result<Option<u64>, ServiceError> {
+        Ok(self.store.meta(FINGERPRINT_KEY)?.and_then(|v| v.try_into().ok()).map(u64::from_le_bytes))
+    }
+
+    fn map_label_set(&self) -> Result<Option<u16>, ServiceError> {
+        Ok(self.store.meta(LABEL_SET_KEY)?.and_then(|v| v.try_into().ok()).map(u16::from_le_bytes))
+    }
+
+    /// The limits a request's set is checked against.
+    fn set_limits(&self) -> Result<SetLimits, ServiceError> {
+        Ok(SetLimits {
+            max_bytes: self.settings.max_request_bytes,
+            max_objects: self.settings.max_objects,
+            map_label_set: self.map_label_set()?,
+        })
+    }
+
+    /// Refuses objects extracted with other parameters than the map's (both known).
+    fn check_fingerprint(&self, given: Option<u64>, what: &str) -> Result<(), ServiceError> {
+        let Some(g) = given else { return Ok(()) }; // unknown: nothing to check, no store read
+        match self.map_fingerprint()? {
+            Some(m) if g != m => Err(ServiceError::ExtractionMismatch(format!(
+                "{what} was extracted with parameters {}, the map with {}: \
+                 extract with the map's parameters or rebuild the map",
+                ExtractParams::fingerprint_text(g),
+                ExtractParams::fingerprint_text(m)
+            ))),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Milliseconds since `t`.
+fn ms(t: std::time::Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Runs CPU or blocking work on tokio's blocking pool; a task that panicked
+/// or was cancelled is the server's failure ([`ServiceError::Internal`]).
+async fn blocking<T: Send + 'static>(
+    what: &'static str,
+    job: impl FnOnce() -> Result<T, ServiceError> + Send + 'static,
+) -> Result<T, ServiceError> {
+    tokio::task::spawn_blocking(job).await.map_err(|e| ServiceError::Internal(format!("{what} task failed: {e}")))?
+}

@@ -1,0 +1,96 @@
+//! What the transports hand the service: requests in a transport-neutral
+//! form. Objects arrive as they were sent — encoded bytes or JSON objects —
+//! and the service decodes and checks them, once, for every transport.
+
+use objloc_core::keyframe::KeyframeUpload;
+use serde::Deserialize;
+
+use super::prior::Prior;
+
+/// A rough GNSS fix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fix {
+    /// WGS84 degrees.
+    pub lat: f64,
+    /// WGS84 degrees.
+    pub lon: f64,
+    /// Horizontal accuracy (1σ), metres; the settings' default when absent.
+    pub accuracy_m: Option<f64>,
+    /// Compass heading of the vehicle's x axis, degrees clockwise from
+    /// north, when the vehicle knows it: answers that disagree with it by more
+    /// than `3 · heading_sigma_deg` (settings) are refused.
+    pub heading_deg: Option<f64>,
+}
+
+/// One object of a JSON request.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct JsonObject {
+    /// Metres, the scan's LiDAR frame (x forward).
+    pub x: f64,
+    /// Metres.
+    pub y: f64,
+    /// Metres (z up).
+    pub z: f64,
+    /// SemanticKITTI id (e.g. 80 pole, 10 car).
+    pub class: u16,
+}
+
+/// An object set as a transport received it.
+#[derive(Debug, Clone)]
+pub enum ObjectsPayload {
+    /// An encoded set (`core`'s codec header + body).
+    Encoded(bytes::Bytes),
+    /// Objects given one by one (HTTP JSON).
+    Json(Vec<JsonObject>),
+}
+
+/// A localisation request.
+#[derive(Debug, Clone)]
+pub struct LocalizeRequest {
+    /// The vehicle's objects in its LiDAR frame.
+    pub objects: ObjectsPayload,
+    /// The fix (`None`: the request had none, refused).
+    pub fix: Option<Fix>,
+    /// The client's id for this request, echoed.
+    pub request_id: String,
+    /// The vehicle's timestamp, echoed; a stream's prior ages by it.
+    pub timestamp_ns: Option<i64>,
+    /// Fingerprint of the extraction parameters, when the vehicle says.
+    pub extraction_fingerprint: Option<u64>,
+    /// A stream's previous localised position, if any.
+    pub prior: Option<Prior>,
+}
+
+/// One keyframe of an upload.
+#[derive(Debug, Clone)]
+pub struct KeyframeRequest {
+    /// Unique id.
+    pub id: u64,
+    /// Its object set.
+    pub objects: ObjectsPayload,
+    /// WGS84 of the LiDAR origin.
+    pub lat: f64,
+    /// WGS84 of the LiDAR origin.
+    pub lon: f64,
+    /// Height, m.
+    pub height_m: f64,
+    /// Rotation ENU-from-LiDAR (w, x, y, z).
+    pub q_wxyz: [f64; 4],
+    /// Fingerprint of the extraction parameters, when the uploader says.
+    pub extraction_fingerprint: Option<u64>,
+}
+
+impl From<KeyframeUpload> for KeyframeRequest {
+    fn from(k: KeyframeUpload) -> Self {
+        KeyframeRequest {
+            id: k.id,
+            objects: ObjectsPayload::Encoded(k.objects.into()),
+            lat: k.lat,
+            lon: k.lon,
+            height_m: k.height_m,
+            q_wxyz: k.q_wxyz,
+            extraction_fingerprint: k.extraction_fingerprint,
+        }
+    }
+}

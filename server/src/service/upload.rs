@@ -1,0 +1,189 @@
+//! Upload: keyframes checked (all of them, before anything is written),
+//! re-encoded with the compact codec, written in one durable batch,
+//! their tiles' cache entries dropped, the write audited.
+
+use std::sync::Arc;
+
+use nalgebra::{Quaternion, Translation3, UnitQuaternion};
+use objloc_core::codec::{encode, Codec, CompactParams};
+use objloc_core::geo::{valid_lat_lon, TileKey};
+use objloc_core::{Pose, LABEL_SET_VERSION};
+
+use super::answer::UploadOutcome;
+use super::auth::{Actor, Caller};
+use super::request::KeyframeRequest;
+use super::{blocking, validate, Service, FINGERPRINT_KEY, LABEL_SET_KEY};
+use crate::error::ServiceError;
+use crate::store::StoredKeyframe;
+
+/// Largest |quaternion norm − 1| accepted: a rotation, rounded, not a scale.
+const QUATERNION_NORM_TOL: f64 = 1e-3;
+
+impl Service {
+    /// Stores keyframes (atomic, durable, idempotent) for a caller with a write token.
+    ///
+    /// # Errors
+    /// A missing or wrong token, any invalid keyframe (nothing is written
+    /// then), or a store failure.
+    pub async fn upload(
+        self: &Arc<Self>,
+        caller: &Caller,
+        keyframes: Vec<KeyframeRequest>,
+    ) -> Result<UploadOutcome, ServiceError> {
+        let actor = self.auth.write(caller)?;
+        self.upload_as(&actor, keyframes).await
+    }
+
+    /// Stores keyframes on behalf of `actor` (the demo loader, or a caller
+    /// [`Service::upload`] authenticated).
+    ///
+    /// # Errors
+    /// As [`Service::upload`], less the token.
+    pub async fn upload_as(
+        self: &Arc<Self>,
+        actor: &Actor,
+        keyframes: Vec<KeyframeRequest>,
+    ) -> Result<UploadOutcome, ServiceError> {
+        if keyframes.len() > self.settings.max_keyframes_per_upload {
+            return Err(ServiceError::InvalidArgument(format!(
+                "{} keyframes exceed the limit of {} per upload",
+                keyframes.len(),
+                self.settings.max_keyframes_per_upload
+            )));
+        }
+        let fingerprint = self.batch_fingerprint(&keyframes)?;
+        let limits = self.set_limits()?;
+        let records =
+            keyframes.iter().enumerate().map(|(i, k)| record(i, k, &limits)).collect::<Result<Vec<_>, _>>()?;
+        let store = Arc::clone(&self.store);
+        let tiles: Vec<TileKey> = records.iter().map(|r| r.0).collect();
+        let outcome = blocking("upload", move || {
+            if !records.is_empty() {
+                if store.meta(LABEL_SET_KEY)?.is_none() {
+                    store.set_meta(LABEL_SET_KEY, &LABEL_SET_VERSION.to_le_bytes())?;
+                }
+                if let Some(f) = fingerprint {
+                    if store.meta(FINGERPRINT_KEY)?.is_none() {
+                        store.set_meta(FINGERPRINT_KEY, &f.to_le_bytes())?;
+                    }
+                }
+            }
+            Ok(store.put(&records)?)
+        })
+        .await?;
+        for t in tiles {
+            self.cache.invalidate(t);
+        }
+        metrics::counter!("objloc_keyframes_stored_total").increment(u64::from(outcome.stored));
+        self.audit.record(
+            actor,
+            "upload",
+            serde_json::json!({"keyframes": keyframes.len(), "stored": outcome.stored, "unchanged": outcome.unchanged}),
+        );
+        Ok(UploadOutcome {
+            stored: outcome.stored,
+            unchanged: outcome.unchanged,
+            acknowledged: keyframes.iter().map(|k| k.id).collect(),
+        })
+    }
+
+    /// The batch's extraction fingerprint (the first keyframe that names
+    /// one): every other keyframe that names one must agree, and so must the
+    /// map's — one store read per upload.
+    fn batch_fingerprint(&self, keyframes: &[KeyframeRequest]) -> Result<Option<u64>, ServiceError> {
+        let Some(first) = keyframes.iter().position(|k| k.extraction_fingerprint.is_some()) else {
+            return Ok(None);
+        };
+        let batch = keyframes[first].extraction_fingerprint;
+        if let Some((i, k)) =
+            keyframes.iter().enumerate().find(|(_, k)| k.extraction_fingerprint.is_some_and(|f| Some(f) != batch))
+        {
+            return Err(ServiceError::ExtractionMismatch(format!(
+                "keyframe {} (#{i}) was extracted with other parameters than the rest of the upload",
+                k.id
+            )));
+        }
+        self.check_fingerprint(batch, &format!("keyframe {} (#{first})", keyframes[first].id))?;
+        Ok(batch)
+    }
+}
+
+/// Checks keyframe `i` and makes its store record.
+fn record(
+    i: usize,
+    k: &KeyframeRequest,
+    limits: &validate::SetLimits,
+) -> Result<(TileKey, StoredKeyframe), ServiceError> {
+    let at = |m: String| ServiceError::InvalidArgument(format!("keyframe {} (#{i}): {m}", k.id));
+    if !valid_lat_lon(k.lat, k.lon) || !k.height_m.is_finite() {
+        return Err(at(format!("lat {} lon {} height {} is not a valid position", k.lat, k.lon, k.height_m)));
+    }
+    let [w, x, y, z] = k.q_wxyz;
+    let norm = (w * w + x * x + y * y + z * z).sqrt();
+    if !norm.is_finite() || (norm - 1.0).abs() > QUATERNION_NORM_TOL {
+        return Err(at(format!("rotation quaternion has norm {norm}, not 1")));
+    }
+    let set = validate::object_set(&k.objects, limits).map_err(|e| match e {
+        ServiceError::InvalidArgument(m) => at(m),
+        other => other,
+    })?;
+    let tile = TileKey::of(k.lat, k.lon);
+    let (e, n) = tile.enu().to_enu(k.lat, k.lon);
+    let objects = encode(&set, Codec::Compact(CompactParams::default())).map_err(|e| at(e.to_string()))?;
+    let t_tile_from_keyframe = Pose::from_parts(
+        Translation3::new(e, n, k.height_m),
+        UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+    );
+    Ok((tile, StoredKeyframe { id: k.id, lat: k.lat, lon: k.lon, t_tile_from_keyframe, objects }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::request::{JsonObject, ObjectsPayload};
+    use super::*;
+
+    const LIMITS: validate::SetLimits =
+        validate::SetLimits { max_bytes: 1 << 20, max_objects: 100, map_label_set: None };
+
+    fn keyframe() -> KeyframeRequest {
+        KeyframeRequest {
+            id: 7,
+            objects: ObjectsPayload::Json(vec![JsonObject { x: 1.0, y: 2.0, z: 0.5, class: 80 }]),
+            lat: 49.011,
+            lon: 8.4237,
+            height_m: 113.0,
+            q_wxyz: [1.0, 0.0, 0.0, 0.0],
+            extraction_fingerprint: None,
+        }
+    }
+
+    #[test]
+    fn a_record_sits_in_its_tile_frame_with_compact_objects() {
+        let (tile, r) = record(0, &keyframe(), &LIMITS).unwrap();
+        assert_eq!(tile, TileKey::of(49.011, 8.4237));
+        let (e, n) = tile.enu().to_enu(49.011, 8.4237);
+        let t = r.t_tile_from_keyframe.translation.vector;
+        assert!((t.x - e).abs() < 1e-9 && (t.y - n).abs() < 1e-9 && (t.z - 113.0).abs() < 1e-9);
+        let (header, _) = objloc_core::codec::decode_header(&r.objects).unwrap();
+        assert_eq!(header.count, 1);
+    }
+
+    #[test]
+    fn bad_keyframes_are_named_by_id_and_index() {
+        for (bad, what) in [
+            (KeyframeRequest { lat: f64::NAN, ..keyframe() }, "not a valid position"),
+            (KeyframeRequest { height_m: f64::INFINITY, ..keyframe() }, "not a valid position"),
+            (KeyframeRequest { q_wxyz: [2.0, 0.0, 0.0, 0.0], ..keyframe() }, "norm 2"),
+            (
+                KeyframeRequest {
+                    objects: ObjectsPayload::Json(vec![JsonObject { x: 0.0, y: 0.0, z: 0.0, class: 7 }]),
+                    ..keyframe()
+                },
+                "objects[0]: class 7",
+            ),
+        ] {
+            let e = record(3, &bad, &LIMITS).unwrap_err().to_string();
+            assert!(e.contains("keyframe 7 (#3)") && e.contains(what), "{e}");
+        }
+    }
+}

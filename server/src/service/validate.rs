@@ -1,0 +1,171 @@
+//! The checks every request's content goes through, once, whatever the
+//! transport: size, codec, object count, label set, coordinates, the fix.
+
+use objloc_core::codec::{decode, MAX_ABS_COORD_M};
+use objloc_core::geo::valid_lat_lon;
+use objloc_core::{Class, Object, ObjectSet, LABEL_SET_VERSION};
+
+use super::request::{Fix, JsonObject, ObjectsPayload};
+use crate::error::ServiceError;
+
+/// The limits a set is checked against.
+#[derive(Debug, Clone, Copy)]
+pub struct SetLimits {
+    /// Largest encoded set, bytes.
+    pub max_bytes: usize,
+    /// Most objects.
+    pub max_objects: usize,
+    /// The map's label-set version, once it has one.
+    pub map_label_set: Option<u16>,
+}
+
+/// Decodes and checks a set as it came from a transport.
+///
+/// # Errors
+/// Size, decoding, coordinate, class, object-count or label-set violations, named.
+pub fn object_set(payload: &ObjectsPayload, limits: &SetLimits) -> Result<ObjectSet, ServiceError> {
+    let set = match payload {
+        ObjectsPayload::Encoded(bytes) => {
+            if bytes.len() > limits.max_bytes {
+                return Err(ServiceError::TooLarge { size: bytes.len(), limit: limits.max_bytes });
+            }
+            decode(bytes).map_err(|e| ServiceError::InvalidArgument(format!("object set: {e}")))?
+        }
+        ObjectsPayload::Json(objects) => {
+            if objects.len() > limits.max_objects {
+                return Err(too_many(objects.len(), limits.max_objects));
+            }
+            from_json(objects)?
+        }
+    };
+    if set.len() > limits.max_objects {
+        return Err(too_many(set.len(), limits.max_objects));
+    }
+    if set.label_set_version != LABEL_SET_VERSION {
+        return Err(ServiceError::LabelSetMismatch(format!(
+            "the set uses label set {}, this server {LABEL_SET_VERSION}",
+            set.label_set_version
+        )));
+    }
+    if let Some(map) = limits.map_label_set.filter(|m| *m != set.label_set_version) {
+        return Err(ServiceError::LabelSetMismatch(format!(
+            "the set uses label set {}, the map {map}",
+            set.label_set_version
+        )));
+    }
+    Ok(set)
+}
+
+fn too_many(n: usize, limit: usize) -> ServiceError {
+    ServiceError::InvalidArgument(format!("{n} objects exceed the limit of {limit}"))
+}
+
+/// A set from JSON objects (SemanticKITTI ids).
+fn from_json(objects: &[JsonObject]) -> Result<ObjectSet, ServiceError> {
+    let mut out = Vec::with_capacity(objects.len());
+    for (index, o) in objects.iter().enumerate() {
+        let class = Class::from_raw_label(o.class).ok_or_else(|| {
+            ServiceError::InvalidArgument(format!(
+                "objects[{index}]: class {} is not a SemanticKITTI id of label set {LABEL_SET_VERSION}",
+                o.class
+            ))
+        })?;
+        for (v, axis) in [(o.x, "x"), (o.y, "y"), (o.z, "z")] {
+            if !v.is_finite() || v.abs() > f64::from(MAX_ABS_COORD_M) {
+                return Err(ServiceError::InvalidArgument(format!(
+                    "objects[{index}].{axis} = {v} is not a finite coordinate within ±{MAX_ABS_COORD_M} m"
+                )));
+            }
+        }
+        out.push(Object { position_m: [o.x as f32, o.y as f32, o.z as f32], class });
+    }
+    Ok(ObjectSet::new(out))
+}
+
+/// Largest accepted fix accuracy, metres: beyond it the search area would
+/// span dozens of tiles.
+pub const MAX_ACCURACY_M: f64 = 1000.0;
+
+/// Checks a fix.
+///
+/// # Errors
+/// A missing fix, a position off the WGS84 range, an accuracy outside
+/// (0, [`MAX_ACCURACY_M`]] or a heading outside [0, 360).
+pub fn fix(fix: Option<Fix>) -> Result<Fix, ServiceError> {
+    let fix = fix.ok_or_else(|| ServiceError::InvalidArgument("missing fix".into()))?;
+    if !valid_lat_lon(fix.lat, fix.lon) {
+        return Err(ServiceError::InvalidArgument(format!(
+            "fix lat {} lon {} is not a valid WGS84 position",
+            fix.lat, fix.lon
+        )));
+    }
+    if fix.accuracy_m.is_some_and(|a| !(a.is_finite() && a > 0.0 && a <= MAX_ACCURACY_M)) {
+        return Err(ServiceError::InvalidArgument(format!("accuracy_m must be in (0, {MAX_ACCURACY_M}]")));
+    }
+    if fix.heading_deg.is_some_and(|h| !(h.is_finite() && (0.0..360.0).contains(&h))) {
+        return Err(ServiceError::InvalidArgument("heading_deg must be in [0, 360)".into()));
+    }
+    Ok(fix)
+}
+
+#[cfg(test)]
+mod tests {
+    use objloc_core::codec::{encode, Codec};
+
+    use super::*;
+
+    const LIMITS: SetLimits = SetLimits { max_bytes: 1000, max_objects: 3, map_label_set: None };
+
+    fn pole(x: f64) -> JsonObject {
+        JsonObject { x, y: 0.0, z: 0.0, class: 80 }
+    }
+
+    #[test]
+    fn both_payloads_give_the_same_set_and_the_same_limits() {
+        let json = ObjectsPayload::Json(vec![pole(1.0), pole(2.0)]);
+        let set = object_set(&json, &LIMITS).unwrap();
+        let encoded = ObjectsPayload::Encoded(encode(&set, Codec::Wire13).unwrap().into());
+        assert_eq!(object_set(&encoded, &LIMITS).unwrap(), set);
+        let four = ObjectSet::new(vec![set.objects[0]; 4]);
+        for p in [
+            ObjectsPayload::Json(vec![pole(1.0); 4]),
+            ObjectsPayload::Encoded(encode(&four, Codec::Wire13).unwrap().into()),
+        ] {
+            assert!(object_set(&p, &LIMITS).unwrap_err().to_string().contains("4 objects exceed the limit of 3"));
+        }
+        let big = ObjectsPayload::Encoded(vec![0u8; 1001].into());
+        assert!(matches!(object_set(&big, &LIMITS), Err(ServiceError::TooLarge { size: 1001, limit: 1000 })));
+    }
+
+    #[test]
+    fn bad_objects_are_named() {
+        let e = object_set(&ObjectsPayload::Json(vec![pole(1.0), JsonObject { class: 7, ..pole(1.0) }]), &LIMITS);
+        assert!(e.unwrap_err().to_string().contains("objects[1]: class 7"));
+        let e = object_set(&ObjectsPayload::Json(vec![pole(f64::NAN)]), &LIMITS);
+        assert!(e.unwrap_err().to_string().contains("objects[0].x"));
+        let e = object_set(&ObjectsPayload::Encoded(b"OLxx".to_vec().into()), &LIMITS);
+        assert!(matches!(e, Err(ServiceError::InvalidArgument(m)) if m.starts_with("object set:")));
+        let other_map = SetLimits { map_label_set: Some(LABEL_SET_VERSION + 1), ..LIMITS };
+        assert!(matches!(
+            object_set(&ObjectsPayload::Json(vec![pole(1.0)]), &other_map),
+            Err(ServiceError::LabelSetMismatch(_))
+        ));
+    }
+
+    #[test]
+    fn fixes_are_checked() {
+        let ok = Fix { lat: 49.0, lon: 8.4, accuracy_m: Some(5.0), heading_deg: Some(90.0) };
+        assert_eq!(fix(Some(ok)).unwrap(), ok);
+        assert!(fix(None).unwrap_err().to_string().contains("missing fix"));
+        for bad in [
+            Fix { lat: 91.0, ..ok },
+            Fix { lon: f64::NAN, ..ok },
+            Fix { accuracy_m: Some(0.0), ..ok },
+            Fix { accuracy_m: Some(1e6), ..ok },
+            Fix { heading_deg: Some(360.0), ..ok },
+            Fix { heading_deg: Some(f64::INFINITY), ..ok },
+        ] {
+            assert!(matches!(fix(Some(bad)), Err(ServiceError::InvalidArgument(_))), "{bad:?}");
+        }
+    }
+}
