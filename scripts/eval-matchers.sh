@@ -7,7 +7,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 shared=${1:-../shared/data}
-cargo build --release --locked -p objloc-client
+cargo build --release --locked -p objloc-cli
 ORT_DYLIB_PATH="$(./scripts/setup-ort.sh)"
 export ORT_DYLIB_PATH
 bin=target/release/objloc

@@ -11,7 +11,7 @@
 # Outputs (JSON, PNG) go to ./out/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo build --release --locked -p objloc-client -p objloc-server
+cargo build --release --locked -p objloc-cli -p objloc-server
 ORT_DYLIB_PATH="$(./scripts/setup-ort.sh)"   # the onnxruntime wheel from PyPI (learned matcher)
 export ORT_DYLIB_PATH
 bin=target/release/objloc

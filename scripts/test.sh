@@ -9,3 +9,8 @@ cd "$(dirname "$0")/.."
 ORT_DYLIB_PATH="$(./scripts/setup-ort.sh)"
 export ORT_DYLIB_PATH
 cargo test --release --workspace --locked "$@"
+# The HTTP API against its generated OpenAPI document on a live --demo server
+# (the release objloc-server the tests just built): every check, every route.
+if [ "$#" -eq 0 ]; then
+  ./scripts/schemathesis.sh 100
+fi

@@ -115,6 +115,11 @@ pub struct Args {
     /// ONNX model of the learned/hybrid matchers (default: the one built in).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// The ONNX Runtime library (libonnxruntime.so) for the learned/hybrid
+    /// matchers [default: ORT_DYLIB_PATH, else .ort/ of scripts/setup-ort.sh,
+    /// else the python3 onnxruntime wheel].
+    #[arg(long, env = "OBJLOC_ORT_LIBRARY")]
+    ort_library: Option<PathBuf>,
     /// Learned-matcher parameters as JSON (LearnedParams: top_k_svd, top_k_ransac, hybrid_candidates).
     #[arg(long)]
     learned_params: Option<PathBuf>,
@@ -154,6 +159,9 @@ fn yaw_pose(yaw: f64) -> Pose {
 /// Runs `objloc eval`.
 pub fn run(args: Args) -> Result<()> {
     let geometric = GeometricMatcher::new(read_json_or_default(args.matcher_params.as_ref())?);
+    if let Some(lib) = &args.ort_library {
+        objloc_learned::runtime::use_library(lib);
+    }
     let learned = |mode| -> Result<Arc<LearnedMatcher>> {
         let model = match &args.model {
             Some(p) => LearnedModel::from_file(p),

@@ -241,3 +241,50 @@ fn a_reader_that_stops_early_is_not_a_crash() {
     assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "{:?}", out.status);
 }
+
+#[test]
+fn bench_load_sends_the_frames_of_a_dataset_with_fixes_from_its_poses() {
+    // A real server on loopback (port 0) with the demo map, in this process.
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (grpc_url, stop) = rt.block_on(async {
+        let settings = objloc_server::settings::Settings { data_dir: dir.path().to_path_buf(), ..Default::default() };
+        let store = objloc_server::store::SledStore::open(&dir.path().join("store")).unwrap();
+        let service =
+            std::sync::Arc::new(objloc_server::service::Service::new(std::sync::Arc::new(store), settings).unwrap());
+        let keyframes = objloc_demo::Demo::load().keyframes().into_iter().map(Into::into).collect();
+        service.upload_as(&objloc_server::service::Actor::system("test"), keyframes).await.unwrap();
+        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let url = format!("http://{}", grpc.local_addr().unwrap());
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        tokio::spawn(objloc_server::run(grpc, http, service, async move {
+            let _ = rx.await;
+        }));
+        (url, tx)
+    });
+    let out_dir = tempfile::tempdir().unwrap();
+    let j = out_dir.path().join("load.json");
+    let ds = fixtures().join("objects/kitti00");
+    let out = objloc(&[
+        "bench-load",
+        "--server",
+        &grpc_url,
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--concurrency",
+        "4",
+        "--requests",
+        "300",
+        "--json",
+        j.to_str().unwrap(),
+    ]);
+    let _ = stop.send(());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}{}", stdout, String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("817 queries") && stdout.contains("from poses.csv"), "{stdout}");
+    let v = json(&j);
+    assert_eq!(v["requests"], 300);
+    assert_eq!(v["errors"], 0, "{v}");
+    assert!(v["rps"].as_f64().unwrap() > 0.0);
+}

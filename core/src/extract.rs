@@ -41,6 +41,9 @@ pub struct ExtractParams {
     pub clustering: BTreeMap<String, ClassClustering>,
 }
 
+/// The text form of an extraction fingerprint, as a regular expression.
+pub const FINGERPRINT_PATTERN: &str = "^[0-9a-f]{16}$";
+
 impl Default for ExtractParams {
     /// SGPR's radii and sizes (trunk/pole/sign 0.2 m, fence and vehicles 0.5 m,
     /// ground classes, building and vegetation 2 m), with the minimum sizes of
@@ -102,9 +105,14 @@ impl ExtractParams {
     ///
     /// # Errors
     /// Text that is not hexadecimal, named in the message.
+    /// Exactly the text [`ExtractParams::fingerprint_text`] writes
+    /// ([`FINGERPRINT_PATTERN`]): one text per fingerprint.
     pub fn parse_fingerprint(text: &str) -> Result<u64, String> {
-        u64::from_str_radix(text, 16)
-            .map_err(|_| format!("extraction_fingerprint '{text}' is not 16 hexadecimal digits"))
+        let canonical = text.len() == 16 && text.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b));
+        canonical
+            .then(|| u64::from_str_radix(text, 16).ok())
+            .flatten()
+            .ok_or_else(|| format!("extraction_fingerprint '{text}' is not 16 lower-case hexadecimal digits"))
     }
 
     fn settings_for(&self, class: Class) -> Option<&ClassClustering> {

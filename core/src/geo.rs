@@ -25,6 +25,11 @@ pub const EARTH_RADIUS_M: f64 = 6_378_137.0;
 /// Latitude limit of Web Mercator.
 pub const MAX_LAT_DEG: f64 = 85.051_128_78;
 
+/// The text form's grammar as a regular expression (for API schemas):
+/// `17`, then `-` or `/`, then x and y as decimal numbers below 2¹⁷ without
+/// leading zeros. [`TileKey::parse`] accepts exactly these.
+pub const TILE_KEY_PATTERN: &str = "^17[-/](0|[1-9][0-9]{0,4}|1[0-2][0-9]{4}|130[0-9]{3}|1310[0-6][0-9]|13107[01])[-/](0|[1-9][0-9]{0,4}|1[0-2][0-9]{4}|130[0-9]{3}|1310[0-6][0-9]|13107[01])$";
+
 /// A tile of the map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct TileKey {
@@ -82,7 +87,14 @@ impl TileKey {
     pub fn parse(text: &str) -> Result<TileKey, String> {
         let parts: Vec<&str> = text.split(['-', '/']).collect();
         let [z, x, y] = parts[..] else { return Err(format!("tile key '{text}' is not z-x-y")) };
-        let num = |s: &str| s.parse::<u32>().map_err(|_| format!("tile key '{text}': '{s}' is not a number"));
+        // Canonical decimal only (no sign, no leading zero): one text per tile.
+        let num = |s: &str| {
+            let canonical = !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit()) && (s == "0" || !s.starts_with('0'));
+            canonical
+                .then(|| s.parse::<u32>().ok())
+                .flatten()
+                .ok_or_else(|| format!("tile key '{text}': '{s}' is not a decimal number"))
+        };
         let zoom = num(z)?;
         if zoom != u32::from(TILE_ZOOM) {
             return Err(format!("tile key '{text}': zoom {zoom}, this map uses {TILE_ZOOM}"));

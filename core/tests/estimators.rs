@@ -116,3 +116,31 @@ fn geometric_registration_of_a_rotated_shuffled_copy_with_30_percent_spurious_ob
         }
     }
 }
+
+/// A matcher that cannot run (as an ONNX inference can fail).
+struct Broken;
+
+impl objloc_core::registration::Matcher for Broken {
+    fn name(&self) -> &'static str {
+        "broken"
+    }
+
+    fn match_objects(
+        &self,
+        _: &PreparedSet,
+        _: &PreparedSet,
+    ) -> Result<objloc_core::registration::Matches, objloc_core::registration::MatchError> {
+        Err(objloc_core::registration::MatchError { matcher: "broken", detail: "inference failed".into() })
+    }
+}
+
+#[test]
+fn a_matcher_failure_is_an_error_never_a_refusal() {
+    let set = PreparedSet::new(&real_set());
+    let e = register(&set, &set, &Broken, &RegistrationParams::default()).unwrap_err();
+    assert_eq!(e.to_string(), "matcher broken failed: inference failed");
+    // Expected outcomes stay answers: an empty set is refused without asking the matcher.
+    let empty = PreparedSet::new(&ObjectSet::new(Vec::new()));
+    let r = register(&empty, &set, &Broken, &RegistrationParams::default()).unwrap();
+    assert_eq!(r.not_localised, Some(objloc_core::registration::NotLocalised::EmptyInput));
+}

@@ -23,7 +23,7 @@ use crate::json::{
     DeletedJson, LocalizeBody, LocalizeJson, ReadyJson, TileDetailJson, TileJson, TileListJson, UploadBody, UploadJson,
 };
 use crate::service::observe::{self, REQUEST_ID};
-use crate::service::{Caller, Fix, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service};
+use crate::service::{validate, Caller, Fix, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service};
 
 /// Shared state of the HTTP routes.
 #[derive(Clone)]
@@ -106,42 +106,70 @@ fn query_f64(q: &HashMap<String, String>, key: &str) -> Result<Option<f64>, Serv
         .transpose()
 }
 
-/// Query parameters of `POST /v1/localize`, read for `application/octet-stream`
-/// bodies only (a JSON body carries its own fix).
+/// Query parameters of `POST /v1/localize`: the fix of an
+/// `application/octet-stream` body (`lat` and `lon` required there). With a
+/// JSON body (which carries its own fix) they are checked the same way and
+/// otherwise ignored.
 #[derive(utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 #[allow(dead_code)] // documents the parameters; read from a map to name bad values
 struct LocalizeParams {
     /// WGS84 degrees (octet-stream bodies: required).
+    #[param(schema_with = crate::schema::latitude)]
     lat: Option<f64>,
     /// WGS84 degrees (octet-stream bodies: required).
+    #[param(schema_with = crate::schema::longitude)]
     lon: Option<f64>,
     /// Fix accuracy (1σ), metres.
+    #[param(schema_with = crate::schema::accuracy)]
     accuracy_m: Option<f64>,
-    /// Compass heading, degrees.
+    /// Compass heading, degrees clockwise from north.
+    #[param(schema_with = crate::schema::heading)]
     heading_deg: Option<f64>,
     /// Echoed in the answer.
     request_id: Option<String>,
     /// 16 hex digits.
+    #[param(schema_with = crate::schema::fingerprint)]
     extraction_fingerprint: Option<String>,
 }
 
-/// The request from an octet-stream body and the fix in the query string.
-fn octet_request(q: &HashMap<String, String>, body: Bytes) -> Result<LocalizeRequest, ServiceError> {
-    let required = |key: &str| {
-        query_f64(q, key)?.ok_or_else(|| ServiceError::InvalidArgument(format!("missing query parameter {key}")))
+/// The fix, request id and fingerprint of a query string, each checked.
+struct QueryFix {
+    lat: Option<f64>,
+    lon: Option<f64>,
+    accuracy_m: Option<f64>,
+    heading_deg: Option<f64>,
+    request_id: String,
+    extraction_fingerprint: Option<u64>,
+}
+
+fn query_fix(q: &HashMap<String, String>) -> Result<QueryFix, ServiceError> {
+    let f = QueryFix {
+        lat: query_f64(q, "lat")?,
+        lon: query_f64(q, "lon")?,
+        accuracy_m: query_f64(q, "accuracy_m")?,
+        heading_deg: query_f64(q, "heading_deg")?,
+        request_id: q.get("request_id").cloned().unwrap_or_default(),
+        extraction_fingerprint: fingerprint(q.get("extraction_fingerprint").map(String::as_str))?,
     };
+    validate::fix_parts(f.lat, f.lon, f.accuracy_m, f.heading_deg)?;
+    Ok(f)
+}
+
+/// The request from an octet-stream body and the fix in the query string.
+fn octet_request(q: QueryFix, body: Bytes) -> Result<LocalizeRequest, ServiceError> {
+    let missing = |key: &str| ServiceError::InvalidArgument(format!("missing query parameter {key}"));
     Ok(LocalizeRequest {
         fix: Some(Fix {
-            lat: required("lat")?,
-            lon: required("lon")?,
-            accuracy_m: query_f64(q, "accuracy_m")?,
-            heading_deg: query_f64(q, "heading_deg")?,
+            lat: q.lat.ok_or_else(|| missing("lat"))?,
+            lon: q.lon.ok_or_else(|| missing("lon"))?,
+            accuracy_m: q.accuracy_m,
+            heading_deg: q.heading_deg,
         }),
         objects: ObjectsPayload::Encoded(body),
-        request_id: q.get("request_id").cloned().unwrap_or_default(),
+        request_id: q.request_id,
         timestamp_ns: None,
-        extraction_fingerprint: fingerprint(q.get("extraction_fingerprint").map(String::as_str))?,
+        extraction_fingerprint: q.extraction_fingerprint,
         prior: None,
     })
 }
@@ -182,9 +210,10 @@ async fn localize(
     body: Body,
 ) -> Result<Json<LocalizeJson>, ServiceError> {
     let body = read_body(body, s.service.settings().max_request_bytes).await?;
+    let query = query_fix(&q)?;
     let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
     let request = if content_type.starts_with("application/octet-stream") {
-        octet_request(&q, body)?
+        octet_request(query, body)?
     } else if content_type.starts_with("application/json") {
         json_request(json_body(&body)?)?
     } else {
@@ -247,9 +276,19 @@ async fn list_tiles(
     Ok(Json(TileListJson { tiles: tiles.iter().map(TileJson::from).collect() }))
 }
 
+/// The tile key of a path.
+#[derive(utoipa::IntoParams)]
+#[into_params(parameter_in = Path)]
+#[allow(dead_code)] // documents the parameter; axum extracts it as a String
+struct TileKeyPath {
+    /// Tile key `z-x-y` (or `z/x/y`), zoom 17, canonical decimal numbers.
+    #[param(schema_with = crate::schema::tile_key)]
+    key: String,
+}
+
 /// One tile's keyframes.
 #[utoipa::path(get, path = "/v1/tiles/{key}", tag = "map",
-    params(("key" = String, Path, description = "tile key z-x-y (or z/x/y), zoom 17")),
+    params(TileKeyPath),
     responses(
         (status = 200, description = "the tile", body = TileDetailJson),
         (status = 400, description = "malformed key", body = crate::error::ErrorBody),
@@ -268,7 +307,7 @@ async fn get_tile(
 
 /// Delete a tile.
 #[utoipa::path(delete, path = "/v1/tiles/{key}", tag = "map", security(("bearer" = [])),
-    params(("key" = String, Path, description = "tile key z-x-y (or z/x/y), zoom 17")),
+    params(TileKeyPath),
     responses(
         (status = 200, description = "deleted", body = DeletedJson),
         (status = 400, description = "malformed key", body = crate::error::ErrorBody),

@@ -15,17 +15,17 @@ use crate::store::{StoredKeyframe, TileStats};
 #[serde(deny_unknown_fields)]
 pub struct LocalizeBody {
     /// WGS84 degrees.
-    #[schema(minimum = -85.05112878, maximum = 85.05112878)]
+    #[schema(schema_with = crate::schema::latitude)]
     pub lat: f64,
     /// WGS84 degrees.
-    #[schema(minimum = -180.0, maximum = 180.0)]
+    #[schema(schema_with = crate::schema::longitude)]
     pub lon: f64,
     /// Fix accuracy (1σ), metres; the server's default when absent.
-    #[schema(exclusive_minimum = 0.0, maximum = 1000.0)]
+    #[schema(schema_with = crate::schema::accuracy)]
     pub accuracy_m: Option<f64>,
     /// Compass heading of the vehicle, degrees clockwise from north; answers
     /// that contradict it are refused.
-    #[schema(minimum = 0.0, exclusive_maximum = 360.0)]
+    #[schema(schema_with = crate::schema::heading)]
     pub heading_deg: Option<f64>,
     /// Echoed in the answer.
     #[serde(default)]
@@ -34,7 +34,7 @@ pub struct LocalizeBody {
     pub timestamp_ns: Option<i64>,
     /// Extraction-parameter fingerprint (16 hex digits); checked against the
     /// map's when both are known (409 `extraction_mismatch`).
-    #[schema(pattern = "^[0-9a-f]{16}$")]
+    #[schema(schema_with = crate::schema::fingerprint)]
     pub extraction_fingerprint: Option<String>,
     /// The vehicle's objects, its LiDAR frame.
     pub objects: Vec<JsonObject>,
@@ -127,17 +127,18 @@ pub struct KeyframeJson {
     /// Unique id.
     pub id: u64,
     /// WGS84 of the LiDAR origin.
-    #[schema(minimum = -85.05112878, maximum = 85.05112878)]
+    #[schema(schema_with = crate::schema::latitude)]
     pub lat: f64,
     /// WGS84 of the LiDAR origin.
-    #[schema(minimum = -180.0, maximum = 180.0)]
+    #[schema(schema_with = crate::schema::longitude)]
     pub lon: f64,
     /// Height, metres.
     pub height_m: f64,
     /// Rotation ENU-from-LiDAR, (w, x, y, z), unit norm.
+    #[schema(schema_with = crate::schema::quaternion)]
     pub q_wxyz: [f64; 4],
     /// Extraction-parameter fingerprint (16 hex digits).
-    #[schema(pattern = "^[0-9a-f]{16}$")]
+    #[schema(schema_with = crate::schema::fingerprint)]
     pub extraction_fingerprint: Option<String>,
     /// The keyframe's objects, its LiDAR frame.
     pub objects: Vec<JsonObject>,

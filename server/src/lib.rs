@@ -10,6 +10,7 @@ pub mod grpc;
 pub mod http;
 pub mod json;
 pub mod openapi;
+pub mod schema;
 pub mod service;
 pub mod settings;
 pub mod store;

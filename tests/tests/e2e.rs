@@ -304,6 +304,32 @@ async fn every_route_of_the_openapi_document_answers() {
             assert_ne!(r.status(), 405, "{method} {path}");
         }
     }
+    // Every route was timed and counted, by its route pattern.
+    let metrics = http.get(s.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    for path in paths.keys() {
+        assert!(metrics.contains(&format!("route=\"{path}\"")), "{path} not counted:\n{metrics}");
+    }
+    // The document is generated from the types the server sends: every key of
+    // a real answer is in the answer's schema, and the 504 of a deadline too.
+    let answer: serde_json::Value = http
+        .post(s.url("/v1/localize"))
+        .json(&serde_json::json!({"lat": 49.0112, "lon": 8.4233, "objects": [{"x": 1.0, "y": 2.0, "z": 0.0, "class": 80}]}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let schema = &doc["components"]["schemas"]["LocalizeJson"]["properties"];
+    for key in answer.as_object().unwrap().keys() {
+        assert!(schema.get(key).is_some(), "answer key {key} missing from the OpenAPI schema");
+    }
+    for key in ["rmse_m", "keyframes_tried", "times", "timestamp_ns"] {
+        assert!(schema.get(key).is_some(), "{key}");
+    }
+    assert!(doc["paths"]["/v1/localize"]["post"]["responses"].get("504").is_some());
+    let ready: serde_json::Value = http.get(s.url("/readyz")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(ready["ready"], true);
     assert_eq!(http.get(s.url("/healthz")).send().await.unwrap().text().await.unwrap(), "ok");
     // The standard gRPC health service answers for both services.
     let channel = Channel::from_shared(format!("http://{}", s.grpc)).unwrap().connect().await.unwrap();
@@ -521,4 +547,38 @@ async fn the_server_localises_with_the_learned_and_hybrid_matchers() {
         assert!(good * 10 >= n * 8, "{kind:?}: {good}/{n}");
         s.stop().await;
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fix_heading_is_a_prior_that_refuses_contradicting_answers() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |_| {}).await;
+    let demo = Demo::load();
+    upload_demo(&s, &demo).await;
+    let mut client = s.localizer().await;
+    let (mut agreeing, mut opposed) = (0, 0);
+    for (i, q) in demo.queries.iter().enumerate().step_by(8) {
+        let free = client.localize(localize_req(q, i, Codec::Wire13)).await.unwrap().into_inner();
+        if free.status != pb::localize_response::Status::Localised as i32 {
+            continue;
+        }
+        let with_heading = |h: f64| {
+            let mut r = localize_req(q, i, Codec::Wire13);
+            r.fix.as_mut().unwrap().heading_deg = Some(h.rem_euclid(360.0));
+            r
+        };
+        let same = client.localize(with_heading(free.heading_deg + 20.0)).await.unwrap().into_inner();
+        assert_eq!(same.status, pb::localize_response::Status::Localised as i32, "{}", same.reason);
+        agreeing += 1;
+        let back = client.localize(with_heading(free.heading_deg + 180.0)).await.unwrap().into_inner();
+        assert_eq!(back.status, pb::localize_response::Status::NotLocalised as i32);
+        assert!(back.reason.contains("heading"), "{}", back.reason);
+        opposed += 1;
+    }
+    assert!(agreeing >= 5 && opposed == agreeing, "{agreeing} {opposed}");
+    // An impossible heading is a bad request, not an answer.
+    let mut r = localize_req(&demo.queries[0], 0, Codec::Wire13);
+    r.fix.as_mut().unwrap().heading_deg = Some(400.0);
+    let e = client.localize(r).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
 }

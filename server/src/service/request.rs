@@ -27,12 +27,16 @@ pub struct Fix {
 #[serde(deny_unknown_fields)]
 pub struct JsonObject {
     /// Metres, the scan's LiDAR frame (x forward).
+    #[schema(schema_with = crate::schema::coordinate)]
     pub x: f64,
     /// Metres.
+    #[schema(schema_with = crate::schema::coordinate)]
     pub y: f64,
     /// Metres (z up).
+    #[schema(schema_with = crate::schema::coordinate)]
     pub z: f64,
     /// SemanticKITTI id (e.g. 80 pole, 10 car).
+    #[schema(schema_with = crate::schema::class_id)]
     pub class: u16,
 }
 

@@ -2,7 +2,7 @@
 //! transport: size, codec, object count, label set, coordinates, the fix.
 
 use objloc_core::codec::{decode, MAX_ABS_COORD_M};
-use objloc_core::geo::valid_lat_lon;
+use objloc_core::geo::{valid_lat_lon, MAX_LAT_DEG};
 use objloc_core::{Class, Object, ObjectSet, LABEL_SET_VERSION};
 
 use super::request::{Fix, JsonObject, ObjectsPayload};
@@ -99,13 +99,34 @@ pub fn fix(fix: Option<Fix>) -> Result<Fix, ServiceError> {
             fix.lat, fix.lon
         )));
     }
-    if fix.accuracy_m.is_some_and(|a| !(a.is_finite() && a > 0.0 && a <= MAX_ACCURACY_M)) {
+    fix_parts(None, None, fix.accuracy_m, fix.heading_deg)?;
+    Ok(fix)
+}
+
+/// Checks whichever parts of a fix are given (each on its own: an HTTP
+/// query string may carry some of them).
+///
+/// # Errors
+/// The first part out of range, named.
+pub fn fix_parts(
+    lat: Option<f64>,
+    lon: Option<f64>,
+    accuracy_m: Option<f64>,
+    heading_deg: Option<f64>,
+) -> Result<(), ServiceError> {
+    if lat.is_some_and(|v| !valid_lat_lon(v, 0.0)) {
+        return Err(ServiceError::InvalidArgument(format!("lat must be within ±{MAX_LAT_DEG}°")));
+    }
+    if lon.is_some_and(|v| !valid_lat_lon(0.0, v)) {
+        return Err(ServiceError::InvalidArgument("lon must be within ±180°".into()));
+    }
+    if accuracy_m.is_some_and(|a| !(a.is_finite() && a > 0.0 && a <= MAX_ACCURACY_M)) {
         return Err(ServiceError::InvalidArgument(format!("accuracy_m must be in (0, {MAX_ACCURACY_M}]")));
     }
-    if fix.heading_deg.is_some_and(|h| !(h.is_finite() && (0.0..360.0).contains(&h))) {
+    if heading_deg.is_some_and(|h| !(h.is_finite() && (0.0..360.0).contains(&h))) {
         return Err(ServiceError::InvalidArgument("heading_deg must be in [0, 360)".into()));
     }
-    Ok(fix)
+    Ok(())
 }
 
 #[cfg(test)]

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The HTTP API against its own OpenAPI document: schemathesis (PyPI, pinned,
+# in .venv-schemathesis) runs every check on every route of a live
+# `objloc-server --demo` on loopback, with a write token. Exits non-zero on
+# any failure. Usage: scripts/schemathesis.sh [MAX_EXAMPLES] (default 100).
+# Needs target/release/objloc-server (cargo build --release).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+SCHEMATHESIS_VERSION=4.32.5
+examples=${1:-100}
+venv=.venv-schemathesis
+if [ ! -x "$venv/bin/st" ] || ! "$venv/bin/st" --version 2>/dev/null | grep -q "$SCHEMATHESIS_VERSION"; then
+  rm -rf "$venv"
+  python3 -m venv "$venv"
+  PIP_ROOT_USER_ACTION=ignore "$venv/bin/pip" install --quiet --disable-pip-version-check "schemathesis==$SCHEMATHESIS_VERSION"
+fi
+server=target/release/objloc-server
+[ -x "$server" ] || { echo "build the server first: cargo build --release -p objloc-server" >&2; exit 1; }
+data=$(mktemp -d)
+port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
+http_port=$(port); grpc_port=$(port)
+token=schemathesis-token-$$
+"$server" --data "$data/store" --demo --token "$token" --grpc "127.0.0.1:$grpc_port" --http "127.0.0.1:$http_port" \
+  > "$data/server.log" 2>&1 &
+pid=$!
+trap 'kill $pid 2>/dev/null || true; wait $pid 2>/dev/null || true; rm -rf "$data"' EXIT
+for _ in $(seq 100); do
+  curl -sf "http://127.0.0.1:$http_port/readyz" > /dev/null 2>&1 && break
+  kill -0 $pid 2>/dev/null || { cat "$data/server.log" >&2; exit 1; }
+  sleep 0.1
+done
+"$venv/bin/st" --config-file scripts/schemathesis.toml run "http://127.0.0.1:$http_port/openapi.json" \
+  --checks all --max-examples "$examples" --workers 2 --seed "${SCHEMATHESIS_SEED:-1}" \
+  -H "Authorization: Bearer $token" --no-color

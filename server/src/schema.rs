@@ -1,0 +1,145 @@
+//! JSON Schemas of the values the server checks, built from the constants
+//! the checks use (`objloc_core` and `service::validate`), so the OpenAPI
+//! document states exactly what is accepted — no second copy to drift.
+
+use objloc_core::codec::MAX_ABS_COORD_M;
+use objloc_core::geo::{MAX_LAT_DEG, TILE_KEY_PATTERN};
+use utoipa::openapi::schema::{Object, ObjectBuilder, SchemaType, Type};
+
+use crate::service::validate::MAX_ACCURACY_M;
+
+fn number(nullable: bool) -> ObjectBuilder {
+    let t = if nullable { SchemaType::from_iter([Type::Number, Type::Null]) } else { SchemaType::Type(Type::Number) };
+    ObjectBuilder::new().schema_type(t)
+}
+
+/// An object coordinate, metres: finite, within ±`MAX_ABS_COORD_M`.
+pub fn coordinate() -> Object {
+    let m = f64::from(MAX_ABS_COORD_M);
+    number(false).minimum(Some(-m)).maximum(Some(m)).build()
+}
+
+/// WGS84 latitude within Web Mercator's range.
+pub fn latitude() -> Object {
+    number(false).minimum(Some(-MAX_LAT_DEG)).maximum(Some(MAX_LAT_DEG)).build()
+}
+
+/// WGS84 longitude.
+pub fn longitude() -> Object {
+    number(false).minimum(Some(-180.0)).maximum(Some(180.0)).build()
+}
+
+/// A fix's accuracy, metres, in (0, `MAX_ACCURACY_M`], or null.
+pub fn accuracy() -> Object {
+    number(true).exclusive_minimum(Some(0.0)).maximum(Some(MAX_ACCURACY_M)).build()
+}
+
+/// A compass heading in [0, 360), or null.
+pub fn heading() -> Object {
+    number(true).minimum(Some(0.0)).exclusive_maximum(Some(360.0)).build()
+}
+
+/// A SemanticKITTI id of this server's label set.
+pub fn class_id() -> Object {
+    let ids: Vec<u16> = (0..=u16::MAX).filter(|id| objloc_core::Class::from_raw_label(*id).is_some()).collect();
+    ObjectBuilder::new()
+        .schema_type(SchemaType::Type(Type::Integer))
+        .enum_values(Some(ids))
+        .description(Some(format!("SemanticKITTI id of label set {}", objloc_core::LABEL_SET_VERSION)))
+        .build()
+}
+
+/// An extraction fingerprint: 16 lower-case hex digits, or null.
+pub fn fingerprint() -> Object {
+    ObjectBuilder::new()
+        .schema_type(SchemaType::from_iter([Type::String, Type::Null]))
+        .pattern(Some(objloc_core::extract::FINGERPRINT_PATTERN))
+        .build()
+}
+
+/// A rotation quaternion (w, x, y, z): four numbers in [−1, 1] (of unit norm,
+/// which JSON Schema cannot state: a norm off 1 by more than 10⁻³ is refused).
+pub fn quaternion() -> utoipa::openapi::schema::Array {
+    utoipa::openapi::schema::ArrayBuilder::new()
+        .items(number(false).minimum(Some(-1.0)).maximum(Some(1.0)))
+        .min_items(Some(4))
+        .max_items(Some(4))
+        .build()
+}
+
+/// A tile key in its text form.
+pub fn tile_key() -> Object {
+    ObjectBuilder::new().schema_type(SchemaType::Type(Type::String)).pattern(Some(TILE_KEY_PATTERN)).build()
+}
+
+#[cfg(test)]
+mod tests {
+    use objloc_core::geo::{TileKey, TILE_KEY_PATTERN};
+
+    #[test]
+    fn the_fingerprint_pattern_accepts_exactly_what_parse_accepts() {
+        use objloc_core::extract::{ExtractParams, FINGERPRINT_PATTERN};
+        let re = regex::Regex::new(FINGERPRINT_PATTERN).unwrap();
+        for c in [
+            "0123456789abcdef",
+            "0",
+            "0123456789ABCDEF",
+            "+123456789abcdef",
+            "0123456789abcdef0",
+            "",
+            "g123456789abcdef",
+        ] {
+            assert_eq!(re.is_match(c), ExtractParams::parse_fingerprint(c).is_ok(), "{c:?}");
+        }
+        let text = ExtractParams::fingerprint_text(ExtractParams::default().fingerprint());
+        assert!(re.is_match(&text));
+    }
+
+    #[test]
+    fn the_tile_key_pattern_accepts_exactly_what_parse_accepts() {
+        let re = regex::Regex::new(TILE_KEY_PATTERN).unwrap();
+        let mut cases: Vec<String> = [
+            "17-0-0",
+            "17/131071/5",
+            "17-68645-45215",
+            "17-1/2",
+            "17-007-1",
+            "17-+5-1",
+            "16-1-1",
+            "17-1-",
+            "017-1-1",
+            " 17-1-1",
+            "17-1-1-1",
+            "17--1-1",
+            "17-1-1\n",
+            "",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        for n in [
+            0u64,
+            9,
+            10,
+            99999,
+            100000,
+            129999,
+            130000,
+            130999,
+            131000,
+            131069,
+            131070,
+            131071,
+            131072,
+            140000,
+            999999,
+            1 << 40,
+        ] {
+            cases.push(format!("17-{n}-{n}"));
+            cases.push(format!("17/{n}/0"));
+        }
+        for c in &cases {
+            assert_eq!(re.is_match(c), TileKey::parse(c).is_ok(), "{c:?}");
+        }
+    }
+}
