@@ -124,8 +124,8 @@ mod tests {
                 });
             }
         });
+        assert_eq!(cache.weighted_size(), 11, "one entry of 10 keyframes (+1), counted once");
         assert_eq!(loads.load(Ordering::SeqCst), 1, "one load for eight concurrent misses");
-        assert_eq!(cache.weighted_size(), 11);
         cache.invalidate(tile(1));
         assert_eq!(cache.weighted_size(), 0);
     }
