@@ -27,6 +27,15 @@ use std::sync::Arc;
 
 use crate::ClassesArg;
 
+/// The decision rule.
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+pub enum DecisionArg {
+    /// Fixed inlier counts.
+    Counts,
+    /// Significance test + uncertainty budget.
+    Significance,
+}
+
 /// Which matcher proposes correspondences.
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
 pub enum MatcherArg {
@@ -109,6 +118,11 @@ pub struct Args {
     /// Fewest inliers of a localised answer (default: the library's).
     #[arg(long)]
     min_inliers: Option<usize>,
+    /// How an answer's support is judged: `significance` (the a-contrario test
+    /// and the uncertainty budget, the default) or `counts` (fixed inlier counts,
+    /// the rule before issue 12) [default: the library's].
+    #[arg(long, value_enum)]
+    decision: Option<DecisionArg>,
     /// Rival support ratio that makes an answer ambiguous (default: the library's).
     #[arg(long)]
     ambiguity_ratio: Option<f64>,
@@ -150,6 +164,12 @@ pub struct PairResult {
     pub sizes: (usize, usize),
     /// Stage times of the registration.
     pub times: objloc_core::registration::StageTimes,
+    /// Significance of the best pose and of its rival (log₁₀ NFA).
+    pub log10_nfa: (f64, f64),
+    /// 1σ of the position (largest axis, m) and of the heading (°).
+    pub sigma: (f64, f64),
+    /// Whether the planar and yaw errors lie within 2σ (localised pairs with a covariance).
+    pub within_2sigma: Option<(bool, bool)>,
 }
 
 fn yaw_pose(yaw: f64) -> Pose {
@@ -195,6 +215,12 @@ pub fn run(args: Args) -> Result<()> {
     };
     if let Some(m) = args.min_inliers {
         params.min_inliers = m;
+    }
+    if let Some(d) = args.decision {
+        params.decision = match d {
+            DecisionArg::Counts => objloc_core::registration::DecisionRule::Counts,
+            DecisionArg::Significance => objloc_core::registration::DecisionRule::Significance,
+        };
     }
     if let Some(r) = args.ambiguity_ratio {
         params.ambiguity_ratio = r;
@@ -249,6 +275,12 @@ pub fn run(args: Args) -> Result<()> {
                     reason: reg.not_localised.as_ref().map(reason_kind),
                     error: reg.t_map_from_query.map(|e| pose_error(&e, &truth)),
                     ms,
+                    log10_nfa: (reg.log10_nfa, reg.rival_log10_nfa),
+                    sigma: (reg.sigma_position_m, reg.sigma_yaw_deg),
+                    within_2sigma: reg.t_map_from_query.filter(|_| reg.covariance.is_some()).map(|est| {
+                        let e = pose_error(&est, &truth);
+                        (e.rte_planar_m <= 2.0 * reg.sigma_position_m, e.rre_yaw_deg <= 2.0 * reg.sigma_yaw_deg)
+                    }),
                 })
             })
             .collect()
@@ -279,14 +311,14 @@ pub fn run(args: Args) -> Result<()> {
 
 fn write_pairs_out(path: &PathBuf, pairs: &[(usize, &objloc_core::io::Pair)], results: &[PairResult]) -> Result<()> {
     use std::fmt::Write as _;
-    let mut s = String::from("index,src_frame,que_frame,localised,reason,rte_m,rre_deg,rte_planar_m,rre_yaw_deg,inliers,rival_inliers,hypothesis_size,gt_inliers,query_objects,map_objects,ms\n");
+    let mut s = String::from("index,src_frame,que_frame,localised,reason,rte_m,rre_deg,rte_planar_m,rre_yaw_deg,inliers,rival_inliers,hypothesis_size,gt_inliers,query_objects,map_objects,log10_nfa,rival_log10_nfa,sigma_position_m,sigma_yaw_deg,ms\n");
     for ((index, pair), r) in pairs.iter().zip(results) {
         let e = r.error.map_or(",,,".to_string(), |e| {
             format!("{:.4},{:.4},{:.4},{:.4}", e.rte_3d_m, e.rre_3d_deg, e.rte_planar_m, e.rre_yaw_deg)
         });
         let _ = writeln!(
             s,
-            "{index},{},{},{},{},{e},{},{},{},{},{},{},{:.3}",
+            "{index},{},{},{},{},{e},{},{},{},{},{},{},{:.3},{:.3},{:.4},{:.4},{:.3}",
             pair.src_frame,
             pair.que_frame,
             r.localised,
@@ -297,6 +329,10 @@ fn write_pairs_out(path: &PathBuf, pairs: &[(usize, &objloc_core::io::Pair)], re
             r.gt_inliers,
             r.sizes.0,
             r.sizes.1,
+            r.log10_nfa.0,
+            r.log10_nfa.1,
+            r.sigma.0,
+            r.sigma.1,
             r.ms
         );
     }
@@ -349,6 +385,17 @@ pub struct RecallTable {
     pub three_d: Recall,
     /// RTE on x, y; RRE on yaw.
     pub planar: Recall,
+}
+
+/// How often the reported uncertainty covers the real error.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Calibration {
+    /// Localised pairs whose planar error ≤ 2·√λmax of the x, y covariance, %.
+    pub xy_within_2sigma_pct: f64,
+    /// Localised pairs whose |yaw error| ≤ 2σ_yaw, %.
+    pub yaw_within_2sigma_pct: f64,
+    /// Localised pairs with a covariance (the denominator).
+    pub pairs: usize,
 }
 
 /// Stage medians, ms.
@@ -412,6 +459,8 @@ pub struct EvalSummary {
     pub ms_per_pair_max: f64,
     /// Stage medians.
     pub stage_ms_median: StageMedians,
+    /// Calibration of the reported covariance over the localised pairs.
+    pub calibration: Calibration,
     /// Threads used.
     pub threads: usize,
     /// Wall time of the run, s.
@@ -465,6 +514,18 @@ fn summarise(
         ms_per_pair_median: median(&ms),
         ms_per_pair_p99: percentile(&ms, 99.0),
         ms_per_pair_max: ms.iter().copied().fold(0.0, f64::max),
+        calibration: {
+            let covered: Vec<(bool, bool)> =
+                results.iter().filter(|r| r.localised).filter_map(|r| r.within_2sigma).collect();
+            let pct = |f: fn(&(bool, bool)) -> bool| {
+                (1000.0 * covered.iter().filter(|c| f(c)).count() as f64 / covered.len().max(1) as f64).round() / 10.0
+            };
+            Calibration {
+                xy_within_2sigma_pct: pct(|c| c.0),
+                yaw_within_2sigma_pct: pct(|c| c.1),
+                pairs: covered.len(),
+            }
+        },
         stage_ms_median: StageMedians {
             prepare_query: stage(|r| r.times.prepare_ms),
             matching: stage(|r| r.times.match_ms),
@@ -507,6 +568,10 @@ fn print_table(s: &EvalSummary) {
     println!(
         "ms/pair (one registration, one thread): median {:.3} · p99 {:.3} · max {:.3}   (paper: 20 ms)",
         s.ms_per_pair_median, s.ms_per_pair_p99, s.ms_per_pair_max
+    );
+    println!(
+        "calibration: planar error within 2σ {:.1} % · yaw within 2σ {:.1} % (of {} localised)",
+        s.calibration.xy_within_2sigma_pct, s.calibration.yaw_within_2sigma_pct, s.calibration.pairs
     );
     let st = &s.stage_ms_median;
     println!(

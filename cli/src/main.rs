@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 mod bandwidth;
 mod bench_load;
+mod centroid_noise;
 mod demo;
 mod eval;
 mod extract;
@@ -70,6 +71,8 @@ enum Command {
     BenchBandwidth(bandwidth::Args),
     /// Evaluate registration on the pairs of a dataset folder (the paper's metrics).
     Eval(eval::Args),
+    /// Per-class centroid noise between two views, measured on a dataset's pairs.
+    CentroidNoise(centroid_noise::Args),
     /// Extract two labelled scans, check centroid agreement under ground truth, register them.
     RegisterScans(register_scans::Args),
     /// The whole system on loopback: server + real map + real vehicle queries, scored.
@@ -113,6 +116,7 @@ fn main() -> ExitCode {
         Command::Extract(a) => extract::run(a),
         Command::BenchBandwidth(a) => bandwidth::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::CentroidNoise(a) => centroid_noise::run(a),
         Command::RegisterScans(a) => register_scans::run(a),
         Command::Demo(a) => demo::run(a),
         Command::Localize(a) => localize::run(a),

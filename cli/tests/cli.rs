@@ -53,8 +53,14 @@ fn eval_writes_the_documented_json_and_plot() {
         "ms_per_pair_median",
         "ms_per_pair_p99",
         "ms_per_pair_max",
+        "calibration",
     ] {
         assert!(v.get(key).is_some(), "missing {key}");
+    }
+    let cal = &v["calibration"];
+    for key in ["xy_within_2sigma_pct", "yaw_within_2sigma_pct"] {
+        let pct = cal[key].as_f64().unwrap();
+        assert!((0.0..=100.0).contains(&pct), "{key} = {pct}");
     }
     assert_eq!(v["dataset"], "kitti07");
     assert_eq!(v["pairs"], 120);

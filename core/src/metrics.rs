@@ -84,19 +84,44 @@ pub fn recall(errors: &[PoseError], total: usize, planar: bool) -> [f64; 3] {
 /// source centroid under `t_src_from_que`: how well two views' objects agree
 /// (the data README's residual measure).
 pub fn centroid_agreement_m(src: &crate::ObjectSet, que: &crate::ObjectSet, t_src_from_que: &Pose) -> f64 {
+    let d: Vec<f64> =
+        centroid_residuals(src, que, t_src_from_que, f64::INFINITY).iter().map(|(_, r)| r.norm()).collect();
+    median(&d)
+}
+
+/// Per query object, the class and the residual (nearest same-class source
+/// centroid − mapped query centroid, in the source frame, metres) under
+/// `t_src_from_que`, for objects with a partner within `gate_m`: the noise of
+/// one object seen from two places (centroid shift between viewpoints and
+/// ground-truth error together, as a registration sees them).
+pub fn centroid_residuals(
+    src: &crate::ObjectSet,
+    que: &crate::ObjectSet,
+    t_src_from_que: &Pose,
+    gate_m: f64,
+) -> Vec<(crate::Class, nalgebra::Vector3<f64>)> {
     let moved = que.transformed(t_src_from_que);
-    let d: Vec<f64> = moved
+    moved
         .objects
         .iter()
         .filter_map(|q| {
             src.objects
                 .iter()
                 .filter(|s| s.class == q.class)
-                .map(|s| (s.point() - q.point()).norm())
-                .min_by(f64::total_cmp)
+                .map(|s| s.point() - q.point())
+                .min_by(|a, b| a.norm().total_cmp(&b.norm()))
+                .filter(|r| r.norm() <= gate_m)
+                .map(|r| (q.class, r))
         })
-        .collect();
-    median(&d)
+        .collect()
+}
+
+/// A robust σ: 1.4826 × the median absolute deviation from the median (σ of
+/// a normal distribution; NaN when empty).
+pub fn robust_sigma(v: &[f64]) -> f64 {
+    let m = median(v);
+    let dev: Vec<f64> = v.iter().map(|x| (x - m).abs()).collect();
+    1.4826 * median(&dev)
 }
 
 /// Median of `v` (NaN when empty).

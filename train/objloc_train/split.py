@@ -1,6 +1,8 @@
-"""Writes the test side of the place-disjoint split, and the validation pairs
-held out of training, as pair files that `objloc eval --pairs` reads
-(train/split/*_{test,val}.csv; rules in data.py).
+"""Writes the test side of the place-disjoint split, the training side, and
+the validation pairs held out of training, as pair files that `objloc eval
+--pairs` reads (train/split/*_{test,train,val}.csv; rules in data.py). The
+training side is where the geometric matcher's decision rule and
+uncertainty model are chosen (issue 12); the test side is only measured.
 
     python -m objloc_train.split --shared ../../shared/data --out split --fixtures ../tests/fixtures/objects
 
@@ -36,6 +38,8 @@ def main(argv=None):
         # settings without looking at the test side.
         with open(os.path.join(args.out, f"{ds}_{name}_val.csv"), "w") as f:
             f.write("\n".join([header] + kept["train"][::10]) + "\n")
+        with open(os.path.join(args.out, f"{ds}_{name}_train.csv"), "w") as f:
+            f.write("\n".join([header] + kept["train"]) + "\n")
         path = os.path.join(args.out, f"{ds}_{name}_test.csv")
         with open(path, "w") as f:
             f.write("\n".join([header] + kept["test"]) + "\n")

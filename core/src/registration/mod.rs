@@ -16,6 +16,8 @@ mod matcher;
 mod noise;
 mod prepared;
 mod ransac;
+mod significance;
+mod uncertainty;
 
 pub use clique::{max_clique, BitGraph, CliqueSearch};
 pub use geometric::{GeometricMatcher, GeometricParams};
@@ -25,6 +27,8 @@ pub use matcher::{Correspondence, Hypothesis, MatchError, Matcher, Matches};
 pub use noise::{centroid_sigma_m, CentroidNoise};
 pub use prepared::{signature_similarity, PreparedSet, Signature};
 pub use ransac::{estimate_pose_ransac, RansacParams, RansacResult};
+pub use significance::{log10_nfa, log10_tail, support_area_m2, SignificanceParams};
+pub use uncertainty::{pose_uncertainty, ClassNoise, Inlier, PairNoise, PoseUncertainty, UncertaintyParams};
 
 use std::time::Instant;
 
@@ -52,6 +56,20 @@ impl Estimator {
             Estimator::Ransac => "ransac",
         }
     }
+}
+
+/// How an answer's support is judged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum DecisionRule {
+    /// Fixed counts: `min_inliers`, `min_inlier_fraction`, `ambiguity_ratio`
+    /// (chosen on the dev pairs; does not carry over to other places).
+    Counts,
+    /// The a-contrario significance test ([`SignificanceParams`]) and the
+    /// uncertainty budget ([`UncertaintyParams`]); a rival pose makes the
+    /// answer ambiguous only if it is significant itself.
+    #[default]
+    Significance,
 }
 
 /// Everything registration needs to decide.
@@ -90,6 +108,12 @@ pub struct RegistrationParams {
     /// Centroid noise per class (the matcher's slack, ICP's weights, the
     /// inlier radius).
     pub centroid_noise: CentroidNoise,
+    /// How support is judged.
+    pub decision: DecisionRule,
+    /// The significance test.
+    pub significance: SignificanceParams,
+    /// The pose uncertainty model and its budget.
+    pub uncertainty: UncertaintyParams,
     /// Seed of RANSAC's RNG.
     pub seed: u64,
     /// The sensor is kept level (a ground vehicle): initial poses are fitted in
@@ -115,6 +139,9 @@ impl Default for RegistrationParams {
             inlier_base_m: 0.3,
             rival_core_skip_ratio: 0.5,
             centroid_noise: CentroidNoise::default(),
+            decision: DecisionRule::default(),
+            significance: SignificanceParams::default(),
+            uncertainty: UncertaintyParams::default(),
             seed: 0,
             gravity_aligned: true,
             max_tilt_deg: 10.0,
@@ -144,6 +171,20 @@ pub enum NotLocalised {
         /// Inliers needed.
         needed: usize,
     },
+    /// The support could arise by chance (see [`SignificanceParams`]).
+    NotSignificant {
+        /// log₁₀ of the number of false alarms.
+        log10_nfa: f64,
+        /// The largest accepted.
+        limit: f64,
+    },
+    /// The inliers leave the pose too uncertain for the 2 m / 5° budget.
+    Uncertain {
+        /// 2σ of the position (largest axis), metres.
+        two_sigma_position_m: f64,
+        /// 2σ of the heading, degrees.
+        two_sigma_yaw_deg: f64,
+    },
     /// Two different poses have similar support.
     Ambiguous {
         /// Inliers of the best pose.
@@ -165,6 +206,12 @@ impl std::fmt::Display for NotLocalised {
             }
             NotLocalised::TooFewInliers { found, needed } => {
                 write!(f, "{found} inliers < {needed} needed")
+            }
+            NotLocalised::NotSignificant { log10_nfa, limit } => {
+                write!(f, "support could be chance: log10 NFA {log10_nfa:.1} > {limit:.1}")
+            }
+            NotLocalised::Uncertain { two_sigma_position_m, two_sigma_yaw_deg } => {
+                write!(f, "too uncertain: 2σ {two_sigma_position_m:.2} m, {two_sigma_yaw_deg:.1}°")
             }
             NotLocalised::Ambiguous { best, rival } => {
                 write!(f, "ambiguous: a different pose has {rival} inliers against the best's {best}")
@@ -211,8 +258,18 @@ pub struct Registration {
     pub candidates: usize,
     /// Whether a search bound was hit.
     pub search_truncated: bool,
-    /// Pose covariance over (x, y, z, roll, pitch, yaw), m² and rad².
+    /// Pose covariance over (x, y, z, roll, pitch, yaw) of the query sensor
+    /// in the map frame (translation = its position), m² and rad², from the
+    /// inliers and the measured centroid noise ([`UncertaintyParams`]).
     pub covariance: Option<Matrix6<f64>>,
+    /// √ of the largest eigenvalue of the covariance's x, y block, metres (∞ without one).
+    pub sigma_position_m: f64,
+    /// σ of the heading, degrees (∞ without a covariance).
+    pub sigma_yaw_deg: f64,
+    /// log₁₀ of the number of false alarms of the best pose's support.
+    pub log10_nfa: f64,
+    /// The same for the best rival pose (∞ without one).
+    pub rival_log10_nfa: f64,
     /// Time per stage.
     pub times: StageTimes,
 }
@@ -237,6 +294,10 @@ impl Registration {
             candidates: 0,
             search_truncated: false,
             covariance: None,
+            sigma_position_m: f64::INFINITY,
+            sigma_yaw_deg: f64::INFINITY,
+            log10_nfa: f64::INFINITY,
+            rival_log10_nfa: f64::INFINITY,
             times: StageTimes { total_ms: ms_since(start), ..StageTimes::default() },
         }
     }
@@ -275,7 +336,70 @@ impl RegistrationParams {
         if self.icp.gates_m.is_empty() || self.icp.gates_m.iter().any(|g| !(g.is_finite() && *g > 0.0)) {
             return Err("icp.gates_m must be a non-empty list of positive gates".into());
         }
-        self.centroid_noise.validate()
+        self.centroid_noise.validate()?;
+        self.significance.validate()?;
+        self.uncertainty.validate()
+    }
+}
+
+/// The query objects that are inliers of `pose`, with their map partners.
+fn inlier_points(query: &PreparedSet, map: &PreparedSet, pose: &Pose, base_m: f64) -> Vec<uncertainty::Inlier> {
+    query
+        .points
+        .iter()
+        .zip(&query.classes)
+        .zip(&query.sigma_m)
+        .filter_map(|((p, c), s)| {
+            let moved = pose * p;
+            map.nearest_of_class(*c, &moved).filter(|(_, d)| *d <= base_m + s).map(|(j, _)| (*c, moved, map.points[j]))
+        })
+        .collect()
+}
+
+/// Localised, or why not, under `params.decision`.
+fn decide(
+    reg: &Registration,
+    smaller_set: usize,
+    uncertainty: Option<&PoseUncertainty>,
+    params: &RegistrationParams,
+) -> Option<NotLocalised> {
+    let (inliers, rival) = (reg.inliers, reg.rival_inliers);
+    let rival_close = rival as f64 >= params.ambiguity_ratio * inliers as f64;
+    match params.decision {
+        DecisionRule::Counts => {
+            let needed = params.min_inliers.max((params.min_inlier_fraction * smaller_set as f64).ceil() as usize);
+            if inliers < needed {
+                Some(NotLocalised::TooFewInliers { found: inliers, needed })
+            } else if rival_close {
+                Some(NotLocalised::Ambiguous { best: inliers, rival })
+            } else {
+                None
+            }
+        }
+        DecisionRule::Significance => {
+            let (limit, needed) = (params.significance.max_log10_nfa, params.significance.min_inliers);
+            if inliers < needed {
+                return Some(NotLocalised::TooFewInliers { found: inliers, needed });
+            }
+            if reg.log10_nfa > limit {
+                return Some(NotLocalised::NotSignificant { log10_nfa: reg.log10_nfa, limit });
+            }
+            let rival_close = rival as f64 >= params.significance.rival_ratio * inliers as f64;
+            if rival_close && reg.rival_log10_nfa <= limit {
+                return Some(NotLocalised::Ambiguous { best: inliers, rival });
+            }
+            match uncertainty {
+                Some(u) if u.within_budget(&params.uncertainty) => None,
+                Some(u) => Some(NotLocalised::Uncertain {
+                    two_sigma_position_m: 2.0 * u.sigma_position_m,
+                    two_sigma_yaw_deg: 2.0 * u.sigma_yaw_deg,
+                }),
+                None => Some(NotLocalised::Uncertain {
+                    two_sigma_position_m: f64::INFINITY,
+                    two_sigma_yaw_deg: f64::INFINITY,
+                }),
+            }
+        }
     }
 }
 
@@ -361,29 +485,33 @@ pub fn register(
     out.search_truncated = matches.truncated;
     out.times = StageTimes { prepare_ms: query.prepare_ms, match_ms, estimate_ms, total_ms: 0.0 };
     if let Some((inliers, best, size)) = refined.first() {
-        let rival_inliers = refined[1..]
+        let rival = refined[1..]
             .iter()
             .filter(|(_, r, _)| poses_differ(&r.pose, &best.pose, params))
-            .map(|(i, _, _)| *i)
-            .max()
-            .unwrap_or(0);
+            .max_by_key(|(i, _, _)| *i);
+        let rival_inliers = rival.map_or(0, |(i, _, _)| *i);
         out.t_map_from_query = Some(best.pose);
         out.inliers = *inliers;
         out.rival_inliers = rival_inliers;
         out.rmse_m = best.rmse_m;
         out.icp_iterations = best.iterations;
         out.hypothesis_size = *size;
-        out.covariance = best.covariance;
         out.confidence = confidence(*inliers, rival_inliers, params.min_inliers);
-        let needed =
-            params.min_inliers.max((params.min_inlier_fraction * query.len().min(map.len()) as f64).ceil() as usize);
-        out.not_localised = if *inliers < needed {
-            Some(NotLocalised::TooFewInliers { found: *inliers, needed })
-        } else if rival_inliers as f64 >= params.ambiguity_ratio * *inliers as f64 {
-            Some(NotLocalised::Ambiguous { best: *inliers, rival: rival_inliers })
-        } else {
-            None
-        };
+        let radius = |_: crate::class::Class, sigma: f64| params.inlier_base_m + sigma;
+        out.log10_nfa = log10_nfa(query, map, *inliers, radius, &params.significance);
+        out.rival_log10_nfa =
+            rival.map_or(f64::INFINITY, |(i, _, _)| log10_nfa(query, map, *i, radius, &params.significance));
+        let uncertainty = pose_uncertainty(
+            &best.pose,
+            &inlier_points(query, map, &best.pose, params.inlier_base_m),
+            &params.uncertainty,
+        );
+        if let Some(u) = &uncertainty {
+            out.covariance = Some(u.covariance);
+            out.sigma_position_m = u.sigma_position_m;
+            out.sigma_yaw_deg = u.sigma_yaw_deg;
+        }
+        out.not_localised = decide(&out, query.len().min(map.len()), uncertainty.as_ref(), params);
     }
     out.times.total_ms = ms_since(start);
     Ok(out)

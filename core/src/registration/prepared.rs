@@ -110,6 +110,11 @@ impl PreparedSet {
             .map(|(j, d2)| (j, d2.sqrt()))
     }
 
+    /// Each class present, with the indices of its objects.
+    pub fn classes_with_members(&self) -> impl Iterator<Item = (Class, &[u32])> {
+        self.by_class.iter().map(|(c, v)| (*c, v.as_slice()))
+    }
+
     /// Indices of the objects of `class`.
     pub fn of_class(&self, class: Class) -> &[u32] {
         self.by_class.iter().find(|(c, _)| *c == class).map_or(&[], |(_, v)| v)

@@ -1,0 +1,150 @@
+//! Answers that can be trusted: the significance test refuses a real
+//! negative pair and random sets and accepts real positives; the reported
+//! covariance covers the real error about as often as 2σ should, on the
+//! bundled kitti00 2–10 m and 10–20 m pairs (real data, random yaw).
+
+mod common;
+
+use nalgebra::Vector3;
+use objloc_core::io::{read_frame_csv, Dataset};
+use objloc_core::metrics::pose_error;
+use objloc_core::registration::{
+    register, GeometricMatcher, NotLocalised, PreparedSet, Registration, RegistrationParams,
+};
+use objloc_core::{Class, Object, ObjectSet, Pose};
+use rand::{Rng, SeedableRng};
+
+fn yaw(deg: f64) -> Pose {
+    Pose::new(Vector3::zeros(), Vector3::z() * deg.to_radians())
+}
+
+fn reg(map: &ObjectSet, query: &ObjectSet) -> Registration {
+    register(
+        &PreparedSet::new(query),
+        &PreparedSet::new(map),
+        &GeometricMatcher::default(),
+        &RegistrationParams::default(),
+    )
+    .unwrap()
+}
+
+#[test]
+fn a_real_negative_pair_is_refused_and_its_best_pose_is_not_significant() {
+    let neg = common::fixtures().join("objects/negatives");
+    let (a, b) = (read_frame_csv(&neg.join("000088.csv")).unwrap(), read_frame_csv(&neg.join("000850.csv")).unwrap());
+    let limit = RegistrationParams::default().significance.max_log10_nfa;
+    for y in [0.0, 60.0, -120.0, 170.0] {
+        for (m, q) in [(&a, &b), (&b, &a)] {
+            let r = reg(m, &q.transformed(&yaw(y)));
+            assert!(!r.is_localised(), "a negative pair localised at yaw {y}: {} inliers", r.inliers);
+            // Whatever pose the search found, chance explains its support:
+            // NFA ≥ 1 (expected at least once at random). The accepted limit
+            // (`limit`, chosen on the training side) is more permissive, so
+            // the rival and uncertainty checks share the work on this dense pair.
+            println!(
+                "yaw {y}: {} inliers, log10 NFA {:.2} (limit {limit}), {:?}",
+                r.inliers, r.log10_nfa, r.not_localised
+            );
+            assert!(
+                r.inliers < 4 || r.log10_nfa > 0.0,
+                "yaw {y}: {} inliers at log10 NFA {:.1}",
+                r.inliers,
+                r.log10_nfa
+            );
+        }
+    }
+}
+
+#[test]
+fn random_sets_are_refused_as_chance() {
+    let classes: Vec<Class> = ["car", "trunk", "pole"].iter().map(|n| Class::from_name(n).unwrap()).collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+    let mut random_set = |n: usize| {
+        ObjectSet::new(
+            (0..n)
+                .map(|_| Object {
+                    // Along a 10 m wide street, as real objects are: the hard case for chance.
+                    position_m: [
+                        rng.random_range(-40.0..40.0),
+                        rng.random_range(-5.0..5.0),
+                        rng.random_range(-0.5..1.5),
+                    ],
+                    class: classes[rng.random_range(0..classes.len())],
+                })
+                .collect(),
+        )
+    };
+    let mut localised = 0;
+    for _ in 0..40 {
+        let (m, q) = (random_set(20), random_set(20));
+        localised += usize::from(reg(&m, &q).is_localised());
+    }
+    assert_eq!(localised, 0, "{localised} of 40 unrelated random streets localised");
+}
+
+#[test]
+fn real_positives_are_accepted_and_significant() {
+    let ds =
+        Dataset::open(&common::fixtures().join("objects/kitti00"), std::path::Path::new("pairs_near.csv")).unwrap();
+    let limit = RegistrationParams::default().significance.max_log10_nfa;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let (mut accepted, mut n) = (0, 0);
+    for p in ds.pairs.iter().step_by(4) {
+        let turn = yaw(rng.random_range(-180.0..180.0));
+        let r = reg(&ds.frames[&p.src_frame], &ds.frames[&p.que_frame].transformed(&turn));
+        n += 1;
+        if r.is_localised() {
+            accepted += 1;
+            assert!(r.log10_nfa <= limit);
+            let e = pose_error(&r.t_map_from_query.unwrap(), &(p.t_src_from_que * turn.inverse()));
+            assert!(e.rte_planar_m <= 2.0 && e.rre_yaw_deg <= 5.0, "{}↔{} wrong: {e:?}", p.src_frame, p.que_frame);
+        } else {
+            assert!(
+                matches!(
+                    r.not_localised,
+                    Some(
+                        NotLocalised::TooFewInliers { .. }
+                            | NotLocalised::NoConsistentMatches
+                            | NotLocalised::NotSignificant { .. }
+                    )
+                ) || r.inliers <= 5,
+                "{:?}",
+                r.not_localised
+            );
+        }
+    }
+    assert!(accepted * 100 >= n * 95, "{accepted}/{n} bundled 2–10 m pairs accepted");
+}
+
+/// Share of localised pairs whose planar and yaw errors lie within 2σ.
+fn calibration(pairs_file: &str) -> (f64, f64, f64, usize) {
+    let ds = Dataset::open(&common::fixtures().join("objects/kitti00"), std::path::Path::new(pairs_file)).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let (mut xy, mut yw, mut n, mut sigmas) = (0, 0, 0, Vec::new());
+    for p in &ds.pairs {
+        let turn = yaw(rng.random_range(-180.0..180.0));
+        let r = reg(&ds.frames[&p.src_frame], &ds.frames[&p.que_frame].transformed(&turn));
+        if !r.is_localised() {
+            continue;
+        }
+        let e = pose_error(&r.t_map_from_query.unwrap(), &(p.t_src_from_que * turn.inverse()));
+        n += 1;
+        xy += usize::from(e.rte_planar_m <= 2.0 * r.sigma_position_m);
+        yw += usize::from(e.rre_yaw_deg <= 2.0 * r.sigma_yaw_deg);
+        sigmas.push(r.sigma_position_m);
+    }
+    let pct = |k: usize| 100.0 * k as f64 / n.max(1) as f64;
+    (pct(xy), pct(yw), objloc_core::metrics::median(&sigmas), n)
+}
+
+#[test]
+fn the_covariance_covers_the_error_about_as_often_as_2_sigma_should() {
+    for (file, max_median_sigma_m) in [("pairs_near.csv", 0.2), ("pairs_far.csv", 0.4)] {
+        let (xy, yw, median_sigma, n) = calibration(file);
+        println!("{file}: {n} localised, within 2σ: planar {xy:.1} %, yaw {yw:.1} %, median σ_xy {median_sigma:.3} m");
+        assert!(n >= 100, "{file}: {n}");
+        assert!((88.0..=100.0).contains(&xy) && (88.0..=100.0).contains(&yw), "{file}: {xy:.1} % / {yw:.1} %");
+        // Not covered by being vague: σ stays near what the data supports.
+        assert!(median_sigma < max_median_sigma_m, "{file}: median σ_xy {median_sigma:.3} m");
+    }
+}
