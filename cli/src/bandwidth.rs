@@ -120,16 +120,79 @@ pub fn run(args: Args) -> Result<()> {
     }
     println!("{:<14} {:>10} {:>12.0}   (the paper's 13 B/object, no header)", "paper", 13, 13.0 * mean_objects);
     println!("{:<14} {:>10} {:>12.0}   ({raw_what})", "raw scan", "", raw_mean);
+    // The compact codec at coarser steps (xy mm, z mm): what a vehicle's
+    // query costs; `objloc eval --quantize-mm X --quantize-z-mm Z` measures
+    // what each step costs in recall.
+    println!("compact codec by step (xy / z, mm):");
+    let mut steps = serde_json::Map::new();
+    for (xy, z) in [(10, 10), (20, 20), (30, 30), (30, 50), (30, 100), (40, 40), (40, 50), (40, 100), (50, 100)] {
+        let codec = Codec::Compact(CompactParams { resolution_mm: xy, z_resolution_mm: z });
+        let mut total = 0usize;
+        for set in frames.values() {
+            total += encode(set, codec)?.len();
+        }
+        let per_object = total as f64 / objects.max(1) as f64;
+        println!("  {xy:>3} / {z:<4} {per_object:>6.2} B/object {:>6.0} B/scan", total as f64 / scans as f64);
+        steps.insert(
+            format!("{xy}mm_z{z}mm"),
+            json!({"bytes_per_object": per_object, "bytes_per_scan_mean": total as f64 / scans as f64}),
+        );
+    }
     let wire = wire_sizes(&frames)?;
     println!("on the wire, per localisation request (mean over the frames, GPS fix and request id included):");
     for (k, v) in wire.as_object().expect("object") {
         println!("  {k:<34} {:>8.0} B", v.as_f64().unwrap_or(0.0));
     }
+    let round_trip = crate::round_trip::measure()?;
+    println!(
+        "round trip, {} bundled demo queries on a loopback server (message bytes as sent; TCP bytes per request after the first):",
+        objloc_demo::Demo::load().queries.len()
+    );
+    println!("  {:<14} {:>9} {:>9} {:>9} {:>10}", "", "request", "response", "wire", "localised");
+    for (name, r) in [
+        ("grpc_compact", round_trip.grpc_compact),
+        ("grpc_wire13", round_trip.grpc_wire13),
+        ("http_octet", round_trip.http_octet),
+        ("http_json", round_trip.http_json),
+    ] {
+        println!(
+            "  {name:<14} {:>8.0}B {:>8.0}B {:>8.0}B {:>9.1}%",
+            r.request_bytes, r.response_bytes, r.wire_bytes_per_request, r.localised_pct
+        );
+    }
+    // A 30-object query (the first 30 objects of each frame that has as
+    // many), compact at the query step, with the measured compact answer.
+    let fix = objloc_proto::v1::GpsFix { lat: 49.011_25, lon: 8.423_3, accuracy_m: Some(10.0), heading_deg: None };
+    let mut sizes30 = Vec::new();
+    for set in frames.values().filter(|s| s.len() >= 30) {
+        let sub = objloc_core::ObjectSet::new(set.objects[..30].to_vec());
+        let req = objloc_client::ObjlocClient::localize_request(
+            &sub,
+            Codec::Compact(CompactParams::query()),
+            fix,
+            String::new(),
+        )?;
+        sizes30.push(prost::Message::encoded_len(&req) + 5);
+    }
+    let thirty = (!sizes30.is_empty()).then(|| {
+        let request = sizes30.iter().sum::<usize>() as f64 / sizes30.len() as f64;
+        json!({"frames": sizes30.len(), "request_bytes": request, "response_bytes": round_trip.grpc_compact.response_bytes,
+               "messages_bytes": request + round_trip.grpc_compact.response_bytes})
+    });
+    if let Some(t) = &thirty {
+        println!(
+            "  a 30-object query over gRPC, compact both ways: {:.0} B request + {:.0} B answer = {:.0} B of messages",
+            t["request_bytes"].as_f64().unwrap_or(0.0),
+            t["response_bytes"].as_f64().unwrap_or(0.0),
+            t["messages_bytes"].as_f64().unwrap_or(0.0)
+        );
+    }
     if let Some(path) = &args.json {
         let v = json!({
             "scans": scans, "objects_per_scan_mean": mean_objects, "objects_per_scan_max": max_objects,
             "codecs": codecs, "raw_scan_bytes_mean": raw_mean, "raw_scan_bytes_what": raw_what,
-            "paper_bytes_per_object": 13, "wire_request_bytes_mean": wire,
+            "paper_bytes_per_object": 13, "wire_request_bytes_mean": wire, "compact_steps": steps,
+            "round_trip": round_trip, "grpc_compact_30_objects": thirty,
         });
         crate::write_json(path, &v)?;
     }

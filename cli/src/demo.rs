@@ -54,6 +54,7 @@ const DEMO_TOKEN: &str = "objloc-demo-token";
 struct Row {
     bytes: usize,
     response_bytes: usize,
+    compact_answer_bytes: usize,
     latency_ms: f64,
     status: String,
     error: Option<PoseError>,
@@ -105,7 +106,10 @@ async fn run_async(args: Args) -> Result<()> {
     let codec = args.codec.codec();
     let origin = Enu { lat0: DEMO_ORIGIN.0, lon0: DEMO_ORIGIN.1 };
     let mut rows = Vec::new();
-    println!("{:>6} {:>7} {:>9} {:>14} {:>9} {:>8}", "query", "bytes", "latency", "status", "err xy m", "err yaw°");
+    println!(
+        "{:>6} {:>7} {:>7} {:>7} {:>9} {:>14} {:>9} {:>8}",
+        "query", "query B", "full B", "cmpct B", "latency", "status", "err xy m", "err yaw°"
+    );
     for (i, q) in demo.queries.iter().enumerate() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
         rng.set_stream(i as u64);
@@ -113,6 +117,9 @@ async fn run_async(args: Args) -> Result<()> {
         let (lat, lon) = here.to_geodetic(args.gps_noise_m * gaussian(&mut rng), args.gps_noise_m * gaussian(&mut rng));
         let fix = pb::GpsFix { lat, lon, accuracy_m: Some(10.0), heading_deg: None };
         let req = ObjlocClient::localize_request(&q.objects, codec, fix, format!("demo-{}", q.frame))?;
+        // The same query once more for the compact answer a vehicle would ask for.
+        let compact_answer_bytes =
+            client.localize(pb::LocalizeRequest { compact_answer: true, ..req.clone() }).await?.response_bytes;
         let t = Instant::now();
         let a = client.localize(req).await?;
         let latency_ms = t.elapsed().as_secs_f64() * 1e3;
@@ -127,9 +134,11 @@ async fn run_async(args: Args) -> Result<()> {
         let estimate_enu = localised.then(|| origin.to_enu(r.lat, r.lon));
         let status = if localised { "localised".to_string() } else { "not_localised".to_string() };
         println!(
-            "{:>6} {:>7} {:>7.2}ms {:>14} {:>9} {:>8}",
+            "{:>6} {:>7} {:>7} {:>7} {:>7.2}ms {:>14} {:>9} {:>8}",
             q.frame,
             a.request_bytes,
+            a.response_bytes,
+            compact_answer_bytes,
             latency_ms,
             status,
             error.map_or("—".into(), |e| format!("{:.3}", e.rte_planar_m)),
@@ -138,6 +147,7 @@ async fn run_async(args: Args) -> Result<()> {
         rows.push(Row {
             bytes: a.request_bytes,
             response_bytes: a.response_bytes,
+            compact_answer_bytes,
             latency_ms,
             status,
             error,
@@ -163,6 +173,8 @@ async fn run_async(args: Args) -> Result<()> {
         rte_planar_m_median: median(&errors.iter().map(|e| e.rte_planar_m).collect::<Vec<_>>()),
         bytes_per_query_mean: rows.iter().map(|r| r.bytes).sum::<usize>() as f64 / n as f64,
         bytes_per_response_mean: rows.iter().map(|r| r.response_bytes).sum::<usize>() as f64 / n as f64,
+        bytes_per_compact_answer_mean: rows.iter().map(|r| r.compact_answer_bytes).sum::<usize>() as f64 / n as f64,
+        objects_per_query_mean: demo.queries.iter().map(|q| q.objects.len()).sum::<usize>() as f64 / n as f64,
         latency_ms_p50: median(&lat),
         latency_ms_p99: percentile(&lat, 99.0),
         codec: codec.name().to_string(),
@@ -172,10 +184,13 @@ async fn run_async(args: Args) -> Result<()> {
         map_bytes_per_keyframe: stats.bytes as f64 / stats.keyframes.max(1) as f64,
     };
     println!(
-        "\n{localised}/{n} localised · planar RR 0.5 m/5° {:.1} % · wrong-confident {wrong} · {:.0} B/query ({}) · latency p50 {:.2} ms, p99 {:.2} ms (loopback gRPC, client-measured)",
+        "\n{localised}/{n} localised · planar RR 0.5 m/5° {:.1} % · wrong-confident {wrong} · {:.0} B/query ({}, {:.1} objects) · answers {:.0} B full, {:.0} B compact · latency p50 {:.2} ms, p99 {:.2} ms (loopback gRPC, client-measured)",
         within(0.5, 5.0),
         summary.bytes_per_query_mean,
         codec.name(),
+        summary.objects_per_query_mean,
+        summary.bytes_per_response_mean,
+        summary.bytes_per_compact_answer_mean,
         summary.latency_ms_p50,
         summary.latency_ms_p99,
     );
@@ -229,8 +244,12 @@ pub struct DemoSummary {
     pub rte_planar_m_median: f64,
     /// Request message bytes (protobuf + gRPC frame).
     pub bytes_per_query_mean: f64,
-    /// Response message bytes.
+    /// Response message bytes (the full answer).
     pub bytes_per_response_mean: f64,
+    /// Response message bytes of the compact answer (protobuf + gRPC frame).
+    pub bytes_per_compact_answer_mean: f64,
+    /// Objects per query.
+    pub objects_per_query_mean: f64,
     /// Client-measured round trip, ms.
     pub latency_ms_p50: f64,
     /// …

@@ -11,11 +11,12 @@ use anyhow::{bail, Context, Result};
 use clap::ValueEnum;
 use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
+use objloc_core::codec::{decode, encode, Codec, CompactParams};
 use objloc_core::degrade::Degrade;
 use objloc_core::io::Dataset;
 use objloc_core::metrics::{median, percentile, pose_error, recall, PoseError, THRESHOLDS};
 use objloc_core::registration::{
-    register, Estimator, GeometricMatcher, IcpMode, MatchError, Matcher, PreparedSet, RegistrationParams,
+    register, Estimator, GeometricMatcher, IcpMode, Matcher, PreparedSet, RegistrationParams,
 };
 use objloc_core::{ClassFilter, Pose};
 use objloc_learned::{LearnedMatcher, LearnedModel, Mode};
@@ -118,6 +119,13 @@ pub struct Args {
     /// Fewest inliers of a localised answer (default: the library's).
     #[arg(long)]
     min_inliers: Option<usize>,
+    /// Send each query through the compact codec at this step first
+    /// (millimetres, 1–1000), as a vehicle would: what the step costs in recall.
+    #[arg(long)]
+    quantize_mm: Option<u16>,
+    /// The vertical step of `--quantize-mm` [default: the same].
+    #[arg(long, requires = "quantize_mm")]
+    quantize_z_mm: Option<u16>,
     /// How an answer's support is judged: `significance` (the a-contrario test
     /// and the uncertainty budget, the default) or `counts` (fixed inlier counts,
     /// the rule before issue 12) [default: the library's].
@@ -225,6 +233,12 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(r) = args.ambiguity_ratio {
         params.ambiguity_ratio = r;
     }
+    let quantize = args.quantize_mm.map(|mm| {
+        Codec::Compact(CompactParams { resolution_mm: mm, z_resolution_mm: args.quantize_z_mm.unwrap_or(mm) })
+    });
+    if let Some(Codec::Compact(p)) = quantize {
+        p.validate()?;
+    }
     let pairs: Vec<_> = dataset.pairs.iter().enumerate().take(args.limit.unwrap_or(usize::MAX)).collect();
     if pairs.is_empty() {
         bail!("{}: no pairs", args.pairs.display());
@@ -241,7 +255,7 @@ pub fn run(args: Args) -> Result<()> {
     bar.set_message(format!("eval {}", dataset.pairs_file));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.max(1)).build().context("thread pool")?;
     let started = Instant::now();
-    let results: Result<Vec<PairResult>, MatchError> = pool.install(|| {
+    let results: Result<Vec<PairResult>> = pool.install(|| {
         pairs
             .par_iter()
             .map(|(index, pair)| {
@@ -253,6 +267,9 @@ pub fn run(args: Args) -> Result<()> {
                 let mut query = dataset.frames[&pair.que_frame].filtered(filter).transformed(&t_perturbed_from_que);
                 if let Some(d) = &degrade {
                     query = d.apply(&query, &mut rng);
+                }
+                if let Some(codec) = quantize {
+                    query = decode(&encode(&query, codec)?)?;
                 }
                 let truth = pair.t_src_from_que * t_perturbed_from_que.inverse();
                 let mut p = params.clone();
@@ -286,7 +303,7 @@ pub fn run(args: Args) -> Result<()> {
             .collect()
     });
     bar.finish_and_clear();
-    let results = results.context("registration failed (no result is reported for a run with failures)")?;
+    let results = results.context("a pair failed (no result is reported for a run with failures)")?;
     let wall_s = started.elapsed().as_secs_f64();
     let summary = summarise(&args, matcher.name(), &dataset, filter, &results, degrade, wall_s);
     print_table(&summary);
@@ -427,6 +444,8 @@ pub struct EvalSummary {
     pub degrade: Option<Degrade>,
     /// Whether each query got a random yaw.
     pub perturb_yaw: bool,
+    /// The compact-codec step queries went through, millimetres (none: exact).
+    pub quantize_mm: Option<u16>,
     /// ICP mode.
     pub icp: String,
     /// The run's seed.
@@ -499,6 +518,7 @@ fn summarise(
         classes: filter.as_str().to_string(),
         degrade,
         perturb_yaw: !args.no_perturb,
+        quantize_mm: args.quantize_mm,
         icp: format!("{:?}", args.icp).to_lowercase(),
         seed: args.seed,
         pairs: total,

@@ -16,7 +16,7 @@ use crate::{ClassesArg, LabelFormatArg};
 /// Wire codec of the query set.
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum CodecArg {
-    /// objloc's compact codec (1 cm, ~4.7 B/object).
+    /// objloc's compact codec at the query step (3 cm, z 5 cm; < 4 B/object on kitti07).
     Compact,
     /// The paper's 13 B/object.
     Wire13,
@@ -26,7 +26,7 @@ impl CodecArg {
     /// The codec.
     pub fn codec(self) -> Codec {
         match self {
-            CodecArg::Compact => Codec::Compact(CompactParams::default()),
+            CodecArg::Compact => Codec::Compact(CompactParams::query()),
             CodecArg::Wire13 => Codec::Wire13,
         }
     }

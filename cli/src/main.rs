@@ -16,6 +16,7 @@ mod localize;
 mod map;
 mod plot;
 mod register_scans;
+mod round_trip;
 
 /// Which classes a run keeps.
 #[derive(Debug, Clone, Copy, ValueEnum)]

@@ -122,6 +122,22 @@ fn bench_bandwidth_reports_every_codec() {
     assert!(v["codecs"]["compact"]["bytes_per_object"].as_f64().unwrap() <= 5.0);
     assert!(v["codecs"]["wire13"]["bytes_per_object"].as_f64().unwrap() >= 13.0);
     assert!(v["raw_scan_bytes_mean"].as_f64().unwrap() > 1e6);
+    // The query step: under 4 B an object on kitti07 (issue 15's target).
+    assert!(v["compact_steps"]["30mm_z50mm"]["bytes_per_object"].as_f64().unwrap() <= 4.0);
+    // The round trip on a real loopback server, every transport.
+    let rt = &v["round_trip"];
+    for t in ["grpc_compact", "grpc_wire13", "http_octet", "http_json"] {
+        for k in ["request_bytes", "response_bytes", "wire_bytes_per_request"] {
+            assert!(rt[t][k].as_f64().unwrap() > 0.0, "{t}.{k}");
+        }
+        assert!(rt[t]["localised_pct"].as_f64().unwrap() > 90.0, "{t}: the demo queries localise");
+    }
+    assert!(rt["grpc_compact"]["response_bytes"].as_f64().unwrap() <= 64.0, "compact answer ≤ 64 B with its frame");
+    assert!(v["grpc_compact_30_objects"]["messages_bytes"].as_f64().unwrap() <= 250.0);
+    assert!(
+        rt["grpc_compact"]["wire_bytes_per_request"].as_f64().unwrap()
+            < rt["grpc_wire13"]["wire_bytes_per_request"].as_f64().unwrap()
+    );
 }
 
 #[test]

@@ -30,6 +30,9 @@ pub enum ClientError {
     /// The set could not be encoded.
     #[error("cannot encode the object set: {0}")]
     Encode(String),
+    /// The server's answer does not decode.
+    #[error("the server's answer does not decode: {0}")]
+    BadAnswer(String),
 }
 
 impl From<tonic::Status> for ClientError {
@@ -54,8 +57,10 @@ pub struct ObjlocClient {
 
 /// A localisation answer with what it cost on the wire.
 pub struct Answer {
-    /// The server's response.
+    /// The server's response (with `compact_answer`: only `compact` is set).
     pub response: pb::LocalizeResponse,
+    /// The compact answer, decoded, when the request asked for it.
+    pub compact: Option<objloc_core::codec::answer::CompactAnswer>,
     /// Bytes of the request message on the wire (protobuf + 5-byte gRPC frame).
     pub request_bytes: usize,
     /// Bytes of the response message (protobuf + 5-byte frame).
@@ -117,6 +122,7 @@ impl ObjlocClient {
             request_id,
             timestamp_ns: None,
             extraction_fingerprint: None,
+            compact_answer: false,
         })
     }
 
@@ -133,7 +139,15 @@ impl ObjlocClient {
                 Ok(r) => {
                     let response = r.into_inner();
                     let response_bytes = response.encoded_len() + 5;
-                    return Ok(Answer { response, request_bytes, response_bytes });
+                    let compact = if req.compact_answer {
+                        Some(
+                            objloc_core::codec::answer::decode_answer(&response.compact)
+                                .map_err(|e| ClientError::BadAnswer(e.to_string()))?,
+                        )
+                    } else {
+                        None
+                    };
+                    return Ok(Answer { response, compact, request_bytes, response_bytes });
                 }
                 Err(s) if transient(s.code()) && attempt < self.retries => {
                     attempt += 1;

@@ -51,9 +51,30 @@ proptest! {
 
     #[test]
     fn compact_round_trips_within_half_resolution(set in set_strategy(), res in 1u16..200) {
-        let params = CompactParams { resolution_mm: res };
+        let params = CompactParams::uniform(res);
         let back = decode(&encode(&set, Codec::Compact(params)).unwrap()).unwrap();
         assert_close(&set, &back, f32::from(res) * 0.5e-3 + 2e-5);
+    }
+
+    #[test]
+    fn compact_v2_round_trips_within_half_of_each_step(set in set_strategy(), xy in 1u16..200, z in 1u16..400) {
+        let params = CompactParams { resolution_mm: xy, z_resolution_mm: z };
+        let bytes = encode(&set, Codec::Compact(params)).unwrap();
+        prop_assert_eq!(bytes[3], params.version());
+        let back = decode(&bytes).unwrap();
+        let (bxy, bz) = (f32::from(xy) * 0.5e-3 + 2e-5, f32::from(z) * 0.5e-3 + 2e-5);
+        // Pair each object with a decoded one of its class within the per-axis bounds.
+        let mut used = vec![false; back.len()];
+        for o in &set.objects {
+            let hit = back.objects.iter().enumerate().position(|(i, b)| {
+                !used[i] && b.class == o.class
+                    && (b.position_m[0] - o.position_m[0]).abs() <= bxy
+                    && (b.position_m[1] - o.position_m[1]).abs() <= bxy
+                    && (b.position_m[2] - o.position_m[2]).abs() <= bz
+            });
+            prop_assert!(hit.is_some(), "no decoded object within ({bxy}, {bz}) m of {o:?}");
+            used[hit.unwrap()] = true;
+        }
     }
 
     #[test]
@@ -66,7 +87,7 @@ proptest! {
 
     #[test]
     fn truncation_and_bit_flips_give_errors_not_panics(set in set_strategy(), cut in any::<prop::sample::Index>(), flip in any::<prop::sample::Index>()) {
-        for codec in [Codec::Wire13, Codec::Compact(CompactParams::default())] {
+        for codec in [Codec::Wire13, Codec::Compact(CompactParams::default()), Codec::Compact(CompactParams::query())] {
             let bytes = encode(&set, codec).unwrap();
             let cut_at = cut.index(bytes.len());
             prop_assert!(decode(&bytes[..cut_at]).is_err(), "a strict prefix must not decode");
@@ -97,7 +118,7 @@ fn encode_rejects_bad_coordinates_by_index_and_axis() {
         }
     }
     assert!(matches!(
-        encode(&ObjectSet::default(), Codec::Compact(CompactParams { resolution_mm: 0 })),
+        encode(&ObjectSet::default(), Codec::Compact(CompactParams::uniform(0))),
         Err(CodecError::BadParams(_))
     ));
 }

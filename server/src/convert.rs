@@ -57,7 +57,19 @@ pub fn localize_response(a: &LocalizeAnswer) -> pb::LocalizeResponse {
         timestamp_ns: a.timestamp_ns,
         keyframes_tried: a.keyframes_tried,
         used_prior: a.used_prior,
+        compact: Default::default(),
+        map_version: a.map_version,
     }
+}
+
+/// The gRPC response of an answer in its compact form only.
+///
+/// # Errors
+/// A pose beyond the compact layout's range (see core/src/codec/answer.rs).
+pub fn compact_response(a: &LocalizeAnswer) -> Result<pb::LocalizeResponse, crate::error::ServiceError> {
+    let bytes = objloc_core::codec::answer::encode_answer(&a.compact())
+        .map_err(|e| crate::error::ServiceError::Internal(format!("compact answer: {e}")))?;
+    Ok(pb::LocalizeResponse { compact: bytes, ..Default::default() })
 }
 
 /// A keyframe of an upload.

@@ -47,8 +47,10 @@ impl GrpcApi {
         req: pb::LocalizeRequest,
         prior: Option<Prior>,
     ) -> Result<(pb::LocalizeResponse, Option<Prior>), ServiceError> {
+        let compact = req.compact_answer;
         let answer = self.service.localize(caller, convert::localize_request(req, prior)).await?;
-        Ok((convert::localize_response(&answer), answer.prior(prior)))
+        let response = if compact { convert::compact_response(&answer)? } else { convert::localize_response(&answer) };
+        Ok((response, answer.prior(prior)))
     }
 }
 

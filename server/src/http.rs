@@ -16,6 +16,7 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use metrics_exporter_prometheus::PrometheusHandle;
+use objloc_core::codec::answer::{encode_answer, ANSWER_CONTENT_TYPE};
 use objloc_core::extract::ExtractParams;
 
 use crate::error::ServiceError;
@@ -193,7 +194,8 @@ fn json_request(b: LocalizeBody) -> Result<LocalizeRequest, ServiceError> {
         (Vec<u8> = "application/octet-stream")
     )),
     responses(
-        (status = 200, description = "an answer, localised or not", body = LocalizeJson),
+        (status = 200, description = "an answer, localised or not: JSON, or with `Accept: application/x-objloc-answer` the compact answer (core/src/codec/answer.rs)",
+            content((LocalizeJson = "application/json"), (Vec<u8> = "application/x-objloc-answer"))),
         (status = 400, description = "invalid request", body = crate::error::ErrorBody),
         (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody),
         (status = 409, description = "label set or extraction parameters differ from the map's", body = crate::error::ErrorBody),
@@ -208,7 +210,7 @@ async fn localize(
     headers: HeaderMap,
     Query(q): Query<HashMap<String, String>>,
     body: Body,
-) -> Result<Json<LocalizeJson>, ServiceError> {
+) -> Result<Response, ServiceError> {
     let body = read_body(body, s.service.settings().max_request_bytes).await?;
     let query = query_fix(&q)?;
     let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
@@ -222,7 +224,13 @@ async fn localize(
         )));
     };
     let answer = s.service.localize(&caller(&headers, Some(peer)), request).await?;
-    Ok(Json(LocalizeJson::from(&answer)))
+    let accept = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()).unwrap_or("");
+    if accept.contains(ANSWER_CONTENT_TYPE) {
+        let bytes =
+            encode_answer(&answer.compact()).map_err(|e| ServiceError::Internal(format!("compact answer: {e}")))?;
+        return Ok(([(header::CONTENT_TYPE, ANSWER_CONTENT_TYPE)], bytes).into_response());
+    }
+    Ok(Json(LocalizeJson::from(&answer)).into_response())
 }
 
 /// Upload map keyframes (atomic, durable, idempotent).

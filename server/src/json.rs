@@ -89,6 +89,8 @@ pub struct LocalizeJson {
     pub request_id: String,
     /// The client's timestamp, echoed.
     pub timestamp_ns: Option<i64>,
+    /// The map version that answered (a counter of the map's writes).
+    pub map_version: u64,
 }
 
 fn pose16(p: Option<&Pose>) -> Option<Vec<f64>> {
@@ -116,6 +118,7 @@ impl From<&LocalizeAnswer> for LocalizeJson {
             times: a.times,
             request_id: a.request_id.clone(),
             timestamp_ns: a.timestamp_ns,
+            map_version: a.map_version,
         }
     }
 }

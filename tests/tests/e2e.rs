@@ -31,6 +31,7 @@ fn localize_req(q: &DemoQuery, i: usize, codec: Codec) -> pb::LocalizeRequest {
         request_id: format!("q{}", q.frame),
         timestamp_ns: Some(i as i64),
         extraction_fingerprint: None,
+        compact_answer: false,
     }
 }
 
@@ -581,4 +582,56 @@ async fn a_fix_heading_is_a_prior_that_refuses_contradicting_answers() {
     r.fix.as_mut().unwrap().heading_deg = Some(400.0);
     let e = client.localize(r).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn compact_answers_over_grpc_and_http_agree_with_the_full_answer() {
+    use objloc_core::codec::answer::{decode_answer, ReasonCode, ANSWER_CONTENT_TYPE};
+    use prost::Message as _;
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |_| {}).await;
+    let demo = Demo::load();
+    upload_demo(&s, &demo).await;
+    let mut client = s.localizer().await;
+    let http = reqwest::Client::new();
+    let mut localised = 0;
+    for (i, q) in demo.queries.iter().enumerate().step_by(6) {
+        let full = client.localize(localize_req(q, i, Codec::Wire13)).await.unwrap().into_inner();
+        let compact = client
+            .localize(pb::LocalizeRequest { compact_answer: true, ..localize_req(q, i, Codec::Wire13) })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(compact.encoded_len() + 5 <= 64, "{} B", compact.encoded_len() + 5);
+        assert!(compact.t_tile_from_vehicle.is_empty() && compact.reason.is_empty(), "only the compact field is set");
+        let a = decode_answer(&compact.compact).unwrap();
+        assert_eq!(a.map_version, full.map_version);
+        assert!(full.map_version >= 1, "the demo upload is a write");
+        if full.status != pb::localize_response::Status::Localised as i32 {
+            assert_ne!(a.reason, ReasonCode::None);
+            continue;
+        }
+        localised += 1;
+        let p = a.pose.unwrap();
+        assert_eq!(p.tile.to_string(), full.tile);
+        let t_full = pose_from_row_major(&full.t_tile_from_vehicle).unwrap();
+        let d = t_full.inverse() * p.t_tile_from_vehicle;
+        assert!(d.translation.vector.norm() < 1e-3 && d.rotation.angle().to_degrees() < 0.01);
+        assert!((p.sigma_xyz_m[0] / full.covariance[0].sqrt() - 1.0).abs() < 0.05);
+        // HTTP: the same answer with Accept: application/x-objloc-answer.
+        let fix = fix_of(q, i);
+        let body = encode(&q.objects, Codec::Wire13).unwrap();
+        let r = http
+            .post(s.url(&format!("/v1/localize?lat={}&lon={}&accuracy_m=10", fix.lat, fix.lon)))
+            .header("content-type", "application/octet-stream")
+            .header("accept", ANSWER_CONTENT_TYPE)
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.headers()["content-type"], ANSWER_CONTENT_TYPE);
+        let h = decode_answer(&r.bytes().await.unwrap()).unwrap();
+        assert_eq!(h.pose.unwrap().tile, p.tile);
+    }
+    assert!(localised >= 10, "{localised}");
 }

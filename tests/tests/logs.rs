@@ -71,6 +71,7 @@ async fn every_log_line_of_a_request_names_its_request_id() {
         request_id: "body-id-1".into(),
         timestamp_ns: None,
         extraction_fingerprint: None,
+        compact_answer: false,
     };
     s.localizer().await.localize(msg).await.unwrap();
     s.stop().await;

@@ -68,6 +68,7 @@ async fn both_transports_serve_tls_and_refuse_plaintext() {
             request_id: "tls-1".into(),
             timestamp_ns: None,
             extraction_fingerprint: None,
+            compact_answer: false,
         })
         .await
         .unwrap()

@@ -9,6 +9,7 @@
 //! label set does not know; decoders return a typed [`CodecError`] for any
 //! input — never a panic — and allocate only what the input's length justifies.
 
+pub mod answer;
 mod bits;
 mod compact;
 mod wire13;
@@ -198,7 +199,7 @@ pub fn encode(set: &ObjectSet, codec: Codec) -> Result<Vec<u8>, CodecError> {
         }
         Codec::Compact(params) => {
             params.validate()?;
-            put_header(&mut out, 2, COMPACT_VERSION, set);
+            put_header(&mut out, 2, params.version(), set);
             compact::encode_body(set, params, &mut out)?;
         }
     }
@@ -243,8 +244,14 @@ pub fn decode(bytes: &[u8]) -> Result<ObjectSet, CodecError> {
             wire13::decode_body(bytes, body, header.count)?
         }
         2 => {
-            check_version("compact", header.codec_version, COMPACT_VERSION)?;
-            compact::decode_body(bytes, body, header.count)?
+            if !(1..=COMPACT_VERSION).contains(&header.codec_version) {
+                return Err(CodecError::UnsupportedVersion {
+                    codec: "compact",
+                    found: header.codec_version,
+                    supported: COMPACT_VERSION,
+                });
+            }
+            compact::decode_body(bytes, body, header.count, header.codec_version)?
         }
         other => return Err(CodecError::UnknownCodec(other)),
     };

@@ -28,6 +28,8 @@ pub struct Readiness {
     pub tiles: u64,
     /// The matcher localisations use.
     pub matcher: String,
+    /// The map version (a counter of the map's writes).
+    pub map_version: u64,
     /// Why not ready.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
@@ -71,6 +73,9 @@ impl Service {
         let key = parse_key(key)?;
         let n = self.store.delete_tile(key)?;
         self.cache.invalidate(key);
+        if n > 0 {
+            self.bump_map_version()?;
+        }
         self.audit.record(&actor, "delete_tile", serde_json::json!({"tile": key.to_string(), "deleted": n}));
         if n == 0 {
             return Err(ServiceError::NotFound(format!("tile {key}")));
@@ -105,8 +110,22 @@ impl Service {
     pub fn readiness(&self) -> Readiness {
         let matcher = self.matcher_name().to_string();
         match self.totals() {
-            Ok(s) => Readiness { ready: true, keyframes: s.keyframes, tiles: s.tiles, matcher, reason: None },
-            Err(e) => Readiness { ready: false, keyframes: 0, tiles: 0, matcher, reason: Some(e.to_string()) },
+            Ok(s) => Readiness {
+                ready: true,
+                keyframes: s.keyframes,
+                tiles: s.tiles,
+                matcher,
+                map_version: self.map_version(),
+                reason: None,
+            },
+            Err(e) => Readiness {
+                ready: false,
+                keyframes: 0,
+                tiles: 0,
+                matcher,
+                map_version: self.map_version(),
+                reason: Some(e.to_string()),
+            },
         }
     }
 

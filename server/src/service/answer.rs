@@ -1,7 +1,9 @@
 //! What the service answers, before a transport converts it.
 
 use nalgebra::Matrix6;
+use objloc_core::codec::answer::{CompactAnswer, CompactPose, ReasonCode};
 use objloc_core::geo::TileKey;
+use objloc_core::registration::NotLocalised;
 use objloc_core::Pose;
 
 use super::prior::Prior;
@@ -58,9 +60,48 @@ pub struct LocalizeAnswer {
     pub timestamp_ns: Option<i64>,
     /// Whether keyframes were searched around a stream's prior.
     pub used_prior: bool,
+    /// Why not localised, as a code (`None` when localised).
+    pub reason_code: Option<ReasonCode>,
+    /// The map version that answered.
+    pub map_version: u64,
+}
+
+/// The reason code of a registration's refusal.
+pub fn reason_code(r: &NotLocalised) -> ReasonCode {
+    match r {
+        NotLocalised::EmptyInput | NotLocalised::TooManyObjects { .. } => ReasonCode::BadSet,
+        NotLocalised::NoConsistentMatches => ReasonCode::NoConsistentMatches,
+        NotLocalised::TooFewInliers { .. } => ReasonCode::TooFewInliers,
+        NotLocalised::NotSignificant { .. } => ReasonCode::NotSignificant,
+        NotLocalised::Uncertain { .. } => ReasonCode::Uncertain,
+        NotLocalised::Ambiguous { .. } => ReasonCode::Ambiguous,
+    }
 }
 
 impl LocalizeAnswer {
+    /// The compact form (core/src/codec/answer.rs).
+    pub fn compact(&self) -> CompactAnswer {
+        let pose = match (self.localised, self.tile, self.t_tile_from_vehicle) {
+            (true, Some(tile), Some(t)) => {
+                let c = self.covariance.unwrap_or_else(|| Matrix6::from_diagonal_element(f64::INFINITY));
+                let s = |i: usize| c[(i, i)].max(0.0).sqrt();
+                let rho = c[(0, 1)] / (s(0) * s(1));
+                Some(CompactPose {
+                    tile,
+                    t_tile_from_vehicle: t,
+                    sigma_xyz_m: [s(0), s(1), s(2)],
+                    rho_xy: if rho.is_finite() { rho } else { 0.0 },
+                    sigma_yaw_deg: s(5).to_degrees(),
+                    inliers: self.inliers,
+                    confidence: self.confidence,
+                })
+            }
+            _ => None,
+        };
+        let reason = if pose.is_some() { ReasonCode::None } else { self.reason_code.unwrap_or(ReasonCode::Other) };
+        CompactAnswer { map_version: self.map_version, reason, pose }
+    }
+
     /// The prior this answer gives the next query of a stream (`previous`:
     /// the stream's prior before it), if it localised.
     pub fn prior(&self, previous: Option<Prior>) -> Option<Prior> {

@@ -13,7 +13,9 @@ use objloc_core::geo::{Enu, TileKey};
 use objloc_core::registration::{register, PreparedSet, Registration};
 use objloc_core::{ObjectSet, Pose};
 
-use super::answer::{LocalizeAnswer, Times};
+use objloc_core::codec::answer::ReasonCode;
+
+use super::answer::{reason_code, LocalizeAnswer, Times};
 use super::auth::Caller;
 use super::request::{Fix, LocalizeRequest};
 use super::tile_cache::{CachedKeyframe, CachedTile};
@@ -87,6 +89,7 @@ impl Service {
             })?,
         };
         answer.request_id = request.request_id;
+        answer.map_version = self.map_version();
         answer.timestamp_ns = request.timestamp_ns;
         answer.times.decode_ms = decode_ms;
         answer.times.total_ms = ms(start);
@@ -115,6 +118,7 @@ impl Service {
         };
         if candidates.is_empty() {
             answer.reason = Some(format!("no map keyframe within {radius_m:.0} m of the fix"));
+            answer.reason_code = Some(ReasonCode::NoMapHere);
             return Ok(answer);
         }
         let t_register = Instant::now();
@@ -210,6 +214,7 @@ impl Service {
         answer.tile = Some(best.tile);
         let (Some(t_kf_from_vehicle), None) = (reg.t_map_from_query, &reg.not_localised) else {
             answer.reason = Some(reg.not_localised.as_ref().map_or("no pose".to_string(), |r| r.to_string()));
+            answer.reason_code = Some(reg.not_localised.as_ref().map_or(ReasonCode::Other, reason_code));
             return;
         };
         let t_tile_from_vehicle = kf.stored.t_tile_from_keyframe * t_kf_from_vehicle;
@@ -218,6 +223,7 @@ impl Service {
             let off = angle_between_deg(h, heading);
             let gate = 3.0 * self.settings.heading_sigma_deg;
             if off > gate {
+                answer.reason_code = Some(ReasonCode::HeadingDisagrees);
                 answer.reason = Some(format!(
                     "the pose's heading {heading:.1}° is {off:.1}° from the fix's {h:.1}° (more than 3σ = {gate:.0}°)"
                 ));

@@ -51,6 +51,8 @@ use validate::SetLimits;
 const FINGERPRINT_KEY: &str = "extraction_fingerprint";
 /// Meta key of the map's label-set version (u16, little-endian).
 const LABEL_SET_KEY: &str = "label_set_version";
+/// Meta key of the map version: a counter of writes that changed the map (u64, little-endian).
+const MAP_VERSION_KEY: &str = "map_version";
 
 /// The service every transport calls.
 pub struct Service {
@@ -63,6 +65,9 @@ pub struct Service {
     cache: TileCache,
     audit: AuditLog,
     in_flight: Arc<Semaphore>,
+    // The map version; writes bump it under the lock (a std Mutex: held for
+    // one meta write, never across an await).
+    map_version: std::sync::Mutex<u64>,
 }
 
 /// The matcher `kind` names; the learned ones load the model into ONNX
@@ -90,7 +95,13 @@ impl Service {
         let params = RegistrationParams { max_objects: settings.max_objects, ..RegistrationParams::default() };
         params.validate().map_err(StartupError::Settings)?;
         let matcher = build_matcher(&settings)?;
+        let version = store
+            .meta(MAP_VERSION_KEY)
+            .map_err(|e| StartupError::Settings(format!("reading the map version: {e}")))?
+            .and_then(|v| v.try_into().ok())
+            .map_or(0, u64::from_le_bytes);
         Ok(Service {
+            map_version: std::sync::Mutex::new(version),
             store,
             params,
             matcher,
@@ -111,6 +122,19 @@ impl Service {
     /// The matcher's name (`geometric`, `learned`, `hybrid`).
     pub fn matcher_name(&self) -> &'static str {
         self.matcher.name()
+    }
+
+    /// The map version: how many writes have changed the map.
+    pub fn map_version(&self) -> u64 {
+        *self.map_version.lock().expect("map version lock")
+    }
+
+    /// Counts a write that changed the map (durably, before it is acknowledged).
+    fn bump_map_version(&self) -> Result<u64, ServiceError> {
+        let mut v = self.map_version.lock().expect("map version lock");
+        self.store.set_meta(MAP_VERSION_KEY, &(*v + 1).to_le_bytes())?;
+        *v += 1;
+        Ok(*v)
     }
 
     /// The map's extraction-parameter fingerprint, once an upload recorded one.

@@ -74,6 +74,9 @@ impl Service {
         for t in tiles {
             self.cache.invalidate(t);
         }
+        if outcome.stored > 0 {
+            self.bump_map_version()?;
+        }
         metrics::counter!("objloc_keyframes_stored_total").increment(u64::from(outcome.stored));
         self.audit.record(
             actor,
