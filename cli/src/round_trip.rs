@@ -55,32 +55,24 @@ async fn counting_relay(target: std::net::SocketAddr, counter: Arc<AtomicU64>) -
                 let Ok(server) = TcpStream::connect(target).await else { return };
                 let _ = client.set_nodelay(true);
                 let _ = server.set_nodelay(true);
-                let (mut cr, mut cw) = client.into_split();
-                let (mut sr, mut sw) = server.into_split();
-                let (c1, c2) = (Arc::clone(&counter), counter);
-                let up = async move {
-                    let mut buf = vec![0u8; 16 << 10];
-                    while let Ok(n) = cr.read(&mut buf).await {
-                        if n == 0 || sw.write_all(&buf[..n]).await.is_err() {
-                            break;
-                        }
-                        c1.fetch_add(n as u64, Ordering::Relaxed);
-                    }
-                };
-                let down = async move {
-                    let mut buf = vec![0u8; 16 << 10];
-                    while let Ok(n) = sr.read(&mut buf).await {
-                        if n == 0 || cw.write_all(&buf[..n]).await.is_err() {
-                            break;
-                        }
-                        c2.fetch_add(n as u64, Ordering::Relaxed);
-                    }
-                };
-                tokio::join!(up, down);
+                let (cr, cw) = client.into_split();
+                let (sr, sw) = server.into_split();
+                tokio::join!(pump(cr, sw, Arc::clone(&counter)), pump(sr, cw, counter));
             });
         }
     });
     Ok(addr)
+}
+
+/// Copies `from` to `to` until either side closes, counting the bytes.
+async fn pump(mut from: impl AsyncReadExt + Unpin, mut to: impl AsyncWriteExt + Unpin, counter: Arc<AtomicU64>) {
+    let mut buf = vec![0u8; 16 << 10];
+    while let Ok(n) = from.read(&mut buf).await {
+        if n == 0 || to.write_all(&buf[..n]).await.is_err() {
+            break;
+        }
+        counter.fetch_add(n as u64, Ordering::Relaxed);
+    }
 }
 
 /// Waits until the relay has counted the whole exchange (the client has its
