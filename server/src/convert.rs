@@ -59,6 +59,7 @@ pub fn localize_response(a: &LocalizeAnswer) -> pb::LocalizeResponse {
         used_prior: a.used_prior,
         compact: Default::default(),
         map_version: a.map_version,
+        error: None,
     }
 }
 
@@ -70,6 +71,16 @@ pub fn compact_response(a: &LocalizeAnswer) -> Result<pb::LocalizeResponse, crat
     let bytes = objloc_core::codec::answer::encode_answer(&a.compact())
         .map_err(|e| crate::error::ServiceError::Internal(format!("compact answer: {e}")))?;
     Ok(pb::LocalizeResponse { compact: bytes, ..Default::default() })
+}
+
+/// A stream's answer to an item it refused.
+pub fn item_error(e: &crate::error::ServiceError) -> pb::LocalizeResponse {
+    pb::LocalizeResponse {
+        status: pb::localize_response::Status::NotLocalised as i32,
+        reason: e.to_string(),
+        error: Some(pb::ItemError { code: e.grpc_code() as i32, kind: e.kind().to_string(), message: e.to_string() }),
+        ..Default::default()
+    }
 }
 
 /// A keyframe of an upload.

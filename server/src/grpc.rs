@@ -76,13 +76,22 @@ impl pb::localizer_server::Localizer for GrpcApi {
         let out = request.into_inner().then(move |item| {
             let (api, caller, last) = (api.clone(), caller.clone(), last.clone());
             async move {
+                // A broken transport ends the stream; a bad item gets an
+                // error item and the stream (and its prior) goes on.
                 let item = item?;
                 let prior = *last.lock().expect("prior lock");
-                let (answer, next) = observed("localize_stream", api.localize_one(&caller, item, prior)).await?;
-                if next.is_some() {
-                    *last.lock().expect("prior lock") = next;
+                let start = Instant::now();
+                let r = api.localize_one(&caller, item, prior).await;
+                observe::record("grpc", "localize_stream", r.is_ok(), start.elapsed());
+                match r {
+                    Ok((answer, next)) => {
+                        if next.is_some() {
+                            *last.lock().expect("prior lock") = next;
+                        }
+                        Ok(answer)
+                    }
+                    Err(e) => Ok(convert::item_error(&e)),
                 }
-                Ok(answer)
             }
         });
         Ok(Response::new(Box::pin(out)))

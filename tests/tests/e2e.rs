@@ -394,6 +394,35 @@ async fn a_vehicle_streams_queries_and_gets_one_answer_each() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bad_item_gets_an_error_item_and_the_stream_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = Demo::load();
+    let s = Server::start(dir.path(), |_| {}).await;
+    upload_demo(&s, &demo).await;
+    let mut reqs: Vec<pb::LocalizeRequest> =
+        demo.queries.iter().enumerate().take(6).map(|(i, q)| localize_req(q, i, Codec::Wire13)).collect();
+    reqs[2].fix = None; // invalid: no fix
+    reqs[4].objects = Some(pb::ObjectSet { payload: b"OL not a set".to_vec().into() }); // invalid: undecodable
+    let mut answers = s.localizer().await.localize_stream(futures::stream::iter(reqs)).await.unwrap().into_inner();
+    let mut got = Vec::new();
+    while let Some(r) = answers.message().await.unwrap() {
+        got.push(r);
+    }
+    assert_eq!(got.len(), 6, "one answer per item, the bad ones included");
+    for (i, r) in got.iter().enumerate() {
+        if i == 2 || i == 4 {
+            let e = r.error.as_ref().unwrap_or_else(|| panic!("item {i} has no error"));
+            assert_eq!((e.code, e.kind.as_str()), (tonic::Code::InvalidArgument as i32, "invalid_argument"), "{e:?}");
+            assert_eq!(r.status, pb::localize_response::Status::NotLocalised as i32);
+        } else {
+            assert!(r.error.is_none());
+            assert_eq!(r.status, pb::localize_response::Status::Localised as i32, "item {i}: {}", r.reason);
+        }
+    }
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn clients_over_their_rate_are_refused_quickly() {
     let dir = tempfile::tempdir().unwrap();
     let demo = Demo::load();
