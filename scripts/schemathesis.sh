@@ -20,8 +20,12 @@ data=$(mktemp -d)
 port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
 http_port=$(port); grpc_port=$(port)
 token=schemathesis-token-$$
-"$server" --data "$data/store" --demo --token "$token" --grpc "127.0.0.1:$grpc_port" --http "127.0.0.1:$http_port" \
-  > "$data/server.log" 2>&1 &
+# The contract run sends thousands of requests without a token on purpose
+# (the ignored_auth check); the failed-authentication limit (tested on its
+# own in server/src/service/auth.rs) would turn them into 429s, so it is off here.
+echo "auth_failures_per_s = 0.0" > "$data/settings.toml"
+"$server" --config "$data/settings.toml" --data "$data/store" --demo --token "$token" \
+  --grpc "127.0.0.1:$grpc_port" --http "127.0.0.1:$http_port" > "$data/server.log" 2>&1 &
 pid=$!
 trap 'kill $pid 2>/dev/null || true; wait $pid 2>/dev/null || true; rm -rf "$data"' EXIT
 for _ in $(seq 100); do

@@ -242,6 +242,7 @@ async fn localize(
         (status = 401, description = "missing or wrong token", body = crate::error::ErrorBody),
         (status = 409, description = "label set or extraction parameters differ from the map's", body = crate::error::ErrorBody),
         (status = 413, description = "body too large", body = crate::error::ErrorBody),
+        (status = 429, description = "too many failed authentications from this address", body = crate::error::ErrorBody),
     ))]
 async fn upload(
     State(s): State<HttpState>,
@@ -321,6 +322,7 @@ async fn get_tile(
         (status = 400, description = "malformed key", body = crate::error::ErrorBody),
         (status = 401, description = "missing or wrong token", body = crate::error::ErrorBody),
         (status = 404, description = "no such tile", body = crate::error::ErrorBody),
+        (status = 429, description = "too many failed authentications from this address", body = crate::error::ErrorBody),
     ))]
 async fn delete_tile(
     State(s): State<HttpState>,

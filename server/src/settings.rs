@@ -45,6 +45,11 @@ pub struct Settings {
     pub rate_limit_per_s: f64,
     /// Burst allowance of the rate limit, requests.
     pub rate_limit_burst: f64,
+    /// Failed authentications allowed per second per peer address after
+    /// the burst (0 turns the limit off).
+    pub auth_failures_per_s: f64,
+    /// Failed authentications a peer may make at once.
+    pub auth_failure_burst: f64,
     /// Correspondence search: `geometric` (learning-free), `learned` (the
     /// paper's network on ONNX Runtime) or `hybrid` (learned scores checked by
     /// the geometric consistency graph).
@@ -95,6 +100,8 @@ impl Default for Settings {
             cache_keyframes: 10_000,
             rate_limit_per_s: 0.0,
             rate_limit_burst: 50.0,
+            auth_failures_per_s: 1.0,
+            auth_failure_burst: 10.0,
             matcher: MatcherKind::Geometric,
             heading_sigma_deg: 30.0,
             ort_library: None,
@@ -127,6 +134,9 @@ impl Settings {
         }
         if !(self.rate_limit_per_s >= 0.0 && self.rate_limit_burst >= 1.0) {
             return Err("rate_limit_per_s must be ≥ 0 and rate_limit_burst ≥ 1".into());
+        }
+        if !(self.auth_failures_per_s >= 0.0 && self.auth_failure_burst >= 1.0) {
+            return Err("auth_failures_per_s must be ≥ 0 and auth_failure_burst ≥ 1".into());
         }
         if !(self.heading_sigma_deg.is_finite() && self.heading_sigma_deg > 0.0) {
             return Err("heading_sigma_deg must be > 0".into());

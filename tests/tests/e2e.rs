@@ -664,3 +664,36 @@ async fn compact_answers_over_grpc_and_http_agree_with_the_full_answer() {
     }
     assert!(localised >= 10, "{localised}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn token_guessing_is_logged_counted_and_slowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| {
+        st.auth_failures_per_s = 0.5;
+        st.auth_failure_burst = 10.0;
+    })
+    .await;
+    let mut admin = s.admin().await;
+    let mut codes = Vec::new();
+    for i in 0..200 {
+        let req = with_token(pb::DeleteTileRequest { key: "17-1-1".into() }, &format!("guess-{i:010}"));
+        codes.push(admin.delete_tile(req).await.unwrap_err().code());
+    }
+    let unauthenticated = codes.iter().filter(|c| **c == tonic::Code::Unauthenticated).count();
+    let exhausted = codes.iter().filter(|c| **c == tonic::Code::ResourceExhausted).count();
+    // 200 guesses in well under a second: the burst of 10 (and maybe one
+    // refill) is checked, the rest refused unchecked.
+    assert!(
+        (10..=12).contains(&unauthenticated) && unauthenticated + exhausted == 200,
+        "{unauthenticated} {exhausted}"
+    );
+    let metrics = reqwest::get(s.url("/metrics")).await.unwrap().text().await.unwrap();
+    let failures: f64 = metrics
+        .lines()
+        .find(|l| l.starts_with("objloc_auth_failures_total"))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
+    assert!(failures >= 200.0, "objloc_auth_failures_total = {failures}");
+    s.stop().await;
+}

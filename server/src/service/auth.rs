@@ -1,9 +1,14 @@
 //! Who is calling: bearer tokens checked in constant time, and the ids that
 //! stand for a caller in logs, audit records and rate limits (a token's
-//! fingerprint, never the token; else the peer address).
+//! fingerprint, never the token; else the peer address). Failed attempts
+//! are logged (with the fingerprint of the token tried), counted
+//! (`objloc_auth_failures_total`) and limited per peer address: past its
+//! burst a peer's next attempts are refused as rate-limited without being
+//! checked, so guessing runs at `auth_failures_per_s` at most.
 
 use std::net::SocketAddr;
 
+use super::rate_limit::RateLimiter;
 use crate::error::ServiceError;
 
 /// What a transport knows of the caller, before any check.
@@ -19,6 +24,12 @@ impl Caller {
     /// The bearer token, if the header has one.
     fn token(&self) -> Option<&str> {
         self.authorization.as_deref().and_then(|h| h.strip_prefix("Bearer "))
+    }
+
+    /// The key failed attempts are limited by: the peer address (a guesser
+    /// changes tokens, not addresses).
+    fn peer_key(&self) -> String {
+        self.peer.map_or_else(|| "unknown".to_string(), |p| format!("peer:{}", p.ip()))
     }
 
     /// The rate-limit key: the token's fingerprint when there is one, else
@@ -53,16 +64,30 @@ fn ct_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// The write tokens and whether reads need one.
+/// The write tokens, whether reads need one, and the limit on failures.
 pub struct Auth {
     tokens: Vec<String>,
     auth_reads: bool,
+    failures: RateLimiter,
 }
 
 impl Auth {
-    /// Checks against `tokens`; reads need a token too when `auth_reads`.
-    pub fn new(tokens: Vec<String>, auth_reads: bool) -> Auth {
-        Auth { tokens, auth_reads }
+    /// Checks against `tokens`; reads need a token too when `auth_reads`;
+    /// failed attempts per peer are limited to `failures_per_s` after a
+    /// burst of `failure_burst`.
+    pub fn new(tokens: Vec<String>, auth_reads: bool, failures_per_s: f64, failure_burst: f64) -> Auth {
+        Auth { tokens, auth_reads, failures: RateLimiter::new(failures_per_s, failure_burst) }
+    }
+
+    /// A failed attempt: logged, counted, charged to the peer.
+    fn failed(&self, caller: &Caller, why: &'static str) -> ServiceError {
+        let tried = caller.token().map_or_else(|| "none".to_string(), token_id);
+        tracing::warn!(peer = %caller.peer_key(), token = %tried, why, "authentication failed");
+        metrics::counter!("objloc_auth_failures_total").increment(1);
+        if let Err(limited) = self.failures.check(&caller.peer_key()) {
+            return limited;
+        }
+        ServiceError::Unauthenticated(why)
     }
 
     /// Checks a write's bearer token (`Authorization: Bearer <token>`).
@@ -74,11 +99,18 @@ impl Auth {
         if self.tokens.is_empty() {
             return Err(ServiceError::Unauthenticated("this server has no write tokens configured"));
         }
-        let token = caller.token().ok_or(ServiceError::Unauthenticated("missing 'authorization: Bearer <token>'"))?;
+        // A peer that spent its failures waits, right token or not: checking
+        // would tell a guesser which guess was right.
+        if self.failures.exhausted(&caller.peer_key()) {
+            return Err(self.failed(caller, "too many failed attempts"));
+        }
+        let Some(token) = caller.token() else {
+            return Err(self.failed(caller, "missing 'authorization: Bearer <token>'"));
+        };
         if self.tokens.iter().any(|t| ct_eq(t.as_bytes(), token.as_bytes())) {
             Ok(Actor(token_id(token)))
         } else {
-            Err(ServiceError::Unauthenticated("wrong token"))
+            Err(self.failed(caller, "wrong token"))
         }
     }
 
@@ -105,7 +137,7 @@ mod tests {
 
     #[test]
     fn writes_need_a_right_token_and_reads_only_when_asked() {
-        let auth = Auth::new(vec!["operator-token".into()], false);
+        let auth = Auth::new(vec!["operator-token".into()], false, 0.0, 1.0);
         assert_eq!(auth.write(&bearer("operator-token")).unwrap(), Actor(token_id("operator-token")));
         for wrong in [bearer("operator-tokeN"), bearer("operator"), Caller::default()] {
             assert!(matches!(auth.write(&wrong), Err(ServiceError::Unauthenticated(_))));
@@ -113,10 +145,26 @@ mod tests {
         let basic = Caller { authorization: Some("Basic b3BlcmF0b3ItdG9rZW4=".into()), peer: None };
         assert!(auth.write(&basic).is_err());
         assert!(auth.read(&Caller::default()).is_ok());
-        let strict = Auth::new(vec!["operator-token".into()], true);
+        let strict = Auth::new(vec!["operator-token".into()], true, 0.0, 1.0);
         assert!(strict.read(&Caller::default()).is_err() && strict.read(&bearer("operator-token")).is_ok());
-        let none = Auth::new(Vec::new(), false);
+        let none = Auth::new(Vec::new(), false, 0.0, 1.0);
         assert!(none.write(&bearer("anything-at-all")).is_err());
+    }
+
+    #[test]
+    fn a_guesser_is_slowed_to_the_failure_rate_whatever_tokens_it_tries() {
+        let auth = Auth::new(vec!["operator-token".into()], false, 0.001, 5.0);
+        let peer = Some("10.0.0.9:5000".parse().unwrap());
+        let guess = |i: usize| Caller { authorization: Some(format!("Bearer guess-{i:08}")), peer };
+        let outcomes: Vec<ServiceError> = (0..50).map(|i| auth.write(&guess(i)).unwrap_err()).collect();
+        let refused = outcomes.iter().filter(|e| matches!(e, ServiceError::Unauthenticated(_))).count();
+        let limited = outcomes.iter().filter(|e| matches!(e, ServiceError::RateLimited(_))).count();
+        assert_eq!((refused, limited), (5, 45), "the burst, then rate-limited");
+        // The right token from that peer waits too; another peer is not affected.
+        let right = Caller { authorization: Some("Bearer operator-token".into()), peer };
+        assert!(matches!(auth.write(&right), Err(ServiceError::RateLimited(_))));
+        let other = Caller { peer: Some("10.0.0.10:5000".parse().unwrap()), ..right };
+        assert!(auth.write(&other).is_ok());
     }
 
     #[test]

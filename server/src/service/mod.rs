@@ -105,7 +105,12 @@ impl Service {
             store,
             params,
             matcher,
-            auth: Auth::new(settings.tokens.clone(), settings.auth_reads),
+            auth: Auth::new(
+                settings.tokens.clone(),
+                settings.auth_reads,
+                settings.auth_failures_per_s,
+                settings.auth_failure_burst,
+            ),
             rate: RateLimiter::new(settings.rate_limit_per_s, settings.rate_limit_burst),
             cache: TileCache::new(settings.cache_keyframes as u64),
             audit: AuditLog::new(settings.data_dir.join("audit.log")),

@@ -38,6 +38,18 @@ impl RateLimiter {
         self.check_at(client, Instant::now())
     }
 
+    /// Whether `client`'s bucket is empty now (nothing is taken).
+    pub fn exhausted(&self, client: &str) -> bool {
+        if self.rate_per_s <= 0.0 {
+            return false;
+        }
+        let now = Instant::now();
+        let buckets = self.buckets.lock().expect("rate-limit lock");
+        buckets.get(client).is_some_and(|b| {
+            (b.tokens + now.saturating_duration_since(b.last).as_secs_f64() * self.rate_per_s).min(self.burst) < 1.0
+        })
+    }
+
     fn check_at(&self, client: &str, now: Instant) -> Result<(), ServiceError> {
         if self.rate_per_s <= 0.0 {
             return Ok(());
