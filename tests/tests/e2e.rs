@@ -697,3 +697,21 @@ async fn token_guessing_is_logged_counted_and_slowed() {
     assert!(failures >= 200.0, "objloc_auth_failures_total = {failures}");
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_oversized_body_gets_the_json_error_shape() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| st.max_request_bytes = 4096).await;
+    let r = reqwest::Client::new()
+        .post(s.url("/v1/localize?lat=49.0&lon=8.4"))
+        .header("content-type", "application/octet-stream")
+        .body(vec![0u8; 10_000])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 413);
+    assert!(r.headers()["content-type"].to_str().unwrap().starts_with("application/json"));
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["error"], "too_large", "{v}");
+    s.stop().await;
+}
