@@ -26,13 +26,17 @@ pub struct Args {
 
 const PAPER_RAW_SCAN_BYTES: f64 = 120_000.0 * 12.0;
 
+/// The fix sized into every request (near the demo map's origin, 10 m).
+const FIX: objloc_proto::v1::GpsFix =
+    objloc_proto::v1::GpsFix { lat: 49.011_25, lon: 8.423_3, accuracy_m: Some(10.0), heading_deg: None };
+
 /// Request sizes as sent: the gRPC message (protobuf) plus its 5-byte
 /// length prefix, and HTTP bodies (JSON, or the encoded set as
 /// octet-stream, with the fix in the URL). HTTP/2 and HTTP/1.1 headers come on
 /// top (HPACK makes repeated gRPC headers a few bytes after the first call).
 fn wire_sizes(frames: &std::collections::BTreeMap<u32, objloc_core::ObjectSet>) -> Result<serde_json::Value> {
     use prost::Message;
-    let fix = objloc_proto::v1::GpsFix { lat: 49.011_25, lon: 8.423_3, accuracy_m: Some(10.0), heading_deg: None };
+    let fix = FIX;
     let (mut g13, mut gc, mut json_body, mut octet) = (0usize, 0usize, 0usize, 0usize);
     for (f, set) in frames {
         let id = format!("scan-{f:06}");
@@ -45,11 +49,7 @@ fn wire_sizes(frames: &std::collections::BTreeMap<u32, objloc_core::ObjectSet>) 
         )?;
         gc += compact.encoded_len() + 5;
         octet += compact.objects.map_or(0, |o| o.payload.len());
-        let objects: Vec<_> = set
-            .objects
-            .iter()
-            .map(|o| json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-            .collect();
+        let objects = crate::round_trip::json_objects(set);
         json_body += serde_json::to_vec(
             &json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 10, "request_id": id, "objects": objects}),
         )?
@@ -162,14 +162,13 @@ pub fn run(args: Args) -> Result<()> {
     }
     // A 30-object query (the first 30 objects of each frame that has as
     // many), compact at the query step, with the measured compact answer.
-    let fix = objloc_proto::v1::GpsFix { lat: 49.011_25, lon: 8.423_3, accuracy_m: Some(10.0), heading_deg: None };
     let mut sizes30 = Vec::new();
     for set in frames.values().filter(|s| s.len() >= 30) {
         let sub = objloc_core::ObjectSet::new(set.objects[..30].to_vec());
         let req = objloc_client::ObjlocClient::localize_request(
             &sub,
             Codec::Compact(CompactParams::query()),
-            fix,
+            FIX,
             String::new(),
         )?;
         sizes30.push(prost::Message::encoded_len(&req) + 5);

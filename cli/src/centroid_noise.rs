@@ -79,31 +79,17 @@ pub fn run(args: Args) -> Result<()> {
     for p in &ds.pairs {
         let (src, que) = (&ds.frames[&p.src_frame], &ds.frames[&p.que_frame]);
         let residuals = centroid_residuals(src, que, &p.t_src_from_que, args.gate_m);
-        let moved = que.transformed(&p.t_src_from_que);
-        let mut fit = Vec::new();
-        for (class, r) in &residuals {
+        for (class, _, r) in &residuals {
             let e = by_class.entry(class.name().to_string()).or_default();
             e.0.extend([r.x, r.y]);
             e.1.push(r.z);
             e.2.push((r.x * r.x + r.y * r.y).sqrt());
         }
-        // The same partners again, as point pairs for the fit.
-        for q in &moved.objects {
-            let partner = src
-                .objects
-                .iter()
-                .filter(|s| s.class == q.class)
-                .map(|s| s.point())
-                .min_by(|a, b| (a - q.point()).norm().total_cmp(&(b - q.point()).norm()))
-                .filter(|s| (s - q.point()).norm() <= args.gate_m);
-            if let Some(s) = partner {
-                fit.push((q.point(), s, 1.0, q.class));
-            }
-        }
-        let fit_pairs: Vec<_> = fit.iter().map(|(q, s, w, _)| (*q, *s, *w)).collect();
+        // The same partners as point pairs (mapped query, source) for the pair's own fit.
+        let fit: Vec<_> = residuals.iter().map(|(_, q, r)| (*q, q + r, 1.0)).collect();
         if fit.len() >= 4 {
-            if let Some(c) = kabsch_planar_weighted(&fit_pairs) {
-                for (q, s, _, class) in &fit {
+            if let Some(c) = kabsch_planar_weighted(&fit) {
+                for ((q, s, _), (class, _, _)) in fit.iter().zip(&residuals) {
                     let r = s - c * q;
                     random.entry(class.name().to_string()).or_default().extend([r.x, r.y]);
                 }

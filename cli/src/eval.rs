@@ -281,6 +281,7 @@ pub fn run(args: Args) -> Result<()> {
                 let times = reg.times;
                 bar.inc(1);
                 let map = &maps[&pair.src_frame];
+                let error = reg.t_map_from_query.map(|e| pose_error(&e, &truth));
                 Ok(PairResult {
                     inliers: reg.inliers,
                     rival_inliers: reg.rival_inliers,
@@ -290,12 +291,11 @@ pub fn run(args: Args) -> Result<()> {
                     times,
                     localised: reg.is_localised(),
                     reason: reg.not_localised.as_ref().map(reason_kind),
-                    error: reg.t_map_from_query.map(|e| pose_error(&e, &truth)),
+                    error,
                     ms,
                     log10_nfa: (reg.log10_nfa, reg.rival_log10_nfa),
                     sigma: (reg.sigma_position_m, reg.sigma_yaw_deg),
-                    within_2sigma: reg.t_map_from_query.filter(|_| reg.covariance.is_some()).map(|est| {
-                        let e = pose_error(&est, &truth);
+                    within_2sigma: error.filter(|_| reg.covariance.is_some()).map(|e| {
                         (e.rte_planar_m <= 2.0 * reg.sigma_position_m, e.rre_yaw_deg <= 2.0 * reg.sigma_yaw_deg)
                     }),
                 })

@@ -85,12 +85,13 @@ pub fn recall(errors: &[PoseError], total: usize, planar: bool) -> [f64; 3] {
 /// (the data README's residual measure).
 pub fn centroid_agreement_m(src: &crate::ObjectSet, que: &crate::ObjectSet, t_src_from_que: &Pose) -> f64 {
     let d: Vec<f64> =
-        centroid_residuals(src, que, t_src_from_que, f64::INFINITY).iter().map(|(_, r)| r.norm()).collect();
+        centroid_residuals(src, que, t_src_from_que, f64::INFINITY).iter().map(|(_, _, r)| r.norm()).collect();
     median(&d)
 }
 
-/// Per query object, the class and the residual (nearest same-class source
-/// centroid − mapped query centroid, in the source frame, metres) under
+/// Per query object, the class, the query centroid mapped into the source
+/// frame, and the residual (nearest same-class source centroid − mapped
+/// query centroid, in the source frame, metres) under
 /// `t_src_from_que`, for objects with a partner within `gate_m`: the noise of
 /// one object seen from two places (centroid shift between viewpoints and
 /// ground-truth error together, as a registration sees them).
@@ -99,7 +100,7 @@ pub fn centroid_residuals(
     que: &crate::ObjectSet,
     t_src_from_que: &Pose,
     gate_m: f64,
-) -> Vec<(crate::Class, nalgebra::Vector3<f64>)> {
+) -> Vec<(crate::Class, nalgebra::Point3<f64>, nalgebra::Vector3<f64>)> {
     let moved = que.transformed(t_src_from_que);
     moved
         .objects
@@ -111,7 +112,7 @@ pub fn centroid_residuals(
                 .map(|s| s.point() - q.point())
                 .min_by(|a, b| a.norm().total_cmp(&b.norm()))
                 .filter(|r| r.norm() <= gate_m)
-                .map(|r| (q.class, r))
+                .map(|r| (q.class, q.point(), r))
         })
         .collect()
 }

@@ -30,12 +30,17 @@ fn caller<T>(r: &Request<T>) -> Caller {
     }
 }
 
-/// Runs one RPC (or one stream item): times and counts it, maps its error.
-async fn observed<T>(route: &'static str, call: impl Future<Output = Result<T, ServiceError>>) -> Result<T, Status> {
+/// Runs one RPC or stream item, timing and counting it.
+async fn timed<T>(route: &'static str, call: impl Future<Output = Result<T, ServiceError>>) -> Result<T, ServiceError> {
     let start = Instant::now();
     let r = call.await;
     observe::record("grpc", route, r.is_ok(), start.elapsed());
-    r.map_err(Status::from)
+    r
+}
+
+/// Runs one RPC: timed, its error mapped to a status.
+async fn observed<T>(route: &'static str, call: impl Future<Output = Result<T, ServiceError>>) -> Result<T, Status> {
+    timed(route, call).await.map_err(Status::from)
 }
 
 impl GrpcApi {
@@ -80,10 +85,7 @@ impl pb::localizer_server::Localizer for GrpcApi {
                 // error item and the stream (and its prior) goes on.
                 let item = item?;
                 let prior = *last.lock().expect("prior lock");
-                let start = Instant::now();
-                let r = api.localize_one(&caller, item, prior).await;
-                observe::record("grpc", "localize_stream", r.is_ok(), start.elapsed());
-                match r {
+                match timed("localize_stream", api.localize_one(&caller, item, prior)).await {
                     Ok((answer, next)) => {
                         if next.is_some() {
                             *last.lock().expect("prior lock") = next;

@@ -83,10 +83,9 @@ fn caller(headers: &HeaderMap, peer: Option<SocketAddr>) -> Caller {
 
 /// The body, refused past `limit` bytes without reading further.
 async fn read_body(body: Body, limit: usize) -> Result<Bytes, ServiceError> {
-    axum::body::to_bytes(body, limit.saturating_add(1))
-        .await
-        .map_err(|_| ServiceError::TooLarge { size: limit + 1, limit })
-        .and_then(|b| if b.len() > limit { Err(ServiceError::TooLarge { size: b.len(), limit }) } else { Ok(b) })
+    // `to_bytes` stops reading at `limit`: the body's real size is unknown
+    // then, at least one byte more.
+    axum::body::to_bytes(body, limit).await.map_err(|_| ServiceError::TooLarge { size: limit + 1, limit })
 }
 
 fn json_body<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ServiceError> {

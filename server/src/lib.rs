@@ -14,7 +14,6 @@ pub mod schema;
 pub mod service;
 pub mod settings;
 pub mod store;
-pub mod tiles;
 pub mod tls;
 
 use std::future::Future;

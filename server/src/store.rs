@@ -1,7 +1,7 @@
 //! The map store: keyframes grouped by tile, behind [`MapStore`] so another
 //! engine can replace sled. The sled layout:
 //!
-//! - tree `keyframes`: key `tile (9 B, see tiles.rs) · keyframe id (u64 BE)`,
+//! - tree `keyframes`: key `tile (9 B, see core/src/geo.rs) · keyframe id (u64 BE)`,
 //!   value [`encode_record`]: `version u8 · lat f64 · lon f64 · pose 7×f64
 //!   (t_tile_from_keyframe: tx ty tz qw qx qy qz) · encoded object set (compact)`.
 //! - tree `meta`: `schema_version`, `label_set_version`, `extraction_fingerprint`.
@@ -15,7 +15,7 @@ use nalgebra::{Quaternion, Translation3, UnitQuaternion};
 use objloc_core::hash::fnv1a64;
 use objloc_core::Pose;
 
-use crate::tiles::TileKey;
+use objloc_core::geo::TileKey;
 
 /// Version of the record layout.
 pub const SCHEMA_VERSION: u8 = 1;

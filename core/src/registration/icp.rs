@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::kabsch::{kabsch_planar_weighted, kabsch_weighted};
 use super::prepared::PreparedSet;
+use super::uncertainty::Inlier;
 use crate::object::Pose;
 
 /// Parameters of [`refine_icp`].
@@ -194,16 +195,24 @@ fn covariance(pairs: &Pairs, pose: &Pose) -> Option<Matrix6<f64>> {
     cov.iter().all(|v| v.is_finite()).then_some(cov)
 }
 
-/// Points of `query` with a same-class map object within `base_m + σ` (σ:
-/// the object's centroid noise) under `pose`: the support a pose has.
+/// The objects of `query` with a same-class map object within `base_m + σ`
+/// (σ: the object's centroid noise) under `pose`, each with its position in
+/// the map frame and its partner: the support a pose has.
+pub fn inliers_of<'a>(
+    query: &'a PreparedSet,
+    map: &'a PreparedSet,
+    pose: &'a Pose,
+    base_m: f64,
+) -> impl Iterator<Item = Inlier> + 'a {
+    query.points.iter().zip(&query.classes).zip(&query.sigma_m).filter_map(move |((p, c), sigma)| {
+        let moved = pose * p;
+        map.nearest_of_class(*c, &moved).filter(|(_, d)| *d <= base_m + sigma).map(|(j, _)| (*c, moved, map.points[j]))
+    })
+}
+
+/// How many objects [`inliers_of`] finds.
 pub fn count_inliers(query: &PreparedSet, map: &PreparedSet, pose: &Pose, base_m: f64) -> usize {
-    query
-        .points
-        .iter()
-        .zip(&query.classes)
-        .zip(&query.sigma_m)
-        .filter(|((p, c), sigma)| map.nearest_of_class(**c, &(pose * *p)).is_some_and(|(_, d)| d <= base_m + **sigma))
-        .count()
+    inliers_of(query, map, pose, base_m).count()
 }
 
 /// `Vector3` helper for tests and callers: the yaw of a pose, radians.

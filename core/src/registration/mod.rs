@@ -21,13 +21,13 @@ mod uncertainty;
 
 pub use clique::{max_clique, BitGraph, CliqueSearch};
 pub use geometric::{GeometricMatcher, GeometricParams};
-pub use icp::{count_inliers, refine_icp, yaw_rad, IcpMode, IcpParams, IcpResult};
+pub use icp::{count_inliers, inliers_of, refine_icp, yaw_rad, IcpMode, IcpParams, IcpResult};
 pub use kabsch::{kabsch_level, kabsch_planar_weighted, kabsch_weighted, tilt_deg};
 pub use matcher::{Correspondence, Hypothesis, MatchError, Matcher, Matches};
 pub use noise::{centroid_sigma_m, CentroidNoise};
 pub use prepared::{signature_similarity, PreparedSet, Signature};
 pub use ransac::{estimate_pose_ransac, RansacParams, RansacResult};
-pub use significance::{log10_nfa, log10_tail, support_area_m2, SignificanceParams};
+pub use significance::{log10_tail, support_area_m2, ChanceModel, SignificanceParams};
 pub use uncertainty::{pose_uncertainty, ClassNoise, Inlier, PairNoise, PoseUncertainty, UncertaintyParams};
 
 use std::time::Instant;
@@ -342,20 +342,6 @@ impl RegistrationParams {
     }
 }
 
-/// The query objects that are inliers of `pose`, with their map partners.
-fn inlier_points(query: &PreparedSet, map: &PreparedSet, pose: &Pose, base_m: f64) -> Vec<uncertainty::Inlier> {
-    query
-        .points
-        .iter()
-        .zip(&query.classes)
-        .zip(&query.sigma_m)
-        .filter_map(|((p, c), s)| {
-            let moved = pose * p;
-            map.nearest_of_class(*c, &moved).filter(|(_, d)| *d <= base_m + s).map(|(j, _)| (*c, moved, map.points[j]))
-        })
-        .collect()
-}
-
 /// Localised, or why not, under `params.decision`.
 fn decide(
     reg: &Registration,
@@ -364,9 +350,9 @@ fn decide(
     params: &RegistrationParams,
 ) -> Option<NotLocalised> {
     let (inliers, rival) = (reg.inliers, reg.rival_inliers);
-    let rival_close = rival as f64 >= params.ambiguity_ratio * inliers as f64;
     match params.decision {
         DecisionRule::Counts => {
+            let rival_close = rival as f64 >= params.ambiguity_ratio * inliers as f64;
             let needed = params.min_inliers.max((params.min_inlier_fraction * smaller_set as f64).ceil() as usize);
             if inliers < needed {
                 Some(NotLocalised::TooFewInliers { found: inliers, needed })
@@ -497,15 +483,11 @@ pub fn register(
         out.icp_iterations = best.iterations;
         out.hypothesis_size = *size;
         out.confidence = confidence(*inliers, rival_inliers, params.min_inliers);
-        let radius = |_: crate::class::Class, sigma: f64| params.inlier_base_m + sigma;
-        out.log10_nfa = log10_nfa(query, map, *inliers, radius, &params.significance);
-        out.rival_log10_nfa =
-            rival.map_or(f64::INFINITY, |(i, _, _)| log10_nfa(query, map, *i, radius, &params.significance));
-        let uncertainty = pose_uncertainty(
-            &best.pose,
-            &inlier_points(query, map, &best.pose, params.inlier_base_m),
-            &params.uncertainty,
-        );
+        let chance = ChanceModel::new(query, map, params.inlier_base_m, &params.significance);
+        out.log10_nfa = chance.log10_nfa(*inliers);
+        out.rival_log10_nfa = rival.map_or(f64::INFINITY, |(i, _, _)| chance.log10_nfa(*i));
+        let inliers_at_best: Vec<Inlier> = inliers_of(query, map, &best.pose, params.inlier_base_m).collect();
+        let uncertainty = pose_uncertainty(&best.pose, &inliers_at_best, &params.uncertainty);
         if let Some(u) = &uncertainty {
             out.covariance = Some(u.covariance);
             out.sigma_position_m = u.sigma_position_m;

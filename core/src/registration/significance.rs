@@ -30,7 +30,6 @@
 use serde::{Deserialize, Serialize};
 
 use super::prepared::PreparedSet;
-use crate::class::Class;
 
 /// Parameters of the significance test.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -153,35 +152,47 @@ pub fn log10_tail(p: &[f64], k: usize) -> f64 {
     }
 }
 
-/// log₁₀ of the number of false alarms of an answer with `inliers` inliers
-/// of `query` on `map`; `inlier_radius_m(class)` is the radius inliers were
-/// counted with.
-pub fn log10_nfa(
-    query: &PreparedSet,
-    map: &PreparedSet,
-    inliers: usize,
-    inlier_radius_m: impl Fn(Class, f64) -> f64,
-    params: &SignificanceParams,
-) -> f64 {
-    let area = support_area_m2(map, params.support_radius_m, params.support_cell_m).max(1.0);
-    let mut per_object: Vec<f64> = Vec::with_capacity(query.len());
-    let mut candidates = 0f64;
-    for (class, members) in map.classes_with_members() {
-        let m = members.len() as f64;
-        for (i, c) in query.classes.iter().enumerate() {
-            if *c == class {
-                let r = inlier_radius_m(class, query.sigma_m[i]);
-                per_object.push((m * std::f64::consts::PI * r * r / area).min(1.0));
-                candidates += m;
+/// The null model of one registration (a query set on a map set): each
+/// query object's chance of being an inlier, and how many poses the search
+/// could have tried. Built once, it gives the NFA of any support count (the
+/// best pose's and its rival's).
+pub struct ChanceModel {
+    /// Per query object whose class the map has, p of a chance inlier, largest first.
+    p_sorted: Vec<f64>,
+    /// log₁₀ of the number of two-correspondence poses.
+    log10_tests: f64,
+}
+
+impl ChanceModel {
+    /// The model of `query` on `map`, inliers counted within `inlier_base_m` +
+    /// the object's σ (as [`super::count_inliers`] does).
+    pub fn new(query: &PreparedSet, map: &PreparedSet, inlier_base_m: f64, params: &SignificanceParams) -> ChanceModel {
+        let area = support_area_m2(map, params.support_radius_m, params.support_cell_m).max(1.0);
+        let mut p_sorted: Vec<f64> = Vec::with_capacity(query.len());
+        let mut candidates = 0f64;
+        for (class, members) in map.classes_with_members() {
+            let m = members.len() as f64;
+            for (c, sigma) in query.classes.iter().zip(&query.sigma_m) {
+                if *c == class {
+                    let r = inlier_base_m + sigma;
+                    p_sorted.push((m * std::f64::consts::PI * r * r / area).min(1.0));
+                    candidates += m;
+                }
             }
         }
+        p_sorted.sort_by(|a, b| b.total_cmp(a));
+        let log10_tests = (candidates * (candidates - 1.0) / 2.0).max(1.0).log10();
+        ChanceModel { p_sorted, log10_tests }
     }
-    if inliers < 2 || per_object.len() < 2 {
-        return f64::INFINITY;
+
+    /// log₁₀ of the number of false alarms of a pose with `inliers` inliers
+    /// (∞ below two inliers or two candidate objects).
+    pub fn log10_nfa(&self, inliers: usize) -> f64 {
+        if inliers < 2 || self.p_sorted.len() < 2 {
+            return f64::INFINITY;
+        }
+        self.log10_tests + log10_tail(&self.p_sorted[2..], inliers - 2)
     }
-    let tests = candidates * (candidates - 1.0) / 2.0;
-    per_object.sort_by(|a, b| b.total_cmp(a));
-    tests.max(1.0).log10() + log10_tail(&per_object[2..], inliers - 2)
 }
 
 #[cfg(test)]
