@@ -109,12 +109,14 @@ impl pb::map_admin_server::MapAdmin for GrpcApi {
         let caller = caller(&request);
         let mut stream = request.into_inner();
         observed("upload", async {
+            // The token first: nothing of the stream is read without one.
+            let actor = self.service.authorize_upload(&caller)?;
             let mut keyframes = Vec::new();
             while let Some(msg) = stream.next().await {
                 let msg = msg.map_err(|s| ServiceError::InvalidArgument(format!("upload stream: {}", s.message())))?;
                 keyframes.extend(msg.keyframes.into_iter().map(convert::keyframe_request));
             }
-            let o = self.service.upload(&caller, keyframes).await?;
+            let o = self.service.upload_as(&actor, keyframes).await?;
             Ok(Response::new(pb::UploadResponse {
                 stored: o.stored,
                 unchanged: o.unchanged,

@@ -249,7 +249,8 @@ async fn upload(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Json<UploadJson>, ServiceError> {
-    let caller = caller(&headers, Some(peer));
+    // The token first: the body is not read without one.
+    let actor = s.service.authorize_upload(&caller(&headers, Some(peer)))?;
     let body = read_body(body, s.service.settings().max_upload_bytes).await?;
     let req: UploadBody = json_body(&body)?;
     let keyframes = req
@@ -267,7 +268,7 @@ async fn upload(
             })
         })
         .collect::<Result<Vec<_>, ServiceError>>()?;
-    Ok(Json(s.service.upload(&caller, keyframes).await?))
+    Ok(Json(s.service.upload_as(&actor, keyframes).await?))
 }
 
 /// List tiles.

@@ -715,3 +715,32 @@ async fn an_oversized_body_gets_the_json_error_shape() {
     assert_eq!(v["error"], "too_large", "{v}");
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_upload_without_a_token_is_refused_before_its_body_is_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| st.max_upload_bytes = 64 * 1024).await;
+    // gRPC: a stream that sends one message and then never ends. Without a
+    // token the answer comes at once; were the stream read first, never.
+    let demo = Demo::load();
+    let first = pb_keyframes(&demo).into_iter().next().unwrap();
+    let endless = futures::StreamExt::chain(futures::stream::iter(vec![first]), futures::stream::pending());
+    let r = tokio::time::timeout(std::time::Duration::from_secs(5), s.admin().await.upload_keyframes(endless)).await;
+    assert_eq!(r.expect("answered without waiting for the stream").unwrap_err().code(), tonic::Code::Unauthenticated);
+    // HTTP: a body over the upload limit is refused for its missing token
+    // (401), not read to find it too large; with the token it is too large.
+    let http = reqwest::Client::new();
+    let big = vec![b' '; 200 * 1024];
+    let r = http.post(s.url("/v1/keyframes")).header("content-type", "application/json").body(big.clone()).send().await;
+    assert_eq!(r.unwrap().status(), 401);
+    let r = http
+        .post(s.url("/v1/keyframes"))
+        .header("content-type", "application/json")
+        .header("authorization", format!("Bearer {TOKEN}"))
+        .body(big)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 413);
+    s.stop().await;
+}

@@ -20,22 +20,19 @@ use crate::store::StoredKeyframe;
 const QUATERNION_NORM_TOL: f64 = 1e-3;
 
 impl Service {
-    /// Stores keyframes (atomic, durable, idempotent) for a caller with a write token.
+    /// Checks an upload's write token. Transports call it **before** they
+    /// read the upload's body or stream, so a caller without a token cannot
+    /// make the server buffer an upload at all.
     ///
     /// # Errors
-    /// A missing or wrong token, any invalid keyframe (nothing is written
-    /// then), or a store failure.
-    pub async fn upload(
-        self: &Arc<Self>,
-        caller: &Caller,
-        keyframes: Vec<KeyframeRequest>,
-    ) -> Result<UploadOutcome, ServiceError> {
-        let actor = self.auth.write(caller)?;
-        self.upload_as(&actor, keyframes).await
+    /// A missing or wrong token (see `auth.rs`).
+    pub fn authorize_upload(&self, caller: &Caller) -> Result<Actor, ServiceError> {
+        self.auth.write(caller)
     }
 
-    /// Stores keyframes on behalf of `actor` (the demo loader, or a caller
-    /// [`Service::upload`] authenticated).
+    /// Stores keyframes (atomic, durable, idempotent) on behalf of `actor`:
+    /// a caller [`Service::authorize_upload`] accepted, or an internal actor
+    /// (the demo loader).
     ///
     /// # Errors
     /// As [`Service::upload`], less the token.
