@@ -727,20 +727,76 @@ async fn an_upload_without_a_token_is_refused_before_its_body_is_read() {
     let endless = futures::StreamExt::chain(futures::stream::iter(vec![first]), futures::stream::pending());
     let r = tokio::time::timeout(std::time::Duration::from_secs(5), s.admin().await.upload_keyframes(endless)).await;
     assert_eq!(r.expect("answered without waiting for the stream").unwrap_err().code(), tonic::Code::Unauthenticated);
-    // HTTP: a body over the upload limit is refused for its missing token
-    // (401), not read to find it too large; with the token it is too large.
-    let http = reqwest::Client::new();
-    let big = vec![b' '; 200 * 1024];
-    let r = http.post(s.url("/v1/keyframes")).header("content-type", "application/json").body(big.clone()).send().await;
-    assert_eq!(r.unwrap().status(), 401);
-    let r = http
-        .post(s.url("/v1/keyframes"))
-        .header("content-type", "application/json")
-        .header("authorization", format!("Bearer {TOKEN}"))
-        .body(big)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 413);
+    // HTTP: the request announces 200 KiB but sends only part of it and
+    // then waits. Without a token the answer (401) comes before the body is
+    // complete; with it, the server stops reading at the 64 KiB upload
+    // limit (413). A raw socket, because an HTTP client that is still
+    // writing when the server answers and closes may report the close
+    // instead of the answer.
+    let (status, _) = partial_post(s.http, "/v1/keyframes", None, 200 * 1024, 1024).await;
+    assert_eq!(status, 401);
+    let (status, body) = partial_post(s.http, "/v1/keyframes", Some(TOKEN), 200 * 1024, 100 * 1024).await;
+    assert_eq!(status, 413, "{body}");
+    assert!(body.contains("too_large"), "{body}");
     s.stop().await;
+}
+
+/// POSTs a JSON body of `announced` bytes of which only the first `sent` go
+/// out, then reads the answer without closing: (status, body text). Gives up
+/// after 5 s, which fails the test (the server waited for the rest).
+async fn partial_post(
+    addr: std::net::SocketAddr,
+    path: &str,
+    token: Option<&str>,
+    announced: usize,
+    sent: usize,
+) -> (u16, String) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (mut rx, mut tx) = tokio::net::TcpStream::connect(addr).await.unwrap().into_split();
+    let auth = token.map(|t| format!("authorization: Bearer {t}\r\n")).unwrap_or_default();
+    let head = format!(
+        "POST {path} HTTP/1.1\r\nhost: {addr}\r\ncontent-type: application/json\r\n{auth}content-length: {announced}\r\n\r\n"
+    );
+    // The writer runs on its own: the server may answer and stop reading
+    // before all of `sent` is written, and a failed or stalled write is then
+    // expected, not an error of the test. It holds the socket open after.
+    let writer = tokio::spawn(async move {
+        let _ = tx.write_all(head.as_bytes()).await;
+        let _ = tx.write_all(&vec![b' '; sent]).await;
+        std::future::pending::<()>().await;
+        drop(tx);
+    });
+    let mut answer = Vec::new();
+    let read = async {
+        let mut buf = [0u8; 4096];
+        loop {
+            match rx.read(&mut buf).await {
+                Ok(0) | Err(_) => break,
+                Ok(n) => answer.extend_from_slice(&buf[..n]),
+            }
+            if let Some(text) = complete_response(&answer) {
+                return text;
+            }
+        }
+        String::from_utf8_lossy(&answer).into_owned()
+    };
+    let text = tokio::time::timeout(std::time::Duration::from_secs(5), read)
+        .await
+        .expect("answered before the body was complete");
+    let status =
+        text.split(' ').nth(1).and_then(|c| c.parse().ok()).unwrap_or_else(|| panic!("no status line in {text:?}"));
+    let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default();
+    writer.abort();
+    (status, body)
+}
+
+/// The response text once its head and `content-length` bytes of body are in.
+fn complete_response(bytes: &[u8]) -> Option<String> {
+    let text = String::from_utf8_lossy(bytes);
+    let (head, body) = text.split_once("\r\n\r\n")?;
+    let length: usize = head
+        .lines()
+        .find_map(|l| l.to_ascii_lowercase().strip_prefix("content-length:").map(|v| v.trim().parse().unwrap_or(0)))
+        .unwrap_or(0);
+    (body.len() >= length).then(|| text.into_owned())
 }
