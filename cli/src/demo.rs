@@ -216,7 +216,13 @@ async fn run_async(args: Args) -> Result<()> {
             .map(|t| (t.translation.x, t.translation.y))
             .collect();
         let est: Vec<(f64, f64)> = rows.iter().filter_map(|r| r.estimate_enu).collect();
-        crate::plot::demo_map(p, &map_points, &truth, &est)?;
+        crate::plot::demo_map(
+            p,
+            "objloc demo: KITTI 00 map (first drive) and second-drive queries",
+            &map_points,
+            &truth,
+            &est,
+        )?;
         println!("plot: {}", p.display());
     }
     Ok(())

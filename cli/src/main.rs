@@ -11,6 +11,7 @@ mod bench_load;
 mod centroid_noise;
 mod demo;
 mod eval;
+mod eval_map;
 mod extract;
 mod localize;
 mod map;
@@ -72,6 +73,8 @@ enum Command {
     BenchBandwidth(bandwidth::Args),
     /// Evaluate registration on the pairs of a dataset folder (the paper's metrics).
     Eval(eval::Args),
+    /// Build a map from some frames of a dataset and localise others against it (DESIGN.md).
+    EvalMap(eval_map::Args),
     /// Per-class centroid noise between two views, measured on a dataset's pairs.
     CentroidNoise(centroid_noise::Args),
     /// Extract two labelled scans, check centroid agreement under ground truth, register them.
@@ -117,6 +120,7 @@ fn main() -> ExitCode {
         Command::Extract(a) => extract::run(a),
         Command::BenchBandwidth(a) => bandwidth::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::EvalMap(a) => eval_map::run(a),
         Command::CentroidNoise(a) => centroid_noise::run(a),
         Command::RegisterScans(a) => register_scans::run(a),
         Command::Demo(a) => demo::run(a),

@@ -85,7 +85,13 @@ pub fn error_cdfs(path: &Path, errors: &[PoseError], total: usize, title: &str) 
 ///
 /// # Errors
 /// When the PNG cannot be drawn or written.
-pub fn demo_map(path: &Path, map: &[(f64, f64)], truth: &[(f64, f64)], estimates: &[(f64, f64)]) -> Result<()> {
+pub fn demo_map(
+    path: &Path,
+    caption: &str,
+    map: &[(f64, f64)],
+    truth: &[(f64, f64)],
+    estimates: &[(f64, f64)],
+) -> Result<()> {
     register_font();
     let all: Vec<&(f64, f64)> = map.iter().chain(truth).collect();
     let (x0, x1) = all.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
@@ -93,7 +99,7 @@ pub fn demo_map(path: &Path, map: &[(f64, f64)], truth: &[(f64, f64)], estimates
     let root = BitMapBackend::new(path, (1000, 1000)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let mut chart = ChartBuilder::on(&root)
-        .caption("objloc demo: KITTI 00 map (first drive) and second-drive queries", ("sans-serif", 20))
+        .caption(caption, ("sans-serif", 20))
         .margin(15)
         .x_label_area_size(40)
         .y_label_area_size(50)

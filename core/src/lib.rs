@@ -9,6 +9,7 @@ pub mod extract;
 pub mod geo;
 pub mod io;
 pub mod keyframe;
+pub mod landmark;
 pub mod object;
 
 pub use class::{Class, ClassFilter, LABEL_SET_VERSION};

@@ -35,6 +35,10 @@ struct Args {
     /// Matcher: geometric, learned or hybrid [default: geometric].
     #[arg(long, env = "OBJLOC_MATCHER", value_enum)]
     matcher: Option<objloc_server::settings::MatcherKind>,
+    /// What a new store becomes: keyframes or landmarks (fused on upload)
+    /// [default: keyframes; an existing store keeps its kind].
+    #[arg(long, env = "OBJLOC_MAP_KIND", value_enum)]
+    map_kind: Option<objloc_server::settings::MapKind>,
     /// The ONNX Runtime library (libonnxruntime.so) for --matcher learned|hybrid
     /// [default: ORT_DYLIB_PATH, else .ort/ from scripts/setup-ort.sh, else the python3 wheel].
     #[arg(long, env = "OBJLOC_ORT_LIBRARY")]
@@ -91,6 +95,9 @@ async fn serve(args: Args) -> anyhow::Result<()> {
     }
     if let Some(m) = args.matcher {
         settings.matcher = m;
+    }
+    if args.map_kind.is_some() {
+        settings.map_kind = args.map_kind;
     }
     if args.ort_library.is_some() {
         settings.ort_library = args.ort_library;

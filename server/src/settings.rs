@@ -61,10 +61,49 @@ pub struct Settings {
     /// order of objloc-learned's runtime: ORT_DYLIB_PATH, `.ort/`, the
     /// python3 wheel).
     pub ort_library: Option<PathBuf>,
+    /// What a new (empty) store becomes: a `keyframes` or a `landmarks`
+    /// map. A store that has a kind keeps it; naming the other kind for it
+    /// is a start-up error.
+    pub map_kind: Option<MapKind>,
+    /// How uploads are fused into a landmark map.
+    pub fusion: objloc_core::landmark::FusionParams,
+    /// In a landmark map the true position is taken to lie within this many
+    /// fix σ of the fix (the correspondence ring and the answer check).
+    pub fix_gate_sigmas: f64,
+    /// Query objects beyond this horizontal range are not used against a
+    /// landmark map, and the region around the fix reaches this far past
+    /// the gate, metres.
+    pub landmark_range_m: f64,
     /// TLS certificate chain (PEM) for both transports; with `tls_key`.
     pub tls_cert: Option<PathBuf>,
     /// TLS private key (PEM); with `tls_cert`.
     pub tls_key: Option<PathBuf>,
+}
+
+/// What a map holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum MapKind {
+    /// Keyframes (object set + pose); a query registers against one at a time.
+    #[default]
+    Keyframes,
+    /// Fused landmarks; a query registers against the region around its fix.
+    Landmarks,
+}
+
+impl MapKind {
+    /// The name, as in settings and answers.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            MapKind::Keyframes => "keyframes",
+            MapKind::Landmarks => "landmarks",
+        }
+    }
+
+    /// Parses [`MapKind::as_str`].
+    pub fn parse(text: &str) -> Option<MapKind> {
+        [MapKind::Keyframes, MapKind::Landmarks].into_iter().find(|k| k.as_str() == text)
+    }
 }
 
 /// Which matcher the server localises with.
@@ -105,6 +144,10 @@ impl Default for Settings {
             matcher: MatcherKind::Geometric,
             heading_sigma_deg: 30.0,
             ort_library: None,
+            map_kind: None,
+            fusion: objloc_core::landmark::FusionParams::default(),
+            fix_gate_sigmas: 3.5,
+            landmark_range_m: 50.0,
             tls_cert: None,
             tls_key: None,
         }
@@ -144,6 +187,12 @@ impl Settings {
         if self.max_request_bytes == 0 || self.max_upload_bytes == 0 {
             return Err("max_request_bytes and max_upload_bytes must be ≥ 1".into());
         }
+        if !(self.fix_gate_sigmas.is_finite() && self.fix_gate_sigmas > 0.0)
+            || !(self.landmark_range_m.is_finite() && self.landmark_range_m > 0.0)
+        {
+            return Err("fix_gate_sigmas and landmark_range_m must be > 0".into());
+        }
+        self.fusion.validate()?;
         if self.tls_cert.is_some() != self.tls_key.is_some() {
             return Err("tls_cert and tls_key go together: give both or neither".into());
         }

@@ -4,7 +4,14 @@
 //! - tree `keyframes`: key `tile (9 B, see core/src/geo.rs) · keyframe id (u64 BE)`,
 //!   value [`encode_record`]: `version u8 · lat f64 · lon f64 · pose 7×f64
 //!   (t_tile_from_keyframe: tx ty tz qw qx qy qz) · encoded object set (compact)`.
-//! - tree `meta`: `schema_version`, `label_set_version`, `extraction_fingerprint`.
+//! - tree `meta`: `schema_version`, `label_set_version`, `extraction_fingerprint`,
+//!   `map_version`, `map_kind`, `fusion_pass`.
+//! - landmark maps (core/src/landmark/record.rs has the record layouts):
+//!   tree `landmarks`, key `tile (9 B)`, the served record (13 B per
+//!   landmark); tree `landmark_book`, key `tile`, fusion's bookkeeping record;
+//!   tree `fused`, key `keyframe id (u64 BE)`, value the pass (u32 LE) that
+//!   fused it — what makes a re-upload change nothing. A fusion writes all
+//!   three in one transaction.
 //!
 //! An upload is one sled batch (all or nothing) flushed before it is
 //! acknowledged; an identical re-upload writes nothing.
@@ -68,8 +75,34 @@ pub struct TileStats {
     pub key: TileKey,
     /// Keyframes in it.
     pub keyframes: u32,
+    /// Landmarks served in it (a landmark map).
+    pub landmarks: u32,
     /// Bytes of their records.
     pub bytes: u64,
+}
+
+/// One fusion's writes: each tile's new served and bookkeeping records (an
+/// empty served record deletes the tile), the keyframe ids it fused, and
+/// the pass number.
+#[derive(Debug, Clone, Default)]
+pub struct LandmarkWrite {
+    /// (tile, served record, bookkeeping record).
+    pub tiles: Vec<(TileKey, Vec<u8>, Vec<u8>)>,
+    /// Keyframe ids fused.
+    pub fused: Vec<u64>,
+    /// The pass.
+    pub pass: u32,
+}
+
+/// Keys + values of the stored map, by what they are for.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MapBytes {
+    /// Keyframe records (a keyframe map).
+    pub keyframes: u64,
+    /// Served landmark records: what localisation reads.
+    pub landmarks: u64,
+    /// Fusion's bookkeeping and fused-id records: what the next fusion reads.
+    pub bookkeeping: u64,
 }
 
 /// What an upload changed.
@@ -113,6 +146,26 @@ pub trait MapStore: Send + Sync {
     /// # Errors
     /// Engine failure.
     fn set_meta(&self, name: &str, value: &[u8]) -> Result<(), StoreError>;
+    /// A tile's served (`book = false`) or bookkeeping landmark record.
+    ///
+    /// # Errors
+    /// Engine failure.
+    fn landmark_record(&self, key: TileKey, book: bool) -> Result<Option<Vec<u8>>, StoreError>;
+    /// Writes one fusion atomically and durably.
+    ///
+    /// # Errors
+    /// Engine failure; then nothing was written.
+    fn put_landmarks(&self, write: &LandmarkWrite) -> Result<(), StoreError>;
+    /// Whether keyframe `id` was fused already.
+    ///
+    /// # Errors
+    /// Engine failure.
+    fn fused(&self, id: u64) -> Result<bool, StoreError>;
+    /// Bytes of the stored map.
+    ///
+    /// # Errors
+    /// Engine failure.
+    fn map_bytes(&self) -> Result<MapBytes, StoreError>;
 }
 
 /// The record bytes of a keyframe.
@@ -163,6 +216,9 @@ pub struct SledStore {
     db: sled::Db,
     keyframes: sled::Tree,
     meta: sled::Tree,
+    landmarks: sled::Tree,
+    book: sled::Tree,
+    fused: sled::Tree,
 }
 
 impl SledStore {
@@ -174,7 +230,10 @@ impl SledStore {
         let db = sled::Config::new().path(dir).mode(sled::Mode::HighThroughput).open()?;
         let keyframes = db.open_tree("keyframes")?;
         let meta = db.open_tree("meta")?;
-        let store = SledStore { db, keyframes, meta };
+        let landmarks = db.open_tree("landmarks")?;
+        let book = db.open_tree("landmark_book")?;
+        let fused = db.open_tree("fused")?;
+        let store = SledStore { db, keyframes, meta, landmarks, book, fused };
         match store.meta("schema_version")? {
             None => store.set_meta("schema_version", &[SCHEMA_VERSION])?,
             Some(v) if v == [SCHEMA_VERSION] => {}
@@ -196,7 +255,7 @@ impl SledStore {
     pub fn export(&self, path: &Path) -> Result<u64, StoreError> {
         let mut out = b"OLMAP1\n".to_vec();
         let mut n = 0u64;
-        for (tag, tree) in [(0u8, &self.meta), (1u8, &self.keyframes)] {
+        for (tag, tree) in self.trees() {
             for kv in tree.iter() {
                 let (k, v) = kv?;
                 out.push(tag);
@@ -219,7 +278,7 @@ impl SledStore {
     /// # Errors
     /// A non-empty store, or a file that is truncated, corrupt or not an export.
     pub fn import(&self, path: &Path) -> Result<u64, StoreError> {
-        if !self.keyframes.is_empty() {
+        if !self.keyframes.is_empty() || !self.book.is_empty() {
             return Err(StoreError::Incompatible("import needs an empty store".into()));
         }
         let bytes = std::fs::read(path).map_err(|e| StoreError::Engine(format!("{}: {e}", path.display())))?;
@@ -233,7 +292,7 @@ impl SledStore {
         }
         let count = u64::from_le_bytes(body[body.len() - 8..].try_into().expect("8 bytes"));
         let records = &body[7..body.len() - 8];
-        let (mut meta, mut kfs) = (sled::Batch::default(), sled::Batch::default());
+        let mut batches: [sled::Batch; 5] = Default::default();
         let (mut pos, mut n) = (0usize, 0u64);
         let take = |pos: &mut usize, len: usize| -> Result<&[u8], StoreError> {
             let s = records.get(*pos..*pos + len).ok_or_else(|| bad("record runs past the end"))?;
@@ -247,22 +306,28 @@ impl SledStore {
             let vl = u32::from_le_bytes(take(&mut pos, 4)?.try_into().expect("4 bytes")) as usize;
             let v = take(&mut pos, vl)?.to_vec();
             match tag {
-                0 => meta.insert(k, v),
+                0 | 2..=4 => {}
                 1 => {
                     decode_record(&k, &v)?;
-                    kfs.insert(k, v)
                 }
                 _ => return Err(bad("unknown tree tag")),
             }
+            batches[usize::from(tag)].insert(k, v);
             n += 1;
         }
         if n != count {
             return Err(bad("record count mismatch"));
         }
-        self.meta.apply_batch(meta)?;
-        self.keyframes.apply_batch(kfs)?;
+        for ((_, tree), batch) in self.trees().into_iter().zip(batches) {
+            tree.apply_batch(batch)?;
+        }
         self.db.flush()?;
         Ok(n)
+    }
+
+    /// The trees with their export tags.
+    fn trees(&self) -> [(u8, &sled::Tree); 5] {
+        [(0, &self.meta), (1, &self.keyframes), (2, &self.landmarks), (3, &self.book), (4, &self.fused)]
     }
 
     /// Bytes on disk (sled's estimate).
@@ -314,9 +379,17 @@ impl MapStore for SledStore {
                     t.keyframes += 1;
                     t.bytes += v.len() as u64;
                 }
-                _ => out.push(TileStats { key: tile, keyframes: 1, bytes: v.len() as u64 }),
+                _ => out.push(TileStats { key: tile, keyframes: 1, landmarks: 0, bytes: v.len() as u64 }),
             }
         }
+        for kv in self.landmarks.iter() {
+            let (k, v) = kv?;
+            let tile = TileKey::from_bytes(&k)
+                .ok_or_else(|| StoreError::Corrupt { key: hex(&k), detail: "short key".into() })?;
+            let landmarks = (v.len().saturating_sub(1) / objloc_core::landmark::SERVED_BYTES) as u32;
+            out.push(TileStats { key: tile, keyframes: 0, landmarks, bytes: v.len() as u64 });
+        }
+        out.sort_by_key(|t| t.key.to_bytes());
         Ok(out)
     }
 
@@ -332,6 +405,12 @@ impl MapStore for SledStore {
             self.keyframes.apply_batch(batch)?;
             self.keyframes.flush()?;
         }
+        if let Some(v) = self.landmarks.remove(key.to_bytes())? {
+            n += (v.len().saturating_sub(1) / objloc_core::landmark::SERVED_BYTES) as u32;
+        }
+        if self.book.remove(key.to_bytes())?.is_some() {
+            self.db.flush()?;
+        }
         Ok(n)
     }
 
@@ -343,6 +422,58 @@ impl MapStore for SledStore {
         self.meta.insert(name, value)?;
         self.meta.flush()?;
         Ok(())
+    }
+
+    fn landmark_record(&self, key: TileKey, book: bool) -> Result<Option<Vec<u8>>, StoreError> {
+        let tree = if book { &self.book } else { &self.landmarks };
+        Ok(tree.get(key.to_bytes())?.map(|v| v.to_vec()))
+    }
+
+    fn put_landmarks(&self, write: &LandmarkWrite) -> Result<(), StoreError> {
+        use sled::transaction::{TransactionError, Transactional};
+        (&self.landmarks, &self.book, &self.fused, &self.meta)
+            .transaction(|(served, book, fused, meta)| {
+                for (tile, s, b) in &write.tiles {
+                    let key = tile.to_bytes();
+                    // A header byte alone: no landmark left in the tile.
+                    if s.len() <= 1 {
+                        served.remove(&key[..])?;
+                    } else {
+                        served.insert(&key[..], s.as_slice())?;
+                    }
+                    if b.len() <= 1 {
+                        book.remove(&key[..])?;
+                    } else {
+                        book.insert(&key[..], b.as_slice())?;
+                    }
+                }
+                for id in &write.fused {
+                    fused.insert(&id.to_be_bytes()[..], &write.pass.to_le_bytes()[..])?;
+                }
+                meta.insert("fusion_pass", &write.pass.to_le_bytes()[..])?;
+                Ok(())
+            })
+            .map_err(|e: TransactionError<()>| StoreError::Engine(format!("{e:?}")))?;
+        self.db.flush()?;
+        Ok(())
+    }
+
+    fn fused(&self, id: u64) -> Result<bool, StoreError> {
+        Ok(self.fused.contains_key(id.to_be_bytes())?)
+    }
+
+    fn map_bytes(&self) -> Result<MapBytes, StoreError> {
+        let bytes = |tree: &sled::Tree| -> Result<u64, StoreError> {
+            tree.iter().try_fold(0u64, |acc, kv| {
+                let (k, v) = kv?;
+                Ok(acc + (k.len() + v.len()) as u64)
+            })
+        };
+        Ok(MapBytes {
+            keyframes: bytes(&self.keyframes)?,
+            landmarks: bytes(&self.landmarks)?,
+            bookkeeping: bytes(&self.book)? + bytes(&self.fused)?,
+        })
     }
 }
 

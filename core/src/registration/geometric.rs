@@ -6,7 +6,8 @@
 use serde::{Deserialize, Serialize};
 
 use super::clique::{max_clique, BitGraph};
-use super::matcher::{Correspondence, Hypothesis, MatchError, Matcher, Matches};
+use super::gate::FixGate;
+use super::matcher::{gate_admits, Correspondence, Hypothesis, MatchError, Matcher, Matches};
 use super::prepared::{signature_similarity, PreparedSet};
 
 /// Parameters of [`GeometricMatcher`].
@@ -59,11 +60,23 @@ impl GeometricMatcher {
 
     /// Same-class candidates, best signature matches first per query object.
     pub fn candidates(&self, q: &PreparedSet, m: &PreparedSet) -> Vec<Correspondence> {
+        self.candidates_gated(q, m, None)
+    }
+
+    /// [`GeometricMatcher::candidates`] among the pairs `gate` admits: the
+    /// fix prunes before the per-object and total caps, so a large region
+    /// keeps the right partners in the running.
+    pub fn candidates_gated(&self, q: &PreparedSet, m: &PreparedSet, gate: Option<&FixGate>) -> Vec<Correspondence> {
         let p = &self.params;
         let mut all = Vec::new();
         for i in 0..q.len() {
             let mut mine: Vec<Correspondence> = (0..m.len())
                 .filter(|&j| m.classes[j] == q.classes[i])
+                .filter(|&j| {
+                    gate.is_none_or(|g| {
+                        gate_admits(g, q, m, &Correspondence { query: i as u32, map: j as u32, score: 0.0 })
+                    })
+                })
                 .map(|j| Correspondence {
                     query: i as u32,
                     map: j as u32,
@@ -108,6 +121,11 @@ impl Matcher for GeometricMatcher {
 
     fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Result<Matches, MatchError> {
         let candidates = self.candidates(query, map);
+        Ok(self.hypotheses_from(query, map, &candidates))
+    }
+
+    fn match_gated(&self, query: &PreparedSet, map: &PreparedSet, gate: &FixGate) -> Result<Matches, MatchError> {
+        let candidates = self.candidates_gated(query, map, Some(gate));
         Ok(self.hypotheses_from(query, map, &candidates))
     }
 }

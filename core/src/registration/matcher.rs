@@ -2,6 +2,7 @@
 //! The learning-free [`super::GeometricMatcher`] implements it here; the
 //! ONNX-backed learned matcher implements it in its own crate.
 
+use super::gate::FixGate;
 use super::prepared::PreparedSet;
 
 /// One putative correspondence: query object `query` is map object `map`.
@@ -51,6 +52,30 @@ pub trait Matcher: Send + Sync {
     /// The matcher itself failed (e.g. a network's inference): the caller
     /// must see that as a failure, never as "no consistent matches".
     fn match_objects(&self, query: &PreparedSet, map: &PreparedSet) -> Result<Matches, MatchError>;
+
+    /// [`Matcher::match_objects`] restricted to correspondences `gate`
+    /// admits. This default filters the unrestricted answer (right, but it
+    /// does the full work); a matcher that can prune its candidates first
+    /// should.
+    ///
+    /// # Errors
+    /// As [`Matcher::match_objects`].
+    fn match_gated(&self, query: &PreparedSet, map: &PreparedSet, gate: &FixGate) -> Result<Matches, MatchError> {
+        let mut m = self.match_objects(query, map)?;
+        let admitted = |c: &Correspondence| gate_admits(gate, query, map, c);
+        for h in &mut m.hypotheses {
+            h.core.retain(admitted);
+            h.pool.retain(admitted);
+        }
+        m.hypotheses.retain(|h| h.core.len() >= 3);
+        Ok(m)
+    }
+}
+
+/// Whether `gate` admits correspondence `c` (its objects' σ as slack).
+pub fn gate_admits(gate: &FixGate, query: &PreparedSet, map: &PreparedSet, c: &Correspondence) -> bool {
+    let (q, m) = (c.query as usize, c.map as usize);
+    gate.admits(&query.points[q], &map.points[m], query.sigma_m[q] + map.sigma_m[m])
 }
 
 /// A matcher that failed to run.

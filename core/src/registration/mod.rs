@@ -9,6 +9,7 @@
 //! ```
 
 mod clique;
+mod gate;
 mod geometric;
 mod icp;
 mod kabsch;
@@ -20,10 +21,11 @@ mod significance;
 mod uncertainty;
 
 pub use clique::{max_clique, BitGraph, CliqueSearch};
+pub use gate::FixGate;
 pub use geometric::{GeometricMatcher, GeometricParams};
 pub use icp::{count_inliers, inliers_of, refine_icp, yaw_rad, IcpMode, IcpParams, IcpResult};
 pub use kabsch::{kabsch_level, kabsch_planar_weighted, kabsch_weighted, tilt_deg};
-pub use matcher::{Correspondence, Hypothesis, MatchError, Matcher, Matches};
+pub use matcher::{gate_admits, Correspondence, Hypothesis, MatchError, Matcher, Matches};
 pub use noise::{centroid_sigma_m, CentroidNoise};
 pub use prepared::{signature_similarity, PreparedSet, Signature};
 pub use ransac::{estimate_pose_ransac, RansacParams, RansacResult};
@@ -406,6 +408,22 @@ pub fn register(
     matcher: &dyn Matcher,
     params: &RegistrationParams,
 ) -> Result<Registration, MatchError> {
+    register_gated(query, map, matcher, params, None)
+}
+
+/// [`register`] with a fix as a prior (a landmark region): correspondences
+/// the fix rules out are never considered, and poses outside the fix's
+/// radius are not answers ([`FixGate`]).
+///
+/// # Errors
+/// As [`register`].
+pub fn register_gated(
+    query: &PreparedSet,
+    map: &PreparedSet,
+    matcher: &dyn Matcher,
+    params: &RegistrationParams,
+    gate: Option<&FixGate>,
+) -> Result<Registration, MatchError> {
     let start = Instant::now();
     if query.is_empty() || map.is_empty() {
         return Ok(Registration::refused(NotLocalised::EmptyInput, start));
@@ -415,7 +433,10 @@ pub fn register(
         return Ok(Registration::refused(NotLocalised::TooManyObjects { objects, limit: params.max_objects }, start));
     }
     let t_match = Instant::now();
-    let matches = matcher.match_objects(query, map)?;
+    let matches = match gate {
+        Some(g) => matcher.match_gated(query, map, g)?,
+        None => matcher.match_objects(query, map)?,
+    };
     let match_ms = ms_since(t_match);
 
     let t_est = Instant::now();
@@ -457,6 +478,9 @@ pub fn register(
         let Some(initial) = initial else { continue };
         let icp = refine_icp(query, map, &initial, &params.icp);
         if params.gravity_aligned && tilt_deg(&icp.pose) > params.max_tilt_deg {
+            continue;
+        }
+        if gate.is_some_and(|g| !g.holds(&icp.pose)) {
             continue;
         }
         let inliers = count_inliers(query, map, &icp.pose, params.inlier_base_m);

@@ -61,7 +61,7 @@ impl Service {
             return Err(ServiceError::NotFound(format!("tile {key}")));
         }
         let bytes = keyframes.iter().map(|k| encode_record(k).len() as u64).sum();
-        Ok(TileDetail { stats: TileStats { key, keyframes: keyframes.len() as u32, bytes }, keyframes })
+        Ok(TileDetail { stats: TileStats { key, keyframes: keyframes.len() as u32, landmarks: 0, bytes }, keyframes })
     }
 
     /// Deletes a tile; returns the keyframes removed.

@@ -21,6 +21,7 @@ use super::request::{Fix, LocalizeRequest};
 use super::tile_cache::{CachedKeyframe, CachedTile};
 use super::{ms, validate, Service};
 use crate::error::ServiceError;
+use crate::settings::MapKind;
 
 /// A keyframe selected for a query: its tile, the tile's decoded keyframes
 /// and its index there, and its distance to the best position guess.
@@ -37,12 +38,23 @@ impl Candidate {
     }
 }
 
+/// The frame a registration's pose is in: a keyframe's, or (a landmark
+/// map) the region around the fix; placed in a tile.
+pub(super) struct Reference {
+    /// The tile the answer is given in.
+    pub tile: TileKey,
+    /// The keyframe, in a keyframe map.
+    pub keyframe: Option<u64>,
+    /// The reference frame in the tile's frame.
+    pub t_tile_from_reference: Pose,
+}
+
 /// What the blocking part of a localisation works on.
-struct Query {
-    objects: ObjectSet,
-    fix: Fix,
-    prior: Option<super::prior::Prior>,
-    timestamp_ns: Option<i64>,
+pub(super) struct Query {
+    pub objects: ObjectSet,
+    pub fix: Fix,
+    pub prior: Option<super::prior::Prior>,
+    pub timestamp_ns: Option<i64>,
 }
 
 impl Service {
@@ -109,6 +121,9 @@ impl Service {
     }
 
     fn localize_blocking(&self, query: Query) -> Result<LocalizeAnswer, ServiceError> {
+        if self.map_kind == MapKind::Landmarks {
+            return self.localize_in_landmarks(&query);
+        }
         let t_lookup = Instant::now();
         let (candidates, radius_m, used_prior) = self.select_keyframes(&query)?;
         let mut answer = LocalizeAnswer {
@@ -125,7 +140,12 @@ impl Service {
         let (registration, best, tried) = self.register_best(&query.objects, &candidates)?;
         answer.times.register_ms = ms(t_register);
         answer.keyframes_tried = tried;
-        self.answer(&mut answer, &registration, best, query.fix.heading_deg);
+        let reference = Reference {
+            tile: best.tile,
+            keyframe: Some(best.keyframe().stored.id),
+            t_tile_from_reference: best.keyframe().stored.t_tile_from_keyframe,
+        };
+        self.answer(&mut answer, &registration, &reference, query.fix.heading_deg);
         Ok(answer)
     }
 
@@ -203,21 +223,26 @@ impl Service {
     }
 
     /// Fills `answer` from the chosen registration: the pose in the
-    /// keyframe's and the tile's frames, WGS84, heading and covariance — or
+    /// reference's and the tile's frames, WGS84, heading and covariance — or
     /// the reason it did not localise (a fix heading it contradicts included).
-    fn answer(&self, answer: &mut LocalizeAnswer, reg: &Registration, best: &Candidate, fix_heading: Option<f64>) {
-        let kf = best.keyframe();
+    pub(super) fn answer(
+        &self,
+        answer: &mut LocalizeAnswer,
+        reg: &Registration,
+        reference: &Reference,
+        fix_heading: Option<f64>,
+    ) {
         answer.inliers = reg.inliers as u32;
         answer.rmse_m = reg.rmse_m;
         answer.confidence = reg.confidence;
-        answer.keyframe = Some(kf.stored.id);
-        answer.tile = Some(best.tile);
+        answer.keyframe = reference.keyframe;
+        answer.tile = Some(reference.tile);
         let (Some(t_kf_from_vehicle), None) = (reg.t_map_from_query, &reg.not_localised) else {
             answer.reason = Some(reg.not_localised.as_ref().map_or("no pose".to_string(), |r| r.to_string()));
             answer.reason_code = Some(reg.not_localised.as_ref().map_or(ReasonCode::Other, reason_code));
             return;
         };
-        let t_tile_from_vehicle = kf.stored.t_tile_from_keyframe * t_kf_from_vehicle;
+        let t_tile_from_vehicle = reference.t_tile_from_reference * t_kf_from_vehicle;
         let heading = heading_deg(&t_tile_from_vehicle);
         if let Some(h) = fix_heading {
             let off = angle_between_deg(h, heading);
@@ -231,14 +256,14 @@ impl Service {
             }
         }
         let p = t_tile_from_vehicle.translation.vector;
-        let (lat, lon) = best.tile.enu().to_geodetic(p.x, p.y);
+        let (lat, lon) = reference.tile.enu().to_geodetic(p.x, p.y);
         answer.localised = true;
         answer.t_keyframe_from_vehicle = Some(t_kf_from_vehicle);
         answer.t_tile_from_vehicle = Some(t_tile_from_vehicle);
         answer.lat = lat;
         answer.lon = lon;
         answer.heading_deg = heading;
-        answer.covariance = reg.covariance.map(|c| rotate_covariance(&c, &kf.stored.t_tile_from_keyframe.rotation));
+        answer.covariance = reg.covariance.map(|c| rotate_covariance(&c, &reference.t_tile_from_reference.rotation));
     }
 
     /// A tile's decoded keyframes, from the cache or the store.

@@ -16,6 +16,8 @@ mod admin;
 pub mod answer;
 pub mod audit;
 pub mod auth;
+mod fuse;
+mod landmarks;
 mod localize;
 pub mod observe;
 pub mod prior;
@@ -39,7 +41,7 @@ pub use prior::Prior;
 pub use request::{Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload};
 
 use crate::error::{ServiceError, StartupError};
-use crate::settings::{MatcherKind, Settings};
+use crate::settings::{MapKind, MatcherKind, Settings};
 use crate::store::MapStore;
 use audit::AuditLog;
 use auth::Auth;
@@ -53,6 +55,8 @@ const FINGERPRINT_KEY: &str = "extraction_fingerprint";
 const LABEL_SET_KEY: &str = "label_set_version";
 /// Meta key of the map version: a counter of writes that changed the map (u64, little-endian).
 const MAP_VERSION_KEY: &str = "map_version";
+/// Meta key of the map's kind ([`MapKind::as_str`]).
+const MAP_KIND_KEY: &str = "map_kind";
 
 /// The service every transport calls.
 pub struct Service {
@@ -63,11 +67,43 @@ pub struct Service {
     auth: Auth,
     rate: RateLimiter,
     cache: TileCache,
+    landmarks: TileCache<objloc_core::landmark::Landmark>,
+    map_kind: MapKind,
+    // Fusions read, merge and write their tiles: one at a time (a std Mutex,
+    // held on the blocking pool only).
+    fusion: std::sync::Mutex<()>,
     audit: AuditLog,
     in_flight: Arc<Semaphore>,
     // The map version; writes bump it under the lock (a std Mutex: held for
     // one meta write, never across an await).
     map_version: std::sync::Mutex<u64>,
+}
+
+/// The store's kind; an empty store without one takes `wanted` (keyframes
+/// by default) and records it. A store from before kinds is a keyframe map.
+fn resolve_map_kind(store: &dyn MapStore, wanted: Option<MapKind>) -> Result<MapKind, StartupError> {
+    let failed = |e: crate::store::StoreError| StartupError::Settings(format!("reading the map kind: {e}"));
+    let stored = store.meta(MAP_KIND_KEY).map_err(failed)?;
+    let kind = match stored {
+        Some(v) => {
+            let text = String::from_utf8_lossy(&v).into_owned();
+            MapKind::parse(&text).ok_or_else(|| StartupError::Settings(format!("the store names map kind {text:?}")))?
+        }
+        None if store.tiles().map_err(failed)?.is_empty() => {
+            let kind = wanted.unwrap_or_default();
+            store.set_meta(MAP_KIND_KEY, kind.as_str().as_bytes()).map_err(failed)?;
+            kind
+        }
+        None => MapKind::Keyframes,
+    };
+    match wanted {
+        Some(w) if w != kind => Err(StartupError::Settings(format!(
+            "the store at this --data is a {} map; it cannot serve as a {} map (use another --data)",
+            kind.as_str(),
+            w.as_str()
+        ))),
+        _ => Ok(kind),
+    }
 }
 
 /// The matcher `kind` names; the learned ones load the model into ONNX
@@ -100,8 +136,12 @@ impl Service {
             .map_err(|e| StartupError::Settings(format!("reading the map version: {e}")))?
             .and_then(|v| v.try_into().ok())
             .map_or(0, u64::from_le_bytes);
+        let map_kind = resolve_map_kind(store.as_ref(), settings.map_kind)?;
         Ok(Service {
             map_version: std::sync::Mutex::new(version),
+            landmarks: TileCache::new(settings.cache_keyframes as u64 * 50),
+            map_kind,
+            fusion: std::sync::Mutex::new(()),
             store,
             params,
             matcher,
@@ -117,6 +157,11 @@ impl Service {
             in_flight: Arc::new(Semaphore::new(settings.max_in_flight)),
             settings,
         })
+    }
+
+    /// What the map holds.
+    pub fn map_kind(&self) -> MapKind {
+        self.map_kind
     }
 
     /// The settings.

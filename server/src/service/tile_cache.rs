@@ -22,21 +22,22 @@ pub struct CachedKeyframe {
 /// A tile's decoded keyframes.
 pub type CachedTile = Arc<Vec<CachedKeyframe>>;
 
-/// The cache.
-pub struct TileCache {
-    tiles: moka::sync::Cache<TileKey, CachedTile>,
+/// The cache of one kind of tile content (`T`: a decoded keyframe, or a
+/// landmark in a landmark map).
+pub struct TileCache<T: Send + Sync + 'static = CachedKeyframe> {
+    tiles: moka::sync::Cache<TileKey, Arc<Vec<T>>>,
 }
 
-/// An entry's weight: its keyframes, plus one so that an empty tile (a miss
+/// An entry's weight: its items, plus one so that an empty tile (a miss
 /// remembered) is not free.
-fn weight(tile: &CachedTile) -> u32 {
+fn weight<T>(tile: &Arc<Vec<T>>) -> u32 {
     u32::try_from(tile.len()).unwrap_or(u32::MAX).saturating_add(1)
 }
 
-impl TileCache {
-    /// A cache holding about `max_keyframes` decoded keyframes.
-    pub fn new(max_keyframes: u64) -> TileCache {
-        TileCache { tiles: moka::sync::Cache::builder().max_capacity(max_keyframes).weigher(|_, t| weight(t)).build() }
+impl<T: Send + Sync + 'static> TileCache<T> {
+    /// A cache holding about `max_items` decoded items.
+    pub fn new(max_items: u64) -> TileCache<T> {
+        TileCache { tiles: moka::sync::Cache::builder().max_capacity(max_items).weigher(|_, t| weight(t)).build() }
     }
 
     /// The tile `key`, from memory or from `load` (run once however many
@@ -47,8 +48,8 @@ impl TileCache {
     pub fn get_or_load(
         &self,
         key: TileKey,
-        load: impl FnOnce() -> Result<Vec<CachedKeyframe>, ServiceError>,
-    ) -> Result<CachedTile, ServiceError> {
+        load: impl FnOnce() -> Result<Vec<T>, ServiceError>,
+    ) -> Result<Arc<Vec<T>>, ServiceError> {
         if let Some(t) = self.tiles.get(&key) {
             metrics::counter!("objloc_cache_hits_total").increment(1);
             return Ok(t);

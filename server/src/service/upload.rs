@@ -1,5 +1,6 @@
 //! Upload: keyframes checked (all of them, before anything is written),
-//! re-encoded with the compact codec, written in one durable batch,
+//! re-encoded with the compact codec, written in one durable batch (a
+//! keyframe map) or fused into the landmarks (a landmark map, `fuse.rs`),
 //! their tiles' cache entries dropped, the write audited.
 
 use std::sync::Arc;
@@ -14,6 +15,7 @@ use super::auth::{Actor, Caller};
 use super::request::KeyframeRequest;
 use super::{blocking, validate, Service, FINGERPRINT_KEY, LABEL_SET_KEY};
 use crate::error::ServiceError;
+use crate::settings::MapKind;
 use crate::store::StoredKeyframe;
 
 /// Largest |quaternion norm − 1| accepted: a rotation, rounded, not a scale.
@@ -52,9 +54,10 @@ impl Service {
         let limits = self.set_limits()?;
         let records =
             keyframes.iter().enumerate().map(|(i, k)| record(i, k, &limits)).collect::<Result<Vec<_>, _>>()?;
+        let this = Arc::clone(self);
         let store = Arc::clone(&self.store);
         let tiles: Vec<TileKey> = records.iter().map(|r| r.0).collect();
-        let outcome = blocking("upload", move || {
+        let (outcome, fusion) = blocking("upload", move || {
             if !records.is_empty() {
                 if store.meta(LABEL_SET_KEY)?.is_none() {
                     store.set_meta(LABEL_SET_KEY, &LABEL_SET_VERSION.to_le_bytes())?;
@@ -65,9 +68,20 @@ impl Service {
                     }
                 }
             }
-            Ok(store.put(&records)?)
+            match this.map_kind {
+                MapKind::Keyframes => Ok((store.put(&records)?, None)),
+                MapKind::Landmarks => {
+                    let (outcome, report, _) = this.fuse_blocking(records)?;
+                    Ok((outcome, Some(report)))
+                }
+            }
         })
         .await?;
+        if let Some(r) = &fusion {
+            tracing::info!(?r, "fused an upload into the landmark map");
+            metrics::counter!("objloc_landmarks_added_total").increment(r.added as u64);
+            metrics::counter!("objloc_landmarks_removed_total").increment(r.removed as u64);
+        }
         for t in tiles {
             self.cache.invalidate(t);
         }
@@ -78,7 +92,7 @@ impl Service {
         self.audit.record(
             actor,
             "upload",
-            serde_json::json!({"keyframes": keyframes.len(), "stored": outcome.stored, "unchanged": outcome.unchanged}),
+            serde_json::json!({"keyframes": keyframes.len(), "stored": outcome.stored, "unchanged": outcome.unchanged, "fusion": fusion}),
         );
         Ok(UploadOutcome {
             stored: outcome.stored,

@@ -1,0 +1,407 @@
+//! `objloc eval-map`: build a map from some frames of a dataset folder and
+//! localise other frames against it with a simulated GPS fix, through the
+//! server's own code: an in-process [`Service`] on a sled store in a
+//! temporary folder, the map uploaded as an operator would (a landmark map
+//! fuses it on the server), each query sent to `Service::localize`.
+//!
+//! The dataset's world frame (`poses.csv`) is taken as east/north/up of a
+//! fixed origin ([`WORLD_ORIGIN`]); answers come back in WGS84 and tile
+//! frames and are moved into it to be scored.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::{Point3, Translation3, UnitQuaternion};
+use objloc_core::degrade::gaussian;
+use objloc_core::geo::Enu;
+use objloc_core::io::{read_poses_csv, Dataset};
+use objloc_core::metrics::{median, percentile, pose_error, recall, PoseError, THRESHOLDS};
+use objloc_core::{ObjectSet, Pose};
+use objloc_server::service::{
+    Actor, Caller, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service,
+};
+use objloc_server::settings::{MapKind, Settings};
+use objloc_server::store::{MapStore, SledStore};
+use rand::SeedableRng;
+use serde_json::json;
+
+/// WGS84 of the dataset world frame's origin (any point works: the frame is
+/// a local tangent plane; this one is in Karlsruhe, where KITTI drove).
+pub const WORLD_ORIGIN: (f64, f64) = (49.011, 8.4237);
+/// A query within this of a map frame's position is on the map, metres…
+const ON_MAP_M: f64 = 5.0;
+/// …and off it beyond this from all of them.
+const OFF_MAP_M: f64 = 30.0;
+
+/// Arguments of `objloc eval-map`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Dataset folder with frames/ and poses.csv.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Frames that make the map: A-B[,C-D…], inclusive.
+    #[arg(long)]
+    map_frames: String,
+    /// Frames to localise: A-B[,C-D…], inclusive.
+    #[arg(long)]
+    query_frames: String,
+    /// Map kind.
+    #[arg(long, value_enum, default_value = "landmarks")]
+    map: MapKindArg,
+    /// Keyframe map: one keyframe per this much travel, metres.
+    #[arg(long, default_value_t = 2.0)]
+    keyframe_spacing_m: f64,
+    /// σ of the simulated fix, per axis, metres (also the fix's stated accuracy).
+    #[arg(long, default_value_t = 3.0)]
+    gps_sigma_m: f64,
+    /// Seed of the fix noise (each frame's noise derives from seed and frame).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Localise at most this many query frames (the first ones).
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Queries in flight at once (ms per query is one query's own time).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Server settings (TOML, keys of the server's Settings) to evaluate with.
+    #[arg(long)]
+    settings: Option<PathBuf>,
+    /// Plot of the map, the queries and the answers.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// JSON report.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// `--map`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum MapKindArg {
+    Landmarks,
+    Keyframes,
+}
+
+/// Parses `A-B[,C-D…]` (or single frames `A`) into inclusive ranges.
+///
+/// # Errors
+/// A range that is not two numbers with A ≤ B.
+pub fn parse_ranges(text: &str) -> Result<Vec<(u32, u32)>> {
+    text.split(',')
+        .map(|part| {
+            let part = part.trim();
+            let (a, b) = part.split_once('-').unwrap_or((part, part));
+            let (a, b): (u32, u32) = (
+                a.trim().parse().with_context(|| format!("frame range {part:?}: {a:?} is not a frame number"))?,
+                b.trim().parse().with_context(|| format!("frame range {part:?}: {b:?} is not a frame number"))?,
+            );
+            if a > b {
+                bail!("frame range {part:?}: {a} > {b}");
+            }
+            Ok((a, b))
+        })
+        .collect()
+}
+
+fn in_ranges(ranges: &[(u32, u32)], f: u32) -> bool {
+    ranges.iter().any(|&(a, b)| (a..=b).contains(&f))
+}
+
+/// One scored query.
+struct Outcome {
+    truth_xy: (f64, f64),
+    place: Place,
+    error: Option<PoseError>,
+    estimate_xy: Option<(f64, f64)>,
+    ms: f64,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Place {
+    OnMap,
+    OffMap,
+    Between,
+}
+
+/// Runs `objloc eval-map`.
+pub fn run(args: Args) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    rt.block_on(run_async(args))
+}
+
+async fn run_async(args: Args) -> Result<()> {
+    let map_ranges = parse_ranges(&args.map_frames)?;
+    let query_ranges = parse_ranges(&args.query_frames)?;
+    let poses_path = args.dataset.join("poses.csv");
+    if !poses_path.exists() {
+        bail!("{}: eval-map needs the dataset's poses.csv (DESIGN.md)", poses_path.display());
+    }
+    let poses = read_poses_csv(&poses_path)?;
+    let frames = Dataset::read_all_frames(&args.dataset)?;
+    let posed = |ranges: &[(u32, u32)]| -> Vec<(u32, Pose, &ObjectSet)> {
+        frames
+            .iter()
+            .filter(|(f, _)| in_ranges(ranges, **f))
+            .filter_map(|(f, set)| poses.get(f).map(|p| (*f, *p, set)))
+            .collect()
+    };
+    let map_frames = posed(&map_ranges);
+    let mut query_frames = posed(&query_ranges);
+    if let Some(n) = args.limit {
+        query_frames.truncate(n);
+    }
+    if map_frames.is_empty() || query_frames.is_empty() {
+        bail!("no map or no query frames with a pose in {}", args.dataset.display());
+    }
+    let map_km = trajectory_km(&map_frames.iter().map(|(_, p, _)| *p).collect::<Vec<_>>());
+    let world = Enu { lat0: WORLD_ORIGIN.0, lon0: WORLD_ORIGIN.1 };
+
+    let tmp = tempfile::tempdir()?;
+    let mut settings = match &args.settings {
+        Some(p) => Settings::from_toml_file(p).map_err(anyhow::Error::msg)?,
+        None => Settings::default(),
+    };
+    let kind = match args.map {
+        MapKindArg::Landmarks => MapKind::Landmarks,
+        MapKindArg::Keyframes => MapKind::Keyframes,
+    };
+    settings.data_dir = tmp.path().to_owned();
+    settings.map_kind = Some(kind);
+    settings.deadline_ms = settings.deadline_ms.max(60_000);
+    let store = Arc::new(SledStore::open(tmp.path())?);
+    let service = Arc::new(Service::new(store.clone(), settings.clone()).map_err(|e| anyhow::anyhow!("{e}"))?);
+
+    // The map, uploaded as an operator would: a keyframe every S m, or every
+    // frame for fusion (one upload = one pass of the drive).
+    let mut keyframes = Vec::new();
+    let mut last: Option<Point3<f64>> = None;
+    for (f, pose, set) in &map_frames {
+        let at = Point3::from(pose.translation.vector);
+        let keep = kind == MapKind::Landmarks || last.is_none_or(|l| (at - l).norm() >= args.keyframe_spacing_m);
+        if keep {
+            keyframes.push(keyframe(*f, pose, set, &world));
+            last = Some(at);
+        }
+    }
+    let uploaded = keyframes.len();
+    let t_build = std::time::Instant::now();
+    for chunk in keyframes.chunks(settings.max_keyframes_per_upload) {
+        service.upload_as(&Actor::system("eval-map"), chunk.to_vec()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    let build_s = t_build.elapsed().as_secs_f64();
+    let bytes = store.map_bytes()?;
+    let tiles = store.tiles()?;
+    let map_objects: u64 = match kind {
+        MapKind::Landmarks => tiles.iter().map(|t| u64::from(t.landmarks)).sum(),
+        MapKind::Keyframes => keyframes.iter().map(|k| objects_of(k) as u64).sum(),
+    };
+    let map_bytes = bytes.keyframes + bytes.landmarks;
+    let by_class = landmarks_by_class(store.as_ref(), &tiles)?;
+    eprintln!(
+        "map: {} from {} frames ({:.2} km): {} {}, {} B ({:.0} B/km){} in {:.1} s",
+        kind.as_str(),
+        map_frames.len(),
+        map_km,
+        map_objects,
+        if kind == MapKind::Landmarks { "landmarks" } else { "keyframe objects" },
+        map_bytes,
+        map_bytes as f64 / map_km,
+        if kind == MapKind::Landmarks {
+            format!(" + {} B fusion bookkeeping", bytes.bookkeeping)
+        } else {
+            String::new()
+        },
+        build_s
+    );
+
+    let map_xy: Vec<(f64, f64)> =
+        map_frames.iter().map(|(_, p, _)| (p.translation.vector.x, p.translation.vector.y)).collect();
+    let bar = ProgressBar::new(query_frames.len() as u64);
+    bar.set_style(ProgressStyle::with_template("localise [{bar:40}] {pos}/{len} queries {eta}").expect("static"));
+    let jobs = query_frames.iter().map(|(f, truth, set)| {
+        let service = Arc::clone(&service);
+        let (frame, truth, set) = (*f, *truth, (*set).clone());
+        let map_xy = &map_xy;
+        let bar = &bar;
+        let sigma = args.gps_sigma_m;
+        let seed = args.seed;
+        async move {
+            let t = truth.translation.vector;
+            let d = map_xy.iter().map(|&(x, y)| (x - t.x).hypot(y - t.y)).fold(f64::INFINITY, f64::min);
+            let place = if d <= ON_MAP_M {
+                Place::OnMap
+            } else if d > OFF_MAP_M {
+                Place::OffMap
+            } else {
+                Place::Between
+            };
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            rng.set_stream(u64::from(frame));
+            let (fe, fn_) = (t.x + sigma * gaussian(&mut rng), t.y + sigma * gaussian(&mut rng));
+            let (lat, lon) = world.to_geodetic(fe, fn_);
+            let request = LocalizeRequest {
+                objects: json_objects(&set),
+                fix: Some(Fix { lat, lon, accuracy_m: Some(sigma), heading_deg: None }),
+                request_id: format!("eval-map-{frame}"),
+                timestamp_ns: None,
+                extraction_fingerprint: None,
+                prior: None,
+            };
+            let a = service.localize(&Caller::default(), request).await;
+            bar.inc(1);
+            let a = a.map_err(|e| anyhow::anyhow!("frame {frame}: {e}"))?;
+            let estimate = a.t_tile_from_vehicle.zip(a.tile).filter(|_| a.localised).map(|(t_tile, tile)| {
+                let p = t_tile.translation.vector;
+                let (lat, lon) = tile.enu().to_geodetic(p.x, p.y);
+                let (e, n) = world.to_enu(lat, lon);
+                Pose::from_parts(Translation3::new(e, n, p.z), t_tile.rotation)
+            });
+            Ok::<_, anyhow::Error>(Outcome {
+                truth_xy: (t.x, t.y),
+                place,
+                error: estimate.map(|e| pose_error(&e, &truth)),
+                estimate_xy: estimate.map(|e| (e.translation.vector.x, e.translation.vector.y)),
+                ms: a.times.total_ms,
+            })
+        }
+    });
+    let outcomes: Vec<Outcome> = futures::StreamExt::collect::<Vec<_>>(futures::StreamExt::buffered(
+        futures::stream::iter(jobs),
+        args.threads.max(1),
+    ))
+    .await
+    .into_iter()
+    .collect::<Result<_>>()?;
+    bar.finish_and_clear();
+
+    let on: Vec<&Outcome> = outcomes.iter().filter(|o| o.place == Place::OnMap).collect();
+    let off: Vec<&Outcome> = outcomes.iter().filter(|o| o.place == Place::OffMap).collect();
+    let on_errors: Vec<PoseError> = on.iter().filter_map(|o| o.error).collect();
+    let wrong = on_errors.iter().filter(|e| e.is_wrong_planar()).count();
+    let off_localised = off.iter().filter(|o| o.error.is_some()).count();
+    let off_wrong = off.iter().filter_map(|o| o.error).filter(|e| e.is_wrong_planar()).count();
+    let rr = |planar: bool| -> serde_json::Value {
+        let r = recall(&on_errors, on.len(), planar);
+        serde_json::Value::Object(THRESHOLDS.iter().zip(r).map(|((_, _, k), v)| (k.to_string(), json!(v))).collect())
+    };
+    let ms: Vec<f64> = outcomes.iter().map(|o| o.ms).collect();
+    let rte: Vec<f64> = on_errors.iter().map(|e| e.rte_planar_m).collect();
+    let dataset = args
+        .dataset
+        .file_name()
+        .map_or_else(|| args.dataset.display().to_string(), |n| n.to_string_lossy().into_owned());
+    let report = json!({
+        "dataset": dataset,
+        "map": kind.as_str(),
+        "map_frames": map_frames.len(),
+        "map_keyframes_uploaded": uploaded,
+        "keyframe_spacing_m": (kind == MapKind::Keyframes).then_some(args.keyframe_spacing_m),
+        "queries": outcomes.len(),
+        "on_map": on.len(),
+        "off_map": off.len(),
+        "localised": on_errors.len(),
+        "wrong_confident": wrong,
+        "off_map_localised": off_localised,
+        "off_map_wrong": off_wrong,
+        "rr": {"3d": rr(false), "planar": rr(true)},
+        "map_objects": map_objects,
+        "landmarks_by_class": by_class,
+        "map_bytes": map_bytes,
+        "fusion_bytes": bytes.bookkeeping,
+        "map_km": map_km,
+        "map_bytes_per_km": map_bytes as f64 / map_km,
+        "map_build_s": build_s,
+        "ms_per_query_median": median(&ms),
+        "ms_per_query_p99": percentile(&ms, 99.0),
+        "rte_planar_m_median": if rte.is_empty() { serde_json::Value::Null } else { json!(median(&rte)) },
+        "gps_sigma_m": args.gps_sigma_m,
+        "seed": args.seed,
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    if let Some(p) = &args.json {
+        std::fs::write(p, serde_json::to_string_pretty(&report)? + "\n").with_context(|| p.display().to_string())?;
+    }
+    if let Some(p) = &args.plot {
+        let truth: Vec<(f64, f64)> =
+            outcomes.iter().filter(|o| o.place != Place::Between).map(|o| o.truth_xy).collect();
+        let est: Vec<(f64, f64)> = outcomes.iter().filter_map(|o| o.estimate_xy).collect();
+        let caption = format!("objloc eval-map: {} map of {dataset} and its queries", kind.as_str());
+        crate::plot::demo_map(p, &caption, &map_xy, &truth, &est)?;
+    }
+    Ok(())
+}
+
+/// Served landmarks per class and their median spread (m), from the store's
+/// bookkeeping: `{"pole": {"landmarks": 40, "spread_m_median": 0.05}, …}`.
+fn landmarks_by_class(store: &dyn MapStore, tiles: &[objloc_server::store::TileStats]) -> Result<serde_json::Value> {
+    let mut spreads: std::collections::BTreeMap<&'static str, Vec<f64>> = Default::default();
+    for t in tiles {
+        if let Some(book) = store.landmark_record(t.key, true)? {
+            for l in objloc_core::landmark::decode_tile(&book, true)?.into_iter().filter(|l| l.served()) {
+                spreads.entry(l.class.name()).or_default().push(l.spread_m);
+            }
+        }
+    }
+    Ok(serde_json::Value::Object(
+        spreads
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), json!({"landmarks": v.len(), "spread_m_median": median(&v)})))
+            .collect(),
+    ))
+}
+
+/// Length of a trajectory, km.
+fn trajectory_km(poses: &[Pose]) -> f64 {
+    poses.windows(2).map(|w| (w[1].translation.vector - w[0].translation.vector).norm()).sum::<f64>() / 1000.0
+}
+
+fn json_objects(set: &ObjectSet) -> ObjectsPayload {
+    ObjectsPayload::Json(
+        set.objects
+            .iter()
+            .map(|o| JsonObject {
+                x: f64::from(o.position_m[0]),
+                y: f64::from(o.position_m[1]),
+                z: f64::from(o.position_m[2]),
+                class: o.class.id(),
+            })
+            .collect(),
+    )
+}
+
+fn objects_of(k: &KeyframeRequest) -> usize {
+    match &k.objects {
+        ObjectsPayload::Json(v) => v.len(),
+        ObjectsPayload::Encoded(_) => 0,
+    }
+}
+
+/// A map frame as an upload keyframe: its world pose as WGS84 + ENU rotation.
+fn keyframe(frame: u32, t_world_from_lidar: &Pose, set: &ObjectSet, world: &Enu) -> KeyframeRequest {
+    let t = t_world_from_lidar.translation.vector;
+    let (lat, lon) = world.to_geodetic(t.x, t.y);
+    let q: UnitQuaternion<f64> = t_world_from_lidar.rotation;
+    KeyframeRequest {
+        id: u64::from(frame),
+        objects: json_objects(set),
+        lat,
+        lon,
+        height_m: t.z,
+        q_wxyz: [q.w, q.i, q.j, q.k],
+        extraction_fingerprint: None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_parse_and_bad_ones_are_named() {
+        assert_eq!(parse_ranges("628-1424,3578-4396").unwrap(), vec![(628, 1424), (3578, 4396)]);
+        assert_eq!(parse_ranges("7").unwrap(), vec![(7, 7)]);
+        assert!(parse_ranges("9-3").unwrap_err().to_string().contains("9 > 3"));
+        assert!(parse_ranges("a-3").is_err());
+    }
+}

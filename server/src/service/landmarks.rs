@@ -1,0 +1,116 @@
+//! Localisation in a landmark map: `region → register_gated → answer`.
+//!
+//! The fix (fused with a stream's fresh prior, each weighted by 1/σ²) names
+//! a region: the served landmarks within the gate (`fix_gate_sigmas` × σ)
+//! plus the query's extent, read from every tile the circle touches and
+//! moved into the ENU frame at the fix. The query registers against that
+//! region once, with the fix as a prior (`FixGate`): a correspondence must
+//! agree with the fix, and so must the pose.
+
+use std::time::Instant;
+
+use nalgebra::{Point3, Translation3, UnitQuaternion};
+use objloc_core::codec::answer::ReasonCode;
+use objloc_core::geo::{Enu, TileKey};
+use objloc_core::landmark::{decode_tile, Landmark};
+use objloc_core::registration::{register_gated, FixGate, PreparedSet};
+use objloc_core::{Object, ObjectSet, Pose};
+
+use super::answer::{LocalizeAnswer, Times};
+use super::fuse::moved;
+use super::localize::{Query, Reference};
+use super::{ms, Service};
+use crate::error::ServiceError;
+use crate::store::StoreError;
+
+impl Service {
+    /// Localises `query` against the landmarks around its fix.
+    ///
+    /// # Errors
+    /// Store failure, a corrupt record, a matcher failure.
+    pub(super) fn localize_in_landmarks(&self, query: &Query) -> Result<LocalizeAnswer, ServiceError> {
+        let t_lookup = Instant::now();
+        let (lat, lon, sigma_m, used_prior) = self.position_estimate(query);
+        let gate_m = self.settings.fix_gate_sigmas * sigma_m;
+        let range_m = self.settings.landmark_range_m;
+        let objects: Vec<Object> = query
+            .objects
+            .objects
+            .iter()
+            .copied()
+            .filter(|o| f64::from(o.position_m[0]).hypot(f64::from(o.position_m[1])) <= range_m)
+            .collect();
+        let extent_m =
+            objects.iter().map(|o| f64::from(o.position_m[0]).hypot(f64::from(o.position_m[1]))).fold(0.0, f64::max);
+        let radius_m = gate_m + extent_m + self.settings.fusion.max_radius_m;
+        let here = Enu { lat0: lat, lon0: lon };
+        let mut region = Vec::new();
+        for tile in TileKey::within(lat, lon, radius_m) {
+            for l in self.served_landmarks(tile)?.iter() {
+                let p = moved(&l.position, &tile.enu(), &here);
+                if p.x.hypot(p.y) <= radius_m {
+                    region.push(Object { position_m: [p.x as f32, p.y as f32, p.z as f32], class: l.class });
+                }
+            }
+        }
+        let mut answer = LocalizeAnswer {
+            times: Times { lookup_ms: ms(t_lookup), ..Times::default() },
+            used_prior,
+            ..LocalizeAnswer::default()
+        };
+        if region.is_empty() {
+            answer.reason = Some(format!("no map landmark within {radius_m:.0} m of the fix"));
+            answer.reason_code = Some(ReasonCode::NoMapHere);
+            return Ok(answer);
+        }
+        let t_register = Instant::now();
+        let noise = &self.params.centroid_noise;
+        let map = PreparedSet::with_noise(&ObjectSet::new(region), noise);
+        let vehicle = PreparedSet::with_noise(&ObjectSet::new(objects), noise);
+        let gate = FixGate { x: 0.0, y: 0.0, radius_m: gate_m };
+        let reg = register_gated(&vehicle, &map, self.matcher.as_ref(), &self.params, Some(&gate))
+            .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        answer.times.register_ms = ms(t_register);
+        answer.keyframes_tried = 1;
+        // The answer's tile: the one under the pose (else under the fix).
+        let at = reg.t_map_from_query.map_or((lat, lon), |p| {
+            let t = p.translation.vector;
+            here.to_geodetic(t.x, t.y)
+        });
+        let tile = TileKey::of(at.0, at.1);
+        let origin = moved(&Point3::origin(), &here, &tile.enu());
+        let reference = Reference {
+            tile,
+            keyframe: None,
+            t_tile_from_reference: Pose::from_parts(Translation3::from(origin.coords), UnitQuaternion::identity()),
+        };
+        self.answer(&mut answer, &reg, &reference, query.fix.heading_deg);
+        Ok(answer)
+    }
+
+    /// The best guess of the vehicle's position and its σ: the fix, fused
+    /// with a stream's fresh prior when there is one. Returns (lat, lon, σ
+    /// m, whether a prior was used).
+    fn position_estimate(&self, query: &Query) -> (f64, f64, f64, bool) {
+        let fix = query.fix;
+        let s_fix = fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m);
+        let Some(p) = query.prior.and_then(|p| p.predict(query.timestamp_ns)) else {
+            return (fix.lat, fix.lon, s_fix, false);
+        };
+        let w = s_fix.powi(2) / (s_fix.powi(2) + p.sigma_m.powi(2)); // weight of the prediction
+        let here = Enu { lat0: fix.lat, lon0: fix.lon };
+        let (e, n) = here.to_enu(p.lat, p.lon);
+        let (lat, lon) = here.to_geodetic(w * e, w * n);
+        let sigma = (1.0 / (1.0 / s_fix.powi(2) + 1.0 / p.sigma_m.powi(2))).sqrt();
+        (lat, lon, sigma, true)
+    }
+
+    /// A tile's served landmarks (tile frame), from the cache or the store.
+    fn served_landmarks(&self, tile: TileKey) -> Result<std::sync::Arc<Vec<Landmark>>, ServiceError> {
+        self.landmarks.get_or_load(tile, || match self.store.landmark_record(tile, false)? {
+            None => Ok(Vec::new()),
+            Some(bytes) => decode_tile(&bytes, false)
+                .map_err(|e| ServiceError::Store(StoreError::Corrupt { key: tile.to_string(), detail: e.to_string() })),
+        })
+    }
+}
