@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # objloc's main job: the whole system on loopback with real data.
 #   1. `objloc demo`: the server in-process on its embedded sled store, the
-#      bundled real KITTI 00 map uploaded over gRPC, 78 real second-drive
+#      bundled real KITTI 00 keyframes uploaded over gRPC and fused into a
+#      landmark map on the server (bytes per km reported), 78 real second-drive
 #      queries localised over gRPC (GPS fix = truth + 3 m noise, no heading),
 #      each scored against the refined ground truth; map/estimate plot.
 #   2. the bandwidth table (wire13 vs compact vs a raw scan),
 #   3. registration recall on the bundled kitti07 / kitti00 pairs, with CDF plots,
 #   4. the learned matcher (ONNX Runtime) beside the geometric one on the
-#      fixtures' share of the test split (places the network never saw).
+#      fixtures' share of the test split (places the network never saw),
+#   5. `eval-map`: a landmark map and a keyframe map of the first drive,
+#      second-drive queries anywhere on it (and off it).
 # Outputs (JSON, PNG) go to ./out/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,5 +41,11 @@ for set in "kitti07 pairs_test.csv" "kitti00 pairs_far_test.csv"; do
     $bin eval --dataset $fx/objects/$ds --pairs "$pairs" --matcher "$matcher" --estimator "$estimator" --threads 2 \
       --json "out/eval_${ds}_${pairs%.csv}_${matcher}.json"
   done
+done
+for m in "landmarks" "keyframes --keyframe-spacing-m 2"; do
+  echo; echo "## Map localisation: kitti00 first drive as a $m map, second-drive queries (GPS σ 3 m, no heading)"
+  # shellcheck disable=SC2086
+  $bin eval-map --dataset $fx/objects/kitti00 --map-frames 628-1424 --query-frames 3578-4396 --map $m \
+    --json "out/eval_map_${m%% *}.json" --plot "out/eval_map_${m%% *}.png"
 done
 echo; echo "results in out/ (JSON + PNG)"

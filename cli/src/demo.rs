@@ -10,11 +10,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::Translation3;
 use objloc_client::{keyframe_message, ObjlocClient};
 use objloc_core::degrade::gaussian;
-use objloc_core::geo::Enu;
+use objloc_core::geo::{Enu, TileKey};
 use objloc_core::io::pose_from_row_major;
 use objloc_core::metrics::{median, percentile, pose_error, PoseError};
+use objloc_core::Pose;
 use objloc_demo::{Demo, DEMO_ORIGIN};
 use objloc_proto::v1 as pb;
 use objloc_server::service::Service;
@@ -37,6 +39,10 @@ pub struct Args {
     /// Codec of the query sets.
     #[arg(long, value_enum, default_value = "compact")]
     codec: crate::localize::CodecArg,
+    /// The map the server keeps: `landmarks` (the uploaded keyframes fused
+    /// on the server) or `keyframes`.
+    #[arg(long, value_enum, default_value = "landmarks")]
+    map: crate::eval_map::MapKindArg,
     /// Keep every Nth map keyframe (the bundled map has one per 2 m): measures
     /// what sparser maps cost in recall.
     #[arg(long, default_value_t = 1)]
@@ -70,7 +76,12 @@ pub fn run(args: Args) -> Result<()> {
 async fn run_async(args: Args) -> Result<()> {
     let tmp = tempfile::tempdir()?;
     let dir = args.data.clone().unwrap_or_else(|| tmp.path().to_owned());
-    let settings = Settings { data_dir: dir.clone(), tokens: vec![DEMO_TOKEN.into()], ..Settings::default() };
+    let settings = Settings {
+        data_dir: dir.clone(),
+        tokens: vec![DEMO_TOKEN.into()],
+        map_kind: Some(args.map.kind()),
+        ..Settings::default()
+    };
     let store = SledStore::open(&dir).with_context(|| format!("opening store {}", dir.display()))?;
     let service = Arc::new(Service::new(Arc::new(store), settings).map_err(|e| anyhow::anyhow!("{e}"))?);
     let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
@@ -96,12 +107,25 @@ async fn run_async(args: Args) -> Result<()> {
     }
     bar.finish_and_clear();
     let stats = client.stats().await?;
-    println!(
-        "map: {} keyframes (KITTI 00, first drive) in {} tiles, {:.0} B per keyframe stored",
-        stats.keyframes,
-        stats.tiles,
-        stats.bytes as f64 / stats.keyframes.max(1) as f64
-    );
+    if stats.map_kind == "landmarks" {
+        println!(
+            "map: {} keyframes (KITTI 00, first drive) fused into {} landmarks in {} tiles: {} B, {:.0} B per km of road ({:.2} km)",
+            keyframes.len(),
+            stats.landmarks,
+            stats.tiles,
+            stats.map_bytes,
+            stats.map_bytes_per_km,
+            stats.mapped_km
+        );
+    } else {
+        println!(
+            "map: {} keyframes (KITTI 00, first drive) in {} tiles, {:.0} B per keyframe stored, {:.0} B per km of road",
+            stats.keyframes,
+            stats.tiles,
+            stats.bytes as f64 / stats.keyframes.max(1) as f64,
+            stats.map_bytes_per_km
+        );
+    }
 
     let codec = args.codec.codec();
     let origin = Enu { lat0: DEMO_ORIGIN.0, lon0: DEMO_ORIGIN.1 };
@@ -125,11 +149,23 @@ async fn run_async(args: Args) -> Result<()> {
         let latency_ms = t.elapsed().as_secs_f64() * 1e3;
         let r = &a.response;
         let localised = r.status == pb::localize_response::Status::Localised as i32;
-        let error = if localised {
-            let est = pose_from_row_major(&r.t_keyframe_from_vehicle).map_err(anyhow::Error::msg)?;
-            demo.t_keyframe_from_query(q, r.keyframe as u32).map(|truth| pose_error(&est, &truth))
-        } else {
-            None
+        let error = match (localised, stats.map_kind.as_str()) {
+            (false, _) => None,
+            // A landmark answer is in its tile's frame: scored in the demo's
+            // ENU frame against the refined truth carried along the first drive.
+            (true, "landmarks") => {
+                let t_tile = pose_from_row_major(&r.t_tile_from_vehicle).map_err(anyhow::Error::msg)?;
+                let tile = TileKey::parse(&r.tile).map_err(anyhow::Error::msg)?;
+                let p = t_tile.translation.vector;
+                let (lat, lon) = tile.enu().to_geodetic(p.x, p.y);
+                let (e, n) = origin.to_enu(lat, lon);
+                let est = Pose::from_parts(Translation3::new(e, n, p.z), t_tile.rotation);
+                demo.t_enu_from_query(q).map(|truth| pose_error(&est, &truth))
+            }
+            (true, _) => {
+                let est = pose_from_row_major(&r.t_keyframe_from_vehicle).map_err(anyhow::Error::msg)?;
+                demo.t_keyframe_from_query(q, r.keyframe as u32).map(|truth| pose_error(&est, &truth))
+            }
         };
         let estimate_enu = localised.then(|| origin.to_enu(r.lat, r.lon));
         let status = if localised { "localised".to_string() } else { "not_localised".to_string() };
@@ -161,7 +197,7 @@ async fn run_async(args: Args) -> Result<()> {
     let localised = rows.iter().filter(|r| r.status == "localised").count();
     let errors: Vec<PoseError> = rows.iter().filter_map(|r| r.error).collect();
     let within = |t: f64, d: f64| errors.iter().filter(|e| e.within_planar(t, d)).count() as f64 * 100.0 / n as f64;
-    let wrong = errors.iter().filter(|e| e.is_wrong_3d()).count();
+    let wrong = errors.iter().filter(|e| e.is_wrong_planar()).count();
     let lat: Vec<f64> = rows.iter().map(|r| r.latency_ms).collect();
     let summary = DemoSummary {
         queries: n,
@@ -179,9 +215,14 @@ async fn run_async(args: Args) -> Result<()> {
         latency_ms_p99: percentile(&lat, 99.0),
         codec: codec.name().to_string(),
         gps_noise_m: args.gps_noise_m,
+        map_kind: stats.map_kind.clone(),
         map_keyframes: stats.keyframes,
+        map_landmarks: stats.landmarks,
         map_tiles: stats.tiles,
         map_bytes_per_keyframe: stats.bytes as f64 / stats.keyframes.max(1) as f64,
+        map_bytes: stats.map_bytes,
+        map_km: stats.mapped_km,
+        map_bytes_per_km: stats.map_bytes_per_km,
     };
     println!(
         "\n{localised}/{n} localised · planar RR 0.5 m/5° {:.1} % · wrong-confident {wrong} · {:.0} B/query ({}, {:.1} objects) · answers {:.0} B full, {:.0} B compact · latency p50 {:.2} ms, p99 {:.2} ms (loopback gRPC, client-measured)",
@@ -264,10 +305,20 @@ pub struct DemoSummary {
     pub codec: String,
     /// σ of the simulated GPS noise, m.
     pub gps_noise_m: f64,
-    /// Map size.
+    /// `landmarks` or `keyframes`.
+    pub map_kind: String,
+    /// Map size: keyframes stored (a keyframe map)…
     pub map_keyframes: u64,
-    /// …
+    /// …landmarks served (a landmark map)…
+    pub map_landmarks: u64,
+    /// …tiles.
     pub map_tiles: u64,
-    /// Stored bytes per keyframe.
+    /// Stored bytes per keyframe (a keyframe map).
     pub map_bytes_per_keyframe: f64,
+    /// Keys + values localisation reads.
+    pub map_bytes: u64,
+    /// Km of road the map covers, as the server measures it.
+    pub map_km: f64,
+    /// `map_bytes` per km.
+    pub map_bytes_per_km: f64,
 }

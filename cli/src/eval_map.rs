@@ -83,6 +83,16 @@ pub enum MapKindArg {
     Keyframes,
 }
 
+impl MapKindArg {
+    /// The server's kind.
+    pub fn kind(self) -> MapKind {
+        match self {
+            MapKindArg::Landmarks => MapKind::Landmarks,
+            MapKindArg::Keyframes => MapKind::Keyframes,
+        }
+    }
+}
+
 /// Parses `A-B[,C-D…]` (or single frames `A`) into inclusive ranges.
 ///
 /// # Errors
@@ -110,10 +120,13 @@ fn in_ranges(ranges: &[(u32, u32)], f: u32) -> bool {
 
 /// One scored query.
 struct Outcome {
+    frame: u32,
     truth_xy: (f64, f64),
     place: Place,
     error: Option<PoseError>,
     estimate_xy: Option<(f64, f64)>,
+    /// Why not localised (the server's reason, its leading words).
+    reason: Option<String>,
     ms: f64,
 }
 
@@ -162,10 +175,7 @@ async fn run_async(args: Args) -> Result<()> {
         Some(p) => Settings::from_toml_file(p).map_err(anyhow::Error::msg)?,
         None => Settings::default(),
     };
-    let kind = match args.map {
-        MapKindArg::Landmarks => MapKind::Landmarks,
-        MapKindArg::Keyframes => MapKind::Keyframes,
-    };
+    let kind = args.map.kind();
     settings.data_dir = tmp.path().to_owned();
     settings.map_kind = Some(kind);
     settings.deadline_ms = settings.deadline_ms.max(60_000);
@@ -258,10 +268,12 @@ async fn run_async(args: Args) -> Result<()> {
                 Pose::from_parts(Translation3::new(e, n, p.z), t_tile.rotation)
             });
             Ok::<_, anyhow::Error>(Outcome {
+                frame,
                 truth_xy: (t.x, t.y),
                 place,
                 error: estimate.map(|e| pose_error(&e, &truth)),
                 estimate_xy: estimate.map(|e| (e.translation.vector.x, e.translation.vector.y)),
+                reason: a.reason.as_deref().map(reason_kind),
                 ms: a.times.total_ms,
             })
         }
@@ -286,6 +298,18 @@ async fn run_async(args: Args) -> Result<()> {
         serde_json::Value::Object(THRESHOLDS.iter().zip(r).map(|((_, _, k), v)| (k.to_string(), json!(v))).collect())
     };
     let ms: Vec<f64> = outcomes.iter().map(|o| o.ms).collect();
+    let ms_on: Vec<f64> = on.iter().map(|o| o.ms).collect();
+    let missed: Vec<serde_json::Value> = on
+        .iter()
+        .filter(|o| o.error.is_none_or(|e| !e.within_planar(0.5, 5.0)))
+        .map(|o| json!({"frame": o.frame, "reason": o.reason, "error": o.error}))
+        .collect();
+    let mut reasons: std::collections::BTreeMap<String, usize> = Default::default();
+    for o in &on {
+        if let Some(r) = &o.reason {
+            *reasons.entry(r.clone()).or_default() += 1;
+        }
+    }
     let rte: Vec<f64> = on_errors.iter().map(|e| e.rte_planar_m).collect();
     let dataset = args
         .dataset
@@ -314,6 +338,9 @@ async fn run_async(args: Args) -> Result<()> {
         "map_build_s": build_s,
         "ms_per_query_median": median(&ms),
         "ms_per_query_p99": percentile(&ms, 99.0),
+        "ms_per_on_map_query_median": median(&ms_on),
+        "on_map_not_localised_reasons": reasons,
+        "on_map_missed_at_0.5m_5deg": missed,
         "rte_planar_m_median": if rte.is_empty() { serde_json::Value::Null } else { json!(median(&rte)) },
         "gps_sigma_m": args.gps_sigma_m,
         "seed": args.seed,
@@ -349,6 +376,22 @@ fn landmarks_by_class(store: &dyn MapStore, tiles: &[objloc_server::store::TileS
             .map(|(k, v)| (k.to_string(), json!({"landmarks": v.len(), "spread_m_median": median(&v)})))
             .collect(),
     ))
+}
+
+/// A reason's kind: its text with every number replaced by `N`, so that
+/// reasons of one kind count together.
+fn reason_kind(reason: &str) -> String {
+    let mut out = String::new();
+    for c in reason.chars() {
+        if c.is_ascii_digit() || (c == '.' && out.ends_with('N')) {
+            if !out.ends_with('N') {
+                out.push('N');
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out.replace("N.", "N")
 }
 
 /// Length of a trajectory, km.

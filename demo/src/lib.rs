@@ -145,6 +145,12 @@ impl Demo {
             .collect()
     }
 
+    /// Ground truth of `query` in the demo ENU frame: the refined pair
+    /// transform on the first-drive frame it pairs with (the map's frame).
+    pub fn t_enu_from_query(&self, query: &DemoQuery) -> Option<Pose> {
+        Some(self.poses.get(&query.pair_frame)? * query.t_pair_from_query)
+    }
+
     /// Ground truth of `query` in keyframe `keyframe`'s LiDAR frame: the refined
     /// pair transform, carried to the matched keyframe along the first drive
     /// with the KITTI poses (accurate over a few frames).

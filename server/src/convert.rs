@@ -99,7 +99,7 @@ pub fn keyframe_request(k: pb::Keyframe) -> KeyframeRequest {
 /// A tile summary on the wire.
 pub fn tile_summary(t: &TileStats) -> pb::TileSummary {
     let (lat, lon) = t.key.centre();
-    pb::TileSummary { key: t.key.to_string(), keyframes: t.keyframes, bytes: t.bytes, lat, lon }
+    pb::TileSummary { key: t.key.to_string(), keyframes: t.keyframes, bytes: t.bytes, lat, lon, landmarks: t.landmarks }
 }
 
 /// A keyframe summary on the wire.
@@ -121,5 +121,11 @@ pub fn stats(s: &Stats) -> pb::StatsResponse {
         bytes: s.bytes,
         label_set_version: u32::from(s.label_set_version),
         extraction_fingerprint: s.extraction_fingerprint.map(ExtractParams::fingerprint_text).unwrap_or_default(),
+        map_kind: s.map_kind.to_string(),
+        landmarks: s.landmarks,
+        mapped_km: s.mapped_km,
+        map_bytes: s.map_bytes,
+        bookkeeping_bytes: s.bookkeeping_bytes,
+        map_bytes_per_km: s.map_bytes_per_km,
     }
 }

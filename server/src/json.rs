@@ -165,6 +165,8 @@ pub struct TileJson {
     pub key: String,
     /// Keyframes in it.
     pub keyframes: u32,
+    /// Landmarks served in it (a landmark map).
+    pub landmarks: u32,
     /// Bytes of their records.
     pub bytes: u64,
     /// WGS84 of its centre.
@@ -176,7 +178,7 @@ pub struct TileJson {
 impl From<&TileStats> for TileJson {
     fn from(t: &TileStats) -> Self {
         let (lat, lon) = t.key.centre();
-        TileJson { key: t.key.to_string(), keyframes: t.keyframes, bytes: t.bytes, lat, lon }
+        TileJson { key: t.key.to_string(), keyframes: t.keyframes, landmarks: t.landmarks, bytes: t.bytes, lat, lon }
     }
 }
 

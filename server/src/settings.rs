@@ -70,6 +70,8 @@ pub struct Settings {
     /// In a landmark map the true position is taken to lie within this many
     /// fix σ of the fix (the correspondence ring and the answer check).
     pub fix_gate_sigmas: f64,
+    /// The geometric matcher's bounds against a landmark region.
+    pub region_matcher: objloc_core::registration::GeometricParams,
     /// Query objects beyond this horizontal range are not used against a
     /// landmark map, and the region around the fix reaches this far past
     /// the gate, metres.
@@ -148,6 +150,7 @@ impl Default for Settings {
             fusion: objloc_core::landmark::FusionParams::default(),
             fix_gate_sigmas: 3.5,
             landmark_range_m: 50.0,
+            region_matcher: objloc_core::registration::GeometricParams::region(),
             tls_cert: None,
             tls_key: None,
         }

@@ -10,7 +10,8 @@
 //!   tree `landmarks`, key `tile (9 B)`, the served record (13 B per
 //!   landmark); tree `landmark_book`, key `tile`, fusion's bookkeeping record;
 //!   tree `fused`, key `keyframe id (u64 BE)`, value the pass (u32 LE) that
-//!   fused it — what makes a re-upload change nothing. A fusion writes all
+//!   fused it and its lat, lon (f64 LE) — what makes a re-upload change
+//!   nothing, and what the mapped length is measured against. A fusion writes all
 //!   three in one transaction.
 //!
 //! An upload is one sled batch (all or nothing) flushed before it is
@@ -88,8 +89,8 @@ pub struct TileStats {
 pub struct LandmarkWrite {
     /// (tile, served record, bookkeeping record).
     pub tiles: Vec<(TileKey, Vec<u8>, Vec<u8>)>,
-    /// Keyframe ids fused.
-    pub fused: Vec<u64>,
+    /// Keyframes fused: id, lat, lon.
+    pub fused: Vec<(u64, f64, f64)>,
     /// The pass.
     pub pass: u32,
 }
@@ -166,6 +167,11 @@ pub trait MapStore: Send + Sync {
     /// # Errors
     /// Engine failure.
     fn map_bytes(&self) -> Result<MapBytes, StoreError>;
+    /// WGS84 (lat, lon) of every keyframe stored or fused so far.
+    ///
+    /// # Errors
+    /// Engine failure.
+    fn mapped_positions(&self) -> Result<Vec<(f64, f64)>, StoreError>;
 }
 
 /// The record bytes of a keyframe.
@@ -447,8 +453,11 @@ impl MapStore for SledStore {
                         book.insert(&key[..], b.as_slice())?;
                     }
                 }
-                for id in &write.fused {
-                    fused.insert(&id.to_be_bytes()[..], &write.pass.to_le_bytes()[..])?;
+                for (id, lat, lon) in &write.fused {
+                    let mut v = write.pass.to_le_bytes().to_vec();
+                    v.extend_from_slice(&lat.to_le_bytes());
+                    v.extend_from_slice(&lon.to_le_bytes());
+                    fused.insert(&id.to_be_bytes()[..], v)?;
                 }
                 meta.insert("fusion_pass", &write.pass.to_le_bytes()[..])?;
                 Ok(())
@@ -460,6 +469,27 @@ impl MapStore for SledStore {
 
     fn fused(&self, id: u64) -> Result<bool, StoreError> {
         Ok(self.fused.contains_key(id.to_be_bytes())?)
+    }
+
+    fn mapped_positions(&self) -> Result<Vec<(f64, f64)>, StoreError> {
+        let f64_at =
+            |v: &[u8], at: usize| v.get(at..at + 8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")));
+        let mut out = Vec::new();
+        // A keyframe record starts `version u8 · lat f64 · lon f64`; a
+        // fused record `pass u32 · lat f64 · lon f64`.
+        for (tree, at) in [(&self.keyframes, 1), (&self.fused, 4)] {
+            for kv in tree.iter() {
+                let (k, v) = kv?;
+                let (Some(lat), Some(lon)) = (f64_at(&v, at), f64_at(&v, at + 8)) else {
+                    return Err(StoreError::Corrupt {
+                        key: hex(&k),
+                        detail: "record too short for its position".into(),
+                    });
+                };
+                out.push((lat, lon));
+            }
+        }
+        Ok(out)
     }
 
     fn map_bytes(&self) -> Result<MapBytes, StoreError> {

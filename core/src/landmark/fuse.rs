@@ -40,6 +40,13 @@ pub struct FusionParams {
     pub view_range_m: f64,
     /// Consecutive misses after which a landmark is removed.
     pub max_misses: u32,
+    /// The served map keeps at most `serve_per_cell` landmarks in each
+    /// `serve_cell_m` square (of the tile's frame), the most viewpoint-stable
+    /// classes first, then the most observed: a budget of bytes per area, so
+    /// a street lined with parked cars costs no more than one with poles.
+    pub serve_cell_m: f64,
+    /// See `serve_cell_m`.
+    pub serve_per_cell: usize,
     /// Centroid σ per class (the association radius scales with it).
     pub noise: CentroidNoise,
 }
@@ -51,9 +58,11 @@ impl Default for FusionParams {
             radius_per_sigma: 2.5,
             min_radius_m: 0.5,
             max_radius_m: 2.0,
-            max_range_m: 50.0,
+            max_range_m: 30.0,
             view_range_m: 20.0,
             max_misses: 2,
+            serve_cell_m: 20.0,
+            serve_per_cell: 16,
             noise: CentroidNoise::default(),
         }
     }
@@ -71,18 +80,53 @@ impl FusionParams {
     /// The first parameter out of range, named.
     pub fn validate(&self) -> Result<(), String> {
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        if self.min_observations == 0 || self.max_misses == 0 {
-            return Err("fusion.min_observations and fusion.max_misses must be ≥ 1".into());
+        if self.min_observations == 0 || self.max_misses == 0 || self.serve_per_cell == 0 {
+            return Err("fusion.min_observations, max_misses and serve_per_cell must be ≥ 1".into());
         }
-        if ![self.radius_per_sigma, self.min_radius_m, self.max_radius_m, self.max_range_m, self.view_range_m]
-            .into_iter()
-            .all(positive)
+        if ![
+            self.radius_per_sigma,
+            self.min_radius_m,
+            self.max_radius_m,
+            self.max_range_m,
+            self.view_range_m,
+            self.serve_cell_m,
+        ]
+        .into_iter()
+        .all(positive)
             || self.min_radius_m > self.max_radius_m
         {
             return Err("fusion radii and ranges must be finite, > 0, min_radius_m ≤ max_radius_m".into());
         }
         self.noise.validate()
     }
+}
+
+/// Which of a tile's landmarks (positions in the tile's frame) the map
+/// serves: those [`Landmark::served`], at most `serve_per_cell` per cell.
+pub fn served_mask(landmarks: &[Landmark], params: &FusionParams) -> Vec<bool> {
+    let cell = |l: &Landmark| {
+        ((l.position.x / params.serve_cell_m).floor() as i64, (l.position.y / params.serve_cell_m).floor() as i64)
+    };
+    let mut order: Vec<usize> = (0..landmarks.len()).filter(|&i| landmarks[i].served()).collect();
+    order.sort_by(|&a, &b| {
+        let (la, lb) = (&landmarks[a], &landmarks[b]);
+        let sigma = |l: &Landmark| l.sigma_m(params.noise.sigma_m(l.class));
+        sigma(la)
+            .total_cmp(&sigma(lb))
+            .then(lb.passes.cmp(&la.passes))
+            .then(lb.observations.cmp(&la.observations))
+            .then(a.cmp(&b))
+    });
+    let mut per_cell: HashMap<(i64, i64), usize> = HashMap::new();
+    let mut mask = vec![false; landmarks.len()];
+    for i in order {
+        let n = per_cell.entry(cell(&landmarks[i])).or_default();
+        if *n < params.serve_per_cell {
+            *n += 1;
+            mask[i] = true;
+        }
+    }
+    mask
 }
 
 /// One frame of a pass: its objects and its pose in the map frame.

@@ -12,7 +12,7 @@
 mod fuse;
 mod record;
 
-pub use fuse::{fuse_pass, FusionParams, FusionReport, PosedFrame};
+pub use fuse::{fuse_pass, served_mask, FusionParams, FusionReport, PosedFrame};
 pub use record::{decode_tile, encode_tile, RecordError, BOOK_BYTES, SERVED_BYTES};
 
 use nalgebra::Point3;

@@ -2,7 +2,7 @@
 //!
 //! - **served** (what localisation reads): `version u8` then per landmark
 //!   the paper's 13 bytes — x, y, z as f32 LE in the tile's frame and the
-//!   SemanticKITTI id as u8. Only [`Landmark::served`] landmarks.
+//!   SemanticKITTI id as u8. Only the served landmarks (`served_mask`).
 //! - **book** (what fusion reads): the same 13 bytes for *every* landmark,
 //!   then `observations u16 · passes u8 · misses u8 · spread cm u8 ·
 //!   first_seen u16 · last_seen u16` (saturating), 9 more bytes.
@@ -28,13 +28,14 @@ pub const BOOK_BYTES: usize = SERVED_BYTES + 9;
 pub struct RecordError(String);
 
 /// The served and the bookkeeping record of one tile's landmarks (positions
-/// already in the tile's frame).
-pub fn encode_tile(landmarks: &[Landmark]) -> (Vec<u8>, Vec<u8>) {
+/// already in the tile's frame); `serve[i]`: whether landmark i is served
+/// (see `served_mask`).
+pub fn encode_tile(landmarks: &[Landmark], serve: &[bool]) -> (Vec<u8>, Vec<u8>) {
     let mut served = vec![RECORD_VERSION];
     let mut book = vec![RECORD_VERSION];
-    for l in landmarks {
+    for (l, &serve) in landmarks.iter().zip(serve) {
         let head = position_class(l);
-        if l.served() {
+        if serve {
             served.extend_from_slice(&head);
         }
         book.extend_from_slice(&head);
@@ -133,8 +134,9 @@ mod tests {
 
     #[test]
     fn records_round_trip_and_serve_only_served_landmarks() {
-        let (served, book) = encode_tile(&[landmark(0), landmark(2)]);
-        assert_eq!(served.len(), 1 + SERVED_BYTES, "the twice-missed landmark is not served");
+        let all = [landmark(0), landmark(2)];
+        let (served, book) = encode_tile(&all, &[true, false]);
+        assert_eq!(served.len(), 1 + SERVED_BYTES, "only the first is served");
         assert_eq!(book.len(), 1 + 2 * BOOK_BYTES);
         assert_eq!(decode_tile(&book, true).unwrap(), vec![landmark(0), landmark(2)]);
         let s = decode_tile(&served, false).unwrap();
@@ -143,7 +145,7 @@ mod tests {
 
     #[test]
     fn bad_records_are_errors() {
-        let (served, _) = encode_tile(&[landmark(0)]);
+        let (served, _) = encode_tile(&[landmark(0)], &[true]);
         assert!(decode_tile(&[], false).is_err());
         assert!(decode_tile(&served[..5], false).is_err());
         let mut bad_class = served.clone();

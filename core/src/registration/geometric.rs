@@ -31,6 +31,15 @@ pub struct GeometricParams {
     pub signature_tol_m: f64,
 }
 
+impl GeometricParams {
+    /// For a landmark region: hundreds of objects of which a query sees a
+    /// part, so the right partner ranks lower by signature than against a
+    /// keyframe; more candidates per object and in all keep it in the graph.
+    pub fn region() -> GeometricParams {
+        GeometricParams { candidates_per_object: 12, max_candidates: 384, ..GeometricParams::default() }
+    }
+}
+
 impl Default for GeometricParams {
     fn default() -> Self {
         GeometricParams {

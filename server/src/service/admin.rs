@@ -26,6 +26,12 @@ pub struct Readiness {
     pub keyframes: u64,
     /// Tiles in the map.
     pub tiles: u64,
+    /// `keyframes` or `landmarks`.
+    pub map_kind: String,
+    /// Landmarks served (a landmark map).
+    pub landmarks: u64,
+    /// Map bytes (keys + values localisation reads) per km of mapped road.
+    pub map_bytes_per_km: f64,
     /// The matcher localisations use.
     pub matcher: String,
     /// The map version (a counter of the map's writes).
@@ -92,14 +98,35 @@ impl Service {
         self.totals()
     }
 
+    /// Metres of road the map covers (see `coverage.rs`).
+    ///
+    /// # Errors
+    /// Store failure.
+    pub fn mapped_m(&self) -> Result<f64, ServiceError> {
+        Ok(self
+            .store
+            .meta(super::coverage::MAPPED_M_KEY)?
+            .and_then(|v| v.try_into().ok())
+            .map_or(0.0, f64::from_le_bytes))
+    }
+
     fn totals(&self) -> Result<Stats, ServiceError> {
         let tiles = self.store.tiles()?;
+        let bytes = self.store.map_bytes()?;
+        let mapped_km = self.mapped_m()? / 1000.0;
+        let map_bytes = bytes.keyframes + bytes.landmarks;
         let s = Stats {
             tiles: tiles.len() as u64,
             keyframes: tiles.iter().map(|t| u64::from(t.keyframes)).sum(),
             bytes: tiles.iter().map(|t| t.bytes).sum(),
             label_set_version: self.map_label_set()?.unwrap_or(0),
             extraction_fingerprint: self.map_fingerprint()?,
+            map_kind: self.map_kind.as_str(),
+            landmarks: tiles.iter().map(|t| u64::from(t.landmarks)).sum(),
+            mapped_km,
+            map_bytes,
+            bookkeeping_bytes: bytes.bookkeeping,
+            map_bytes_per_km: if mapped_km > 0.0 { map_bytes as f64 / mapped_km } else { 0.0 },
         };
         metrics::gauge!("objloc_store_keyframes").set(s.keyframes as f64);
         metrics::gauge!("objloc_store_bytes").set(s.bytes as f64);
@@ -114,6 +141,9 @@ impl Service {
                 ready: true,
                 keyframes: s.keyframes,
                 tiles: s.tiles,
+                map_kind: s.map_kind.to_string(),
+                landmarks: s.landmarks,
+                map_bytes_per_km: s.map_bytes_per_km,
                 matcher,
                 map_version: self.map_version(),
                 reason: None,
@@ -122,6 +152,9 @@ impl Service {
                 ready: false,
                 keyframes: 0,
                 tiles: 0,
+                map_kind: self.map_kind.as_str().to_string(),
+                landmarks: 0,
+                map_bytes_per_km: 0.0,
                 matcher,
                 map_version: self.map_version(),
                 reason: Some(e.to_string()),

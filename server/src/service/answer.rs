@@ -133,4 +133,16 @@ pub struct Stats {
     pub label_set_version: u16,
     /// The map's extraction-parameter fingerprint, once recorded.
     pub extraction_fingerprint: Option<u64>,
+    /// `keyframes` or `landmarks`.
+    pub map_kind: &'static str,
+    /// Landmarks served (a landmark map).
+    pub landmarks: u64,
+    /// Km of road the map covers (each stretch once).
+    pub mapped_km: f64,
+    /// Keys + values of the records localisation reads.
+    pub map_bytes: u64,
+    /// Keys + values of fusion's bookkeeping (a landmark map).
+    pub bookkeeping_bytes: u64,
+    /// `map_bytes` per km of mapped road (0 before any).
+    pub map_bytes_per_km: f64,
 }

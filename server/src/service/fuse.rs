@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use nalgebra::{Point3, Translation3};
 use objloc_core::geo::{Enu, TileKey};
-use objloc_core::landmark::{decode_tile, encode_tile, fuse_pass, FusionReport, Landmark, PosedFrame};
+use objloc_core::landmark::{decode_tile, encode_tile, fuse_pass, served_mask, FusionReport, Landmark, PosedFrame};
 use objloc_core::Pose;
 
 use super::Service;
@@ -102,11 +102,11 @@ impl Service {
             tiles: by_tile
                 .iter()
                 .map(|(&t, ls)| {
-                    let (served, book) = encode_tile(ls);
+                    let (served, book) = encode_tile(ls, &served_mask(ls, &self.settings.fusion));
                     (t, served, book)
                 })
                 .collect(),
-            fused: fresh.iter().map(|r| r.1.id).collect(),
+            fused: fresh.iter().map(|r| (r.1.id, r.1.lat, r.1.lon)).collect(),
             pass,
         };
         self.store.put_landmarks(&write)?;

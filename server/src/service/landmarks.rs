@@ -68,7 +68,7 @@ impl Service {
         let map = PreparedSet::with_noise(&ObjectSet::new(region), noise);
         let vehicle = PreparedSet::with_noise(&ObjectSet::new(objects), noise);
         let gate = FixGate { x: 0.0, y: 0.0, radius_m: gate_m };
-        let reg = register_gated(&vehicle, &map, self.matcher.as_ref(), &self.params, Some(&gate))
+        let reg = register_gated(&vehicle, &map, self.region_matcher.as_ref(), &self.params, Some(&gate))
             .map_err(|e| ServiceError::Internal(e.to_string()))?;
         answer.times.register_ms = ms(t_register);
         answer.keyframes_tried = 1;

@@ -16,6 +16,7 @@ mod admin;
 pub mod answer;
 pub mod audit;
 pub mod auth;
+mod coverage;
 mod fuse;
 mod landmarks;
 mod localize;
@@ -64,6 +65,9 @@ pub struct Service {
     settings: Settings,
     params: RegistrationParams,
     matcher: Arc<dyn Matcher>,
+    // Against a landmark region: the geometric matcher with the region's
+    // bounds, or the learned one (which filters by the fix afterwards).
+    region_matcher: Arc<dyn Matcher>,
     auth: Auth,
     rate: RateLimiter,
     cache: TileCache,
@@ -137,6 +141,10 @@ impl Service {
             .and_then(|v| v.try_into().ok())
             .map_or(0, u64::from_le_bytes);
         let map_kind = resolve_map_kind(store.as_ref(), settings.map_kind)?;
+        let region_matcher: Arc<dyn Matcher> = match settings.matcher {
+            MatcherKind::Geometric => Arc::new(GeometricMatcher::new(settings.region_matcher.clone())),
+            _ => Arc::clone(&matcher),
+        };
         Ok(Service {
             map_version: std::sync::Mutex::new(version),
             landmarks: TileCache::new(settings.cache_keyframes as u64 * 50),
@@ -145,6 +153,7 @@ impl Service {
             store,
             params,
             matcher,
+            region_matcher,
             auth: Auth::new(
                 settings.tokens.clone(),
                 settings.auth_reads,

@@ -13,7 +13,7 @@ use objloc_core::{Pose, LABEL_SET_VERSION};
 use super::answer::UploadOutcome;
 use super::auth::{Actor, Caller};
 use super::request::KeyframeRequest;
-use super::{blocking, validate, Service, FINGERPRINT_KEY, LABEL_SET_KEY};
+use super::{blocking, coverage, validate, Service, FINGERPRINT_KEY, LABEL_SET_KEY};
 use crate::error::ServiceError;
 use crate::settings::MapKind;
 use crate::store::StoredKeyframe;
@@ -68,13 +68,21 @@ impl Service {
                     }
                 }
             }
-            match this.map_kind {
-                MapKind::Keyframes => Ok((store.put(&records)?, None)),
+            let before = store.mapped_positions()?;
+            let batch: Vec<(u64, f64, f64)> = records.iter().map(|(_, k)| (k.id, k.lat, k.lon)).collect();
+            let (outcome, report) = match this.map_kind {
+                MapKind::Keyframes => (store.put(&records)?, None),
                 MapKind::Landmarks => {
                     let (outcome, report, _) = this.fuse_blocking(records)?;
-                    Ok((outcome, Some(report)))
+                    (outcome, Some(report))
                 }
+            };
+            let added = coverage::added_length_m(&before, &batch);
+            if outcome.stored > 0 && added > 0.0 {
+                let mapped = this.mapped_m()? + added;
+                store.set_meta(coverage::MAPPED_M_KEY, &mapped.to_le_bytes())?;
             }
+            Ok((outcome, report))
         })
         .await?;
         if let Some(r) = &fusion {

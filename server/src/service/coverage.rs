@@ -1,0 +1,77 @@
+//! How much road a map covers: the length of the uploaded trajectories,
+//! each stretch counted once however many drives cover it — the
+//! denominator of the map's bytes per km.
+//!
+//! An upload's keyframes, in id order, make segments; a segment longer
+//! than [`MAX_GAP_M`] is a jump between drives, not road. A segment adds its
+//! length unless a keyframe stored before lies within [`SAME_ROAD_M`] of its
+//! midpoint (that road is mapped already).
+
+use std::collections::{HashMap, HashSet};
+
+use objloc_core::geo::Enu;
+
+/// Consecutive keyframes farther apart than this are not one road, metres.
+pub const MAX_GAP_M: f64 = 50.0;
+/// A segment this close to an earlier keyframe is road already mapped, metres.
+pub const SAME_ROAD_M: f64 = 10.0;
+/// Meta key of the mapped length (f64 LE, metres).
+pub const MAPPED_M_KEY: &str = "mapped_m";
+
+/// Metres of new road that `batch` ((id, lat, lon)) adds to a map whose
+/// keyframes so far lie at `before` ((lat, lon)).
+pub fn added_length_m(before: &[(f64, f64)], batch: &[(u64, f64, f64)]) -> f64 {
+    let Some(&(_, lat0, lon0)) = batch.first() else {
+        return 0.0;
+    };
+    let enu = Enu { lat0, lon0 };
+    let cell = |(e, n): (f64, f64)| ((e / SAME_ROAD_M).floor() as i64, (n / SAME_ROAD_M).floor() as i64);
+    let mut grid: HashMap<(i64, i64), Vec<(f64, f64)>> = HashMap::new();
+    for &(lat, lon) in before {
+        let p = enu.to_enu(lat, lon);
+        grid.entry(cell(p)).or_default().push(p);
+    }
+    let mut sorted: Vec<(u64, f64, f64)> = batch.to_vec();
+    sorted.sort_by_key(|k| k.0);
+    let mut seen = HashSet::new();
+    sorted.retain(|k| seen.insert(k.0));
+    let mapped_before = |m: (f64, f64)| {
+        let (cx, cy) = cell(m);
+        (-1..=1).any(|dx| {
+            (-1..=1).any(|dy| {
+                grid.get(&(cx + dx, cy + dy))
+                    .is_some_and(|v| v.iter().any(|p| (p.0 - m.0).hypot(p.1 - m.1) <= SAME_ROAD_M))
+            })
+        })
+    };
+    sorted
+        .windows(2)
+        .map(|w| (enu.to_enu(w[0].1, w[0].2), enu.to_enu(w[1].1, w[1].2)))
+        .map(|(a, b)| ((b.0 - a.0).hypot(b.1 - a.1), ((a.0 + b.0) / 2.0, (a.1 + b.1) / 2.0)))
+        .filter(|&(d, m)| d <= MAX_GAP_M && !mapped_before(m))
+        .map(|(d, _)| d)
+        .sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_road_counts_once_and_jumps_not_at_all() {
+        let enu = Enu { lat0: 49.0, lon0: 8.4 };
+        let at = |id: u64, e: f64| {
+            let (lat, lon) = enu.to_geodetic(e, 0.0);
+            (id, lat, lon)
+        };
+        // 100 m of road in 2 m steps, then a 500 m jump and 10 m more.
+        let mut drive: Vec<_> = (0..=50).map(|i| at(i, 2.0 * i as f64)).collect();
+        drive.extend((0..=5).map(|i| at(100 + i, 600.0 + 2.0 * i as f64)));
+        let first = added_length_m(&[], &drive);
+        assert!((first - 110.0).abs() < 0.01, "{first}");
+        // The same road again (another drive, other ids) adds nothing.
+        let before: Vec<(f64, f64)> = drive.iter().map(|k| (k.1, k.2)).collect();
+        let again: Vec<_> = drive.iter().map(|k| (k.0 + 1000, k.1, k.2)).collect();
+        assert_eq!(added_length_m(&before, &again), 0.0);
+    }
+}
