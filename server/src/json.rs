@@ -7,7 +7,7 @@ use objloc_core::Pose;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::service::{JsonObject, LocalizeAnswer, Readiness, TileDetail, Times, UploadOutcome};
+use crate::service::{JsonObject, LocalizeAnswer, Readiness, Region, TileDetail, Times, UploadOutcome};
 use crate::store::{StoredKeyframe, TileStats};
 
 /// Body of `POST /v1/localize` (JSON).
@@ -81,6 +81,9 @@ pub struct LocalizeJson {
     pub tile: Option<String>,
     /// Keyframes registered against.
     pub keyframes_tried: u32,
+    /// A landmark map: the region registered against.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub region: Option<Region>,
     /// Server time, ms.
     pub server_ms: f64,
     /// Server time per stage.
@@ -114,6 +117,7 @@ impl From<&LocalizeAnswer> for LocalizeJson {
             keyframe: a.keyframe,
             tile: a.tile.map(|t| t.to_string()),
             keyframes_tried: a.keyframes_tried,
+            region: a.region,
             server_ms: a.times.total_ms,
             times: a.times,
             request_id: a.request_id.clone(),

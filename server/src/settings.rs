@@ -190,9 +190,8 @@ impl Settings {
         if self.max_request_bytes == 0 || self.max_upload_bytes == 0 {
             return Err("max_request_bytes and max_upload_bytes must be ≥ 1".into());
         }
-        if !(self.fix_gate_sigmas.is_finite() && self.fix_gate_sigmas > 0.0)
-            || !(self.landmark_range_m.is_finite() && self.landmark_range_m > 0.0)
-        {
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(self.fix_gate_sigmas) || !positive(self.landmark_range_m) {
             return Err("fix_gate_sigmas and landmark_range_m must be > 0".into());
         }
         self.fusion.validate()?;

@@ -193,7 +193,7 @@ pub fn fuse_pass(
     let mut kept: Vec<&Track> = tracks.iter().filter(|t| t.n >= params.min_observations).collect();
     report.transient = tracks.len() - kept.len();
     // Best-supported tracks claim their landmark first.
-    kept.sort_by(|a, b| b.n.cmp(&a.n));
+    kept.sort_by_key(|t| std::cmp::Reverse(t.n));
     for t in kept {
         let mean = t.mean();
         let radius = params.radius_m(t.class);

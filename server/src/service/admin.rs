@@ -64,21 +64,32 @@ impl Service {
         let key = parse_key(key)?;
         let keyframes = self.store.tile(key)?;
         if keyframes.is_empty() {
-            return Err(ServiceError::NotFound(format!("tile {key}")));
+            // A landmark tile: its totals (the landmarks are the map's, not listed).
+            return match self.store.tiles()?.into_iter().find(|t| t.key == key && t.landmarks > 0) {
+                Some(stats) => Ok(TileDetail { stats, keyframes }),
+                None => Err(ServiceError::NotFound(format!("tile {key}"))),
+            };
         }
         let bytes = keyframes.iter().map(|k| encode_record(k).len() as u64).sum();
         Ok(TileDetail { stats: TileStats { key, keyframes: keyframes.len() as u32, landmarks: 0, bytes }, keyframes })
     }
 
-    /// Deletes a tile; returns the keyframes removed.
+    /// Deletes a tile; returns the keyframes (or landmarks) removed. In a
+    /// landmark map the ids fused into it stay recorded: the same keyframes
+    /// uploaded again change nothing; a new drive rebuilds the tile.
     ///
     /// # Errors
     /// A missing or wrong token, a malformed key, an unknown tile or store failure.
     pub fn delete_tile(&self, caller: &Caller, key: &str) -> Result<u32, ServiceError> {
         let actor = self.auth.write(caller)?;
         let key = parse_key(key)?;
-        let n = self.store.delete_tile(key)?;
+        let n = {
+            // Not while a fusion is between reading and writing this tile.
+            let _one = self.fusion.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            self.store.delete_tile(key)?
+        };
         self.cache.invalidate(key);
+        self.landmarks.invalidate(key);
         if n > 0 {
             self.bump_map_version()?;
         }

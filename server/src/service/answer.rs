@@ -8,6 +8,17 @@ use objloc_core::Pose;
 
 use super::prior::Prior;
 
+/// The landmark region a query registered against.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct Region {
+    /// Landmarks in it.
+    pub landmarks: u32,
+    /// Tiles they came from.
+    pub tiles: u32,
+    /// Its radius around the fix, metres.
+    pub radius_m: f64,
+}
+
 /// Server time per stage, ms.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize, utoipa::ToSchema)]
 pub struct Times {
@@ -52,6 +63,9 @@ pub struct LocalizeAnswer {
     pub tile: Option<TileKey>,
     /// Keyframes registered against.
     pub keyframes_tried: u32,
+    /// A landmark map: the region registered against (landmarks, and the
+    /// tiles they came from).
+    pub region: Option<Region>,
     /// Stage times.
     pub times: Times,
     /// Echoed.

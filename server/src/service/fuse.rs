@@ -88,15 +88,13 @@ impl Service {
         for l in landmarks {
             let (lat, lon) = work.to_geodetic(l.position.x, l.position.y);
             let t = TileKey::of(lat, lon);
-            if !by_tile.contains_key(&t) {
+            let home = match by_tile.entry(t) {
+                std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
                 // A landmark moved into a tile the pass did not read: keep
                 // that tile's landmarks too.
-                by_tile.insert(t, self.book(t)?);
-            }
-            by_tile
-                .get_mut(&t)
-                .expect("inserted")
-                .push(Landmark { position: moved(&l.position, &work, &t.enu()), ..l });
+                std::collections::btree_map::Entry::Vacant(e) => e.insert(self.book(t)?),
+            };
+            home.push(Landmark { position: moved(&l.position, &work, &t.enu()), ..l });
         }
         let write = LandmarkWrite {
             tiles: by_tile

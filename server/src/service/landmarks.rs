@@ -16,7 +16,7 @@ use objloc_core::landmark::{decode_tile, Landmark};
 use objloc_core::registration::{register_gated, FixGate, PreparedSet};
 use objloc_core::{Object, ObjectSet, Pose};
 
-use super::answer::{LocalizeAnswer, Times};
+use super::answer::{LocalizeAnswer, Region, Times};
 use super::fuse::moved;
 use super::localize::{Query, Reference};
 use super::{ms, Service};
@@ -45,17 +45,21 @@ impl Service {
         let radius_m = gate_m + extent_m + self.settings.fusion.max_radius_m;
         let here = Enu { lat0: lat, lon0: lon };
         let mut region = Vec::new();
+        let mut tiles = 0;
         for tile in TileKey::within(lat, lon, radius_m) {
+            let before = region.len();
             for l in self.served_landmarks(tile)?.iter() {
                 let p = moved(&l.position, &tile.enu(), &here);
                 if p.x.hypot(p.y) <= radius_m {
                     region.push(Object { position_m: [p.x as f32, p.y as f32, p.z as f32], class: l.class });
                 }
             }
+            tiles += u32::from(region.len() > before);
         }
         let mut answer = LocalizeAnswer {
             times: Times { lookup_ms: ms(t_lookup), ..Times::default() },
             used_prior,
+            region: Some(Region { landmarks: region.len() as u32, tiles, radius_m }),
             ..LocalizeAnswer::default()
         };
         if region.is_empty() {

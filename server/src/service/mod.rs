@@ -36,7 +36,7 @@ use objloc_learned::{LearnedMatcher, LearnedModel, LearnedParams, Mode};
 use tokio::sync::Semaphore;
 
 pub use admin::{Readiness, TileDetail};
-pub use answer::{LocalizeAnswer, Stats, Times, UploadOutcome};
+pub use answer::{LocalizeAnswer, Region, Stats, Times, UploadOutcome};
 pub use auth::{Actor, Caller};
 pub use prior::Prior;
 pub use request::{Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload};

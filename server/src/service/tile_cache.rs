@@ -138,7 +138,7 @@ mod tests {
             cache.get_or_load(tile(x), || Ok(keyframes(10))).unwrap();
         }
         assert!(cache.weighted_size() <= 100, "{}", cache.weighted_size());
-        let empty = TileCache::new(100);
+        let empty: TileCache = TileCache::new(100);
         for x in 0..10_000 {
             empty.get_or_load(tile(x), || Ok(Vec::new())).unwrap();
         }

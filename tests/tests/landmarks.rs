@@ -1,0 +1,320 @@
+//! Landmark maps end to end, on a real server over loopback and real KITTI
+//! 00 data (tests/fixtures/objects/kitti00: the first drive's frames as the
+//! mapping drive, the second drive's as vehicles): fusion on upload,
+//! idempotence, transient removal, regions across tile borders, on-map
+//! localisation over gRPC and HTTP, off-map refusal.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use common::{with_token, Server, TOKEN};
+use nalgebra::{Point3, Translation3};
+use objloc_client::{keyframe_message, ObjlocClient};
+use objloc_core::codec::{encode, Codec, CompactParams};
+use objloc_core::geo::{Enu, TileKey};
+use objloc_core::io::{pose_from_row_major, read_poses_csv, Dataset};
+use objloc_core::keyframe::KeyframeUpload;
+use objloc_core::metrics::pose_error;
+use objloc_core::{Class, Object, ObjectSet, Pose};
+use objloc_proto::v1 as pb;
+use objloc_server::settings::MapKind;
+
+/// Where the fixture's world frame sits (any point works).
+const ORIGIN: Enu = Enu { lat0: 49.011, lon0: 8.4237 };
+const MAP_FRAMES: std::ops::RangeInclusive<u32> = 628..=1424;
+const QUERY_FRAMES: std::ops::RangeInclusive<u32> = 3578..=4396;
+
+struct Fixture {
+    frames: BTreeMap<u32, ObjectSet>,
+    poses: BTreeMap<u32, Pose>,
+}
+
+impl Fixture {
+    fn load() -> Fixture {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/objects/kitti00");
+        Fixture {
+            frames: Dataset::read_all_frames(&dir).unwrap(),
+            poses: read_poses_csv(&dir.join("poses.csv")).unwrap(),
+        }
+    }
+
+    fn map_frames(&self) -> Vec<u32> {
+        self.frames.keys().copied().filter(|f| MAP_FRAMES.contains(f) && self.poses.contains_key(f)).collect()
+    }
+
+    /// Horizontal distance from frame `f`'s position to the nearest map frame's.
+    fn distance_to_map(&self, f: u32) -> f64 {
+        let p = self.poses[&f].translation.vector;
+        self.map_frames()
+            .iter()
+            .map(|m| {
+                let q = self.poses[m].translation.vector;
+                (p.x - q.x).hypot(p.y - q.y)
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// A map frame as an upload keyframe (id = frame + `id_offset`, so one
+    /// drive can be uploaded as another), with `extra` objects added.
+    fn keyframe(&self, f: u32, id_offset: u64, extra: &[Object]) -> KeyframeUpload {
+        let t = self.poses[&f];
+        let p = t.translation.vector;
+        let (lat, lon) = ORIGIN.to_geodetic(p.x, p.y);
+        let q = t.rotation;
+        let mut set = self.frames[&f].clone();
+        set.objects.extend_from_slice(extra);
+        KeyframeUpload {
+            id: u64::from(f) + id_offset,
+            objects: encode(&set, Codec::Wire13).unwrap(),
+            lat,
+            lon,
+            height_m: p.z,
+            q_wxyz: [q.w, q.i, q.j, q.k],
+            extraction_fingerprint: None,
+        }
+    }
+
+    /// The vehicle's fix: its true position moved by (de, dn) metres.
+    fn fix(&self, f: u32, de: f64, dn: f64) -> pb::GpsFix {
+        let p = self.poses[&f].translation.vector;
+        let (lat, lon) = ORIGIN.to_geodetic(p.x + de, p.y + dn);
+        pb::GpsFix { lat, lon, accuracy_m: Some(3.0), heading_deg: None }
+    }
+
+    /// Planar error of an answer (tile frame) against frame `f`'s truth: (m, yaw °).
+    fn error(&self, f: u32, t_tile_from_vehicle: &[f64], tile: &str) -> (f64, f64) {
+        let t = pose_from_row_major(t_tile_from_vehicle).unwrap();
+        let tile = TileKey::parse(tile).unwrap();
+        let p = t.translation.vector;
+        let (lat, lon) = tile.enu().to_geodetic(p.x, p.y);
+        let (e, n) = ORIGIN.to_enu(lat, lon);
+        let est = Pose::from_parts(Translation3::new(e, n, p.z), t.rotation);
+        let err = pose_error(&est, &self.poses[&f]);
+        (err.rte_planar_m, err.rre_yaw_deg)
+    }
+}
+
+async fn upload(s: &Server, keyframes: &[KeyframeUpload]) -> pb::UploadResponse {
+    let chunks: Vec<pb::UploadRequest> = keyframes
+        .chunks(100)
+        .map(|c| pb::UploadRequest { keyframes: c.iter().map(keyframe_message).collect() })
+        .collect();
+    s.admin().await.upload_keyframes(with_token(futures::stream::iter(chunks), TOKEN)).await.unwrap().into_inner()
+}
+
+async fn stats(s: &Server) -> pb::StatsResponse {
+    s.admin().await.stats(pb::StatsRequest {}).await.unwrap().into_inner()
+}
+
+async fn landmark_server(dir: &Path) -> Server {
+    Server::start(dir, |st| st.map_kind = Some(MapKind::Landmarks)).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_is_fused_into_landmarks_and_uploading_it_again_changes_nothing() {
+    let fx = Fixture::load();
+    let dir = tempfile::tempdir().unwrap();
+    let s = landmark_server(dir.path()).await;
+    let drive: Vec<KeyframeUpload> = fx.map_frames().iter().map(|&f| fx.keyframe(f, 0, &[])).collect();
+    let first = upload(&s, &drive).await;
+    assert_eq!(first.stored as usize, drive.len());
+    let st = stats(&s).await;
+    assert_eq!((st.map_kind.as_str(), st.keyframes), ("landmarks", 0), "{st:?}");
+    // ~10 000 observations of the first drive become a few hundred landmarks.
+    let observations: usize = fx.map_frames().iter().map(|f| fx.frames[f].len()).sum();
+    assert!(st.landmarks > 200 && (st.landmarks as usize) < observations / 10, "{} landmarks", st.landmarks);
+    assert!((0.5..0.7).contains(&st.mapped_km), "mapped {} km", st.mapped_km);
+    assert!(st.map_bytes_per_km > 0.0 && st.map_bytes_per_km < 20_000.0, "{} B/km", st.map_bytes_per_km);
+    let tiles: serde_json::Value = reqwest::get(s.url("/v1/tiles")).await.unwrap().json().await.unwrap();
+    let listed: u64 = tiles["tiles"].as_array().unwrap().iter().map(|t| t["landmarks"].as_u64().unwrap()).sum();
+    assert_eq!(listed, st.landmarks);
+    let ready: serde_json::Value = reqwest::get(s.url("/readyz")).await.unwrap().json().await.unwrap();
+    assert_eq!(ready["map_kind"], "landmarks");
+
+    let again = upload(&s, &drive).await;
+    assert_eq!((again.stored, again.unchanged as usize), (0, drive.len()));
+    let after = stats(&s).await;
+    assert_eq!(after, st, "a re-upload of a fused drive changes nothing");
+    let ready_after: serde_json::Value = reqwest::get(s.url("/readyz")).await.unwrap().json().await.unwrap();
+    assert_eq!(ready_after["map_version"], ready["map_version"]);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_car_seen_twice_is_transient_and_one_gone_from_later_drives_decays() {
+    let fx = Fixture::load();
+    let frames = fx.map_frames();
+    // Two extra cars at fixed places of the world, in the vehicle frame of
+    // each frame that sees them: one in 2 frames (passing by), one parked
+    // through 12 frames of the first drive only.
+    let car = Class::from_id(10).unwrap();
+    let in_frame = |f: u32, world: Point3<f64>| {
+        let p = fx.poses[&f].inverse() * world;
+        Object { position_m: [p.x as f32, p.y as f32, p.z as f32], class: car }
+    };
+    let near = |i: usize, side: f64| {
+        let t = fx.poses[&frames[i]].translation.vector;
+        Point3::new(t.x + 0.3, t.y + side, t.z - 1.0)
+    };
+    let (passing, parked) = (near(100, 6.5), near(200, -7.5));
+    let drive = |id_offset: u64, extras: bool| -> Vec<KeyframeUpload> {
+        frames
+            .iter()
+            .enumerate()
+            .map(|(i, &f)| {
+                let mut extra = Vec::new();
+                if extras && (100..102).contains(&i) {
+                    extra.push(in_frame(f, passing));
+                }
+                if extras && (195..207).contains(&i) {
+                    extra.push(in_frame(f, parked));
+                }
+                fx.keyframe(f, id_offset, &extra)
+            })
+            .collect()
+    };
+    let plain_dir = tempfile::tempdir().unwrap();
+    let plain = landmark_server(plain_dir.path()).await;
+    upload(&plain, &drive(0, false)).await;
+    let base = stats(&plain).await.landmarks;
+    plain.stop().await;
+
+    let dir = tempfile::tempdir().unwrap();
+    let s = landmark_server(dir.path()).await;
+    upload(&s, &drive(0, true)).await;
+    let one = stats(&s).await;
+    assert_eq!(one.landmarks, base + 1, "the parked car is a landmark, the passing one is not");
+    // Another drive (other ids) without the parked car: missed once, it is
+    // no longer served; missed again, it is removed from the bookkeeping too.
+    upload(&s, &drive(1_000_000, false)).await;
+    let two = stats(&s).await;
+    assert_eq!(two.landmarks, base, "missed by as many drives as saw it: not served");
+    upload(&s, &drive(2_000_000, false)).await;
+    let three = stats(&s).await;
+    assert_eq!(three.landmarks, base);
+    // The third drive adds its fused ids (key 8 B + pass and position 20 B
+    // each) and takes one landmark's bookkeeping away.
+    let removed = two.bookkeeping_bytes + (frames.len() as u64) * (8 + 20) - three.bookkeeping_bytes;
+    assert_eq!(removed, objloc_core::landmark::BOOK_BYTES as u64, "exactly one landmark's bookkeeping went");
+    assert!((0.5..0.7).contains(&three.mapped_km), "three drives of one road are one road: {} km", three.mapped_km);
+    s.stop().await;
+}
+
+/// On-map (within 5 m of the mapping drive) and off-map (> 30 m) query frames.
+fn queries(fx: &Fixture) -> (Vec<u32>, Vec<u32>) {
+    let (mut on, mut off) = (Vec::new(), Vec::new());
+    for &f in fx.frames.keys().filter(|f| QUERY_FRAMES.contains(f) && fx.poses.contains_key(f)) {
+        match fx.distance_to_map(f) {
+            d if d <= 5.0 => on.push(f),
+            d if d > 30.0 => off.push(f),
+            _ => {}
+        }
+    }
+    (on, off)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vehicles_localise_on_the_mapped_road_over_grpc_and_http_and_not_off_it() {
+    let fx = Fixture::load();
+    let dir = tempfile::tempdir().unwrap();
+    let s = landmark_server(dir.path()).await;
+    upload(&s, &fx.map_frames().iter().map(|&f| fx.keyframe(f, 0, &[])).collect::<Vec<_>>()).await;
+    let (on, off) = queries(&fx);
+    assert!(on.len() > 100 && off.len() > 100, "{} on, {} off", on.len(), off.len());
+    let mut client =
+        ObjlocClient::connect(&format!("http://{}", s.grpc), std::time::Duration::from_secs(5)).await.unwrap();
+    let http = reqwest::Client::new();
+    let codec = Codec::Compact(CompactParams::query());
+    // Every 10th on-map frame, the fix 2–3 m off (σ 3 m), alternately over
+    // gRPC (compact set) and HTTP (JSON objects).
+    let picked: Vec<u32> = on.iter().copied().step_by(10).collect();
+    let mut good = 0;
+    for (i, &f) in picked.iter().enumerate() {
+        let fix = fx.fix(f, 2.0, if i % 2 == 0 { 1.5 } else { -1.5 });
+        let (t, tile, localised) = if i % 2 == 0 {
+            let req = ObjlocClient::localize_request(&fx.frames[&f], codec, fix, format!("q{f}")).unwrap();
+            let r = client.localize(req).await.unwrap().response;
+            (r.t_tile_from_vehicle, r.tile, r.status == pb::localize_response::Status::Localised as i32)
+        } else {
+            let objects: Vec<serde_json::Value> = fx.frames[&f]
+                .objects
+                .iter()
+                .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
+                .collect();
+            let body = serde_json::json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 3.0, "objects": objects});
+            let r: serde_json::Value =
+                http.post(s.url("/v1/localize")).json(&body).send().await.unwrap().json().await.unwrap();
+            assert!(r["region"]["landmarks"].as_u64().unwrap() > 20, "{r}");
+            assert!(r["keyframe"].is_null(), "a landmark answer names no keyframe: {r}");
+            let t: Vec<f64> = r["t_tile_from_vehicle"]
+                .as_array()
+                .map_or(Vec::new(), |a| a.iter().map(|v| v.as_f64().unwrap()).collect());
+            (t, r["tile"].as_str().unwrap_or("").to_string(), r["status"] == "localised")
+        };
+        if localised {
+            let (m, deg) = fx.error(f, &t, &tile);
+            assert!(m < 2.0 && deg < 5.0, "frame {f}: a wrong answer, {m:.2} m {deg:.1}°");
+            good += usize::from(m < 0.5 && deg < 5.0);
+        }
+    }
+    assert!(good * 100 >= picked.len() * 95, "{good} of {} on-map queries within 0.5 m / 5°", picked.len());
+    // Off the map: no pose (the region holds landmarks, none agree).
+    for &f in off.iter().step_by(10) {
+        let req =
+            ObjlocClient::localize_request(&fx.frames[&f], codec, fx.fix(f, 0.0, 0.0), format!("off{f}")).unwrap();
+        let r = client.localize(req).await.unwrap().response;
+        assert_ne!(r.status, pb::localize_response::Status::Localised as i32, "off-map frame {f} localised");
+    }
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_region_across_a_tile_border_reads_every_tile_it_touches() {
+    let fx = Fixture::load();
+    let dir = tempfile::tempdir().unwrap();
+    let s = landmark_server(dir.path()).await;
+    upload(&s, &fx.map_frames().iter().map(|&f| fx.keyframe(f, 0, &[])).collect::<Vec<_>>()).await;
+    // The on-map query nearest a tile border.
+    let (on, _) = queries(&fx);
+    let border_distance = |f: u32| {
+        let p = fx.poses[&f].translation.vector;
+        let (lat, lon) = ORIGIN.to_geodetic(p.x, p.y);
+        let home = TileKey::of(lat, lon);
+        (1..60).find(|&r| TileKey::within(lat, lon, f64::from(r)).iter().any(|t| *t != home)).unwrap_or(60)
+    };
+    let f = *on.iter().min_by_key(|&&f| border_distance(f)).unwrap();
+    assert!(border_distance(f) < 15, "frame {f} is {} m from a border", border_distance(f));
+    let ask = || async {
+        let fix = fx.fix(f, 0.0, 0.0);
+        let objects: Vec<serde_json::Value> = fx.frames[&f]
+            .objects
+            .iter()
+            .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
+            .collect();
+        let body = serde_json::json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 3.0, "objects": objects});
+        let r: serde_json::Value =
+            reqwest::Client::new().post(s.url("/v1/localize")).json(&body).send().await.unwrap().json().await.unwrap();
+        r
+    };
+    let r = ask().await;
+    assert_eq!(r["status"], "localised", "{r}");
+    assert!(r["region"]["tiles"].as_u64().unwrap() >= 2, "{r}");
+    let t: Vec<f64> = r["t_tile_from_vehicle"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let (m, deg) = fx.error(f, &t, r["tile"].as_str().unwrap());
+    assert!(m < 0.5 && deg < 5.0, "{m:.2} m {deg:.1}°");
+    // Without the answer's own tile the region shrinks by what that tile held.
+    let before = r["region"]["landmarks"].as_u64().unwrap();
+    let del = reqwest::Client::new()
+        .delete(s.url(&format!("/v1/tiles/{}", r["tile"].as_str().unwrap())))
+        .bearer_auth(TOKEN)
+        .send()
+        .await
+        .unwrap();
+    assert!(del.status().is_success(), "{}", del.status());
+    let r2 = ask().await;
+    let after = r2["region"]["landmarks"].as_u64().unwrap();
+    assert!(after < before && after > 0, "{before} → {after}: the other tile's landmarks stay in the region");
+    s.stop().await;
+}
