@@ -71,6 +71,14 @@ pub struct BuildArgs {
     /// Output map file.
     #[arg(short = 'o', long, default_value = "map.jsonl")]
     output: PathBuf,
+    /// Fuse the frames offline into a landmark map (every frame, the
+    /// server's fusion) and write its landmarks instead of keyframes:
+    /// JSON lines `{"lat", "lon", "height_m", "class", "observations",
+    /// "spread_m", "served"}`, with the map's bytes per km printed. To serve
+    /// one, upload the keyframes (built without this flag, `--min-spacing-m 0`)
+    /// to a server started with `--map-kind landmarks`: it fuses the same way.
+    #[arg(long)]
+    landmarks: bool,
     /// Fingerprint (16 hex digits, as `objloc extract` prints it) of the
     /// extraction parameters that made the frames; recorded in the map so the
     /// server refuses queries extracted differently. Unknown when absent.
@@ -88,6 +96,9 @@ pub fn build(args: BuildArgs) -> Result<()> {
     let mut out = std::io::BufWriter::new(
         std::fs::File::create(&args.output).with_context(|| format!("creating {}", args.output.display()))?,
     );
+    if args.landmarks {
+        return build_landmarks(&args, &origin, &poses, &tr, &frames, &mut out);
+    }
     let (mut kept, mut last): (usize, Option<nalgebra::Vector3<f64>>) = (0, None);
     for (frame, set) in &frames {
         let p = poses
@@ -123,6 +134,91 @@ pub fn build(args: BuildArgs) -> Result<()> {
         "{kept} keyframes of {} frames (one per {} m) → {}",
         frames.len(),
         args.min_spacing_m,
+        args.output.display()
+    );
+    Ok(())
+}
+
+/// One landmark of a `map build --landmarks` file.
+#[derive(Serialize)]
+struct MapLandmark {
+    lat: f64,
+    lon: f64,
+    height_m: f64,
+    class: u16,
+    observations: u32,
+    spread_m: f64,
+    served: bool,
+}
+
+/// `objloc map build --landmarks`: the server's fusion and served-map rule,
+/// offline, over every frame (one pass).
+fn build_landmarks(
+    args: &BuildArgs,
+    origin: &Enu,
+    poses: &[nalgebra::Isometry3<f64>],
+    tr: &nalgebra::Isometry3<f64>,
+    frames: &std::collections::BTreeMap<u32, ObjectSet>,
+    out: &mut impl std::io::Write,
+) -> Result<()> {
+    use objloc_core::geo::TileKey;
+    use objloc_core::landmark::{encode_tile, fuse_pass, served_mask, FusionParams, PosedFrame};
+    let params = FusionParams::default();
+    let mut posed = Vec::new();
+    for (frame, set) in frames {
+        let p = poses
+            .get(*frame as usize)
+            .with_context(|| format!("frame {frame}: no line {} in {}", frame + 1, args.poses.display()))?;
+        posed.push(PosedFrame { t_map_from_frame: kitti_enu_from_lidar(p, tr), objects: set });
+    }
+    let mut landmarks = Vec::new();
+    let report = fuse_pass(&mut landmarks, &posed, 1, &params);
+    let km = posed
+        .windows(2)
+        .map(|w| (w[1].t_map_from_frame.translation.vector - w[0].t_map_from_frame.translation.vector).norm())
+        .filter(|d| *d <= 50.0)
+        .sum::<f64>()
+        / 1000.0;
+    // Grouped by tile and served as the server does (positions in the tile's frame).
+    let mut tiles: std::collections::BTreeMap<TileKey, Vec<objloc_core::landmark::Landmark>> = Default::default();
+    for l in landmarks {
+        let (lat, lon) = origin.to_geodetic(l.position.x, l.position.y);
+        let tile = TileKey::of(lat, lon);
+        let (e, n) = tile.enu().to_enu(lat, lon);
+        tiles
+            .entry(tile)
+            .or_default()
+            .push(objloc_core::landmark::Landmark { position: nalgebra::Point3::new(e, n, l.position.z), ..l });
+    }
+    let (mut served_n, mut bytes) = (0usize, 0usize);
+    for (tile, ls) in &tiles {
+        let mask = served_mask(ls, &params);
+        let (served, _) = encode_tile(ls, &mask);
+        bytes += tile.to_bytes().len() + served.len();
+        for (l, serve) in ls.iter().zip(&mask) {
+            let (lat, lon) = tile.enu().to_geodetic(l.position.x, l.position.y);
+            let rec = MapLandmark {
+                lat,
+                lon,
+                height_m: l.position.z,
+                class: l.class.id(),
+                observations: l.observations,
+                spread_m: l.spread_m,
+                served: *serve,
+            };
+            serde_json::to_writer(&mut *out, &rec)?;
+            out.write_all(b"\n")?;
+            served_n += usize::from(*serve);
+        }
+    }
+    out.flush()?;
+    println!(
+        "{} frames, {} observations → {served_n} landmarks served ({} transient tracks dropped) in {} tiles: {bytes} B, {:.0} B per km over {km:.2} km → {}",
+        frames.len(),
+        report.observations,
+        report.transient,
+        tiles.len(),
+        bytes as f64 / km.max(1e-9),
         args.output.display()
     );
     Ok(())

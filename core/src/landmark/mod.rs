@@ -11,9 +11,11 @@
 
 mod fuse;
 mod record;
+mod region;
 
 pub use fuse::{fuse_pass, served_mask, FusionParams, FusionReport, PosedFrame};
 pub use record::{decode_tile, encode_tile, RecordError, BOOK_BYTES, SERVED_BYTES};
+pub use region::{query_in_range, region_radius_m};
 
 use nalgebra::Point3;
 

@@ -12,7 +12,7 @@ use std::time::Instant;
 use nalgebra::{Point3, Translation3, UnitQuaternion};
 use objloc_core::codec::answer::ReasonCode;
 use objloc_core::geo::{Enu, TileKey};
-use objloc_core::landmark::{decode_tile, Landmark};
+use objloc_core::landmark::{decode_tile, query_in_range, region_radius_m, Landmark};
 use objloc_core::registration::{register_gated, FixGate, PreparedSet};
 use objloc_core::{Object, ObjectSet, Pose};
 
@@ -32,17 +32,8 @@ impl Service {
         let t_lookup = Instant::now();
         let (lat, lon, sigma_m, used_prior) = self.position_estimate(query);
         let gate_m = self.settings.fix_gate_sigmas * sigma_m;
-        let range_m = self.settings.landmark_range_m;
-        let objects: Vec<Object> = query
-            .objects
-            .objects
-            .iter()
-            .copied()
-            .filter(|o| f64::from(o.position_m[0]).hypot(f64::from(o.position_m[1])) <= range_m)
-            .collect();
-        let extent_m =
-            objects.iter().map(|o| f64::from(o.position_m[0]).hypot(f64::from(o.position_m[1]))).fold(0.0, f64::max);
-        let radius_m = gate_m + extent_m + self.settings.fusion.max_radius_m;
+        let (vehicle_set, extent_m) = query_in_range(&query.objects, self.settings.landmark_range_m);
+        let radius_m = region_radius_m(gate_m, extent_m, self.settings.fusion.max_radius_m);
         let here = Enu { lat0: lat, lon0: lon };
         let mut region = Vec::new();
         let mut tiles = 0;
@@ -70,7 +61,7 @@ impl Service {
         let t_register = Instant::now();
         let noise = &self.params.centroid_noise;
         let map = PreparedSet::with_noise(&ObjectSet::new(region), noise);
-        let vehicle = PreparedSet::with_noise(&ObjectSet::new(objects), noise);
+        let vehicle = PreparedSet::with_noise(&vehicle_set, noise);
         let gate = FixGate { x: 0.0, y: 0.0, radius_m: gate_m };
         let reg = register_gated(&vehicle, &map, self.region_matcher.as_ref(), &self.params, Some(&gate))
             .map_err(|e| ServiceError::Internal(e.to_string()))?;

@@ -1,0 +1,89 @@
+//! Localisation against a landmark region on one core: the first drive of
+//! the kitti00 fixture fused into landmarks (as the server fuses an upload),
+//! then every 10th on-map second-drive frame registered against the region
+//! around a fix 2.5 m off its truth — region preparation included, as the
+//! server prepares a region per query. Prints the region sizes.
+#![allow(missing_docs)]
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use objloc_core::io::{read_poses_csv, Dataset};
+use objloc_core::landmark::{fuse_pass, query_in_range, region_radius_m, served_mask, FusionParams, PosedFrame};
+use objloc_core::metrics::median;
+use objloc_core::registration::{
+    register_gated, FixGate, GeometricMatcher, GeometricParams, PreparedSet, RegistrationParams,
+};
+use objloc_core::{Object, ObjectSet};
+
+/// What the server's defaults are (settings: fix_gate_sigmas, landmark_range_m).
+const GATE_SIGMAS: f64 = 3.5;
+const RANGE_M: f64 = 50.0;
+
+fn bench_region(c: &mut Criterion) {
+    let dir = objloc_core::fixtures::fixtures_dir().join("objects/kitti00");
+    let frames = Dataset::read_all_frames(&dir).expect("fixture frames");
+    let poses = read_poses_csv(&dir.join("poses.csv")).expect("fixture poses");
+    let map: Vec<u32> = frames.keys().copied().filter(|f| (628..=1424).contains(f) && poses.contains_key(f)).collect();
+    let posed: Vec<PosedFrame> =
+        map.iter().map(|f| PosedFrame { t_map_from_frame: poses[f], objects: &frames[f] }).collect();
+    let params = FusionParams::default();
+    let mut landmarks = Vec::new();
+    fuse_pass(&mut landmarks, &posed, 1, &params);
+    let mask = served_mask(&landmarks, &params);
+    let served: Vec<_> = landmarks.iter().zip(&mask).filter(|(_, s)| **s).map(|(l, _)| *l).collect();
+    let near_map = |f: &u32| {
+        let p = poses[f].translation.vector;
+        map.iter().any(|m| (poses[m].translation.vector - p).xy().norm() <= 5.0)
+    };
+    let queries: Vec<u32> = frames
+        .keys()
+        .copied()
+        .filter(|f| (3578..=4396).contains(f) && poses.contains_key(f))
+        .filter(near_map)
+        .step_by(10)
+        .collect();
+    let matcher = GeometricMatcher::new(GeometricParams::region());
+    let reg = RegistrationParams::default();
+    // σ 3 m (a good GNSS fix), 10 m (a city canyon), 30 m (a cell fix):
+    // bigger gates, bigger regions.
+    for gps_sigma_m in [3.0, 10.0, 30.0] {
+        let gate_m = GATE_SIGMAS * gps_sigma_m;
+        let cases: Vec<(ObjectSet, ObjectSet, FixGate)> = queries
+            .iter()
+            .map(|f| {
+                let t = poses[f].translation.vector;
+                let gate = FixGate { x: t.x + 2.0, y: t.y + 1.5, radius_m: gate_m };
+                let (query, extent) = query_in_range(&frames[f], RANGE_M);
+                let r = region_radius_m(gate_m, extent, params.max_radius_m);
+                let region = served
+                    .iter()
+                    .filter(|l| (l.position.x - gate.x).hypot(l.position.y - gate.y) <= r)
+                    .map(|l| Object {
+                        position_m: [l.position.x as f32, l.position.y as f32, l.position.z as f32],
+                        class: l.class,
+                    })
+                    .collect();
+                (query, ObjectSet::new(region), gate)
+            })
+            .collect();
+        let sizes: Vec<f64> = cases.iter().map(|c| c.1.len() as f64).collect();
+        println!(
+            "GPS σ {gps_sigma_m} m: {} queries; region landmarks median {:.0}, max {:.0} (of {} served)",
+            cases.len(),
+            median(&sizes),
+            sizes.iter().copied().fold(0.0, f64::max),
+            served.len()
+        );
+        c.bench_function(&format!("region/kitti00_landmarks_gps{gps_sigma_m}m"), |b| {
+            let mut i = 0;
+            b.iter(|| {
+                let (q, m, gate) = &cases[i % cases.len()];
+                i += 1;
+                let map = PreparedSet::new(m);
+                register_gated(&PreparedSet::new(q), &map, &matcher, &reg, Some(gate)).expect("geometric")
+            })
+        });
+    }
+}
+
+criterion_group!(benches, bench_region);
+criterion_main!(benches);
