@@ -53,12 +53,13 @@ pub struct BuildArgs {
     /// Dataset folder (frames/NNNNNN.csv).
     #[arg(long)]
     dataset: PathBuf,
-    /// KITTI poses file (cam0, one line per frame).
-    #[arg(long)]
-    poses: PathBuf,
+    /// KITTI poses file (cam0, one line per frame); with `--calib`. Without
+    /// both, the dataset's own `poses.csv` (LiDAR to world, DESIGN.md).
+    #[arg(long, requires = "calib")]
+    poses: Option<PathBuf>,
     /// KITTI calibration with the velodyne→cam0 `Tr` line.
-    #[arg(long)]
-    calib: PathBuf,
+    #[arg(long, requires = "poses")]
+    calib: Option<PathBuf>,
     /// Key of the `Tr_<key>:` line in a shared calibration file (plain `Tr:` when absent).
     #[arg(long)]
     calib_key: Option<String>,
@@ -90,21 +91,17 @@ pub struct BuildArgs {
 pub fn build(args: BuildArgs) -> Result<()> {
     let (lat0, lon0) = crate::localize::parse_lat_lon(&args.origin)?;
     let origin = Enu { lat0, lon0 };
-    let poses = read_poses(&args.poses)?;
-    let tr = read_calib_tr(&args.calib, args.calib_key.as_deref())?;
     let frames = Dataset::read_all_frames(&args.dataset)?;
+    let poses = world_poses(&args, &frames)?;
     let mut out = std::io::BufWriter::new(
         std::fs::File::create(&args.output).with_context(|| format!("creating {}", args.output.display()))?,
     );
     if args.landmarks {
-        return build_landmarks(&args, &origin, &poses, &tr, &frames, &mut out);
+        return build_landmarks(&args, &origin, &poses, &frames, &mut out);
     }
     let (mut kept, mut last): (usize, Option<nalgebra::Vector3<f64>>) = (0, None);
     for (frame, set) in &frames {
-        let p = poses
-            .get(*frame as usize)
-            .with_context(|| format!("frame {frame}: no line {} in {}", frame + 1, args.poses.display()))?;
-        let t = kitti_enu_from_lidar(p, &tr);
+        let t = poses[frame];
         let pos = t.translation.vector;
         if last.is_some_and(|l| (l - pos).xy().norm() < args.min_spacing_m) {
             continue;
@@ -139,6 +136,35 @@ pub fn build(args: BuildArgs) -> Result<()> {
     Ok(())
 }
 
+/// Each frame's LiDAR pose in the local ENU frame at `--origin`: from KITTI
+/// poses and calibration, or the dataset's `poses.csv` (its world frame taken
+/// as that ENU frame).
+fn world_poses(
+    args: &BuildArgs,
+    frames: &std::collections::BTreeMap<u32, ObjectSet>,
+) -> Result<std::collections::BTreeMap<u32, nalgebra::Isometry3<f64>>> {
+    let mut out = std::collections::BTreeMap::new();
+    if let (Some(poses_path), Some(calib)) = (&args.poses, &args.calib) {
+        let poses = read_poses(poses_path)?;
+        let tr = read_calib_tr(calib, args.calib_key.as_deref())?;
+        for frame in frames.keys() {
+            let p = poses
+                .get(*frame as usize)
+                .with_context(|| format!("frame {frame}: no line {} in {}", frame + 1, poses_path.display()))?;
+            out.insert(*frame, kitti_enu_from_lidar(p, &tr));
+        }
+    } else {
+        let path = args.dataset.join("poses.csv");
+        let poses = objloc_core::io::read_poses_csv(&path)
+            .with_context(|| format!("no --poses/--calib given, and {} does not read", path.display()))?;
+        for frame in frames.keys() {
+            let p = poses.get(frame).with_context(|| format!("frame {frame}: not in {}", path.display()))?;
+            out.insert(*frame, *p);
+        }
+    }
+    Ok(out)
+}
+
 /// One landmark of a `map build --landmarks` file.
 #[derive(Serialize)]
 struct MapLandmark {
@@ -156,8 +182,7 @@ struct MapLandmark {
 fn build_landmarks(
     args: &BuildArgs,
     origin: &Enu,
-    poses: &[nalgebra::Isometry3<f64>],
-    tr: &nalgebra::Isometry3<f64>,
+    poses: &std::collections::BTreeMap<u32, nalgebra::Isometry3<f64>>,
     frames: &std::collections::BTreeMap<u32, ObjectSet>,
     out: &mut impl std::io::Write,
 ) -> Result<()> {
@@ -166,19 +191,21 @@ fn build_landmarks(
     let params = FusionParams::default();
     let mut posed = Vec::new();
     for (frame, set) in frames {
-        let p = poses
-            .get(*frame as usize)
-            .with_context(|| format!("frame {frame}: no line {} in {}", frame + 1, args.poses.display()))?;
-        posed.push(PosedFrame { t_map_from_frame: kitti_enu_from_lidar(p, tr), objects: set });
+        posed.push(PosedFrame { t_map_from_frame: poses[frame], objects: set });
     }
     let mut landmarks = Vec::new();
     let report = fuse_pass(&mut landmarks, &posed, 1, &params);
-    let km = posed
-        .windows(2)
-        .map(|w| (w[1].t_map_from_frame.translation.vector - w[0].t_map_from_frame.translation.vector).norm())
-        .filter(|d| *d <= 50.0)
-        .sum::<f64>()
-        / 1000.0;
+    // Road length as the server measures it (each stretch once).
+    let track: Vec<(u64, f64, f64)> = posed
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let p = f.t_map_from_frame.translation.vector;
+            let (lat, lon) = origin.to_geodetic(p.x, p.y);
+            (i as u64, lat, lon)
+        })
+        .collect();
+    let km = objloc_core::coverage::added_length_m(&[], &track) / 1000.0;
     // Grouped by tile and served as the server does (positions in the tile's frame).
     let mut tiles: std::collections::BTreeMap<TileKey, Vec<objloc_core::landmark::Landmark>> = Default::default();
     for l in landmarks {

@@ -4,6 +4,7 @@
 
 pub mod class;
 pub mod codec;
+pub mod coverage;
 pub mod dbscan;
 pub mod extract;
 pub mod geo;

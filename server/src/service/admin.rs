@@ -109,16 +109,12 @@ impl Service {
         self.totals()
     }
 
-    /// Metres of road the map covers (see `coverage.rs`).
+    /// Metres of road the map covers (see `objloc_core::coverage`).
     ///
     /// # Errors
     /// Store failure.
     pub fn mapped_m(&self) -> Result<f64, ServiceError> {
-        Ok(self
-            .store
-            .meta(super::coverage::MAPPED_M_KEY)?
-            .and_then(|v| v.try_into().ok())
-            .map_or(0.0, f64::from_le_bytes))
+        Ok(self.store.meta(super::MAPPED_M_KEY)?.and_then(|v| v.try_into().ok()).map_or(0.0, f64::from_le_bytes))
     }
 
     fn totals(&self) -> Result<Stats, ServiceError> {

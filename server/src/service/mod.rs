@@ -16,7 +16,6 @@ mod admin;
 pub mod answer;
 pub mod audit;
 pub mod auth;
-mod coverage;
 mod fuse;
 mod landmarks;
 mod localize;
@@ -56,6 +55,8 @@ const FINGERPRINT_KEY: &str = "extraction_fingerprint";
 const LABEL_SET_KEY: &str = "label_set_version";
 /// Meta key of the map version: a counter of writes that changed the map (u64, little-endian).
 const MAP_VERSION_KEY: &str = "map_version";
+/// Meta key of the mapped length (f64 LE, metres; objloc_core::coverage).
+const MAPPED_M_KEY: &str = "mapped_m";
 /// Meta key of the map's kind ([`MapKind::as_str`]).
 const MAP_KIND_KEY: &str = "map_kind";
 

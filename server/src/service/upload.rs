@@ -13,10 +13,11 @@ use objloc_core::{Pose, LABEL_SET_VERSION};
 use super::answer::UploadOutcome;
 use super::auth::{Actor, Caller};
 use super::request::KeyframeRequest;
-use super::{blocking, coverage, validate, Service, FINGERPRINT_KEY, LABEL_SET_KEY};
+use super::{blocking, validate, Service, FINGERPRINT_KEY, LABEL_SET_KEY, MAPPED_M_KEY};
 use crate::error::ServiceError;
 use crate::settings::MapKind;
 use crate::store::StoredKeyframe;
+use objloc_core::coverage;
 
 /// Largest |quaternion norm − 1| accepted: a rotation, rounded, not a scale.
 const QUATERNION_NORM_TOL: f64 = 1e-3;
@@ -80,7 +81,7 @@ impl Service {
             let added = coverage::added_length_m(&before, &batch);
             if outcome.stored > 0 && added > 0.0 {
                 let mapped = this.mapped_m()? + added;
-                store.set_meta(coverage::MAPPED_M_KEY, &mapped.to_le_bytes())?;
+                store.set_meta(MAPPED_M_KEY, &mapped.to_le_bytes())?;
             }
             Ok((outcome, report))
         })

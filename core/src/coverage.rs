@@ -9,14 +9,12 @@
 
 use std::collections::{HashMap, HashSet};
 
-use objloc_core::geo::Enu;
+use crate::geo::Enu;
 
 /// Consecutive keyframes farther apart than this are not one road, metres.
 pub const MAX_GAP_M: f64 = 50.0;
 /// A segment this close to an earlier keyframe is road already mapped, metres.
 pub const SAME_ROAD_M: f64 = 10.0;
-/// Meta key of the mapped length (f64 LE, metres).
-pub const MAPPED_M_KEY: &str = "mapped_m";
 
 /// Metres of new road that `batch` ((id, lat, lon)) adds to a map whose
 /// keyframes so far lie at `before` ((lat, lon)).
@@ -35,7 +33,7 @@ pub fn added_length_m(before: &[(f64, f64)], batch: &[(u64, f64, f64)]) -> f64 {
     sorted.sort_by_key(|k| k.0);
     let mut seen = HashSet::new();
     sorted.retain(|k| seen.insert(k.0));
-    let mapped_before = |m: (f64, f64)| {
+    let mapped_before = |grid: &HashMap<(i64, i64), Vec<(f64, f64)>>, m: (f64, f64)| {
         let (cx, cy) = cell(m);
         (-1..=1).any(|dx| {
             (-1..=1).any(|dy| {
@@ -44,13 +42,34 @@ pub fn added_length_m(before: &[(f64, f64)], batch: &[(u64, f64, f64)]) -> f64 {
             })
         })
     };
-    sorted
-        .windows(2)
-        .map(|w| (enu.to_enu(w[0].1, w[0].2), enu.to_enu(w[1].1, w[1].2)))
-        .map(|(a, b)| ((b.0 - a.0).hypot(b.1 - a.1), ((a.0 + b.0) / 2.0, (a.1 + b.1) / 2.0)))
-        .filter(|&(d, m)| d <= MAX_GAP_M && !mapped_before(m))
-        .map(|(d, _)| d)
-        .sum()
+    // The batch's own keyframes count as mapped once the drive is more than
+    // `BEHIND_M` past them along its path (so a second drive, or a loop,
+    // in one upload is counted once; the road just driven is not "mapped
+    // before" itself).
+    const BEHIND_M: f64 = 2.0 * SAME_ROAD_M;
+    let points: Vec<(f64, f64)> = sorted.iter().map(|k| enu.to_enu(k.1, k.2)).collect();
+    let (mut total, mut path, mut pending) = (0.0, 0.0, std::collections::VecDeque::new());
+    for w in 0..points.len().saturating_sub(1) {
+        let (a, b) = (points[w], points[w + 1]);
+        pending.push_back((path, a));
+        while pending.front().is_some_and(|&(s, _)| path - s > BEHIND_M) {
+            let (_, p) = pending.pop_front().expect("front exists");
+            grid.entry(cell(p)).or_default().push(p);
+        }
+        let d = (b.0 - a.0).hypot(b.1 - a.1);
+        if d > MAX_GAP_M {
+            // A jump: what was pending is behind the drive now.
+            for (_, p) in pending.drain(..) {
+                grid.entry(cell(p)).or_default().push(p);
+            }
+            continue;
+        }
+        path += d;
+        if !mapped_before(&grid, ((a.0 + b.0) / 2.0, (a.1 + b.1) / 2.0)) {
+            total += d;
+        }
+    }
+    total
 }
 
 #[cfg(test)]
@@ -73,5 +92,9 @@ mod tests {
         let before: Vec<(f64, f64)> = drive.iter().map(|k| (k.1, k.2)).collect();
         let again: Vec<_> = drive.iter().map(|k| (k.0 + 1000, k.1, k.2)).collect();
         assert_eq!(added_length_m(&before, &again), 0.0);
+        // Both drives in one upload: still one road.
+        let both: Vec<_> = drive.iter().chain(&again).copied().collect();
+        let once = added_length_m(&[], &both);
+        assert!((once - 110.0).abs() < 0.01, "{once}");
     }
 }
