@@ -260,6 +260,7 @@ async fn run_async(args: Args) -> Result<()> {
         crate::plot::demo_map(
             p,
             "objloc demo: KITTI 00 map (first drive) and second-drive queries",
+            "map keyframes' objects",
             &map_points,
             &truth,
             &est,

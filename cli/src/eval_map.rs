@@ -207,7 +207,7 @@ async fn run_async(args: Args) -> Result<()> {
         MapKind::Keyframes => keyframes.iter().map(|k| objects_of(k) as u64).sum(),
     };
     let map_bytes = bytes.keyframes + bytes.landmarks;
-    let by_class = landmarks_by_class(store.as_ref(), &tiles)?;
+    let by_class = landmarks_by_class(store.as_ref(), &tiles, &settings.fusion)?;
     eprintln!(
         "map: {} from {} frames ({:.2} km): {} {}, {} B ({:.0} B/km){} in {:.1} s",
         kind.as_str(),
@@ -354,18 +354,28 @@ async fn run_async(args: Args) -> Result<()> {
             outcomes.iter().filter(|o| o.place != Place::Between).map(|o| o.truth_xy).collect();
         let est: Vec<(f64, f64)> = outcomes.iter().filter_map(|o| o.estimate_xy).collect();
         let caption = format!("objloc eval-map: {} map of {dataset} and its queries", kind.as_str());
-        crate::plot::demo_map(p, &caption, &map_xy, &truth, &est)?;
+        let (label, points) = match kind {
+            MapKind::Landmarks => ("map landmarks (served)", served_landmarks_xy(store.as_ref(), &tiles, &world)?),
+            MapKind::Keyframes => ("map keyframes' positions", map_xy.clone()),
+        };
+        crate::plot::demo_map(p, &caption, label, &points, &truth, &est)?;
     }
     Ok(())
 }
 
 /// Served landmarks per class and their median spread (m), from the store's
 /// bookkeeping: `{"pole": {"landmarks": 40, "spread_m_median": 0.05}, …}`.
-fn landmarks_by_class(store: &dyn MapStore, tiles: &[objloc_server::store::TileStats]) -> Result<serde_json::Value> {
+fn landmarks_by_class(
+    store: &dyn MapStore,
+    tiles: &[objloc_server::store::TileStats],
+    fusion: &objloc_core::landmark::FusionParams,
+) -> Result<serde_json::Value> {
     let mut spreads: std::collections::BTreeMap<&'static str, Vec<f64>> = Default::default();
     for t in tiles {
         if let Some(book) = store.landmark_record(t.key, true)? {
-            for l in objloc_core::landmark::decode_tile(&book, true)?.into_iter().filter(|l| l.served()) {
+            let all = objloc_core::landmark::decode_tile(&book, true)?;
+            let mask = objloc_core::landmark::served_mask(&all, fusion);
+            for (l, _) in all.iter().zip(mask).filter(|(_, served)| *served) {
                 spreads.entry(l.class.name()).or_default().push(l.spread_m);
             }
         }
@@ -392,6 +402,24 @@ fn reason_kind(reason: &str) -> String {
         }
     }
     out.replace("N.", "N")
+}
+
+/// The served landmarks' positions in the world frame.
+fn served_landmarks_xy(
+    store: &dyn MapStore,
+    tiles: &[objloc_server::store::TileStats],
+    world: &Enu,
+) -> Result<Vec<(f64, f64)>> {
+    let mut out = Vec::new();
+    for t in tiles {
+        if let Some(served) = store.landmark_record(t.key, false)? {
+            for l in objloc_core::landmark::decode_tile(&served, false)? {
+                let (lat, lon) = t.key.enu().to_geodetic(l.position.x, l.position.y);
+                out.push(world.to_enu(lat, lon));
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// Length of a trajectory, km.

@@ -88,6 +88,7 @@ pub fn error_cdfs(path: &Path, errors: &[PoseError], total: usize, title: &str) 
 pub fn demo_map(
     path: &Path,
     caption: &str,
+    map_label: &str,
     map: &[(f64, f64)],
     truth: &[(f64, f64)],
     estimates: &[(f64, f64)],
@@ -109,7 +110,7 @@ pub fn demo_map(
     chart
         .draw_series(map.iter().map(|p| Circle::new(*p, 1, BLACK.mix(0.25).filled())))
         .map_err(|e| anyhow!("{e}"))?
-        .label("map objects")
+        .label(map_label)
         .legend(|(x, y)| Circle::new((x, y), 3, BLACK.mix(0.4).filled()));
     chart
         .draw_series(truth.iter().map(|p| Circle::new(*p, 5, GREEN.stroke_width(2))))
