@@ -204,3 +204,18 @@ impl Settings {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_deployed_settings_file_reads_and_validates() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/objloc.toml");
+        let s = Settings::from_toml_file(&path).unwrap();
+        s.validate().unwrap();
+        assert_eq!(s.map_kind, Some(MapKind::Landmarks));
+        let bad: Result<Settings, _> = toml::from_str("[fusion]\nmin_observations = 0\n");
+        assert!(bad.unwrap().validate().unwrap_err().contains("min_observations"));
+    }
+}
