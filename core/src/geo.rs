@@ -24,6 +24,9 @@ pub const TILE_ZOOM: u8 = 17;
 pub const EARTH_RADIUS_M: f64 = 6_378_137.0;
 /// Latitude limit of Web Mercator.
 pub const MAX_LAT_DEG: f64 = 85.051_128_78;
+/// Largest |height| of a map keyframe, metres from the ellipsoid: every road
+/// on Earth lies within ±10 km; twice that leaves room for any datum.
+pub const MAX_ABS_HEIGHT_M: f64 = 20_000.0;
 
 /// The text form's grammar as a regular expression (for API schemas):
 /// `17`, then `-` or `/`, then x and y as decimal numbers below 2¹⁷ without
@@ -85,15 +88,23 @@ impl TileKey {
     /// # Errors
     /// A message saying what is wrong with the text.
     pub fn parse(text: &str) -> Result<TileKey, String> {
-        let parts: Vec<&str> = text.split(['-', '/']).collect();
+        // Errors quote the text, cut short: a client's megabyte of key must
+        // not come back in an error header or message.
+        let full = text;
+        let text: String = if full.chars().count() > 40 {
+            format!("{}…", full.chars().take(40).collect::<String>())
+        } else {
+            full.to_string()
+        };
+        let parts: Vec<&str> = full.split(['-', '/']).collect();
         let [z, x, y] = parts[..] else { return Err(format!("tile key '{text}' is not z-x-y")) };
         // Canonical decimal only (no sign, no leading zero): one text per tile.
         let num = |s: &str| {
             let canonical = !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit()) && (s == "0" || !s.starts_with('0'));
-            canonical
-                .then(|| s.parse::<u32>().ok())
-                .flatten()
-                .ok_or_else(|| format!("tile key '{text}': '{s}' is not a decimal number"))
+            canonical.then(|| s.parse::<u32>().ok()).flatten().ok_or_else(|| {
+                let s: String = s.chars().take(12).collect();
+                format!("tile key '{text}': '{s}' is not a decimal number")
+            })
         };
         let zoom = num(z)?;
         if zoom != u32::from(TILE_ZOOM) {
@@ -199,6 +210,11 @@ mod tests {
         assert!(TileKey::parse("17-x-1").is_err());
         let right = TileKey { x: k.x + 1, ..k };
         assert!(k.to_bytes() < right.to_bytes());
+        // A huge key is quoted cut short (issue 14: keys echoed into error headers).
+        let huge = format!("17-{}-1", "9".repeat(100_000));
+        let e = TileKey::parse(&huge).unwrap_err();
+        assert!(e.len() < 200, "{} bytes of error", e.len());
+        assert!(TileKey::parse(&"x".repeat(100_000)).unwrap_err().len() < 200);
     }
 
     #[test]

@@ -140,6 +140,7 @@ pub struct KeyframeJson {
     #[schema(schema_with = crate::schema::longitude)]
     pub lon: f64,
     /// Height, metres.
+    #[schema(schema_with = crate::schema::height)]
     pub height_m: f64,
     /// Rotation ENU-from-LiDAR, (w, x, y, z), unit norm.
     #[schema(schema_with = crate::schema::quaternion)]
@@ -147,7 +148,8 @@ pub struct KeyframeJson {
     /// Extraction-parameter fingerprint (16 hex digits).
     #[schema(schema_with = crate::schema::fingerprint)]
     pub extraction_fingerprint: Option<String>,
-    /// The keyframe's objects, its LiDAR frame.
+    /// The keyframe's objects, its LiDAR frame (at least one).
+    #[schema(schema_with = crate::schema::keyframe_objects)]
     pub objects: Vec<JsonObject>,
 }
 

@@ -24,6 +24,20 @@ pub fn latitude() -> Object {
     number(false).minimum(Some(-MAX_LAT_DEG)).maximum(Some(MAX_LAT_DEG)).build()
 }
 
+/// A keyframe's height, metres: within ±`MAX_ABS_HEIGHT_M`.
+pub fn height() -> Object {
+    let m = objloc_core::geo::MAX_ABS_HEIGHT_M;
+    number(false).minimum(Some(-m)).maximum(Some(m)).build()
+}
+
+/// A keyframe's objects: at least one (an empty keyframe cannot be matched).
+pub fn keyframe_objects() -> utoipa::openapi::schema::Array {
+    utoipa::openapi::schema::ArrayBuilder::new()
+        .items(utoipa::openapi::RefOr::Ref(utoipa::openapi::Ref::from_schema_name("JsonObject")))
+        .min_items(Some(1))
+        .build()
+}
+
 /// WGS84 longitude.
 pub fn longitude() -> Object {
     number(false).minimum(Some(-180.0)).maximum(Some(180.0)).build()

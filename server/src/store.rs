@@ -14,7 +14,12 @@
 //!   nothing, and what the mapped length is measured against. A fusion writes all
 //!   three in one transaction.
 //!
-//! An upload is one sled batch (all or nothing) flushed before it is
+//! - tree `keyframe_ids`: key `keyframe id (u64 BE)`, value its tile (9 B) —
+//!   an id names one keyframe in the map: uploading it at another position
+//!   moves it (the old record goes in the same transaction). Derived from
+//!   `keyframes` (rebuilt at open when missing; not exported).
+//!
+//! An upload is one sled transaction (all or nothing) flushed before it is
 //! acknowledged; an identical re-upload writes nothing.
 
 use std::path::Path;
@@ -107,12 +112,14 @@ pub struct MapBytes {
 }
 
 /// What an upload changed.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct PutOutcome {
     /// Records written (new or changed).
     pub stored: u32,
     /// Identical re-uploads.
     pub unchanged: u32,
+    /// Tiles that lost a keyframe whose id was uploaded at another position.
+    pub moved_from: Vec<TileKey>,
 }
 
 /// A keyframe store.
@@ -225,6 +232,7 @@ pub struct SledStore {
     landmarks: sled::Tree,
     book: sled::Tree,
     fused: sled::Tree,
+    ids: sled::Tree,
 }
 
 impl SledStore {
@@ -239,7 +247,9 @@ impl SledStore {
         let landmarks = db.open_tree("landmarks")?;
         let book = db.open_tree("landmark_book")?;
         let fused = db.open_tree("fused")?;
-        let store = SledStore { db, keyframes, meta, landmarks, book, fused };
+        let ids = db.open_tree("keyframe_ids")?;
+        let store = SledStore { db, keyframes, meta, landmarks, book, fused, ids };
+        store.index_ids()?;
         match store.meta("schema_version")? {
             None => store.set_meta("schema_version", &[SCHEMA_VERSION])?,
             Some(v) if v == [SCHEMA_VERSION] => {}
@@ -328,7 +338,26 @@ impl SledStore {
             tree.apply_batch(batch)?;
         }
         self.db.flush()?;
+        self.index_ids()?;
         Ok(n)
+    }
+
+    /// Builds the id index from the keyframes when it is missing (a store
+    /// from before it, or one just imported).
+    fn index_ids(&self) -> Result<(), StoreError> {
+        if !self.ids.is_empty() || self.keyframes.is_empty() {
+            return Ok(());
+        }
+        let mut batch = sled::Batch::default();
+        for kv in self.keyframes.iter() {
+            let (k, _) = kv?;
+            if k.len() == 17 {
+                batch.insert(&k[9..], &k[..9]);
+            }
+        }
+        self.ids.apply_batch(batch)?;
+        self.ids.flush()?;
+        Ok(())
     }
 
     /// The trees with their export tags.
@@ -344,22 +373,37 @@ impl SledStore {
 
 impl MapStore for SledStore {
     fn put(&self, keyframes: &[(TileKey, StoredKeyframe)]) -> Result<PutOutcome, StoreError> {
-        let mut batch = sled::Batch::default();
-        let mut out = PutOutcome::default();
-        for (tile, k) in keyframes {
-            let key = record_key(*tile, k.id);
-            let value = encode_record(k);
-            if self.keyframes.get(key)?.is_some_and(|old| old == value) {
-                out.unchanged += 1;
-            } else {
-                batch.insert(&key[..], value);
-                out.stored += 1;
-            }
-        }
+        use sled::transaction::{ConflictableTransactionError, TransactionError, Transactional};
+        let out = (&self.keyframes, &self.ids)
+            .transaction(|(records, ids)| {
+                let mut out = PutOutcome::default();
+                for (tile, k) in keyframes {
+                    let key = record_key(*tile, k.id);
+                    let value = encode_record(k);
+                    let id = k.id.to_be_bytes();
+                    if let Some(old) = ids.get(id)? {
+                        if old.as_ref() != tile.to_bytes() {
+                            let old_tile = TileKey::from_bytes(&old).ok_or_else(|| {
+                                ConflictableTransactionError::Abort(format!("keyframe_ids: bad tile for id {}", k.id))
+                            })?;
+                            records.remove(&record_key(old_tile, k.id)[..])?;
+                            out.moved_from.push(old_tile);
+                        }
+                    }
+                    if records.get(key)?.is_some_and(|old| old == value) {
+                        out.unchanged += 1;
+                    } else {
+                        records.insert(&key[..], value)?;
+                        ids.insert(&id[..], &tile.to_bytes()[..])?;
+                        out.stored += 1;
+                    }
+                }
+                Ok(out)
+            })
+            .map_err(|e: TransactionError<String>| StoreError::Engine(format!("{e:?}")))?;
         if out.stored > 0 {
-            self.keyframes.apply_batch(batch)?;
             // sled's flush is the durability point: acknowledge only after it.
-            self.keyframes.flush()?;
+            self.db.flush()?;
         }
         Ok(out)
     }
@@ -410,6 +454,17 @@ impl MapStore for SledStore {
         if n > 0 {
             self.keyframes.apply_batch(batch)?;
             self.keyframes.flush()?;
+            // The index after the records: a crash between leaves an id
+            // pointing at a tile without it, which the next put of the id
+            // repairs (the removal it does is a no-op).
+            let mut gone = sled::Batch::default();
+            for kv in self.ids.iter() {
+                let (id, tile) = kv?;
+                if tile.as_ref() == key.to_bytes() {
+                    gone.remove(id);
+                }
+            }
+            self.ids.apply_batch(gone)?;
         }
         if let Some(v) = self.landmarks.remove(key.to_bytes())? {
             n += (v.len().saturating_sub(1) / objloc_core::landmark::SERVED_BYTES) as u32;
@@ -530,8 +585,9 @@ mod tests {
         let t = TileKey::of(49.0, 8.4);
         {
             let s = SledStore::open(dir.path()).unwrap();
-            assert_eq!(s.put(&[(t, kf(1)), (t, kf(2))]).unwrap(), PutOutcome { stored: 2, unchanged: 0 });
-            assert_eq!(s.put(&[(t, kf(1))]).unwrap(), PutOutcome { stored: 0, unchanged: 1 });
+            let put = |n: u32, u: u32| PutOutcome { stored: n, unchanged: u, moved_from: Vec::new() };
+            assert_eq!(s.put(&[(t, kf(1)), (t, kf(2))]).unwrap(), put(2, 0));
+            assert_eq!(s.put(&[(t, kf(1))]).unwrap(), put(0, 1));
         }
         let s = SledStore::open(dir.path()).unwrap();
         let got = s.tile(t).unwrap();
@@ -553,5 +609,28 @@ mod tests {
         assert!(SledStore::open(tempfile::tempdir().unwrap().path()).unwrap().import(&file).is_err());
         assert_eq!(s.delete_tile(t).unwrap(), 2);
         assert!(s.tile(t).unwrap().is_empty());
+    }
+
+    #[test]
+    fn an_id_names_one_keyframe_uploaded_elsewhere_it_moves() {
+        // Issue 14: the same id at two positions was stored twice.
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (TileKey::of(49.0, 8.4), TileKey::of(49.01, 8.42));
+        assert_ne!(a, b);
+        let s = SledStore::open(dir.path()).unwrap();
+        s.put(&[(a, kf(7)), (a, kf(8))]).unwrap();
+        let out = s.put(&[(b, kf(7))]).unwrap();
+        assert_eq!((out.stored, out.moved_from), (1, vec![a]));
+        assert_eq!(s.tile(a).unwrap().iter().map(|k| k.id).collect::<Vec<_>>(), vec![8]);
+        assert_eq!(s.tile(b).unwrap().iter().map(|k| k.id).collect::<Vec<_>>(), vec![7]);
+        // The index survives a reopen, and a store without it is indexed at open.
+        drop(s);
+        let s = SledStore::open(dir.path()).unwrap();
+        s.ids.clear().unwrap();
+        drop(s);
+        let s = SledStore::open(dir.path()).unwrap();
+        let out = s.put(&[(a, kf(7))]).unwrap();
+        assert_eq!(out.moved_from, vec![b]);
+        assert!(s.tile(b).unwrap().is_empty());
     }
 }

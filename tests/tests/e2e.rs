@@ -140,6 +140,42 @@ async fn writes_need_the_token_and_bad_requests_change_nothing() {
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
     assert!(e.message().contains("not a valid position"), "{}", e.message());
     assert_eq!(admin.stats(pb::StatsRequest {}).await.unwrap().into_inner().keyframes, 0);
+    // Issue 14: an absurd height, an empty keyframe, one id twice in an upload.
+    for (spoil, what) in [
+        (
+            Box::new(|r: &mut Vec<pb::UploadRequest>| r[0].keyframes[3].height_m = 1e300)
+                as Box<dyn Fn(&mut Vec<pb::UploadRequest>)>,
+            "beyond ±20000 m",
+        ),
+        (
+            Box::new(|r: &mut Vec<pb::UploadRequest>| {
+                r[0].keyframes[3].objects = Some(pb::ObjectSet {
+                    payload: objloc_core::codec::encode(&objloc_core::ObjectSet::default(), Codec::Wire13)
+                        .unwrap()
+                        .into(),
+                })
+            }),
+            "has no objects",
+        ),
+        (Box::new(|r: &mut Vec<pb::UploadRequest>| r[1].keyframes[0].id = r[0].keyframes[0].id), "appears twice"),
+    ] {
+        let mut reqs = pb_keyframes(&demo);
+        spoil(&mut reqs);
+        let e = admin.upload_keyframes(with_token(futures::stream::iter(reqs), TOKEN)).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains(what), "{}", e.message());
+        assert_eq!(admin.stats(pb::StatsRequest {}).await.unwrap().into_inner().keyframes, 0);
+    }
+    // A huge tile key (within the request limit) is not echoed back whole.
+    let huge = format!("17-{}-1", "9".repeat(30_000));
+    let e = admin.get_tile(pb::GetTileRequest { key: huge }).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(
+        e.message().contains("tile key") && e.message().len() < 300,
+        "{} bytes: {}",
+        e.message().len(),
+        &e.message()[..80]
+    );
     upload_demo(&s, &demo).await;
     let before = admin.stats(pb::StatsRequest {}).await.unwrap().into_inner();
 

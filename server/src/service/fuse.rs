@@ -43,7 +43,11 @@ impl Service {
             }
         }
         if fresh.is_empty() {
-            return Ok((PutOutcome { stored: 0, unchanged }, FusionReport::default(), Vec::new()));
+            return Ok((
+                PutOutcome { stored: 0, unchanged, moved_from: Vec::new() },
+                FusionReport::default(),
+                Vec::new(),
+            ));
         }
         // Ids are taken as drive order (a mapping car numbers its frames).
         fresh.sort_by_key(|r| r.1.id);
@@ -112,7 +116,7 @@ impl Service {
         for t in &written {
             self.landmarks.invalidate(*t);
         }
-        Ok((PutOutcome { stored: fresh.len() as u32, unchanged }, report, written))
+        Ok((PutOutcome { stored: fresh.len() as u32, unchanged, moved_from: Vec::new() }, report, written))
     }
 
     /// A tile's bookkeeping landmarks (all of them, served or not).

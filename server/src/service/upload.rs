@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use nalgebra::{Quaternion, Translation3, UnitQuaternion};
 use objloc_core::codec::{encode, Codec, CompactParams};
-use objloc_core::geo::{valid_lat_lon, TileKey};
+use objloc_core::geo::{valid_lat_lon, TileKey, MAX_ABS_HEIGHT_M};
 use objloc_core::{Pose, LABEL_SET_VERSION};
 
 use super::answer::UploadOutcome;
@@ -51,6 +51,17 @@ impl Service {
                 self.settings.max_keyframes_per_upload
             )));
         }
+        // An id names one keyframe: twice in one upload is a mistake, refused
+        // before anything is written.
+        let mut first_at = std::collections::HashMap::with_capacity(keyframes.len());
+        for (i, k) in keyframes.iter().enumerate() {
+            if let Some(j) = first_at.insert(k.id, i) {
+                return Err(ServiceError::InvalidArgument(format!(
+                    "keyframe {} appears twice in the upload (#{j} and #{i})",
+                    k.id
+                )));
+            }
+        }
         let fingerprint = self.batch_fingerprint(&keyframes)?;
         let limits = self.set_limits()?;
         let records =
@@ -91,8 +102,8 @@ impl Service {
             metrics::counter!("objloc_landmarks_added_total").increment(r.added as u64);
             metrics::counter!("objloc_landmarks_removed_total").increment(r.removed as u64);
         }
-        for t in tiles {
-            self.cache.invalidate(t);
+        for t in tiles.iter().chain(&outcome.moved_from) {
+            self.cache.invalidate(*t);
         }
         if outcome.stored > 0 {
             self.bump_map_version()?;
@@ -141,6 +152,9 @@ fn record(
     if !valid_lat_lon(k.lat, k.lon) || !k.height_m.is_finite() {
         return Err(at(format!("lat {} lon {} height {} is not a valid position", k.lat, k.lon, k.height_m)));
     }
+    if k.height_m.abs() > MAX_ABS_HEIGHT_M {
+        return Err(at(format!("height {} m is beyond ±{MAX_ABS_HEIGHT_M} m of the ellipsoid", k.height_m)));
+    }
     let [w, x, y, z] = k.q_wxyz;
     let norm = (w * w + x * x + y * y + z * z).sqrt();
     if !norm.is_finite() || (norm - 1.0).abs() > QUATERNION_NORM_TOL {
@@ -150,6 +164,9 @@ fn record(
         ServiceError::InvalidArgument(m) => at(m),
         other => other,
     })?;
+    if set.is_empty() {
+        return Err(at("has no objects: a keyframe without objects cannot be matched".into()));
+    }
     let tile = TileKey::of(k.lat, k.lon);
     let (e, n) = tile.enu().to_enu(k.lat, k.lon);
     let objects = encode(&set, Codec::Compact(CompactParams::default())).map_err(|e| at(e.to_string()))?;
@@ -196,6 +213,8 @@ mod tests {
         for (bad, what) in [
             (KeyframeRequest { lat: f64::NAN, ..keyframe() }, "not a valid position"),
             (KeyframeRequest { height_m: f64::INFINITY, ..keyframe() }, "not a valid position"),
+            (KeyframeRequest { height_m: 1e300, ..keyframe() }, "beyond ±20000 m"),
+            (KeyframeRequest { objects: ObjectsPayload::Json(Vec::new()), ..keyframe() }, "has no objects"),
             (KeyframeRequest { q_wxyz: [2.0, 0.0, 0.0, 0.0], ..keyframe() }, "norm 2"),
             (
                 KeyframeRequest {
