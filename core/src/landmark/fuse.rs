@@ -41,9 +41,12 @@ pub struct FusionParams {
     /// Consecutive misses after which a landmark is removed.
     pub max_misses: u32,
     /// The served map keeps at most `serve_per_cell` landmarks in each
-    /// `serve_cell_m` square (of the tile's frame), the most viewpoint-stable
-    /// classes first, then the most observed: a budget of bytes per area, so
-    /// a street lined with parked cars costs no more than one with poles.
+    /// `serve_cell_m` square (of the tile's frame), the most observed first
+    /// (what the mapping drives saw most, a query most likely sees), then the
+    /// most viewpoint-stable class: a budget of bytes per area, so a street
+    /// lined with parked cars costs no more than one with poles. (Measured on
+    /// kitti00 against stable-class-first: equal at the default, 0.4–2 points
+    /// of recall better at tighter budgets.)
     pub serve_cell_m: f64,
     /// See `serve_cell_m`.
     pub serve_per_cell: usize,
@@ -111,10 +114,10 @@ pub fn served_mask(landmarks: &[Landmark], params: &FusionParams) -> Vec<bool> {
     order.sort_by(|&a, &b| {
         let (la, lb) = (&landmarks[a], &landmarks[b]);
         let sigma = |l: &Landmark| l.sigma_m(params.noise.sigma_m(l.class));
-        sigma(la)
-            .total_cmp(&sigma(lb))
+        lb.observations
+            .cmp(&la.observations)
+            .then(sigma(la).total_cmp(&sigma(lb)))
             .then(lb.passes.cmp(&la.passes))
-            .then(lb.observations.cmp(&la.observations))
             .then(a.cmp(&b))
     });
     let mut per_cell: HashMap<(i64, i64), usize> = HashMap::new();
