@@ -8,6 +8,7 @@ pub mod convert;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod http_serve;
 pub mod json;
 pub mod openapi;
 pub mod schema;
@@ -107,21 +108,11 @@ pub async fn run(
         .serve_with_incoming_shutdown(nodelay(grpc), async move {
             let _ = grpc_rx.wait_for(|s| *s).await;
         });
+    let header_timeout = std::time::Duration::from_millis(service.settings().http_header_read_timeout_ms);
     let state = http::HttpState { service, metrics: metrics_handle() };
     let router = http::router(state);
     let http_server = async move {
-        match tls {
-            Some(t) => tls::serve_https(http, router, t.acceptor(), rx).await?,
-            None => {
-                let mut http_rx = rx;
-                let app = router.into_make_service_with_connect_info::<std::net::SocketAddr>();
-                axum::serve(http, app)
-                    .with_graceful_shutdown(async move {
-                        let _ = http_rx.wait_for(|s| *s).await;
-                    })
-                    .await?;
-            }
-        }
+        http_serve::serve(http, router, tls.map(|t| t.acceptor()), header_timeout, rx).await?;
         anyhow::Ok(())
     };
     tokio::spawn(async move {

@@ -76,6 +76,9 @@ pub struct Settings {
     /// landmark map, and the region around the fix reaches this far past
     /// the gate, metres.
     pub landmark_range_m: f64,
+    /// An HTTP request's head must arrive within this, ms (and a TLS
+    /// handshake): a client holding a connection with half a head is dropped.
+    pub http_header_read_timeout_ms: u64,
     /// TLS certificate chain (PEM) for both transports; with `tls_key`.
     pub tls_cert: Option<PathBuf>,
     /// TLS private key (PEM); with `tls_cert`.
@@ -151,6 +154,7 @@ impl Default for Settings {
             fix_gate_sigmas: 3.5,
             landmark_range_m: 50.0,
             region_matcher: objloc_core::registration::GeometricParams::region(),
+            http_header_read_timeout_ms: 10_000,
             tls_cert: None,
             tls_key: None,
         }
@@ -195,6 +199,9 @@ impl Settings {
             return Err("fix_gate_sigmas and landmark_range_m must be > 0".into());
         }
         self.fusion.validate()?;
+        if self.http_header_read_timeout_ms == 0 {
+            return Err("http_header_read_timeout_ms must be ≥ 1".into());
+        }
         if self.tls_cert.is_some() != self.tls_key.is_some() {
             return Err("tls_cert and tls_key go together: give both or neither".into());
         }

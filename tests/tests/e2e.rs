@@ -836,3 +836,22 @@ fn complete_response(bytes: &[u8]) -> Option<String> {
         .unwrap_or(0);
     (body.len() >= length).then(|| text.into_owned())
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_never_finishes_its_request_head_is_dropped() {
+    // Issue 14 (no header read timeout): a slow-loris client held its
+    // connection, and the memory behind it, for as long as it liked.
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| st.http_header_read_timeout_ms = 300).await;
+    let mut tcp = tokio::net::TcpStream::connect(s.http).await.unwrap();
+    tcp.write_all(b"POST /v1/localize HTTP/1.1\r\nhost: objloc\r\n").await.unwrap();
+    let started = std::time::Instant::now();
+    let mut rest = Vec::new();
+    let closed = tokio::time::timeout(std::time::Duration::from_secs(5), tcp.read_to_end(&mut rest)).await;
+    assert!(closed.is_ok(), "the server still holds a connection with half a request head after 5 s");
+    assert!(started.elapsed() >= std::time::Duration::from_millis(250), "dropped before its timeout");
+    // Whole requests are served as before.
+    assert!(reqwest::get(s.url("/healthz")).await.unwrap().status().is_success());
+    s.stop().await;
+}
