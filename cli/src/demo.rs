@@ -10,13 +10,11 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use nalgebra::Translation3;
 use objloc_client::{keyframe_message, ObjlocClient};
 use objloc_core::degrade::gaussian;
 use objloc_core::geo::{Enu, TileKey};
 use objloc_core::io::pose_from_row_major;
 use objloc_core::metrics::{median, percentile, pose_error, PoseError};
-use objloc_core::Pose;
 use objloc_demo::{Demo, DEMO_ORIGIN};
 use objloc_proto::v1 as pb;
 use objloc_server::service::Service;
@@ -156,10 +154,7 @@ async fn run_async(args: Args) -> Result<()> {
             (true, "landmarks") => {
                 let t_tile = pose_from_row_major(&r.t_tile_from_vehicle).map_err(anyhow::Error::msg)?;
                 let tile = TileKey::parse(&r.tile).map_err(anyhow::Error::msg)?;
-                let p = t_tile.translation.vector;
-                let (lat, lon) = tile.enu().to_geodetic(p.x, p.y);
-                let (e, n) = origin.to_enu(lat, lon);
-                let est = Pose::from_parts(Translation3::new(e, n, p.z), t_tile.rotation);
+                let est = tile.enu().moved_pose(&t_tile, &origin);
                 demo.t_enu_from_query(q).map(|truth| pose_error(&est, &truth))
             }
             (true, _) => {

@@ -13,7 +13,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use nalgebra::{Point3, Translation3, UnitQuaternion};
+use nalgebra::{Point3, UnitQuaternion};
 use objloc_core::degrade::gaussian;
 use objloc_core::geo::Enu;
 use objloc_core::io::{read_poses_csv, Dataset};
@@ -261,12 +261,11 @@ async fn run_async(args: Args) -> Result<()> {
             let a = service.localize(&Caller::default(), request).await;
             bar.inc(1);
             let a = a.map_err(|e| anyhow::anyhow!("frame {frame}: {e}"))?;
-            let estimate = a.t_tile_from_vehicle.zip(a.tile).filter(|_| a.localised).map(|(t_tile, tile)| {
-                let p = t_tile.translation.vector;
-                let (lat, lon) = tile.enu().to_geodetic(p.x, p.y);
-                let (e, n) = world.to_enu(lat, lon);
-                Pose::from_parts(Translation3::new(e, n, p.z), t_tile.rotation)
-            });
+            let estimate = a
+                .t_tile_from_vehicle
+                .zip(a.tile)
+                .filter(|_| a.localised)
+                .map(|(t_tile, tile)| tile.enu().moved_pose(&t_tile, &world));
             Ok::<_, anyhow::Error>(Outcome {
                 frame,
                 truth_xy: (t.x, t.y),

@@ -178,6 +178,21 @@ impl Enu {
         (east, north)
     }
 
+    /// A point of this frame in frame `to` (through WGS84; height unchanged).
+    pub fn moved(&self, p: &nalgebra::Point3<f64>, to: &Enu) -> nalgebra::Point3<f64> {
+        let (lat, lon) = self.to_geodetic(p.x, p.y);
+        let (e, n) = to.to_enu(lat, lon);
+        nalgebra::Point3::new(e, n, p.z)
+    }
+
+    /// A pose in this frame (`t_this_from_x`) as one in frame `to`: its
+    /// position moved, its rotation kept (ENU axes a few km apart agree to
+    /// well under a milliradian).
+    pub fn moved_pose(&self, t: &crate::object::Pose, to: &Enu) -> crate::object::Pose {
+        let p = self.moved(&nalgebra::Point3::from(t.translation.vector), to);
+        crate::object::Pose::from_parts(nalgebra::Translation3::from(p.coords), t.rotation)
+    }
+
     /// (lat, lon) of (east, north) metres.
     pub fn to_geodetic(&self, east: f64, north: f64) -> (f64, f64) {
         let lat = self.lat0 + (north / EARTH_RADIUS_M).to_degrees();

@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use common::{with_token, Server, TOKEN};
-use nalgebra::{Point3, Translation3};
+use nalgebra::Point3;
 use objloc_client::{keyframe_message, ObjlocClient};
 use objloc_core::codec::{encode, Codec, CompactParams};
 use objloc_core::geo::{Enu, TileKey};
@@ -76,6 +76,21 @@ impl Fixture {
         }
     }
 
+    /// The mapping drive (every map frame) as an upload.
+    fn drive(&self) -> Vec<KeyframeUpload> {
+        self.map_frames().iter().map(|&f| self.keyframe(f, 0, &[])).collect()
+    }
+
+    /// The HTTP JSON localisation body of frame `f` with fix `fix` (σ 3 m).
+    fn json_query(&self, f: u32, fix: &pb::GpsFix) -> serde_json::Value {
+        let objects: Vec<serde_json::Value> = self.frames[&f]
+            .objects
+            .iter()
+            .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
+            .collect();
+        serde_json::json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 3.0, "objects": objects})
+    }
+
     /// The vehicle's fix: its true position moved by (de, dn) metres.
     fn fix(&self, f: u32, de: f64, dn: f64) -> pb::GpsFix {
         let p = self.poses[&f].translation.vector;
@@ -87,11 +102,7 @@ impl Fixture {
     fn error(&self, f: u32, t_tile_from_vehicle: &[f64], tile: &str) -> (f64, f64) {
         let t = pose_from_row_major(t_tile_from_vehicle).unwrap();
         let tile = TileKey::parse(tile).unwrap();
-        let p = t.translation.vector;
-        let (lat, lon) = tile.enu().to_geodetic(p.x, p.y);
-        let (e, n) = ORIGIN.to_enu(lat, lon);
-        let est = Pose::from_parts(Translation3::new(e, n, p.z), t.rotation);
-        let err = pose_error(&est, &self.poses[&f]);
+        let err = pose_error(&tile.enu().moved_pose(&t, &ORIGIN), &self.poses[&f]);
         (err.rte_planar_m, err.rre_yaw_deg)
     }
 }
@@ -117,7 +128,7 @@ async fn a_drive_is_fused_into_landmarks_and_uploading_it_again_changes_nothing(
     let fx = Fixture::load();
     let dir = tempfile::tempdir().unwrap();
     let s = landmark_server(dir.path()).await;
-    let drive: Vec<KeyframeUpload> = fx.map_frames().iter().map(|&f| fx.keyframe(f, 0, &[])).collect();
+    let drive = fx.drive();
     let first = upload(&s, &drive).await;
     assert_eq!(first.stored as usize, drive.len());
     let st = stats(&s).await;
@@ -220,7 +231,7 @@ async fn vehicles_localise_on_the_mapped_road_over_grpc_and_http_and_not_off_it(
     let fx = Fixture::load();
     let dir = tempfile::tempdir().unwrap();
     let s = landmark_server(dir.path()).await;
-    upload(&s, &fx.map_frames().iter().map(|&f| fx.keyframe(f, 0, &[])).collect::<Vec<_>>()).await;
+    upload(&s, &fx.drive()).await;
     let (on, off) = queries(&fx);
     assert!(on.len() > 100 && off.len() > 100, "{} on, {} off", on.len(), off.len());
     let mut client =
@@ -238,14 +249,15 @@ async fn vehicles_localise_on_the_mapped_road_over_grpc_and_http_and_not_off_it(
             let r = client.localize(req).await.unwrap().response;
             (r.t_tile_from_vehicle, r.tile, r.status == pb::localize_response::Status::Localised as i32)
         } else {
-            let objects: Vec<serde_json::Value> = fx.frames[&f]
-                .objects
-                .iter()
-                .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-                .collect();
-            let body = serde_json::json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 3.0, "objects": objects});
-            let r: serde_json::Value =
-                http.post(s.url("/v1/localize")).json(&body).send().await.unwrap().json().await.unwrap();
+            let r: serde_json::Value = http
+                .post(s.url("/v1/localize"))
+                .json(&fx.json_query(f, &fix))
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
             assert!(r["region"]["landmarks"].as_u64().unwrap() > 20, "{r}");
             assert!(r["keyframe"].is_null(), "a landmark answer names no keyframe: {r}");
             let t: Vec<f64> = r["t_tile_from_vehicle"]
@@ -275,7 +287,7 @@ async fn a_region_across_a_tile_border_reads_every_tile_it_touches() {
     let fx = Fixture::load();
     let dir = tempfile::tempdir().unwrap();
     let s = landmark_server(dir.path()).await;
-    upload(&s, &fx.map_frames().iter().map(|&f| fx.keyframe(f, 0, &[])).collect::<Vec<_>>()).await;
+    upload(&s, &fx.drive()).await;
     // The on-map query nearest a tile border.
     let (on, _) = queries(&fx);
     let border_distance = |f: u32| {
@@ -287,13 +299,7 @@ async fn a_region_across_a_tile_border_reads_every_tile_it_touches() {
     let f = *on.iter().min_by_key(|&&f| border_distance(f)).unwrap();
     assert!(border_distance(f) < 15, "frame {f} is {} m from a border", border_distance(f));
     let ask = || async {
-        let fix = fx.fix(f, 0.0, 0.0);
-        let objects: Vec<serde_json::Value> = fx.frames[&f]
-            .objects
-            .iter()
-            .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-            .collect();
-        let body = serde_json::json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 3.0, "objects": objects});
+        let body = fx.json_query(f, &fx.fix(f, 0.0, 0.0));
         let r: serde_json::Value =
             reqwest::Client::new().post(s.url("/v1/localize")).json(&body).send().await.unwrap().json().await.unwrap();
         r

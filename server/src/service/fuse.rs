@@ -6,21 +6,12 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use nalgebra::{Point3, Translation3};
-use objloc_core::geo::{Enu, TileKey};
+use objloc_core::geo::TileKey;
 use objloc_core::landmark::{decode_tile, encode_tile, fuse_pass, served_mask, FusionReport, Landmark, PosedFrame};
-use objloc_core::Pose;
 
 use super::Service;
 use crate::error::ServiceError;
 use crate::store::{LandmarkWrite, PutOutcome, StoreError, StoredKeyframe};
-
-/// A point of frame `from` in frame `to` (through WGS84; heights unchanged).
-pub fn moved(p: &Point3<f64>, from: &Enu, to: &Enu) -> Point3<f64> {
-    let (lat, lon) = from.to_geodetic(p.x, p.y);
-    let (e, n) = to.to_enu(lat, lon);
-    Point3::new(e, n, p.z)
-}
 
 impl Service {
     /// Fuses checked keyframe records (blocking: call on the blocking pool).
@@ -35,8 +26,9 @@ impl Service {
         let _one = self.fusion.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let mut fresh: Vec<(TileKey, StoredKeyframe)> = Vec::new();
         let mut unchanged = 0;
+        // (An id twice in one upload was refused before: upload.rs.)
         for r in records {
-            if self.store.fused(r.1.id)? || fresh.iter().any(|f| f.1.id == r.1.id) {
+            if self.store.fused(r.1.id)? {
                 unchanged += 1;
             } else {
                 fresh.push(r);
@@ -61,10 +53,9 @@ impl Service {
         let frames: Vec<PosedFrame> = fresh
             .iter()
             .zip(&sets)
-            .map(|((tile, k), objects)| {
-                let at = moved(&Point3::from(k.t_tile_from_keyframe.translation.vector), &tile.enu(), &work);
-                let t_map_from_frame = Pose::from_parts(Translation3::from(at.coords), k.t_tile_from_keyframe.rotation);
-                PosedFrame { t_map_from_frame, objects }
+            .map(|((tile, k), objects)| PosedFrame {
+                t_map_from_frame: tile.enu().moved_pose(&k.t_tile_from_keyframe, &work),
+                objects,
             })
             .collect();
         // Every tile an observation of the pass (or a landmark it may miss)
@@ -78,7 +69,7 @@ impl Service {
         let mut landmarks = Vec::new();
         for &t in &tiles {
             landmarks.extend(
-                self.book(t)?.into_iter().map(|l| Landmark { position: moved(&l.position, &t.enu(), &work), ..l }),
+                self.book(t)?.into_iter().map(|l| Landmark { position: t.enu().moved(&l.position, &work), ..l }),
             );
         }
         let pass = self
@@ -98,7 +89,7 @@ impl Service {
                 // that tile's landmarks too.
                 std::collections::btree_map::Entry::Vacant(e) => e.insert(self.book(t)?),
             };
-            home.push(Landmark { position: moved(&l.position, &work, &t.enu()), ..l });
+            home.push(Landmark { position: work.moved(&l.position, &t.enu()), ..l });
         }
         let write = LandmarkWrite {
             tiles: by_tile

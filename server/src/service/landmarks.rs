@@ -17,7 +17,6 @@ use objloc_core::registration::{register_gated, FixGate, PreparedSet};
 use objloc_core::{Object, ObjectSet, Pose};
 
 use super::answer::{LocalizeAnswer, Region, Times};
-use super::fuse::moved;
 use super::localize::{Query, Reference};
 use super::{ms, Service};
 use crate::error::ServiceError;
@@ -40,7 +39,7 @@ impl Service {
         for tile in TileKey::within(lat, lon, radius_m) {
             let before = region.len();
             for l in self.served_landmarks(tile)?.iter() {
-                let p = moved(&l.position, &tile.enu(), &here);
+                let p = tile.enu().moved(&l.position, &here);
                 if p.x.hypot(p.y) <= radius_m {
                     region.push(Object { position_m: [p.x as f32, p.y as f32, p.z as f32], class: l.class });
                 }
@@ -73,7 +72,7 @@ impl Service {
             here.to_geodetic(t.x, t.y)
         });
         let tile = TileKey::of(at.0, at.1);
-        let origin = moved(&Point3::origin(), &here, &tile.enu());
+        let origin = here.moved(&Point3::origin(), &tile.enu());
         let reference = Reference {
             tile,
             keyframe: None,
@@ -89,15 +88,13 @@ impl Service {
     fn position_estimate(&self, query: &Query) -> (f64, f64, f64, bool) {
         let fix = query.fix;
         let s_fix = fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m);
-        let Some(p) = query.prior.and_then(|p| p.predict(query.timestamp_ns)) else {
-            return (fix.lat, fix.lon, s_fix, false);
-        };
-        let w = s_fix.powi(2) / (s_fix.powi(2) + p.sigma_m.powi(2)); // weight of the prediction
-        let here = Enu { lat0: fix.lat, lon0: fix.lon };
-        let (e, n) = here.to_enu(p.lat, p.lon);
-        let (lat, lon) = here.to_geodetic(w * e, w * n);
-        let sigma = (1.0 / (1.0 / s_fix.powi(2) + 1.0 / p.sigma_m.powi(2))).sqrt();
-        (lat, lon, sigma, true)
+        match query.prior.and_then(|p| p.predict(query.timestamp_ns)) {
+            None => (fix.lat, fix.lon, s_fix, false),
+            Some(p) => {
+                let (lat, lon, sigma) = p.fused_with(fix.lat, fix.lon, s_fix);
+                (lat, lon, sigma, true)
+            }
+        }
     }
 
     /// A tile's served landmarks (tile frame), from the cache or the store.

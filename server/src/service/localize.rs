@@ -166,9 +166,7 @@ impl Service {
         let mut rank = Enu { lat0: fix.lat, lon0: fix.lon };
         if let Some(p) = prediction {
             areas.push((p.lat, p.lon, 3.0 * p.sigma_m + self.settings.search_margin_m));
-            let w = fix_sigma.powi(2) / (fix_sigma.powi(2) + p.sigma_m.powi(2)); // weight of the prediction
-            let (e, n) = Enu { lat0: fix.lat, lon0: fix.lon }.to_enu(p.lat, p.lon);
-            let (lat0, lon0) = rank.to_geodetic(w * e, w * n);
+            let (lat0, lon0, _) = p.fused_with(fix.lat, fix.lon, fix_sigma);
             rank = Enu { lat0, lon0 };
         }
         let mut near: Vec<Candidate> = Vec::new();

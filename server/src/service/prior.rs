@@ -41,6 +41,19 @@ pub struct Prediction {
     pub sigma_m: f64,
 }
 
+impl Prediction {
+    /// This prediction fused with a fix at (lat, lon) of σ `fix_sigma_m`,
+    /// each weighted by 1/σ²: the fused (lat, lon) and σ, metres.
+    pub fn fused_with(&self, lat: f64, lon: f64, fix_sigma_m: f64) -> (f64, f64, f64) {
+        let (sf, sp) = (fix_sigma_m.powi(2), self.sigma_m.powi(2));
+        let w = sf / (sf + sp); // weight of the prediction
+        let fix = Enu { lat0: lat, lon0: lon };
+        let (e, n) = fix.to_enu(self.lat, self.lon);
+        let (lat, lon) = fix.to_geodetic(w * e, w * n);
+        (lat, lon, (sf * sp / (sf + sp)).sqrt())
+    }
+}
+
 impl Prior {
     /// Seconds from this prior to a query stamped `timestamp_ns`: the
     /// vehicle's clock when both sides have one, else the server's.
