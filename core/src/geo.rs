@@ -134,10 +134,7 @@ impl TileKey {
 
     /// Every tile that intersects the circle of `radius_m` around (lat, lon).
     pub fn within(lat: f64, lon: f64, radius_m: f64) -> Vec<TileKey> {
-        let enu = Enu { lat0: lat, lon0: lon };
-        let (lat_s, lon_w) = enu.to_geodetic(-radius_m, -radius_m);
-        let (lat_n, lon_e) = enu.to_geodetic(radius_m, radius_m);
-        let (a, b) = (TileKey::of(lat_n, lon_w), TileKey::of(lat_s, lon_e));
+        let (a, b) = TileKey::corners(lat, lon, radius_m);
         let mut out = Vec::new();
         for x in a.x..=b.x {
             for y in a.y..=b.y {
@@ -145,6 +142,23 @@ impl TileKey {
             }
         }
         out
+    }
+}
+
+impl TileKey {
+    /// How many tiles [`TileKey::within`] would return, without listing
+    /// them (a request's search area is checked against a bound first).
+    pub fn count_within(lat: f64, lon: f64, radius_m: f64) -> u64 {
+        let (a, b) = TileKey::corners(lat, lon, radius_m);
+        (u64::from(b.x - a.x) + 1) * (u64::from(b.y - a.y) + 1)
+    }
+
+    /// The north-west and south-east tiles of the square around the circle.
+    fn corners(lat: f64, lon: f64, radius_m: f64) -> (TileKey, TileKey) {
+        let enu = Enu { lat0: lat, lon0: lon };
+        let (lat_s, lon_w) = enu.to_geodetic(-radius_m, -radius_m);
+        let (lat_n, lon_e) = enu.to_geodetic(radius_m, radius_m);
+        (TileKey::of(lat_n, lon_w), TileKey::of(lat_s, lon_e))
     }
 }
 
@@ -241,6 +255,11 @@ mod tests {
         let tiles = TileKey::within(49.011, 8.4237, 150.0);
         assert!((2..=9).contains(&tiles.len()));
         assert!(tiles.contains(&TileKey::of(49.011, 8.4237)));
+        for (lat, r) in [(49.011, 150.0), (49.011, 1_000.0), (80.0, 3_500.0), (-33.9, 12.0)] {
+            assert_eq!(TileKey::count_within(lat, 8.4237, r), TileKey::within(lat, 8.4237, r).len() as u64);
+        }
+        // Tiles narrow with latitude: the same circle spans ~30× as many at 80° N.
+        assert!(TileKey::count_within(80.0, 8.4, 1_000.0) > 20 * TileKey::count_within(0.0, 8.4, 1_000.0));
         assert!(!valid_lat_lon(f64::NAN, 0.0) && !valid_lat_lon(91.0, 0.0) && valid_lat_lon(49.0, 8.4));
     }
 }

@@ -2,6 +2,8 @@
 //! `proto/objloc/v1/objloc.proto` (the single source of wire truth).
 #![allow(missing_docs, clippy::all)]
 
+pub mod codec;
+
 /// objloc.v1.
 pub mod v1 {
     tonic::include_proto!("objloc.v1");

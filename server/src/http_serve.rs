@@ -3,8 +3,9 @@
 //! within `header_read_timeout` (a slow-loris client holding a connection
 //! open with half a head is dropped), the TLS handshake within the same,
 //! and a failing accept (file descriptors exhausted) backs off instead of
-//! spinning a core. Graceful shutdown: stop accepting, let open
-//! connections finish their requests.
+//! spinning a core, and connections beyond the bounds (`connections.rs`)
+//! are closed as they come. Graceful shutdown: stop accepting, let open
+//! connections finish their requests (`run` bounds how long).
 
 use std::net::SocketAddr;
 use std::time::Duration;
@@ -16,8 +17,10 @@ use tokio::io::{AsyncRead, AsyncWrite};
 use tokio::net::TcpListener;
 use tokio_rustls::TlsAcceptor;
 
+use crate::connections::ConnectionLimits;
+
 /// How long a failed accept waits before the next (EMFILE and friends).
-const ACCEPT_BACKOFF: Duration = Duration::from_millis(50);
+pub const ACCEPT_BACKOFF: Duration = Duration::from_millis(50);
 
 /// Serves `app` on `listener` (through `tls` when given) until `shutdown`
 /// turns true.
@@ -30,6 +33,7 @@ pub async fn serve(
     app: Router,
     tls: Option<TlsAcceptor>,
     header_read_timeout: Duration,
+    limits: ConnectionLimits,
     mut shutdown: tokio::sync::watch::Receiver<bool>,
 ) -> std::io::Result<()> {
     let mut connections = tokio::task::JoinSet::new();
@@ -47,9 +51,11 @@ pub async fn serve(
         };
         // Finished connections leave the set as they go, not at shutdown.
         while connections.try_join_next().is_some() {}
+        let Some(place) = limits.admit(peer) else { continue }; // dropping `tcp` closes it
         let _ = tcp.set_nodelay(true);
         let (tls, app, stop) = (tls.clone(), app.clone(), shutdown.clone());
         connections.spawn(async move {
+            let _place = place;
             match tls {
                 None => connection(tcp, peer, app, header_read_timeout, stop).await,
                 Some(acceptor) => match tokio::time::timeout(header_read_timeout, acceptor.accept(tcp)).await {

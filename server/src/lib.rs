@@ -4,6 +4,7 @@
 //! `run(grpc, http, service, shutdown)` takes its listeners and one shutdown
 //! future, so tests bind port 0 and own the server's lifetime.
 
+pub mod connections;
 pub mod convert;
 pub mod error;
 pub mod grpc;
@@ -24,6 +25,7 @@ use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
 use objloc_proto::v1::{localizer_server::LocalizerServer, map_admin_server::MapAdminServer};
 use tokio::net::TcpListener;
 
+use crate::connections::ConnectionLimits;
 use crate::service::Service;
 
 /// The process-wide Prometheus recorder (installed once), with its upkeep:
@@ -49,20 +51,37 @@ pub fn metrics_handle() -> PrometheusHandle {
         .clone()
 }
 
-/// Accepted connections with Nagle's algorithm off: a localisation is one
-/// small request and one small answer, and Nagle + delayed ACK would add
-/// ~40 ms to each.
-fn nodelay(listener: TcpListener) -> impl futures::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+/// gRPC's accepted connections: admitted within the connection bounds
+/// (others closed at once), with Nagle's algorithm off (a localisation is
+/// one small request and one small answer, and Nagle + delayed ACK would add
+/// ~40 ms to each). A failing accept (file descriptors exhausted) backs off
+/// instead of spinning or ending the server.
+fn admitted(
+    listener: TcpListener,
+    limits: ConnectionLimits,
+) -> impl futures::Stream<Item = std::io::Result<connections::CountedStream>> {
     use futures::StreamExt;
-    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
-        let s = s?;
-        s.set_nodelay(true)?;
-        Ok(s)
+    tokio_stream::wrappers::TcpListenerStream::new(listener).filter_map(move |s| {
+        let limits = limits.clone();
+        async move {
+            let s = match s {
+                Ok(s) => s,
+                Err(e) => {
+                    tracing::warn!(error = %e, "gRPC accept failed; backing off");
+                    tokio::time::sleep(http_serve::ACCEPT_BACKOFF).await;
+                    return None;
+                }
+            };
+            let place = limits.admit(s.peer_addr().ok()?)?;
+            s.set_nodelay(true).ok()?;
+            Some(Ok(connections::CountedStream::new(s, place)))
+        }
     })
 }
 
 /// Serves gRPC on `grpc` and HTTP on `http` until `shutdown` resolves, then
-/// stops accepting and lets in-flight requests finish.
+/// stops accepting and lets in-flight requests finish, for at most
+/// `shutdown_grace_ms`.
 ///
 /// # Errors
 /// A transport failure of either server.
@@ -77,6 +96,7 @@ pub async fn run(
         _ => None,
     };
     let (tx, rx) = tokio::sync::watch::channel(false);
+    let grace_rx = rx.clone();
     let api = grpc::GrpcApi { service: Arc::clone(&service) };
     let max = service.settings().max_request_bytes + 4096;
     let mut grpc_rx = rx.clone();
@@ -89,7 +109,14 @@ pub async fn run(
         .register_encoded_file_descriptor_set(objloc_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
-    let mut builder = tonic::transport::Server::builder();
+    let settings = service.settings().clone();
+    let limits = ConnectionLimits::new(settings.max_connections, settings.max_connections_per_client);
+    let mut builder = tonic::transport::Server::builder()
+        .max_concurrent_streams(settings.grpc_max_streams_per_connection)
+        // A peer that stops answering pings is dropped (a vanished vehicle's
+        // connection otherwise stays open until TCP gives up, hours later).
+        .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)));
     if let Some(t) = &tls {
         builder = builder.tls_config(t.grpc())?;
     }
@@ -105,22 +132,34 @@ pub async fn run(
         .add_service(reflection)
         .add_service(LocalizerServer::new(api.clone()).max_decoding_message_size(max))
         .add_service(MapAdminServer::new(api).max_decoding_message_size(service.settings().max_upload_bytes))
-        .serve_with_incoming_shutdown(nodelay(grpc), async move {
+        .serve_with_incoming_shutdown(admitted(grpc, limits.clone()), async move {
             let _ = grpc_rx.wait_for(|s| *s).await;
         });
     let header_timeout = std::time::Duration::from_millis(service.settings().http_header_read_timeout_ms);
     let state = http::HttpState { service, metrics: metrics_handle() };
     let router = http::router(state);
     let http_server = async move {
-        http_serve::serve(http, router, tls.map(|t| t.acceptor()), header_timeout, rx).await?;
+        http_serve::serve(http, router, tls.map(|t| t.acceptor()), header_timeout, limits, rx).await?;
         anyhow::Ok(())
     };
     tokio::spawn(async move {
         shutdown.await;
         let _ = tx.send(true);
     });
-    let (g, h) = tokio::join!(grpc_server, http_server);
-    g?;
-    h?;
+    let grace = std::time::Duration::from_millis(settings.shutdown_grace_ms);
+    let mut stopping = grace_rx;
+    tokio::select! {
+        (g, h) = async { tokio::join!(grpc_server, http_server) } => {
+            g?;
+            h?;
+        }
+        () = async {
+            let _ = stopping.wait_for(|s| *s).await;
+            tokio::time::sleep(grace).await;
+        } => {
+            // Dropping the servers closes what is still open.
+            tracing::warn!(grace_ms = settings.shutdown_grace_ms, "shutdown grace over: closing open connections");
+        }
+    }
     Ok(())
 }

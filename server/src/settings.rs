@@ -23,8 +23,10 @@ pub struct Settings {
     pub max_request_bytes: usize,
     /// Largest upload body (HTTP) or message (gRPC), bytes.
     pub max_upload_bytes: usize,
-    /// Most objects in one query or keyframe set (default: registration's
-    /// `max_objects`, its one definition).
+    /// Most objects in one query or keyframe set. Matching prepares an n×n
+    /// table per set, so memory and time grow with its square: 512 (1 MiB
+    /// of table; real scans give 3–80 objects) rather than registration's
+    /// own backstop of 2 000 (16 MiB).
     pub max_objects: usize,
     /// Most keyframes in one upload request.
     pub max_keyframes_per_upload: usize,
@@ -38,8 +40,17 @@ pub struct Settings {
     pub search_margin_m: f64,
     /// Keyframes tried per query, nearest first.
     pub max_keyframes_tried: usize,
-    /// Decoded keyframes kept in memory.
-    pub cache_keyframes: usize,
+    /// Decoded tiles kept in memory, bytes (each map kind's cache; one is
+    /// in use).
+    pub cache_bytes: u64,
+    /// Tiles known to be empty, remembered so that they are not read again
+    /// (a few dozen bytes each).
+    pub cache_empty_tiles: u64,
+    /// A query's search area (its fix's circle, or a landmark region) may
+    /// span at most this many tiles; a wider one is refused, naming the
+    /// bound (tiles narrow with latitude: 1 km of accuracy is ~110 tiles at
+    /// 49° N and ~1 500 at 80°).
+    pub max_search_tiles: u64,
     /// Requests per second allowed per client (token fingerprint, else peer
     /// address); 0 turns rate limiting off.
     pub rate_limit_per_s: f64,
@@ -79,6 +90,17 @@ pub struct Settings {
     /// An HTTP request's head must arrive within this, ms (and a TLS
     /// handshake): a client holding a connection with half a head is dropped.
     pub http_header_read_timeout_ms: u64,
+    /// Connections open at once, both transports together; more are closed
+    /// as they are accepted.
+    pub max_connections: usize,
+    /// Connections open at once from one IP address (0: no bound; behind a
+    /// load balancer every connection has its address).
+    pub max_connections_per_client: usize,
+    /// Concurrent gRPC streams (calls) on one HTTP/2 connection.
+    pub grpc_max_streams_per_connection: u32,
+    /// After a shutdown signal, open connections get this long to finish
+    /// their requests, ms; then they are closed.
+    pub shutdown_grace_ms: u64,
     /// TLS certificate chain (PEM) for both transports; with `tls_key`.
     pub tls_cert: Option<PathBuf>,
     /// TLS private key (PEM); with `tls_cert`.
@@ -134,14 +156,16 @@ impl Default for Settings {
             auth_reads: false,
             max_request_bytes: 1 << 20,
             max_upload_bytes: 64 << 20,
-            max_objects: objloc_core::registration::RegistrationParams::default().max_objects,
+            max_objects: 512,
             max_keyframes_per_upload: 10_000,
             max_in_flight: 64,
             deadline_ms: 2_000,
             default_accuracy_m: 15.0,
             search_margin_m: 5.0,
             max_keyframes_tried: 3,
-            cache_keyframes: 10_000,
+            cache_bytes: 256 << 20,
+            cache_empty_tiles: 65_536,
+            max_search_tiles: 256,
             rate_limit_per_s: 0.0,
             rate_limit_burst: 50.0,
             auth_failures_per_s: 1.0,
@@ -155,6 +179,10 @@ impl Default for Settings {
             landmark_range_m: 50.0,
             region_matcher: objloc_core::registration::GeometricParams::region(),
             http_header_read_timeout_ms: 10_000,
+            max_connections: 4_096,
+            max_connections_per_client: 64,
+            grpc_max_streams_per_connection: 64,
+            shutdown_grace_ms: 10_000,
             tls_cert: None,
             tls_key: None,
         }
@@ -179,6 +207,13 @@ impl Settings {
         if self.max_in_flight == 0 || self.max_keyframes_tried == 0 || self.max_objects == 0 {
             return Err("max_in_flight, max_keyframes_tried and max_objects must be ≥ 1".into());
         }
+        let backstop = objloc_core::registration::RegistrationParams::default().max_objects;
+        if self.max_objects > backstop {
+            return Err(format!("max_objects must be ≤ {backstop} (registration's own limit)"));
+        }
+        if self.cache_bytes == 0 || self.max_search_tiles == 0 {
+            return Err("cache_bytes and max_search_tiles must be ≥ 1".into());
+        }
         if !(self.default_accuracy_m > 0.0 && self.search_margin_m >= 0.0) {
             return Err("default_accuracy_m must be > 0 and search_margin_m ≥ 0".into());
         }
@@ -201,6 +236,9 @@ impl Settings {
         self.fusion.validate()?;
         if self.http_header_read_timeout_ms == 0 {
             return Err("http_header_read_timeout_ms must be ≥ 1".into());
+        }
+        if self.max_connections == 0 || self.grpc_max_streams_per_connection == 0 {
+            return Err("max_connections and grpc_max_streams_per_connection must be ≥ 1".into());
         }
         if self.tls_cert.is_some() != self.tls_key.is_some() {
             return Err("tls_cert and tls_key go together: give both or neither".into());

@@ -855,3 +855,86 @@ async fn a_client_that_never_finishes_its_request_head_is_dropped() {
     assert!(reqwest::get(s.url("/healthz")).await.unwrap().status().is_success());
     s.stop().await;
 }
+
+/// A message that does not decode is the caller's error: INVALID_ARGUMENT
+/// (tonic-prost says INTERNAL), unary and streamed, and the map is unchanged.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_undecodable_message_is_invalid_argument() {
+    use tonic::codegen::http::uri::PathAndQuery;
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |_| {}).await;
+    let channel =
+        tonic::transport::Endpoint::from_shared(format!("http://{}", s.grpc)).unwrap().connect().await.unwrap();
+    let mut grpc = tonic::client::Grpc::new(channel);
+    // An ObjectSet whose payload is not a message, sent where a LocalizeRequest
+    // (field 1: an ObjectSet message) is expected: the nested decode fails.
+    let garbage = pb::ObjectSet { payload: vec![0xff; 8].into() };
+    grpc.ready().await.unwrap();
+    let codec = tonic_prost::ProstCodec::<pb::ObjectSet, pb::LocalizeResponse>::default();
+    let path = PathAndQuery::from_static("/objloc.v1.Localizer/Localize");
+    let e = grpc.unary(tonic::Request::new(garbage.clone()), path, codec).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    assert!(e.message().contains("does not decode"), "{}", e.message());
+    grpc.ready().await.unwrap();
+    let codec = tonic_prost::ProstCodec::<pb::ObjectSet, pb::UploadResponse>::default();
+    let path = PathAndQuery::from_static("/objloc.v1.MapAdmin/UploadKeyframes");
+    let stream = futures::stream::iter(vec![garbage.clone(), garbage]);
+    let e = grpc.client_streaming(with_token(stream, TOKEN), path, codec).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    assert_eq!(s.admin().await.stats(pb::StatsRequest {}).await.unwrap().into_inner().keyframes, 0);
+    s.stop().await;
+}
+
+/// Idle connections from one client beyond `max_connections_per_client`
+/// (both transports together) are closed as they are accepted; once the
+/// client lets go, it is served again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_beyond_the_per_client_bound_are_closed() {
+    use tokio::io::AsyncReadExt;
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| st.max_connections_per_client = 16).await;
+    let mut held = Vec::new();
+    for i in 0..16 {
+        let addr = if i % 2 == 0 { s.grpc } else { s.http };
+        held.push(tokio::net::TcpStream::connect(addr).await.unwrap());
+    }
+    // connect() returns once the kernel has the connection; the server
+    // accepts (and counts) it a moment later.
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    for addr in [s.grpc, s.http] {
+        let mut extra = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let mut buf = [0u8; 16];
+        let read = tokio::time::timeout(std::time::Duration::from_secs(5), extra.read(&mut buf)).await;
+        assert!(matches!(read, Ok(Ok(0)) | Ok(Err(_))), "the 17th connection to {addr} was kept: {read:?}");
+    }
+    drop(held);
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    let r = reqwest::get(s.url("/readyz")).await.unwrap();
+    assert!(r.status().is_success());
+    s.localizer().await.localize(pb::LocalizeRequest::default()).await.unwrap_err(); // served (an invalid request)
+    s.stop().await;
+}
+
+/// A client that keeps a stream open does not hold the server's shutdown
+/// beyond `shutdown_grace_ms`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_waits_for_open_streams_only_for_its_grace() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| st.shutdown_grace_ms = 300).await;
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::LocalizeRequest>(1);
+    let mut client = s.localizer().await;
+    let open = tokio::spawn(async move {
+        let _ = client.localize_stream(tokio_stream_of(rx)).await;
+    });
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    let stopped = tokio::time::timeout(std::time::Duration::from_secs(10), s.stop()).await;
+    assert!(stopped.is_ok(), "shutdown still waiting for an idle stream after 10 s");
+    drop(tx);
+    open.abort();
+}
+
+fn tokio_stream_of(
+    mut rx: tokio::sync::mpsc::Receiver<pb::LocalizeRequest>,
+) -> impl futures::Stream<Item = pb::LocalizeRequest> {
+    futures::stream::poll_fn(move |cx| rx.poll_recv(cx))
+}

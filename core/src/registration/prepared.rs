@@ -85,6 +85,22 @@ impl PreparedSet {
         PreparedSet { points, classes, signatures, sigma_m, distances_m, by_class, prepare_ms }
     }
 
+    /// Bytes it holds on the heap (what a cache of prepared sets is bounded
+    /// by: the pairwise table makes it grow with the square of its size).
+    pub fn heap_bytes(&self) -> usize {
+        use std::mem::size_of;
+        let signatures: usize =
+            self.signatures.iter().map(|s| size_of::<Signature>() + s.capacity() * size_of::<(f64, Class)>()).sum();
+        let by_class: usize =
+            self.by_class.iter().map(|(_, v)| size_of::<(Class, Vec<u32>)>() + v.capacity() * size_of::<u32>()).sum();
+        self.points.capacity() * size_of::<Point3<f64>>()
+            + self.classes.capacity() * size_of::<Class>()
+            + self.sigma_m.capacity() * size_of::<f64>()
+            + self.distances_m.capacity() * size_of::<f32>()
+            + signatures
+            + by_class
+    }
+
     /// Number of objects.
     pub fn len(&self) -> usize {
         self.points.len()

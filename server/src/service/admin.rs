@@ -7,6 +7,7 @@ use super::answer::Stats;
 use super::auth::Caller;
 use super::Service;
 use crate::error::ServiceError;
+use crate::settings::MapKind;
 use crate::store::{encode_record, StoredKeyframe, TileStats};
 
 /// One tile and its keyframes.
@@ -172,5 +173,11 @@ impl Service {
     /// Refreshes the store gauges (before `/metrics` renders).
     pub fn refresh_gauges(&self) {
         let _ = self.totals();
+        let (bytes, empty) = match self.map_kind {
+            MapKind::Keyframes => self.cache.usage(),
+            MapKind::Landmarks => self.landmarks.usage(),
+        };
+        metrics::gauge!("objloc_cache_bytes").set(bytes as f64);
+        metrics::gauge!("objloc_cache_empty_tiles").set(empty as f64);
     }
 }

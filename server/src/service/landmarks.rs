@@ -36,7 +36,7 @@ impl Service {
         let here = Enu { lat0: lat, lon0: lon };
         let mut region = Vec::new();
         let mut tiles = 0;
-        for tile in TileKey::within(lat, lon, radius_m) {
+        for tile in self.search_tiles(lat, lon, radius_m)? {
             let before = region.len();
             for l in self.served_landmarks(tile)?.iter() {
                 let p = tile.enu().moved(&l.position, &here);
@@ -57,6 +57,7 @@ impl Service {
             answer.reason_code = Some(ReasonCode::NoMapHere);
             return Ok(answer);
         }
+        self.check_deadline(query.deadline)?;
         let t_register = Instant::now();
         let noise = &self.params.centroid_noise;
         let map = PreparedSet::with_noise(&ObjectSet::new(region), noise);

@@ -55,6 +55,8 @@ pub(super) struct Query {
     pub fix: Fix,
     pub prior: Option<super::prior::Prior>,
     pub timestamp_ns: Option<i64>,
+    /// When the caller stops waiting: work not begun by then is not begun.
+    pub deadline: Instant,
 }
 
 impl Service {
@@ -81,7 +83,14 @@ impl Service {
             .try_acquire_owned()
             .map_err(|_| ServiceError::Overloaded(self.settings.max_in_flight))?;
         let this = Arc::clone(self);
-        let query = Query { objects, fix, prior: request.prior, timestamp_ns: request.timestamp_ns };
+        let deadline = Duration::from_millis(self.settings.deadline_ms);
+        let query = Query {
+            objects,
+            fix,
+            prior: request.prior,
+            timestamp_ns: request.timestamp_ns,
+            deadline: start + deadline,
+        };
         // Matching and ICP are CPU work: on the blocking pool, bounded by the
         // semaphore, inside the request's span so its log lines carry the id.
         let span = tracing::info_span!("localize", client_request_id = %request.request_id);
@@ -90,7 +99,6 @@ impl Service {
             let _in = span.enter();
             this.localize_blocking(query)
         });
-        let deadline = Duration::from_millis(self.settings.deadline_ms);
         let mut answer = match tokio::time::timeout(deadline, job).await {
             Err(_) => return Err(ServiceError::DeadlineExceeded(self.settings.deadline_ms)),
             Ok(Err(join)) => return Err(ServiceError::Internal(format!("localisation task failed: {join}"))),
@@ -121,6 +129,9 @@ impl Service {
     }
 
     fn localize_blocking(&self, query: Query) -> Result<LocalizeAnswer, ServiceError> {
+        // A job that waited in the pool past its deadline has no caller left:
+        // it gives its slot back at once instead of matching for nobody.
+        self.check_deadline(query.deadline)?;
         if self.map_kind == MapKind::Landmarks {
             return self.localize_in_landmarks(&query);
         }
@@ -137,7 +148,7 @@ impl Service {
             return Ok(answer);
         }
         let t_register = Instant::now();
-        let (registration, best, tried) = self.register_best(&query.objects, &candidates)?;
+        let (registration, best, tried) = self.register_best(&query.objects, &candidates, query.deadline)?;
         answer.times.register_ms = ms(t_register);
         answer.keyframes_tried = tried;
         let reference = Reference {
@@ -170,9 +181,17 @@ impl Service {
             rank = Enu { lat0, lon0 };
         }
         let mut near: Vec<Candidate> = Vec::new();
-        for (lat, lon, r) in areas {
+        for (i, (lat, lon, r)) in areas.into_iter().enumerate() {
             let centre = Enu { lat0: lat, lon0: lon };
-            for tile in TileKey::within(lat, lon, r) {
+            // The fix's area beyond the bound is the caller's error; the
+            // prior's (grown with time since its pose) is the server's own
+            // guess, left out instead.
+            let tiles = match self.search_tiles(lat, lon, r) {
+                Ok(tiles) => tiles,
+                Err(e) if i == 0 => return Err(e),
+                Err(_) => continue,
+            };
+            for tile in tiles {
                 let keyframes = self.cached_tile(tile)?;
                 for (index, k) in keyframes.iter().enumerate() {
                     let (e, n) = centre.to_enu(k.stored.lat, k.stored.lon);
@@ -194,16 +213,19 @@ impl Service {
     /// Returns the registration, its candidate and how many were tried.
     ///
     /// # Errors
-    /// The matcher failed ([`ServiceError::Internal`]).
+    /// The matcher failed ([`ServiceError::Internal`]); the deadline passed
+    /// before a candidate's turn ([`ServiceError::DeadlineExceeded`]).
     fn register_best<'a>(
         &self,
         objects: &ObjectSet,
         candidates: &'a [Candidate],
+        deadline: Instant,
     ) -> Result<(Registration, &'a Candidate, u32), ServiceError> {
         let query = PreparedSet::with_noise(objects, &self.params.centroid_noise);
         let mut best: Option<(Registration, &Candidate)> = None;
         let mut tried = 0;
         for c in candidates {
+            self.check_deadline(deadline)?;
             tried += 1;
             let reg = register(&query, &c.keyframe().prepared, self.matcher.as_ref(), &self.params)
                 .map_err(|e| ServiceError::Internal(e.to_string()))?;
@@ -262,6 +284,15 @@ impl Service {
         answer.lon = lon;
         answer.heading_deg = heading;
         answer.covariance = reg.covariance.map(|c| rotate_covariance(&c, &reference.t_tile_from_reference.rotation));
+    }
+
+    /// Refuses to start more work for a caller whose deadline has passed.
+    pub(super) fn check_deadline(&self, deadline: Instant) -> Result<(), ServiceError> {
+        if Instant::now() < deadline {
+            return Ok(());
+        }
+        metrics::counter!("objloc_jobs_abandoned_total").increment(1);
+        Err(ServiceError::DeadlineExceeded(self.settings.deadline_ms))
     }
 
     /// A tile's decoded keyframes, from the cache or the store.

@@ -30,6 +30,7 @@ pub mod validate;
 use std::sync::Arc;
 
 use objloc_core::extract::ExtractParams;
+use objloc_core::geo::TileKey;
 use objloc_core::registration::{GeometricMatcher, Matcher, RegistrationParams};
 use objloc_learned::{LearnedMatcher, LearnedModel, LearnedParams, Mode};
 use tokio::sync::Semaphore;
@@ -133,7 +134,7 @@ impl Service {
     /// Settings out of range, or a matcher that cannot be loaded.
     pub fn new(store: Arc<dyn MapStore>, settings: Settings) -> Result<Service, StartupError> {
         settings.validate().map_err(StartupError::Settings)?;
-        let params = RegistrationParams { max_objects: settings.max_objects, ..RegistrationParams::default() };
+        let params = RegistrationParams::default();
         params.validate().map_err(StartupError::Settings)?;
         let matcher = build_matcher(&settings)?;
         let version = store
@@ -148,7 +149,7 @@ impl Service {
         };
         Ok(Service {
             map_version: std::sync::Mutex::new(version),
-            landmarks: TileCache::new(settings.cache_keyframes as u64 * 50),
+            landmarks: TileCache::new(settings.cache_bytes, settings.cache_empty_tiles),
             map_kind,
             fusion: std::sync::Mutex::new(()),
             store,
@@ -162,7 +163,7 @@ impl Service {
                 settings.auth_failure_burst,
             ),
             rate: RateLimiter::new(settings.rate_limit_per_s, settings.rate_limit_burst),
-            cache: TileCache::new(settings.cache_keyframes as u64),
+            cache: TileCache::new(settings.cache_bytes, settings.cache_empty_tiles),
             audit: AuditLog::new(settings.data_dir.join("audit.log")),
             in_flight: Arc::new(Semaphore::new(settings.max_in_flight)),
             settings,
@@ -216,6 +217,24 @@ impl Service {
             max_objects: self.settings.max_objects,
             map_label_set: self.map_label_set()?,
         })
+    }
+
+    /// The tiles of a search area (`radius_m` around lat, lon), refused when
+    /// they are more than `max_search_tiles`: a wide fix near the poles
+    /// would otherwise make one request read thousands of tiles.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`], naming the area and the bound.
+    fn search_tiles(&self, lat: f64, lon: f64, radius_m: f64) -> Result<Vec<TileKey>, ServiceError> {
+        let n = TileKey::count_within(lat, lon, radius_m);
+        let limit = self.settings.max_search_tiles;
+        if n > limit {
+            return Err(ServiceError::InvalidArgument(format!(
+                "the search area ({radius_m:.0} m around {lat:.5}, {lon:.5}) spans {n} map tiles, more than \
+                 max_search_tiles = {limit}: send a fix with a smaller accuracy_m"
+            )));
+        }
+        Ok(TileKey::within(lat, lon, radius_m))
     }
 
     /// Refuses objects extracted with other parameters than the map's (both known).
