@@ -14,25 +14,17 @@ if [ ! -x "$venv/bin/st" ] || ! "$venv/bin/st" --version 2>/dev/null | grep -q "
   python3 -m venv "$venv"
   PIP_ROOT_USER_ACTION=ignore "$venv/bin/pip" install --quiet --disable-pip-version-check "schemathesis==$SCHEMATHESIS_VERSION"
 fi
-server=target/release/objloc-server
-[ -x "$server" ] || { echo "build the server first: cargo build --release -p objloc-server" >&2; exit 1; }
+[ -x target/release/objloc-server ] || { echo "build the server first: cargo build --release -p objloc-server" >&2; exit 1; }
 data=$(mktemp -d)
-port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
-http_port=$(port); grpc_port=$(port)
 token=schemathesis-token-$$
+# shellcheck source=scripts/demo-server.sh
+. scripts/demo-server.sh
+trap 'stop_demo_server; rm -rf "$data"' EXIT
 # The contract run sends thousands of requests without a token on purpose
 # (the ignored_auth check); the failed-authentication limit (tested on its
 # own in server/src/service/auth.rs) would turn them into 429s, so it is off here.
 echo "auth_failures_per_s = 0.0" > "$data/settings.toml"
-"$server" --config "$data/settings.toml" --data "$data/store" --demo --token "$token" \
-  --grpc "127.0.0.1:$grpc_port" --http "127.0.0.1:$http_port" > "$data/server.log" 2>&1 &
-pid=$!
-trap 'kill $pid 2>/dev/null || true; wait $pid 2>/dev/null || true; rm -rf "$data"' EXIT
-for _ in $(seq 100); do
-  curl -sf "http://127.0.0.1:$http_port/readyz" > /dev/null 2>&1 && break
-  kill -0 $pid 2>/dev/null || { cat "$data/server.log" >&2; exit 1; }
-  sleep 0.1
-done
+start_demo_server "$data" "$token" --config "$data/settings.toml"
 "$venv/bin/st" --config-file scripts/schemathesis.toml run "http://127.0.0.1:$http_port/openapi.json" \
   --checks all --max-examples "$examples" --workers 2 --seed "${SCHEMATHESIS_SEED:-1}" \
   -H "Authorization: Bearer $token" --no-color

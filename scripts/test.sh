@@ -13,4 +13,7 @@ cargo test --release --workspace --locked "$@"
 # (the release objloc-server the tests just built): every check, every route.
 if [ "$#" -eq 0 ]; then
   ./scripts/schemathesis.sh 100
+  # The operator console in Debian's Chromium (playwright-core): tiles drawn,
+  # a localisation shown live, a tile deleted and uploaded again with a token.
+  ./scripts/browser-test.sh
 fi

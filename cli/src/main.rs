@@ -96,6 +96,9 @@ enum Command {
 enum MapCommand {
     /// A map file from a dataset folder and its KITTI poses.
     Build(map::BuildArgs),
+    /// The bundled demo map as a map file, and its queries as HTTP
+    /// localisation bodies (for scripts, the console's upload, curl).
+    Demo(map::DemoArgs),
 }
 
 /// `objloc … | head` closes stdout early; `println!` then panics with a
@@ -127,6 +130,7 @@ fn main() -> ExitCode {
         Command::Localize(a) => localize::run(a),
         Command::BenchLoad(a) => bench_load::run(a),
         Command::Map(MapCommand::Build(a)) => map::build(a),
+        Command::Map(MapCommand::Demo(a)) => map::demo(a),
         Command::Upload(a) => map::upload(a),
     };
     match result {

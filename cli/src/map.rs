@@ -47,6 +47,70 @@ struct MapKeyframe {
     objects: Vec<MapObject>,
 }
 
+/// Arguments of `objloc map demo`.
+#[derive(clap::Args)]
+pub struct DemoArgs {
+    /// The map file to write (one keyframe per line, as `map build` writes).
+    #[arg(short = 'o', long, default_value = "demo-map.jsonl")]
+    out: PathBuf,
+    /// Also write the demo's queries here: one `POST /v1/localize` JSON body
+    /// per line, the fix at the true position with `accuracy_m` 10.
+    #[arg(long)]
+    queries: Option<PathBuf>,
+}
+
+fn map_objects(set: &ObjectSet) -> Vec<MapObject> {
+    set.objects
+        .iter()
+        .map(|o| MapObject { x: o.position_m[0], y: o.position_m[1], z: o.position_m[2], class: o.class.id() })
+        .collect()
+}
+
+/// `objloc map demo`.
+///
+/// # Errors
+/// A file that cannot be written.
+pub fn demo(args: DemoArgs) -> Result<()> {
+    let demo = objloc_demo::Demo::load();
+    let mut out = std::io::BufWriter::new(
+        std::fs::File::create(&args.out).with_context(|| format!("creating {}", args.out.display()))?,
+    );
+    let keyframes = demo.keyframes();
+    for k in &keyframes {
+        let set = objloc_core::codec::decode(&k.objects).context("the bundled demo keyframe")?;
+        let line = MapKeyframe {
+            id: k.id,
+            lat: k.lat,
+            lon: k.lon,
+            height_m: k.height_m,
+            q_wxyz: k.q_wxyz,
+            extraction_fingerprint: k.extraction_fingerprint.map(|f| format!("{f:016x}")),
+            objects: map_objects(&set),
+        };
+        serde_json::to_writer(&mut out, &line)?;
+        out.write_all(b"\n")?;
+    }
+    out.flush()?;
+    println!("{} demo keyframes → {}", keyframes.len(), args.out.display());
+    if let Some(path) = &args.queries {
+        let mut q = std::io::BufWriter::new(
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+        );
+        for (i, query) in demo.queries.iter().enumerate() {
+            let body = serde_json::json!({
+                "lat": query.lat, "lon": query.lon, "accuracy_m": 10.0,
+                "request_id": format!("demo-{i}-frame-{}", query.frame),
+                "objects": map_objects(&query.objects),
+            });
+            serde_json::to_writer(&mut q, &body)?;
+            q.write_all(b"\n")?;
+        }
+        q.flush()?;
+        println!("{} demo queries → {}", demo.queries.len(), path.display());
+    }
+    Ok(())
+}
+
 /// Arguments of `objloc map build`.
 #[derive(clap::Args)]
 pub struct BuildArgs {
@@ -116,11 +180,7 @@ pub fn build(args: BuildArgs) -> Result<()> {
             height_m: pos.z,
             q_wxyz: [q.w, q.i, q.j, q.k],
             extraction_fingerprint: args.extraction_fingerprint.clone(),
-            objects: set
-                .objects
-                .iter()
-                .map(|o| MapObject { x: o.position_m[0], y: o.position_m[1], z: o.position_m[2], class: o.class.id() })
-                .collect(),
+            objects: map_objects(set),
         };
         serde_json::to_writer(&mut out, &k)?;
         out.write_all(b"\n")?;

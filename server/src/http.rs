@@ -46,6 +46,7 @@ pub fn router(state: HttpState) -> Router {
         .route("/readyz", get(ready))
         .route("/metrics", get(render_metrics))
         .route("/openapi.json", get(openapi))
+        .merge(crate::console::routes())
         // Bodies are read by `read_body` against the service's limit, so an
         // oversized one gets the JSON error shape like every other error.
         .layer(DefaultBodyLimit::disable())
@@ -77,7 +78,7 @@ async fn request_span(req: Request, next: Next) -> Response {
     response
 }
 
-fn caller(headers: &HeaderMap, peer: Option<SocketAddr>) -> Caller {
+pub(crate) fn caller(headers: &HeaderMap, peer: Option<SocketAddr>) -> Caller {
     Caller { authorization: headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).map(str::to_string), peer }
 }
 
@@ -289,7 +290,7 @@ async fn list_tiles(
 #[derive(utoipa::IntoParams)]
 #[into_params(parameter_in = Path)]
 #[allow(dead_code)] // documents the parameter; axum extracts it as a String
-struct TileKeyPath {
+pub(crate) struct TileKeyPath {
     /// Tile key `z-x-y` (or `z/x/y`), zoom 17, canonical decimal numbers.
     #[param(schema_with = crate::schema::tile_key)]
     key: String,

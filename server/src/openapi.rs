@@ -5,6 +5,7 @@
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
+use crate::console::paths::*;
 use crate::http::paths::*;
 
 struct Bearer;
@@ -22,7 +23,8 @@ impl Modify for Bearer {
 #[derive(OpenApi)]
 #[openapi(
     info(title = "objloc", description = "Localisation from compact object sets; map administration."),
-    paths(localize, upload, list_tiles, get_tile, delete_tile, healthz, ready, render_metrics, openapi),
+    paths(localize, upload, list_tiles, get_tile, delete_tile, healthz, ready, render_metrics, openapi,
+        index, asset, tile_view, trajectory, recent),
     modifiers(&Bearer),
 )]
 struct Api;

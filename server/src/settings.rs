@@ -101,6 +101,8 @@ pub struct Settings {
     /// After a shutdown signal, open connections get this long to finish
     /// their requests, ms; then they are closed.
     pub shutdown_grace_ms: u64,
+    /// Localisations the console's list keeps (a ring; 0 keeps none).
+    pub recent_localisations: usize,
     /// TLS certificate chain (PEM) for both transports; with `tls_key`.
     pub tls_cert: Option<PathBuf>,
     /// TLS private key (PEM); with `tls_cert`.
@@ -183,6 +185,7 @@ impl Default for Settings {
             max_connections_per_client: 64,
             grpc_max_streams_per_connection: 64,
             shutdown_grace_ms: 10_000,
+            recent_localisations: 200,
             tls_cert: None,
             tls_key: None,
         }

@@ -325,12 +325,17 @@ async fn every_route_of_the_openapi_document_answers() {
         "/readyz",
         "/metrics",
         "/openapi.json",
+        "/",
+        "/console/{file}",
+        "/v1/tiles/{key}/view",
+        "/v1/trajectory",
+        "/v1/recent",
     ] {
         assert!(paths.contains_key(route), "{route} missing from the document");
     }
     for (path, item) in paths {
         for method in item.as_object().unwrap().keys().filter(|m| *m != "parameters") {
-            let url = s.url(&path.replace("{key}", "17-1-1"));
+            let url = s.url(&path.replace("{key}", "17-1-1").replace("{file}", "app.js"));
             let r = match method.as_str() {
                 "get" => http.get(&url).send().await.unwrap(),
                 "post" => http.post(&url).json(&serde_json::json!({})).send().await.unwrap(),
@@ -937,4 +942,54 @@ fn tokio_stream_of(
     mut rx: tokio::sync::mpsc::Receiver<pb::LocalizeRequest>,
 ) -> impl futures::Stream<Item = pb::LocalizeRequest> {
     futures::stream::poll_fn(move |cx| rx.poll_recv(cx))
+}
+
+/// What the console reads: the page itself (offline: our files only), each
+/// tile's glyphs and last write, the trajectory, and the ring of the last
+/// localisations — bounded, newest kept, paged by number.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_console_reads_tiles_trajectory_and_recent_localisations() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| st.recent_localisations = 5).await;
+    let demo = Demo::load();
+    upload_demo(&s, &demo).await;
+    let http = reqwest::Client::new();
+    let page = http.get(s.url("/")).send().await.unwrap();
+    assert!(page.headers()["content-security-policy"].to_str().unwrap().contains("default-src 'self'"));
+    let html = page.text().await.unwrap();
+    assert!(html.contains("/console/app.js") && !html.contains("https://"), "{html}");
+    assert!(http.get(s.url("/console/app.js")).send().await.unwrap().text().await.unwrap().contains("data-tile"));
+    assert_eq!(http.get(s.url("/console/secret.txt")).send().await.unwrap().status(), 404);
+
+    let tiles: serde_json::Value = http.get(s.url("/v1/tiles")).send().await.unwrap().json().await.unwrap();
+    let key = tiles["tiles"][0]["key"].as_str().unwrap().to_string();
+    let view: serde_json::Value =
+        http.get(s.url(&format!("/v1/tiles/{key}/view"))).send().await.unwrap().json().await.unwrap();
+    assert_eq!(view["keyframes"].as_array().unwrap().len() as u64, tiles["tiles"][0]["keyframes"].as_u64().unwrap());
+    assert!(view["glyphs"].as_array().unwrap().len() > 10, "{view}");
+    assert_eq!(view["updated"]["map_version"], 1);
+    // Glyphs lie in the tile's frame: within its ~200 m square (plus the
+    // keyframes' 30-odd metres of reach).
+    assert!(view["glyphs"].as_array().unwrap().iter().all(|g| g["x"].as_f64().unwrap().abs() < 200.0));
+    let trajectory: serde_json::Value = http.get(s.url("/v1/trajectory")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(trajectory["points"].as_array().unwrap().len(), demo.keyframes().len());
+
+    for (i, q) in demo.queries.iter().take(7).enumerate() {
+        let mut req = localize_req(q, i, Codec::Wire13);
+        req.request_id = format!("console-{i}");
+        s.localizer().await.localize(req).await.unwrap();
+    }
+    let recent: serde_json::Value = http.get(s.url("/v1/recent")).send().await.unwrap().json().await.unwrap();
+    let ids: Vec<&str> =
+        recent["localisations"].as_array().unwrap().iter().map(|l| l["request_id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["console-2", "console-3", "console-4", "console-5", "console-6"], "{recent}");
+    assert!(recent["localisations"].as_array().unwrap().iter().any(|l| l["localised"] == true), "{recent}");
+    let after: serde_json::Value = http.get(s.url("/v1/recent?after=6")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(after["localisations"].as_array().unwrap().len(), 1);
+    assert_eq!(http.get(s.url("/v1/recent?after=-1")).send().await.unwrap().status(), 400);
+
+    let r = http.delete(s.url(&format!("/v1/tiles/{key}"))).bearer_auth(TOKEN).send().await.unwrap();
+    assert!(r.status().is_success());
+    assert_eq!(http.get(s.url(&format!("/v1/tiles/{key}/view"))).send().await.unwrap().status(), 404);
+    s.stop().await;
 }

@@ -61,6 +61,22 @@ pub enum ReasonCode {
 }
 
 impl ReasonCode {
+    /// The code's name, snake_case (as logs and the console show it).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ReasonCode::None => "none",
+            ReasonCode::NoMapHere => "no_map_here",
+            ReasonCode::NoConsistentMatches => "no_consistent_matches",
+            ReasonCode::TooFewInliers => "too_few_inliers",
+            ReasonCode::NotSignificant => "not_significant",
+            ReasonCode::Ambiguous => "ambiguous",
+            ReasonCode::Uncertain => "uncertain",
+            ReasonCode::HeadingDisagrees => "heading_disagrees",
+            ReasonCode::BadSet => "bad_set",
+            ReasonCode::Other => "other",
+        }
+    }
+
     fn from_bits(v: u8) -> ReasonCode {
         match v {
             0 => ReasonCode::None,

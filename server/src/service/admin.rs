@@ -37,6 +37,10 @@ pub struct Readiness {
     pub matcher: String,
     /// The map version (a counter of the map's writes).
     pub map_version: u64,
+    /// The server's version.
+    pub version: &'static str,
+    /// Bytes of the map's records (keyframes or landmarks) in the store.
+    pub map_bytes: u64,
     /// Why not ready.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
@@ -93,6 +97,7 @@ impl Service {
         self.landmarks.invalidate(key);
         if n > 0 {
             self.bump_map_version()?;
+            self.clear_updated(key)?;
         }
         self.audit.record(&actor, "delete_tile", serde_json::json!({"tile": key.to_string(), "deleted": n}));
         if n == 0 {
@@ -154,6 +159,8 @@ impl Service {
                 map_bytes_per_km: s.map_bytes_per_km,
                 matcher,
                 map_version: self.map_version(),
+                version: env!("CARGO_PKG_VERSION"),
+                map_bytes: s.map_bytes,
                 reason: None,
             },
             Err(e) => Readiness {
@@ -165,6 +172,8 @@ impl Service {
                 map_bytes_per_km: 0.0,
                 matcher,
                 map_version: self.map_version(),
+                version: env!("CARGO_PKG_VERSION"),
+                map_bytes: 0,
                 reason: Some(e.to_string()),
             },
         }

@@ -99,7 +99,7 @@ impl Service {
     }
 
     /// A tile's served landmarks (tile frame), from the cache or the store.
-    fn served_landmarks(&self, tile: TileKey) -> Result<std::sync::Arc<Vec<Landmark>>, ServiceError> {
+    pub(super) fn served_landmarks(&self, tile: TileKey) -> Result<std::sync::Arc<Vec<Landmark>>, ServiceError> {
         self.landmarks.get_or_load(tile, || match self.store.landmark_record(tile, false)? {
             None => Ok(Vec::new()),
             Some(bytes) => decode_tile(&bytes, false)

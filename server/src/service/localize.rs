@@ -71,6 +71,22 @@ impl Service {
         request: LocalizeRequest,
     ) -> Result<LocalizeAnswer, ServiceError> {
         let start = Instant::now();
+        let fix = request.fix.map_or((f64::NAN, f64::NAN), |f| (f.lat, f.lon));
+        let outcome = self.localize_checked(caller, request, start).await;
+        // Refused callers (auth, rate) are not shown: the ring is for what
+        // the map answered, and an attacker must not flush it cheaply.
+        if !matches!(&outcome, Err(ServiceError::Unauthenticated(_) | ServiceError::RateLimited(_))) {
+            self.recent.record(fix, &outcome, ms(start));
+        }
+        outcome
+    }
+
+    async fn localize_checked(
+        self: &Arc<Self>,
+        caller: &Caller,
+        request: LocalizeRequest,
+        start: Instant,
+    ) -> Result<LocalizeAnswer, ServiceError> {
         self.auth.read(caller)?;
         self.rate.check(&caller.client_key())?;
         let fix = validate::fix(request.fix)?;

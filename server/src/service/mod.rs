@@ -19,9 +19,11 @@ pub mod auth;
 mod fuse;
 mod landmarks;
 mod localize;
+pub mod map_view;
 pub mod observe;
 pub mod prior;
 pub mod rate_limit;
+pub mod recent;
 pub mod request;
 pub mod tile_cache;
 mod upload;
@@ -80,6 +82,8 @@ pub struct Service {
     fusion: std::sync::Mutex<()>,
     audit: AuditLog,
     in_flight: Arc<Semaphore>,
+    /// The last localisations (the console's list).
+    recent: recent::RecentLog,
     // The map version; writes bump it under the lock (a std Mutex: held for
     // one meta write, never across an await).
     map_version: std::sync::Mutex<u64>,
@@ -166,6 +170,7 @@ impl Service {
             cache: TileCache::new(settings.cache_bytes, settings.cache_empty_tiles),
             audit: AuditLog::new(settings.data_dir.join("audit.log")),
             in_flight: Arc::new(Semaphore::new(settings.max_in_flight)),
+            recent: recent::RecentLog::new(settings.recent_localisations),
             settings,
         })
     }

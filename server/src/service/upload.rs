@@ -69,7 +69,7 @@ impl Service {
         let this = Arc::clone(self);
         let store = Arc::clone(&self.store);
         let tiles: Vec<TileKey> = records.iter().map(|r| r.0).collect();
-        let (outcome, fusion) = blocking("upload", move || {
+        let (outcome, fusion, written) = blocking("upload", move || {
             if !records.is_empty() {
                 if store.meta(LABEL_SET_KEY)?.is_none() {
                     store.set_meta(LABEL_SET_KEY, &LABEL_SET_VERSION.to_le_bytes())?;
@@ -82,11 +82,14 @@ impl Service {
             }
             let before = store.mapped_positions()?;
             let batch: Vec<(u64, f64, f64)> = records.iter().map(|(_, k)| (k.id, k.lat, k.lon)).collect();
-            let (outcome, report) = match this.map_kind {
-                MapKind::Keyframes => (store.put(&records)?, None),
+            let (outcome, report, written) = match this.map_kind {
+                MapKind::Keyframes => {
+                    let written = records.iter().map(|r| r.0).collect();
+                    (store.put(&records)?, None, written)
+                }
                 MapKind::Landmarks => {
-                    let (outcome, report, _) = this.fuse_blocking(records)?;
-                    (outcome, Some(report))
+                    let (outcome, report, written) = this.fuse_blocking(records)?;
+                    (outcome, Some(report), written)
                 }
             };
             let added = coverage::added_length_m(&before, &batch);
@@ -94,7 +97,7 @@ impl Service {
                 let mapped = this.mapped_m()? + added;
                 store.set_meta(MAPPED_M_KEY, &mapped.to_le_bytes())?;
             }
-            Ok((outcome, report))
+            Ok((outcome, report, written))
         })
         .await?;
         if let Some(r) = &fusion {
@@ -106,7 +109,9 @@ impl Service {
             self.cache.invalidate(*t);
         }
         if outcome.stored > 0 {
-            self.bump_map_version()?;
+            let version = self.bump_map_version()?;
+            let changed: Vec<TileKey> = written.into_iter().chain(outcome.moved_from.iter().copied()).collect();
+            self.mark_updated(&changed, version)?;
         }
         metrics::counter!("objloc_keyframes_stored_total").increment(u64::from(outcome.stored));
         self.audit.record(

@@ -1,0 +1,103 @@
+// The operator console in a real browser (Debian's Chromium, driven by
+// playwright-core) against a real `objloc-server --demo` on loopback:
+// started by scripts/browser-test.sh, which passes
+//   BASE_URL, TOKEN, MAP_FILE (objloc map demo), QUERIES_FILE, SCREENSHOT.
+// Checks: every tile is drawn with its glyphs; a localisation sent to the
+// server appears, live, in the list and on the map; without a token the
+// operator actions are off; with it a tile is deleted and goes, and a drive
+// uploaded through the page (with progress) brings it back. Exits non-zero
+// on the first failed check, or on any error the page logs.
+
+import { readFileSync } from "node:fs";
+import { chromium } from "playwright-core";
+
+const { BASE_URL, TOKEN, MAP_FILE, QUERIES_FILE, SCREENSHOT } = process.env;
+const CHROMIUM = process.env.CHROMIUM || "/usr/bin/chromium";
+const TIMEOUT_MS = 15000;
+
+function check(ok, what) {
+  if (!ok) throw new Error(`check failed: ${what}`);
+  console.log(`ok - ${what}`);
+}
+
+async function api(path, init) {
+  const r = await fetch(BASE_URL + path, init);
+  return { status: r.status, body: await r.json().catch(() => null) };
+}
+
+const browser = await chromium.launch({ executablePath: CHROMIUM, args: ["--no-sandbox"] });
+const pageErrors = [];
+try {
+  const page = await browser.newPage({ viewport: { width: 1400, height: 900 } });
+  page.setDefaultTimeout(TIMEOUT_MS);
+  page.on("pageerror", (e) => pageErrors.push(String(e)));
+  page.on("console", (m) => { if (m.type() === "error") pageErrors.push(m.text()); });
+  const external = [];
+  page.on("request", (r) => { if (!r.url().startsWith(BASE_URL)) external.push(r.url()); });
+
+  await page.goto(BASE_URL + "/");
+  const tiles = (await api("/v1/tiles")).body.tiles;
+  check(tiles.length > 0, `the demo map has tiles (${tiles.length})`);
+  await page.waitForFunction((n) => document.querySelectorAll("[data-tile]").length === n, tiles.length);
+  for (const t of tiles) {
+    const glyphs = await page.locator(`[data-tile="${t.key}"] circle`).count();
+    check(glyphs > t.keyframes, `tile ${t.key} is drawn with its keyframes and objects (${glyphs} glyphs)`);
+  }
+  await page.waitForFunction(() => document.getElementById("h-version").textContent !== "…");
+  check((await page.textContent("#h-map")).includes(`${tiles.length} tiles`), "health shows the map's tiles");
+
+  // A localisation sent by a vehicle (HTTP here) appears, live.
+  const query = JSON.parse(readFileSync(QUERIES_FILE, "utf8").split("\n")[0]);
+  query.request_id = "browser-test-1";
+  const answer = await api("/v1/localize", {
+    method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify(query),
+  });
+  check(answer.status === 200 && answer.body.status === "localised", "the real demo query localises");
+  const row = page.locator('tr[data-localisation="browser-test-1"]');
+  await row.waitFor();
+  check((await row.getAttribute("class")) === "localised", "its row is marked localised");
+  await page.locator('g.loc.localised[data-localisation="browser-test-1"]').waitFor({ state: "attached" });
+  check(true, "its pose is drawn on the map");
+  // A refused one shows its reason.
+  const far = { ...query, lat: query.lat + 0.05, request_id: "browser-test-far" };
+  await api("/v1/localize", { method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify(far) });
+  const farRow = page.locator('tr[data-localisation="browser-test-far"]');
+  await farRow.waitFor();
+  check((await farRow.textContent()).includes("no_map_here"), "a refused localisation shows its reason");
+
+  // Read-only without a token.
+  const victim = tiles[0].key;
+  await page.locator(`[data-tile="${victim}"] rect`).click({ position: { x: 4, y: 30 } });
+  await page.waitForFunction((k) => document.getElementById("t-key").textContent === k, victim);
+  check(await page.locator("#tile-delete").isDisabled(), "delete is off without a token");
+  check(await page.locator("#upload-file").isDisabled(), "upload is off without a token");
+
+  // With the token: delete the tile; it goes from the page and the server.
+  await page.fill("#token", TOKEN);
+  await page.click("#token-form button");
+  await page.waitForFunction(() => !document.getElementById("tile-delete").disabled);
+  await page.click("#tile-delete");
+  await page.waitForFunction((k) => !document.querySelector(`[data-tile="${k}"]`), victim);
+  check((await api(`/v1/tiles/${victim}`)).status === 404, `tile ${victim} is deleted on the server`);
+  check(await page.locator("[data-tile]").count() === tiles.length - 1, "the other tiles stay");
+
+  // Upload the demo drive through the page: the tile comes back.
+  await page.setInputFiles("#upload-file", MAP_FILE);
+  await page.waitForFunction(() => /^stored \d+/.test(document.getElementById("upload-state").textContent));
+  const state = await page.textContent("#upload-state");
+  check(/^stored [1-9]/.test(state), `the upload stored the deleted keyframes (${state})`);
+  check(await page.locator("#upload-progress").evaluate((p) => p.value) === 1, "the progress bar is full");
+  await page.waitForFunction((k) => !!document.querySelector(`[data-tile="${k}"]`), victim);
+  check(true, `tile ${victim} is drawn again`);
+  const view = (await api(`/v1/tiles/${victim}/view`)).body;
+  check(view.updated && view.updated.map_version >= 3, `its last update carries the map version (${view.updated?.map_version})`);
+
+  await page.locator(`[data-tile="${victim}"] rect`).click({ position: { x: 4, y: 30 } });
+  await page.waitForFunction(() => document.getElementById("t-version").textContent !== "–");
+  await page.screenshot({ path: SCREENSHOT });
+  check(true, `screenshot saved: ${SCREENSHOT}`);
+  check(external.length === 0, `nothing was fetched from outside the server (${external.join(", ")})`);
+  check(pageErrors.length === 0, `the page logged no errors (${pageErrors.join(" | ")})`);
+} finally {
+  await browser.close();
+}
