@@ -111,12 +111,16 @@ impl pb::map_admin_server::MapAdmin for GrpcApi {
         observed("upload", async {
             // The token first: nothing of the stream is read without one.
             let actor = self.service.authorize_upload(&caller)?;
-            let mut keyframes = Vec::new();
+            // Checked message by message: a bad keyframe or a bound ends the
+            // upload there, the rest of the stream unread.
+            let mut check = self.service.upload_check()?;
             while let Some(msg) = stream.next().await {
                 let msg = msg.map_err(|s| ServiceError::InvalidArgument(format!("upload stream: {}", s.message())))?;
-                keyframes.extend(msg.keyframes.into_iter().map(convert::keyframe_request));
+                for k in msg.keyframes {
+                    check.push(&self.service, convert::keyframe_request(k))?;
+                }
             }
-            let o = self.service.upload_as(&actor, keyframes).await?;
+            let o = self.service.upload_checked(&actor, check).await?;
             Ok(Response::new(pb::UploadResponse {
                 stored: o.stored,
                 unchanged: o.unchanged,

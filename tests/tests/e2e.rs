@@ -938,9 +938,7 @@ async fn shutdown_waits_for_open_streams_only_for_its_grace() {
     open.abort();
 }
 
-fn tokio_stream_of(
-    mut rx: tokio::sync::mpsc::Receiver<pb::LocalizeRequest>,
-) -> impl futures::Stream<Item = pb::LocalizeRequest> {
+fn tokio_stream_of<T>(mut rx: tokio::sync::mpsc::Receiver<T>) -> impl futures::Stream<Item = T> {
     futures::stream::poll_fn(move |cx| rx.poll_recv(cx))
 }
 
@@ -991,5 +989,37 @@ async fn the_console_reads_tiles_trajectory_and_recent_localisations() {
     let r = http.delete(s.url(&format!("/v1/tiles/{key}"))).bearer_auth(TOKEN).send().await.unwrap();
     assert!(r.status().is_success());
     assert_eq!(http.get(s.url(&format!("/v1/tiles/{key}/view"))).send().await.unwrap().status(), 404);
+    s.stop().await;
+}
+
+/// A gRPC upload is checked as it streams: the first bad keyframe ends it
+/// with INVALID_ARGUMENT while the client is still sending (the stream is
+/// never buffered whole, so a rejected upload holds nothing), and nothing
+/// is written.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_upload_stream_is_refused_at_its_first_bad_keyframe() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |_| {}).await;
+    let demo = Demo::load();
+    let mut batches = pb_keyframes(&demo);
+    batches[1].keyframes[3].lat = f64::NAN;
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::UploadRequest>(4);
+    let sender = tokio::spawn(async move {
+        for b in batches.into_iter().take(2) {
+            tx.send(b).await.unwrap();
+        }
+        // …and the client goes on holding the stream open, as a slow or
+        // hostile uploader would.
+        tokio::time::sleep(std::time::Duration::from_secs(60)).await;
+        drop(tx);
+    });
+    let mut admin = s.admin().await;
+    let call = admin.upload_keyframes(with_token(tokio_stream_of(rx), TOKEN));
+    let r = tokio::time::timeout(std::time::Duration::from_secs(10), call).await;
+    let e = r.expect("the server waited for the rest of the stream").unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    assert!(e.message().contains("(#63)"), "named by its index in the upload: {}", e.message());
+    sender.abort();
+    assert_eq!(admin.stats(pb::StatsRequest {}).await.unwrap().into_inner().keyframes, 0);
     s.stop().await;
 }

@@ -42,6 +42,7 @@ pub use answer::{LocalizeAnswer, Region, Stats, Times, UploadOutcome};
 pub use auth::{Actor, Caller};
 pub use prior::Prior;
 pub use request::{Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload};
+pub use upload::UploadCheck;
 
 use crate::error::{ServiceError, StartupError};
 use crate::settings::{MapKind, MatcherKind, Settings};

@@ -1,4 +1,5 @@
-//! Upload: keyframes checked (all of them, before anything is written),
+//! Upload: keyframes checked as they arrive (all of them, before anything
+//! is written; a gRPC stream is refused at its first bad keyframe),
 //! re-encoded with the compact codec, written in one durable batch (a
 //! keyframe map) or fused into the landmarks (a landmark map, `fuse.rs`),
 //! their tiles' cache entries dropped, the write audited.
@@ -38,34 +39,46 @@ impl Service {
     /// (the demo loader).
     ///
     /// # Errors
-    /// As [`Service::upload`], less the token.
+    /// As [`Service::upload_checked`], and every check of [`UploadCheck::push`].
     pub async fn upload_as(
         self: &Arc<Self>,
         actor: &Actor,
         keyframes: Vec<KeyframeRequest>,
     ) -> Result<UploadOutcome, ServiceError> {
-        if keyframes.len() > self.settings.max_keyframes_per_upload {
-            return Err(ServiceError::InvalidArgument(format!(
-                "{} keyframes exceed the limit of {} per upload",
-                keyframes.len(),
-                self.settings.max_keyframes_per_upload
-            )));
+        let mut check = self.upload_check()?;
+        for k in keyframes {
+            check.push(self, k)?;
         }
-        // An id names one keyframe: twice in one upload is a mistake, refused
-        // before anything is written.
-        let mut first_at = std::collections::HashMap::with_capacity(keyframes.len());
-        for (i, k) in keyframes.iter().enumerate() {
-            if let Some(j) = first_at.insert(k.id, i) {
-                return Err(ServiceError::InvalidArgument(format!(
-                    "keyframe {} appears twice in the upload (#{j} and #{i})",
-                    k.id
-                )));
-            }
-        }
-        let fingerprint = self.batch_fingerprint(&keyframes)?;
-        let limits = self.set_limits()?;
-        let records =
-            keyframes.iter().enumerate().map(|(i, k)| record(i, k, &limits)).collect::<Result<Vec<_>, _>>()?;
+        self.upload_checked(actor, check).await
+    }
+
+    /// A new upload to check as it arrives.
+    ///
+    /// # Errors
+    /// Store failure (reading the map's label set).
+    pub fn upload_check(&self) -> Result<UploadCheck, ServiceError> {
+        Ok(UploadCheck {
+            limits: self.set_limits()?,
+            max_keyframes: self.settings.max_keyframes_per_upload,
+            max_bytes: self.settings.max_upload_bytes,
+            bytes: 0,
+            records: Vec::new(),
+            first_at: std::collections::HashMap::new(),
+            fingerprint: None,
+        })
+    }
+
+    /// Writes an upload every keyframe of which passed its checks.
+    ///
+    /// # Errors
+    /// Store or fusion failure.
+    pub async fn upload_checked(
+        self: &Arc<Self>,
+        actor: &Actor,
+        check: UploadCheck,
+    ) -> Result<UploadOutcome, ServiceError> {
+        let UploadCheck { records, fingerprint, .. } = check;
+        let acknowledged: Vec<u64> = records.iter().map(|r| r.1.id).collect();
         let this = Arc::clone(self);
         let store = Arc::clone(&self.store);
         let tiles: Vec<TileKey> = records.iter().map(|r| r.0).collect();
@@ -117,33 +130,83 @@ impl Service {
         self.audit.record(
             actor,
             "upload",
-            serde_json::json!({"keyframes": keyframes.len(), "stored": outcome.stored, "unchanged": outcome.unchanged, "fusion": fusion}),
+            serde_json::json!({"keyframes": acknowledged.len(), "stored": outcome.stored, "unchanged": outcome.unchanged, "fusion": fusion}),
         );
-        Ok(UploadOutcome {
-            stored: outcome.stored,
-            unchanged: outcome.unchanged,
-            acknowledged: keyframes.iter().map(|k| k.id).collect(),
-        })
+        Ok(UploadOutcome { stored: outcome.stored, unchanged: outcome.unchanged, acknowledged })
     }
+}
 
-    /// The batch's extraction fingerprint (the first keyframe that names
-    /// one): every other keyframe that names one must agree, and so must the
-    /// map's — one store read per upload.
-    fn batch_fingerprint(&self, keyframes: &[KeyframeRequest]) -> Result<Option<u64>, ServiceError> {
-        let Some(first) = keyframes.iter().position(|k| k.extraction_fingerprint.is_some()) else {
-            return Ok(None);
-        };
-        let batch = keyframes[first].extraction_fingerprint;
-        if let Some((i, k)) =
-            keyframes.iter().enumerate().find(|(_, k)| k.extraction_fingerprint.is_some_and(|f| Some(f) != batch))
-        {
-            return Err(ServiceError::ExtractionMismatch(format!(
-                "keyframe {} (#{i}) was extracted with other parameters than the rest of the upload",
+/// An upload checked as it arrives: each keyframe is checked and made into
+/// its store record as it comes (a gRPC stream message by message), and the
+/// upload is refused at the first bad keyframe or bound — before the rest
+/// is read, so a rejected upload is never buffered whole. What it holds is
+/// bounded: `max_keyframes_per_upload` records of at most
+/// `max_upload_bytes` of objects in all.
+pub struct UploadCheck {
+    limits: validate::SetLimits,
+    max_keyframes: usize,
+    max_bytes: usize,
+    bytes: usize,
+    records: Vec<(TileKey, StoredKeyframe)>,
+    first_at: std::collections::HashMap<u64, usize>,
+    fingerprint: Option<u64>,
+}
+
+impl UploadCheck {
+    /// Checks the next keyframe and keeps its record.
+    ///
+    /// # Errors
+    /// More keyframes or bytes than an upload may have; an id given twice
+    /// (an id names one keyframe); an extraction fingerprint other than the
+    /// upload's first or the map's; an invalid keyframe (named by id and
+    /// index).
+    pub fn push(&mut self, service: &Service, k: KeyframeRequest) -> Result<(), ServiceError> {
+        let i = self.records.len();
+        if i >= self.max_keyframes {
+            return Err(ServiceError::InvalidArgument(format!(
+                "more than {} keyframes in one upload (the limit per upload)",
+                self.max_keyframes
+            )));
+        }
+        if let Some(j) = self.first_at.insert(k.id, i) {
+            return Err(ServiceError::InvalidArgument(format!(
+                "keyframe {} appears twice in the upload (#{j} and #{i})",
                 k.id
             )));
         }
-        self.check_fingerprint(batch, &format!("keyframe {} (#{first})", keyframes[first].id))?;
-        Ok(batch)
+        if let Some(f) = k.extraction_fingerprint {
+            match self.fingerprint {
+                // The first that names one: the map's must agree (one store read per upload).
+                None => {
+                    service.check_fingerprint(Some(f), &format!("keyframe {} (#{i})", k.id))?;
+                    self.fingerprint = Some(f);
+                }
+                Some(batch) if batch != f => {
+                    return Err(ServiceError::ExtractionMismatch(format!(
+                        "keyframe {} (#{i}) was extracted with other parameters than the rest of the upload",
+                        k.id
+                    )));
+                }
+                Some(_) => {}
+            }
+        }
+        let r = record(i, &k, &self.limits)?;
+        self.bytes += r.1.objects.len();
+        if self.bytes > self.max_bytes {
+            return Err(ServiceError::TooLarge { size: self.bytes, limit: self.max_bytes });
+        }
+        self.records.push(r);
+        Ok(())
+    }
+
+    /// Keyframes checked so far.
+    pub fn len(&self) -> usize {
+        self.records.len()
+    }
+
+    /// Whether none has been checked.
+    pub fn is_empty(&self) -> bool {
+        self.records.is_empty()
     }
 }
 
