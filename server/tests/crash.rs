@@ -85,3 +85,170 @@ fn kill_9_during_bulk_upload_loses_no_acknowledged_keyframe() {
         assert!(tile.iter().any(|k| k.id == *id), "acknowledged keyframe {id} lost");
     }
 }
+
+/// One operation of the crash loop: what it touched, so the check after the
+/// crash knows what must (or may) be there.
+enum Op {
+    /// Keyframes `from..from + 20` of the demo, under new ids (id, its tile).
+    Upload(usize, Vec<(u64, TileKey)>),
+    Delete(TileKey),
+}
+
+/// A xorshift generator: the kill moments are seeded, so a failing run can
+/// be replayed (`OBJLOC_CRASH_SEED`).
+fn next(state: &mut u64) -> u64 {
+    *state ^= *state << 13;
+    *state ^= *state >> 7;
+    *state ^= *state << 17;
+    *state
+}
+
+fn start_server(dir: &std::path::Path, http: u16, grpc: u16) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_objloc-server"))
+        .args(["--data", dir.to_str().unwrap(), "--grpc", &format!("127.0.0.1:{grpc}")])
+        .args(["--http", &format!("127.0.0.1:{http}"), "--token", "crash-test-token"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// Crash loop: `OBJLOC_CRASH_RUNS` runs (default 5; 50 by hand) over one
+/// store, each killing the server with -9 at a seeded moment of a workload
+/// of uploads (20 keyframes each) and tile deletes. After each crash the
+/// store reopens and matches what was acknowledged: every acknowledged
+/// upload present (unless an acknowledged delete removed its tile since),
+/// every acknowledged delete's keyframes gone, and the operation in flight
+/// at the kill all there or not at all — never half.
+#[test]
+fn crash_loop_at_seeded_moments_keeps_every_acknowledged_write_and_no_half() {
+    let runs: usize = std::env::var("OBJLOC_CRASH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(5);
+    let mut seed: u64 = std::env::var("OBJLOC_CRASH_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(0x5eed_1234);
+    let dir = tempfile::tempdir().unwrap();
+    let demo = Demo::load();
+    let base = demo.keyframes();
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    // What the store must hold: id → (tile, present).
+    let mut expected: std::collections::HashMap<u64, (TileKey, bool)> = std::collections::HashMap::new();
+    let mut next_id = 0u64;
+    let (mut acked_writes, mut in_flight_seen) = (0usize, 0usize);
+    for run in 0..runs {
+        let (grpc, http) = (free_port(), free_port());
+        let mut child = start_server(dir.path(), http, grpc);
+        let kill_after = Duration::from_millis(20 + next(&mut seed) % 400);
+        let (acked, in_flight) = rt.block_on(async {
+            let client = reqwest::Client::new();
+            let url = format!("http://127.0.0.1:{http}");
+            let start = Instant::now();
+            while client.get(format!("{url}/healthz")).send().await.is_err() {
+                assert!(start.elapsed() < Duration::from_secs(20), "run {run}: server did not start");
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            let started = Instant::now();
+            let mut acked: Vec<Op> = Vec::new();
+            loop {
+                let op = if next(&mut seed) % 4 == 0 && !expected.is_empty() {
+                    let tiles: Vec<TileKey> = expected.values().filter(|v| v.1).map(|v| v.0).collect();
+                    if tiles.is_empty() {
+                        continue;
+                    }
+                    Op::Delete(tiles[(next(&mut seed) as usize) % tiles.len()])
+                } else {
+                    let from = (next(&mut seed) as usize) % (base.len() - 20);
+                    let ks: Vec<(u64, TileKey)> =
+                        (0..20).map(|i| (next_id + i, TileKey::of(base[from + i as usize].lat, base[from + i as usize].lon))).collect();
+                    Op::Upload(from, ks)
+                };
+                let request = match &op {
+                    Op::Upload(from, ks) => {
+                        let body: Vec<serde_json::Value> = ks
+                            .iter()
+                            .enumerate()
+                            .map(|(i, (id, _))| {
+                                let k = &base[from + i];
+                                let set = objloc_core::codec::decode(&k.objects).unwrap();
+                                serde_json::json!({"id": id, "lat": k.lat, "lon": k.lon, "height_m": k.height_m, "q_wxyz": k.q_wxyz,
+                                    "objects": set.objects.iter().map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()})).collect::<Vec<_>>()})
+                            })
+                            .collect();
+                        client.post(format!("{url}/v1/keyframes")).json(&serde_json::json!({"keyframes": body}))
+                    }
+                    Op::Delete(t) => client.delete(format!("{url}/v1/tiles/{t}")),
+                };
+                let send = request.bearer_auth("crash-test-token").send();
+                let remaining = kill_after.saturating_sub(started.elapsed());
+                tokio::select! {
+                    r = send => {
+                        let ok = r.is_ok_and(|r| r.status().is_success() || r.status() == 404);
+                        if ok { acked.push(op); } else { return (acked, Some(op)); }
+                    }
+                    () = tokio::time::sleep(remaining) => {
+                        Command::new("kill").args(["-9", &child.id().to_string()]).status().unwrap();
+                        return (acked, Some(op));
+                    }
+                }
+                if let Some(Op::Upload(..)) = acked.last() {
+                    next_id += 20;
+                }
+            }
+        });
+        Command::new("kill").args(["-9", &child.id().to_string()]).status().unwrap();
+        let _ = child.wait();
+        // The model after the acknowledged operations, in order.
+        for op in &acked {
+            match op {
+                Op::Upload(_, ks) => {
+                    for (id, tile) in ks {
+                        expected.insert(*id, (*tile, true));
+                    }
+                }
+                Op::Delete(t) => {
+                    for v in expected.values_mut().filter(|v| v.0 == *t) {
+                        v.1 = false;
+                    }
+                }
+            }
+        }
+        acked_writes += acked.len();
+        let store = SledStore::open(dir.path()).expect("the store reopens after kill -9");
+        let present = |id: u64, tile: TileKey| store.tile(tile).unwrap().iter().any(|k| k.id == id);
+        // The in-flight operation's keyframes are checked below (all or none).
+        let uncertain = |tile: TileKey| matches!(&in_flight, Some(Op::Delete(t)) if *t == tile);
+        for (id, (tile, there)) in expected.iter().filter(|(_, v)| !uncertain(v.0)) {
+            assert_eq!(present(*id, *tile), *there, "run {run}: keyframe {id} in {tile} should be there: {there}");
+        }
+        // The operation in flight: all or nothing, and the model follows the store.
+        match in_flight {
+            Some(Op::Upload(_, ks)) => {
+                let seen: Vec<bool> = ks.iter().map(|(id, t)| present(*id, *t)).collect();
+                assert!(
+                    seen.iter().all(|s| *s) || seen.iter().all(|s| !*s),
+                    "run {run}: half an upload visible: {seen:?}"
+                );
+                if seen[0] {
+                    in_flight_seen += 1;
+                    for (id, tile) in &ks {
+                        expected.insert(*id, (*tile, true));
+                    }
+                }
+                next_id += 20;
+            }
+            Some(Op::Delete(t)) => {
+                let ids: Vec<u64> = expected.iter().filter(|(_, v)| v.0 == t && v.1).map(|(id, _)| *id).collect();
+                let seen: Vec<bool> = ids.iter().map(|id| present(*id, t)).collect();
+                assert!(seen.iter().all(|s| *s) || seen.iter().all(|s| !*s), "run {run}: half a delete visible");
+                if seen.first() == Some(&false) {
+                    in_flight_seen += 1;
+                    for id in ids {
+                        expected.insert(id, (t, false));
+                    }
+                }
+            }
+            None => {}
+        }
+    }
+    eprintln!(
+        "{runs} kill -9 runs: {acked_writes} acknowledged writes all found, {} keyframes tracked, {in_flight_seen} in-flight writes landed whole, none half",
+        expected.len()
+    );
+}
