@@ -147,7 +147,12 @@ fn sigma_code(s: f64) -> u64 {
     if s.is_nan() || s <= 1e-3 {
         return 0;
     }
-    ((16.0 * (s / 1e-3).log2()).ceil()).clamp(0.0, 255.0) as u64
+    // Rounded up (a σ is never understated), less a hair: a decoded σ is
+    // 2^(code/16) mm, whose log lands a rounding error above `code` for some
+    // codes — without the slack it would re-encode one step (4.4 %) larger,
+    // and an answer relayed through re-encoding would drift (found by the
+    // `answer` fuzz target: fuzz/corpus/answer/sigma-code-drift).
+    ((16.0 * (s / 1e-3).log2() - 1e-9).ceil()).clamp(0.0, 255.0) as u64
 }
 
 fn sigma_of(code: u64) -> f64 {
@@ -260,6 +265,13 @@ pub fn decode_answer(bytes: &[u8]) -> Result<CompactAnswer, CodecError> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn every_sigma_code_re_encodes_to_itself() {
+        for code in 0..=255 {
+            assert_eq!(sigma_code(sigma_of(code)), code, "code {code}");
+        }
+    }
+
     use rand::{Rng, SeedableRng};
 
     use super::*;
