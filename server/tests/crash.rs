@@ -147,7 +147,7 @@ fn crash_loop_at_seeded_moments_keeps_every_acknowledged_write_and_no_half() {
             let started = Instant::now();
             let mut acked: Vec<Op> = Vec::new();
             loop {
-                let op = if next(&mut seed) % 4 == 0 && !expected.is_empty() {
+                let op = if next(&mut seed).is_multiple_of(4) && !expected.is_empty() {
                     let tiles: Vec<TileKey> = expected.values().filter(|v| v.1).map(|v| v.0).collect();
                     if tiles.is_empty() {
                         continue;
