@@ -85,7 +85,11 @@ try {
   await page.setInputFiles("#upload-file", MAP_FILE);
   await page.waitForFunction(() => /^stored \d+/.test(document.getElementById("upload-state").textContent));
   const state = await page.textContent("#upload-state");
-  check(/^stored [1-9]/.test(state), `the upload stored the deleted keyframes (${state})`);
+  // Exactly the deleted ones are new: the others, uploaded over gRPC by --demo and now as JSON, are the same
+  // records (JSON floats parse exactly: serde_json's float_roundtrip).
+  const total = tiles.reduce((n, t) => n + t.keyframes, 0);
+  check(state === `stored ${tiles[0].keyframes}, unchanged ${total - tiles[0].keyframes}`,
+    `the upload stored the deleted keyframes and only those (${state})`);
   check(await page.locator("#upload-progress").evaluate((p) => p.value) === 1, "the progress bar is full");
   await page.waitForFunction((k) => !!document.querySelector(`[data-tile="${k}"]`), victim);
   check(true, `tile ${victim} is drawn again`);
