@@ -12,53 +12,49 @@ fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
+/// The HTTP upload body's form of demo keyframe `k`, under `id`.
+fn keyframe_json(id: u64, k: &objloc_core::keyframe::KeyframeUpload) -> serde_json::Value {
+    let set = objloc_core::codec::decode(&k.objects).unwrap();
+    let objects: Vec<serde_json::Value> = set
+        .objects
+        .iter()
+        .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
+        .collect();
+    serde_json::json!({"id": id, "lat": k.lat, "lon": k.lon, "height_m": k.height_m, "q_wxyz": k.q_wxyz, "objects": objects})
+}
+
+/// Waits (at most 20 s) until the server at `url` answers.
+async fn wait_until_up(client: &reqwest::Client, url: &str) {
+    let start = Instant::now();
+    while client.get(format!("{url}/healthz")).send().await.is_err() {
+        assert!(start.elapsed() < Duration::from_secs(20), "the server at {url} did not start");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
 #[test]
 fn kill_9_during_bulk_upload_loses_no_acknowledged_keyframe() {
     let dir = tempfile::tempdir().unwrap();
     let (grpc, http) = (free_port(), free_port());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_objloc-server"))
-        .args([
-            "--data",
-            dir.path().to_str().unwrap(),
-            "--grpc",
-            &format!("127.0.0.1:{grpc}"),
-            "--http",
-            &format!("127.0.0.1:{http}"),
-            "--token",
-            "crash-test-token",
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = start_server(dir.path(), http, grpc);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let demo = Demo::load();
     let base = demo.keyframes();
     let acknowledged: Vec<(u64, f64, f64)> = rt.block_on(async {
         let http_client = reqwest::Client::new();
         let url = format!("http://127.0.0.1:{http}");
-        let start = Instant::now();
-        while http_client.get(format!("{url}/healthz")).send().await.is_err() {
-            assert!(start.elapsed() < Duration::from_secs(20), "server did not start");
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        wait_until_up(&http_client, &url).await;
         let mut acked = Vec::new();
         for batch in 0u64.. {
-            let kfs: Vec<serde_json::Value> = base
-                .iter()
-                .take(20)
-                .enumerate()
-                .map(|(i, k)| {
-                    let set = objloc_core::codec::decode(&k.objects).unwrap();
-                    serde_json::json!({
-                        "id": batch * 1000 + i as u64, "lat": k.lat, "lon": k.lon, "height_m": k.height_m, "q_wxyz": k.q_wxyz,
-                        "objects": set.objects.iter().map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()})).collect::<Vec<_>>(),
-                    })
-                })
-                .collect();
+            let kfs: Vec<serde_json::Value> =
+                base.iter().take(20).enumerate().map(|(i, k)| keyframe_json(batch * 1000 + i as u64, k)).collect();
             if batch == 12 {
                 // Kill while this batch is in flight.
-                let send = http_client.post(format!("{url}/v1/keyframes")).bearer_auth("crash-test-token").json(&serde_json::json!({"keyframes": kfs})).send();
+                let send = http_client
+                    .post(format!("{url}/v1/keyframes"))
+                    .bearer_auth("crash-test-token")
+                    .json(&serde_json::json!({"keyframes": kfs}))
+                    .send();
                 let kill = async {
                     tokio::time::sleep(Duration::from_millis(1)).await;
                     Command::new("kill").args(["-9", &child.id().to_string()]).status().unwrap();
@@ -66,12 +62,20 @@ fn kill_9_during_bulk_upload_loses_no_acknowledged_keyframe() {
                 let (r, _) = tokio::join!(send, kill);
                 if let Ok(r) = r {
                     if r.status().is_success() {
-                        acked.extend(base.iter().take(20).enumerate().map(|(i, k)| (batch * 1000 + i as u64, k.lat, k.lon)));
+                        acked.extend(
+                            base.iter().take(20).enumerate().map(|(i, k)| (batch * 1000 + i as u64, k.lat, k.lon)),
+                        );
                     }
                 }
                 break;
             }
-            let r = http_client.post(format!("{url}/v1/keyframes")).bearer_auth("crash-test-token").json(&serde_json::json!({"keyframes": kfs})).send().await.unwrap();
+            let r = http_client
+                .post(format!("{url}/v1/keyframes"))
+                .bearer_auth("crash-test-token")
+                .json(&serde_json::json!({"keyframes": kfs}))
+                .send()
+                .await
+                .unwrap();
             assert!(r.status().is_success(), "{}", r.text().await.unwrap());
             acked.extend(base.iter().take(20).enumerate().map(|(i, k)| (batch * 1000 + i as u64, k.lat, k.lon)));
         }
@@ -139,11 +143,7 @@ fn crash_loop_at_seeded_moments_keeps_every_acknowledged_write_and_no_half() {
         let (acked, in_flight) = rt.block_on(async {
             let client = reqwest::Client::new();
             let url = format!("http://127.0.0.1:{http}");
-            let start = Instant::now();
-            while client.get(format!("{url}/healthz")).send().await.is_err() {
-                assert!(start.elapsed() < Duration::from_secs(20), "run {run}: server did not start");
-                tokio::time::sleep(Duration::from_millis(20)).await;
-            }
+            wait_until_up(&client, &url).await;
             let started = Instant::now();
             let mut acked: Vec<Op> = Vec::new();
             loop {
@@ -155,22 +155,15 @@ fn crash_loop_at_seeded_moments_keeps_every_acknowledged_write_and_no_half() {
                     Op::Delete(tiles[(next(&mut seed) as usize) % tiles.len()])
                 } else {
                     let from = (next(&mut seed) as usize) % (base.len() - 20);
-                    let ks: Vec<(u64, TileKey)> =
-                        (0..20).map(|i| (next_id + i, TileKey::of(base[from + i as usize].lat, base[from + i as usize].lon))).collect();
+                    let ks: Vec<(u64, TileKey)> = (0..20)
+                        .map(|i| (next_id + i, TileKey::of(base[from + i as usize].lat, base[from + i as usize].lon)))
+                        .collect();
                     Op::Upload(from, ks)
                 };
                 let request = match &op {
                     Op::Upload(from, ks) => {
-                        let body: Vec<serde_json::Value> = ks
-                            .iter()
-                            .enumerate()
-                            .map(|(i, (id, _))| {
-                                let k = &base[from + i];
-                                let set = objloc_core::codec::decode(&k.objects).unwrap();
-                                serde_json::json!({"id": id, "lat": k.lat, "lon": k.lon, "height_m": k.height_m, "q_wxyz": k.q_wxyz,
-                                    "objects": set.objects.iter().map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()})).collect::<Vec<_>>()})
-                            })
-                            .collect();
+                        let body: Vec<serde_json::Value> =
+                            ks.iter().enumerate().map(|(i, (id, _))| keyframe_json(*id, &base[from + i])).collect();
                         client.post(format!("{url}/v1/keyframes")).json(&serde_json::json!({"keyframes": body}))
                     }
                     Op::Delete(t) => client.delete(format!("{url}/v1/tiles/{t}")),

@@ -2,8 +2,6 @@
 //! metric frame, when each tile last changed, the mapped trajectory, and
 //! the last localisations. Read-only (the token rules of any read).
 
-use std::collections::HashMap;
-
 use objloc_core::geo::TileKey;
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -60,10 +58,7 @@ fn update_key(tile: TileKey) -> String {
 impl Service {
     /// Records that a write changed `tiles` (with the version it made).
     pub(super) fn mark_updated(&self, tiles: &[TileKey], map_version: u64) -> Result<(), ServiceError> {
-        let unix_ms = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX));
-        let mut value = unix_ms.to_le_bytes().to_vec();
+        let mut value = super::unix_ms().to_le_bytes().to_vec();
         value.extend_from_slice(&map_version.to_le_bytes());
         let mut seen = std::collections::HashSet::new();
         for t in tiles.iter().filter(|t| seen.insert(**t)) {
@@ -85,21 +80,6 @@ impl Service {
             (Some(unix_ms), Some(map_version)) => Some(TileUpdate { unix_ms, map_version }),
             _ => None, // a deleted tile's record is emptied
         })
-    }
-
-    /// Every tile's last recorded write.
-    ///
-    /// # Errors
-    /// Auth or store failure.
-    pub fn tile_updates(&self, caller: &Caller) -> Result<HashMap<TileKey, TileUpdate>, ServiceError> {
-        self.auth.read(caller)?;
-        let mut out = HashMap::new();
-        for t in self.store.tiles()? {
-            if let Some(u) = self.tile_update(t.key)? {
-                out.insert(t.key, u);
-            }
-        }
-        Ok(out)
     }
 
     /// A tile's content as glyphs in its frame; `key` in text form.

@@ -69,9 +69,7 @@ impl RecentLog {
         if self.capacity == 0 {
             return;
         }
-        let at_unix_ms = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX));
+        let at_unix_ms = super::unix_ms();
         let mut ring = self.ring.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         ring.0 += 1;
         let seq = ring.0;
