@@ -88,17 +88,17 @@ impl Service {
     pub fn delete_tile(&self, caller: &Caller, key: &str) -> Result<u32, ServiceError> {
         let actor = self.auth.write(caller)?;
         let key = parse_key(key)?;
-        let n = {
-            // Not while a fusion is between reading and writing this tile.
-            let _one = self.fusion.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-            self.store.delete_tile(key)?
-        };
-        self.cache.invalidate(key);
-        self.landmarks.invalidate(key);
-        if n > 0 {
-            self.bump_map_version()?;
-            self.clear_updated(key)?;
-        }
+        // One section: not while a fusion is between reading and writing
+        // this tile, and the version moves with the delete.
+        let n = self.in_section(|| {
+            let n = self.store.delete_tile(key)?;
+            if n > 0 {
+                self.bump_map_version()?;
+                self.clear_updated(key)?;
+            }
+            Ok(n)
+        })?;
+        self.tiles_changed(&[key]);
         self.audit.record(&actor, "delete_tile", serde_json::json!({"tile": key.to_string(), "deleted": n}));
         if n == 0 {
             return Err(ServiceError::NotFound(format!("tile {key}")));

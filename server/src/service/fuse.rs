@@ -2,7 +2,8 @@
 //! pass of fusion (core/src/landmark). Keyframes fused before (by id) are
 //! skipped, so a re-upload changes nothing; the landmarks of every tile the
 //! pass can reach are read, merged in one working frame, and written back
-//! with the fused ids in one transaction. One fusion at a time.
+//! with the fused ids in the upload's write section (one transaction; one
+//! writer at a time, cluster-wide in a cluster).
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -23,7 +24,8 @@ impl Service {
         &self,
         records: Vec<(TileKey, StoredKeyframe)>,
     ) -> Result<(PutOutcome, FusionReport, Vec<TileKey>), ServiceError> {
-        let _one = self.fusion.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        // (Inside the upload's write section: no other write, here or on
+        // another node of a cluster, runs between the reads and the write.)
         let mut fresh: Vec<(TileKey, StoredKeyframe)> = Vec::new();
         let mut unchanged = 0;
         // (An id twice in one upload was refused before: upload.rs.)
@@ -104,9 +106,6 @@ impl Service {
         };
         self.store.put_landmarks(&write)?;
         let written: Vec<TileKey> = by_tile.keys().copied().collect();
-        for t in &written {
-            self.landmarks.invalidate(*t);
-        }
         Ok((PutOutcome { stored: fresh.len() as u32, unchanged, moved_from: Vec::new() }, report, written))
     }
 

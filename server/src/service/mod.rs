@@ -78,16 +78,10 @@ pub struct Service {
     cache: TileCache,
     landmarks: TileCache<objloc_core::landmark::Landmark>,
     map_kind: MapKind,
-    // Fusions read, merge and write their tiles: one at a time (a std Mutex,
-    // held on the blocking pool only).
-    fusion: std::sync::Mutex<()>,
     audit: AuditLog,
     in_flight: Arc<Semaphore>,
     /// The last localisations (the console's list).
     recent: recent::RecentLog,
-    // The map version; writes bump it under the lock (a std Mutex: held for
-    // one meta write, never across an await).
-    map_version: std::sync::Mutex<u64>,
 }
 
 /// The store's kind; an empty store without one takes `wanted` (keyframes
@@ -142,21 +136,14 @@ impl Service {
         let params = RegistrationParams::default();
         params.validate().map_err(StartupError::Settings)?;
         let matcher = build_matcher(&settings)?;
-        let version = store
-            .meta(MAP_VERSION_KEY)
-            .map_err(|e| StartupError::Settings(format!("reading the map version: {e}")))?
-            .and_then(|v| v.try_into().ok())
-            .map_or(0, u64::from_le_bytes);
         let map_kind = resolve_map_kind(store.as_ref(), settings.map_kind)?;
         let region_matcher: Arc<dyn Matcher> = match settings.matcher {
             MatcherKind::Geometric => Arc::new(GeometricMatcher::new(settings.region_matcher.clone())),
             _ => Arc::clone(&matcher),
         };
         Ok(Service {
-            map_version: std::sync::Mutex::new(version),
             landmarks: TileCache::new(settings.cache_bytes, settings.cache_empty_tiles),
             map_kind,
-            fusion: std::sync::Mutex::new(()),
             store,
             params,
             matcher,
@@ -191,17 +178,49 @@ impl Service {
         self.matcher.name()
     }
 
-    /// The map version: how many writes have changed the map.
+    /// The map version: how many writes have changed the map (read from
+    /// the store, so a node of a cluster reports the version it applied).
     pub fn map_version(&self) -> u64 {
-        *self.map_version.lock().expect("map version lock")
+        self.stored_map_version().unwrap_or(0)
     }
 
-    /// Counts a write that changed the map (durably, before it is acknowledged).
+    fn stored_map_version(&self) -> Result<u64, ServiceError> {
+        Ok(self.store.meta(MAP_VERSION_KEY)?.and_then(|v| v.try_into().ok()).map_or(0, u64::from_le_bytes))
+    }
+
+    /// Counts a write that changed the map; call inside the write's section
+    /// (`in_section`), so no other write reads the same version.
     fn bump_map_version(&self) -> Result<u64, ServiceError> {
-        let mut v = self.map_version.lock().expect("map version lock");
-        self.store.set_meta(MAP_VERSION_KEY, &(*v + 1).to_le_bytes())?;
-        *v += 1;
-        Ok(*v)
+        let v = self.stored_map_version()? + 1;
+        self.store.set_meta(MAP_VERSION_KEY, &v.to_le_bytes())?;
+        Ok(v)
+    }
+
+    /// Runs `writes` as one write section of the store: all of it or none
+    /// is written, and no other writer (of this process or, in a cluster,
+    /// of any node) writes in between. Blocking: call on the blocking pool
+    /// or for short work.
+    fn in_section<T>(&self, writes: impl FnOnce() -> Result<T, ServiceError>) -> Result<T, ServiceError> {
+        self.store.begin()?;
+        match writes() {
+            Ok(out) => {
+                self.store.commit()?;
+                Ok(out)
+            }
+            Err(e) => {
+                self.store.abort();
+                Err(e)
+            }
+        }
+    }
+
+    /// Drops cached tiles a write elsewhere changed (a cluster node applying
+    /// the shared map's records).
+    pub fn tiles_changed(&self, tiles: &[TileKey]) {
+        for &t in tiles {
+            self.cache.invalidate(t);
+            self.landmarks.invalidate(t);
+        }
     }
 
     /// The map's extraction-parameter fingerprint, once an upload recorded one.

@@ -82,35 +82,44 @@ impl Service {
         let this = Arc::clone(self);
         let store = Arc::clone(&self.store);
         let tiles: Vec<TileKey> = records.iter().map(|r| r.0).collect();
-        let (outcome, fusion, written) = blocking("upload", move || {
-            if !records.is_empty() {
-                if store.meta(LABEL_SET_KEY)?.is_none() {
-                    store.set_meta(LABEL_SET_KEY, &LABEL_SET_VERSION.to_le_bytes())?;
-                }
-                if let Some(f) = fingerprint {
-                    if store.meta(FINGERPRINT_KEY)?.is_none() {
-                        store.set_meta(FINGERPRINT_KEY, &f.to_le_bytes())?;
+        let (outcome, fusion) = blocking("upload", move || {
+            this.in_section(|| {
+                if !records.is_empty() {
+                    if store.meta(LABEL_SET_KEY)?.is_none() {
+                        store.set_meta(LABEL_SET_KEY, &LABEL_SET_VERSION.to_le_bytes())?;
+                    }
+                    if let Some(f) = fingerprint {
+                        if store.meta(FINGERPRINT_KEY)?.is_none() {
+                            store.set_meta(FINGERPRINT_KEY, &f.to_le_bytes())?;
+                        }
                     }
                 }
-            }
-            let before = store.mapped_positions()?;
-            let batch: Vec<(u64, f64, f64)> = records.iter().map(|(_, k)| (k.id, k.lat, k.lon)).collect();
-            let (outcome, report, written) = match this.map_kind {
-                MapKind::Keyframes => {
-                    let written = records.iter().map(|r| r.0).collect();
-                    (store.put(&records)?, None, written)
+                let before = store.mapped_positions()?;
+                let batch: Vec<(u64, f64, f64)> = records.iter().map(|(_, k)| (k.id, k.lat, k.lon)).collect();
+                let (outcome, report, written) = match this.map_kind {
+                    MapKind::Keyframes => {
+                        let written: Vec<TileKey> = records.iter().map(|r| r.0).collect();
+                        (store.put(&records)?, None, written)
+                    }
+                    MapKind::Landmarks => {
+                        let (outcome, report, written) = this.fuse_blocking(records)?;
+                        (outcome, Some(report), written)
+                    }
+                };
+                let added = coverage::added_length_m(&before, &batch);
+                if outcome.stored > 0 && added > 0.0 {
+                    let mapped = this.mapped_m()? + added;
+                    store.set_meta(MAPPED_M_KEY, &mapped.to_le_bytes())?;
                 }
-                MapKind::Landmarks => {
-                    let (outcome, report, written) = this.fuse_blocking(records)?;
-                    (outcome, Some(report), written)
+                if outcome.stored > 0 {
+                    let version = this.bump_map_version()?;
+                    let changed: Vec<TileKey> =
+                        written.iter().copied().chain(outcome.moved_from.iter().copied()).collect();
+                    this.mark_updated(&changed, version)?;
                 }
-            };
-            let added = coverage::added_length_m(&before, &batch);
-            if outcome.stored > 0 && added > 0.0 {
-                let mapped = this.mapped_m()? + added;
-                store.set_meta(MAPPED_M_KEY, &mapped.to_le_bytes())?;
-            }
-            Ok((outcome, report, written))
+                this.tiles_changed(&written);
+                Ok((outcome, report))
+            })
         })
         .await?;
         if let Some(r) = &fusion {
@@ -118,14 +127,10 @@ impl Service {
             metrics::counter!("objloc_landmarks_added_total").increment(r.added as u64);
             metrics::counter!("objloc_landmarks_removed_total").increment(r.removed as u64);
         }
-        for t in tiles.iter().chain(&outcome.moved_from) {
-            self.cache.invalidate(*t);
-        }
-        if outcome.stored > 0 {
-            let version = self.bump_map_version()?;
-            let changed: Vec<TileKey> = written.into_iter().chain(outcome.moved_from.iter().copied()).collect();
-            self.mark_updated(&changed, version)?;
-        }
+        // Again after the commit: a localisation may have cached a tile
+        // between the plan and the commit.
+        self.tiles_changed(&tiles);
+        self.tiles_changed(&outcome.moved_from);
         metrics::counter!("objloc_keyframes_stored_total").increment(u64::from(outcome.stored));
         self.audit.record(
             actor,

@@ -22,6 +22,8 @@
 //! An upload is one sled transaction (all or nothing) flushed before it is
 //! acknowledged; an identical re-upload writes nothing.
 
+mod section;
+
 use std::path::Path;
 
 use nalgebra::{Quaternion, Translation3, UnitQuaternion};
@@ -29,6 +31,7 @@ use objloc_core::hash::fnv1a64;
 use objloc_core::Pose;
 
 use objloc_core::geo::TileKey;
+pub use section::Section;
 
 /// Version of the record layout.
 pub const SCHEMA_VERSION: u8 = 1;
@@ -179,7 +182,98 @@ pub trait MapStore: Send + Sync {
     /// # Errors
     /// Engine failure.
     fn mapped_positions(&self) -> Result<Vec<(f64, f64)>, StoreError>;
+    /// Opens a write section: the writes until [`MapStore::commit`] are one
+    /// (all or nothing), and no other writer — in this process or, for a
+    /// cluster store, on another node — writes in between, so what the
+    /// section read is still true when it writes (a fusion's
+    /// read-merge-write). Sled alone: one process-wide lock.
+    ///
+    /// # Errors
+    /// The store cannot take writes now (a cluster store without NATS).
+    fn begin(&self) -> Result<(), StoreError>;
+    /// Makes the section's writes durable and visible, and ends it.
+    ///
+    /// # Errors
+    /// Engine failure; then nothing of the section was written.
+    fn commit(&self) -> Result<(), StoreError>;
+    /// Ends the section, dropping what it wrote.
+    fn abort(&self);
+    /// The replication state, for a store that is a copy of a shared map.
+    fn replication(&self) -> Option<Replication> {
+        None
+    }
 }
+
+/// Where a node's copy of a shared (cluster) map stands.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct Replication {
+    /// The map store (NATS) is reachable.
+    pub connected: bool,
+    /// The last stream sequence applied to this node's copy.
+    pub applied_sequence: u64,
+    /// The stream's last sequence when last asked.
+    pub stream_sequence: u64,
+    /// Records the copy is behind.
+    pub lag_records: u64,
+    /// Age of the oldest record not yet applied (0 when caught up), seconds.
+    pub lag_seconds: f64,
+}
+
+/// A tree of the sled store. The tag is the export format's (the id index
+/// is not exported) and the cluster's key prefix.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Tree {
+    /// `meta`.
+    Meta,
+    /// `keyframes`.
+    Keyframes,
+    /// `landmarks` (served records).
+    Landmarks,
+    /// `landmark_book`.
+    Book,
+    /// `fused`.
+    Fused,
+    /// `keyframe_ids`.
+    Ids,
+}
+
+impl Tree {
+    /// Every tree, in tag order.
+    pub const ALL: [Tree; 6] = [Tree::Meta, Tree::Keyframes, Tree::Landmarks, Tree::Book, Tree::Fused, Tree::Ids];
+
+    /// The tag.
+    pub fn tag(self) -> u8 {
+        self as u8
+    }
+
+    /// The tree of a tag.
+    pub fn of_tag(tag: u8) -> Option<Tree> {
+        Tree::ALL.get(usize::from(tag)).copied()
+    }
+}
+
+/// One record written (`Some`) or removed (`None`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Write {
+    /// Its tree.
+    pub tree: Tree,
+    /// Its key.
+    pub key: Vec<u8>,
+    /// Its new value; `None` removes it.
+    pub value: Option<Vec<u8>>,
+}
+
+impl Write {
+    fn put(tree: Tree, key: &[u8], value: &[u8]) -> Write {
+        Write { tree, key: key.to_vec(), value: Some(value.to_vec()) }
+    }
+    fn remove(tree: Tree, key: &[u8]) -> Write {
+        Write { tree, key: key.to_vec(), value: None }
+    }
+}
+
+/// Local meta (never replicated): the last cluster stream sequence applied.
+pub const APPLIED_SEQUENCE_KEY: &str = "cluster_applied_sequence";
 
 /// The record bytes of a keyframe.
 pub fn encode_record(k: &StoredKeyframe) -> Vec<u8> {
@@ -233,6 +327,9 @@ pub struct SledStore {
     book: sled::Tree,
     fused: sled::Tree,
     ids: sled::Tree,
+    // The write section: held from begin to commit/abort; writes outside a
+    // section take it for themselves.
+    section: Section,
 }
 
 impl SledStore {
@@ -248,7 +345,7 @@ impl SledStore {
         let book = db.open_tree("landmark_book")?;
         let fused = db.open_tree("fused")?;
         let ids = db.open_tree("keyframe_ids")?;
-        let store = SledStore { db, keyframes, meta, landmarks, book, fused, ids };
+        let store = SledStore { db, keyframes, meta, landmarks, book, fused, ids, section: Section::default() };
         store.index_ids()?;
         match store.meta("schema_version")? {
             None => store.set_meta("schema_version", &[SCHEMA_VERSION])?,
@@ -371,41 +468,158 @@ impl SledStore {
     }
 }
 
+impl SledStore {
+    /// The writes that store `keyframes` (an id uploaded at another
+    /// position moves: its old record goes), and what they change.
+    ///
+    /// # Errors
+    /// Engine failure or a corrupt index.
+    pub fn plan_put(&self, keyframes: &[(TileKey, StoredKeyframe)]) -> Result<(Vec<Write>, PutOutcome), StoreError> {
+        let mut out = PutOutcome::default();
+        let mut writes = Vec::new();
+        for (tile, k) in keyframes {
+            let key = record_key(*tile, k.id);
+            let value = encode_record(k);
+            let id = k.id.to_be_bytes();
+            if let Some(old) = self.ids.get(id)? {
+                if old.as_ref() != tile.to_bytes() {
+                    let old_tile = TileKey::from_bytes(&old).ok_or_else(|| StoreError::Corrupt {
+                        key: hex(&id),
+                        detail: "keyframe_ids: bad tile".into(),
+                    })?;
+                    writes.push(Write::remove(Tree::Keyframes, &record_key(old_tile, k.id)));
+                    out.moved_from.push(old_tile);
+                }
+            }
+            if self.keyframes.get(key)?.is_some_and(|old| old == value) {
+                out.unchanged += 1;
+            } else {
+                writes.push(Write::put(Tree::Keyframes, &key, &value));
+                writes.push(Write::put(Tree::Ids, &id, &tile.to_bytes()));
+                out.stored += 1;
+            }
+        }
+        Ok((writes, out))
+    }
+
+    /// The writes that delete a tile, and how many keyframes and landmarks go.
+    ///
+    /// # Errors
+    /// Engine failure.
+    pub fn plan_delete_tile(&self, key: TileKey) -> Result<(Vec<Write>, u32), StoreError> {
+        let mut writes = Vec::new();
+        let mut n = 0;
+        for kv in self.keyframes.scan_prefix(key.to_bytes()) {
+            let (k, _) = kv?;
+            writes.push(Write::remove(Tree::Keyframes, &k));
+            n += 1;
+        }
+        if n > 0 {
+            for kv in self.ids.iter() {
+                let (id, tile) = kv?;
+                if tile.as_ref() == key.to_bytes() {
+                    writes.push(Write::remove(Tree::Ids, &id));
+                }
+            }
+        }
+        if let Some(v) = self.landmarks.get(key.to_bytes())? {
+            n += (v.len().saturating_sub(1) / objloc_core::landmark::SERVED_BYTES) as u32;
+            writes.push(Write::remove(Tree::Landmarks, &key.to_bytes()));
+        }
+        if self.book.get(key.to_bytes())?.is_some() {
+            writes.push(Write::remove(Tree::Book, &key.to_bytes()));
+        }
+        Ok((writes, n))
+    }
+
+    /// The writes of one fusion.
+    pub fn plan_landmarks(write: &LandmarkWrite) -> Vec<Write> {
+        let mut writes = Vec::new();
+        for (tile, s, b) in &write.tiles {
+            let key = tile.to_bytes();
+            // A header byte alone: no landmark left in the tile.
+            writes.push(if s.len() <= 1 {
+                Write::remove(Tree::Landmarks, &key)
+            } else {
+                Write::put(Tree::Landmarks, &key, s)
+            });
+            writes.push(if b.len() <= 1 { Write::remove(Tree::Book, &key) } else { Write::put(Tree::Book, &key, b) });
+        }
+        for (id, lat, lon) in &write.fused {
+            let mut v = write.pass.to_le_bytes().to_vec();
+            v.extend_from_slice(&lat.to_le_bytes());
+            v.extend_from_slice(&lon.to_le_bytes());
+            writes.push(Write::put(Tree::Fused, &id.to_be_bytes(), &v));
+        }
+        writes.push(Write::put(Tree::Meta, b"fusion_pass", &write.pass.to_le_bytes()));
+        writes
+    }
+
+    /// Applies writes in one transaction and flushes (the durability point),
+    /// recording `applied` (a cluster stream sequence) with them.
+    ///
+    /// # Errors
+    /// Engine failure; then nothing was written.
+    pub fn apply(&self, writes: &[Write], applied: Option<u64>) -> Result<(), StoreError> {
+        use sled::transaction::{TransactionError, Transactional};
+        if writes.is_empty() && applied.is_none() {
+            return Ok(());
+        }
+        (&self.meta, &self.keyframes, &self.landmarks, &self.book, &self.fused, &self.ids)
+            .transaction(|(meta, keyframes, landmarks, book, fused, ids)| {
+                for w in writes {
+                    let tree = match w.tree {
+                        Tree::Meta => meta,
+                        Tree::Keyframes => keyframes,
+                        Tree::Landmarks => landmarks,
+                        Tree::Book => book,
+                        Tree::Fused => fused,
+                        Tree::Ids => ids,
+                    };
+                    match &w.value {
+                        Some(v) => tree.insert(w.key.as_slice(), v.as_slice())?,
+                        None => tree.remove(w.key.as_slice())?,
+                    };
+                }
+                if let Some(seq) = applied {
+                    meta.insert(APPLIED_SEQUENCE_KEY, &seq.to_le_bytes()[..])?;
+                }
+                Ok(())
+            })
+            .map_err(|e: TransactionError<()>| StoreError::Engine(format!("{e:?}")))?;
+        self.db.flush()?;
+        Ok(())
+    }
+
+    /// The write section (a cluster store shares it: one writer per process).
+    pub fn section(&self) -> &Section {
+        &self.section
+    }
+
+    /// Runs `plan` inside this thread's write section, or as a write of its own.
+    fn write<T>(&self, plan: impl FnOnce() -> Result<(Vec<Write>, T), StoreError>) -> Result<T, StoreError> {
+        self.section.write(|| self.begin(), plan, || self.commit())
+    }
+}
+
 impl MapStore for SledStore {
     fn put(&self, keyframes: &[(TileKey, StoredKeyframe)]) -> Result<PutOutcome, StoreError> {
-        use sled::transaction::{ConflictableTransactionError, TransactionError, Transactional};
-        let out = (&self.keyframes, &self.ids)
-            .transaction(|(records, ids)| {
-                let mut out = PutOutcome::default();
-                for (tile, k) in keyframes {
-                    let key = record_key(*tile, k.id);
-                    let value = encode_record(k);
-                    let id = k.id.to_be_bytes();
-                    if let Some(old) = ids.get(id)? {
-                        if old.as_ref() != tile.to_bytes() {
-                            let old_tile = TileKey::from_bytes(&old).ok_or_else(|| {
-                                ConflictableTransactionError::Abort(format!("keyframe_ids: bad tile for id {}", k.id))
-                            })?;
-                            records.remove(&record_key(old_tile, k.id)[..])?;
-                            out.moved_from.push(old_tile);
-                        }
-                    }
-                    if records.get(key)?.is_some_and(|old| old == value) {
-                        out.unchanged += 1;
-                    } else {
-                        records.insert(&key[..], value)?;
-                        ids.insert(&id[..], &tile.to_bytes()[..])?;
-                        out.stored += 1;
-                    }
-                }
-                Ok(out)
-            })
-            .map_err(|e: TransactionError<String>| StoreError::Engine(format!("{e:?}")))?;
-        if out.stored > 0 {
-            // sled's flush is the durability point: acknowledge only after it.
-            self.db.flush()?;
-        }
-        Ok(out)
+        self.write(|| self.plan_put(keyframes))
+    }
+
+    fn begin(&self) -> Result<(), StoreError> {
+        self.section.begin()
+    }
+
+    fn commit(&self) -> Result<(), StoreError> {
+        let writes = self.section.take()?;
+        let done = self.apply(&writes, None);
+        self.section.end();
+        done
+    }
+
+    fn abort(&self) {
+        self.section.end();
     }
 
     fn tile(&self, key: TileKey) -> Result<Vec<StoredKeyframe>, StoreError> {
@@ -443,83 +657,13 @@ impl MapStore for SledStore {
         Ok(out)
     }
 
-    fn delete_tile(&self, key: TileKey) -> Result<u32, StoreError> {
-        let mut batch = sled::Batch::default();
-        let mut n = 0;
-        for kv in self.keyframes.scan_prefix(key.to_bytes()) {
-            let (k, _) = kv?;
-            batch.remove(k);
-            n += 1;
-        }
-        if n > 0 {
-            self.keyframes.apply_batch(batch)?;
-            self.keyframes.flush()?;
-            // The index after the records: a crash between leaves an id
-            // pointing at a tile without it, which the next put of the id
-            // repairs (the removal it does is a no-op).
-            let mut gone = sled::Batch::default();
-            for kv in self.ids.iter() {
-                let (id, tile) = kv?;
-                if tile.as_ref() == key.to_bytes() {
-                    gone.remove(id);
-                }
-            }
-            self.ids.apply_batch(gone)?;
-        }
-        if let Some(v) = self.landmarks.remove(key.to_bytes())? {
-            n += (v.len().saturating_sub(1) / objloc_core::landmark::SERVED_BYTES) as u32;
-        }
-        if self.book.remove(key.to_bytes())?.is_some() {
-            self.db.flush()?;
-        }
-        Ok(n)
-    }
-
     fn meta(&self, name: &str) -> Result<Option<Vec<u8>>, StoreError> {
         Ok(self.meta.get(name)?.map(|v| v.to_vec()))
-    }
-
-    fn set_meta(&self, name: &str, value: &[u8]) -> Result<(), StoreError> {
-        self.meta.insert(name, value)?;
-        self.meta.flush()?;
-        Ok(())
     }
 
     fn landmark_record(&self, key: TileKey, book: bool) -> Result<Option<Vec<u8>>, StoreError> {
         let tree = if book { &self.book } else { &self.landmarks };
         Ok(tree.get(key.to_bytes())?.map(|v| v.to_vec()))
-    }
-
-    fn put_landmarks(&self, write: &LandmarkWrite) -> Result<(), StoreError> {
-        use sled::transaction::{TransactionError, Transactional};
-        (&self.landmarks, &self.book, &self.fused, &self.meta)
-            .transaction(|(served, book, fused, meta)| {
-                for (tile, s, b) in &write.tiles {
-                    let key = tile.to_bytes();
-                    // A header byte alone: no landmark left in the tile.
-                    if s.len() <= 1 {
-                        served.remove(&key[..])?;
-                    } else {
-                        served.insert(&key[..], s.as_slice())?;
-                    }
-                    if b.len() <= 1 {
-                        book.remove(&key[..])?;
-                    } else {
-                        book.insert(&key[..], b.as_slice())?;
-                    }
-                }
-                for (id, lat, lon) in &write.fused {
-                    let mut v = write.pass.to_le_bytes().to_vec();
-                    v.extend_from_slice(&lat.to_le_bytes());
-                    v.extend_from_slice(&lon.to_le_bytes());
-                    fused.insert(&id.to_be_bytes()[..], v)?;
-                }
-                meta.insert("fusion_pass", &write.pass.to_le_bytes()[..])?;
-                Ok(())
-            })
-            .map_err(|e: TransactionError<()>| StoreError::Engine(format!("{e:?}")))?;
-        self.db.flush()?;
-        Ok(())
     }
 
     fn fused(&self, id: u64) -> Result<bool, StoreError> {
@@ -559,6 +703,18 @@ impl MapStore for SledStore {
             landmarks: bytes(&self.landmarks)?,
             bookkeeping: bytes(&self.book)? + bytes(&self.fused)?,
         })
+    }
+
+    fn delete_tile(&self, key: TileKey) -> Result<u32, StoreError> {
+        self.write(|| self.plan_delete_tile(key))
+    }
+
+    fn set_meta(&self, name: &str, value: &[u8]) -> Result<(), StoreError> {
+        self.write(|| Ok((vec![Write::put(Tree::Meta, name.as_bytes(), value)], ())))
+    }
+
+    fn put_landmarks(&self, write: &LandmarkWrite) -> Result<(), StoreError> {
+        self.write(|| Ok((SledStore::plan_landmarks(write), ())))
     }
 }
 
