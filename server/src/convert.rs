@@ -59,6 +59,7 @@ pub fn localize_response(a: &LocalizeAnswer) -> pb::LocalizeResponse {
         used_prior: a.used_prior,
         compact: Default::default(),
         map_version: a.map_version,
+        map_sequence: a.map_sequence.unwrap_or(0),
         error: None,
     }
 }

@@ -72,6 +72,7 @@ impl ServiceError {
             ServiceError::LabelSetMismatch(_) | ServiceError::ExtractionMismatch(_) => tonic::Code::FailedPrecondition,
             ServiceError::Overloaded(_) | ServiceError::RateLimited(_) => tonic::Code::ResourceExhausted,
             ServiceError::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
+            ServiceError::Store(StoreError::Unavailable(_)) => tonic::Code::Unavailable,
             ServiceError::Store(_) | ServiceError::Internal(_) => tonic::Code::Internal,
         }
     }
@@ -87,6 +88,7 @@ impl ServiceError {
             ServiceError::Overloaded(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::RateLimited(_) => StatusCode::TOO_MANY_REQUESTS,
             ServiceError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
+            ServiceError::Store(StoreError::Unavailable(_)) => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Store(_) | ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -103,6 +105,7 @@ impl ServiceError {
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::RateLimited(_) => "rate_limited",
             ServiceError::DeadlineExceeded(_) => "deadline_exceeded",
+            ServiceError::Store(StoreError::Unavailable(_)) => "map_store_unavailable",
             ServiceError::Store(_) | ServiceError::Internal(_) => "internal",
         }
     }

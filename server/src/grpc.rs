@@ -125,6 +125,7 @@ impl pb::map_admin_server::MapAdmin for GrpcApi {
                 stored: o.stored,
                 unchanged: o.unchanged,
                 acknowledged: o.acknowledged,
+                map_sequence: o.map_sequence.unwrap_or(0),
             }))
         })
         .await

@@ -94,6 +94,10 @@ pub struct LocalizeJson {
     pub timestamp_ns: Option<i64>,
     /// The map version that answered (a counter of the map's writes).
     pub map_version: u64,
+    /// In a cluster: the map stream's sequence this node had applied (how
+    /// fresh the answer is).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub map_sequence: Option<u64>,
 }
 
 fn pose16(p: Option<&Pose>) -> Option<Vec<f64>> {
@@ -123,6 +127,7 @@ impl From<&LocalizeAnswer> for LocalizeJson {
             request_id: a.request_id.clone(),
             timestamp_ns: a.timestamp_ns,
             map_version: a.map_version,
+            map_sequence: a.map_sequence,
         }
     }
 }

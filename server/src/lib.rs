@@ -5,6 +5,7 @@
 //! future, so tests bind port 0 and own the server's lifetime.
 
 pub mod connections;
+pub mod cluster;
 pub mod console;
 pub mod convert;
 pub mod error;

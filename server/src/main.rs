@@ -49,6 +49,13 @@ struct Args {
     /// TLS private key (PEM); needs --tls-cert.
     #[arg(long, env = "OBJLOC_TLS_KEY", requires = "tls_cert")]
     tls_key: Option<PathBuf>,
+    /// NATS servers of a cluster, comma-separated (nats://HOST:PORT[,…]): the
+    /// map is then the shared JetStream bucket and --data this node's copy.
+    #[arg(long, env = "OBJLOC_CLUSTER", value_delimiter = ',')]
+    cluster: Vec<String>,
+    /// This node's name in the cluster [default: host name and HTTP address].
+    #[arg(long, env = "OBJLOC_NODE")]
+    node: Option<String>,
     /// Load the bundled demo map (real KITTI 00 keyframes) into the store at start.
     #[arg(long)]
     demo: bool,
@@ -105,6 +112,12 @@ async fn serve(args: Args) -> anyhow::Result<()> {
     if args.tls_cert.is_some() {
         (settings.tls_cert, settings.tls_key) = (args.tls_cert, args.tls_key);
     }
+    if !args.cluster.is_empty() {
+        settings.cluster = args.cluster;
+    }
+    if args.node.is_some() {
+        settings.cluster_node = args.node;
+    }
     settings.tokens.extend(args.tokens);
     if let Ok(env_tokens) = std::env::var("OBJLOC_TOKENS") {
         settings.tokens.extend(env_tokens.split(',').filter(|t| !t.is_empty()).map(String::from));
@@ -128,7 +141,21 @@ async fn serve(args: Args) -> anyhow::Result<()> {
     let http = tokio::net::TcpListener::bind(&settings.http_addr)
         .await
         .with_context(|| format!("binding HTTP {}", settings.http_addr))?;
-    let service = Arc::new(Service::new(Arc::new(store), settings.clone())?);
+    let service = if settings.cluster.is_empty() {
+        Arc::new(Service::new(Arc::new(store), settings.clone())?)
+    } else {
+        settings.validate().map_err(anyhow::Error::msg)?;
+        let shared = objloc_server::cluster::open(&settings, Arc::new(store)).await?;
+        let service = Arc::new(Service::new(Arc::clone(&shared) as _, settings.clone())?);
+        // The follower applies other nodes' writes: their tiles leave the caches.
+        let weak = Arc::downgrade(&service);
+        shared.on_applied(Box::new(move |tiles| {
+            if let Some(s) = weak.upgrade() {
+                s.tiles_changed(tiles);
+            }
+        }));
+        service
+    };
     if args.demo {
         let demo = objloc_demo::Demo::load();
         let keyframes = demo.keyframes().into_iter().map(Into::into).collect();

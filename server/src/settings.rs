@@ -107,6 +107,24 @@ pub struct Settings {
     pub tls_cert: Option<PathBuf>,
     /// TLS private key (PEM); with `tls_cert`.
     pub tls_key: Option<PathBuf>,
+    /// NATS servers of a cluster (`nats://HOST:PORT`); empty: this node's
+    /// sled store alone is the map (the default). With them, the map is
+    /// the JetStream bucket `cluster_bucket` and sled a copy (cluster/).
+    pub cluster: Vec<String>,
+    /// The bucket's name.
+    pub cluster_bucket: String,
+    /// JetStream replicas of the bucket when this node creates it (1, or
+    /// 3 on a 3-node NATS cluster: an acknowledged write then survives the
+    /// loss of any one NATS node).
+    pub cluster_replicas: usize,
+    /// This node's name in the write lease and NATS (default: host name and port).
+    pub cluster_node: Option<String>,
+    /// A node more records behind the stream than this is not ready.
+    pub cluster_max_lag_records: u64,
+    /// A write (lease, journal, records, acknowledgements) must finish within this, ms.
+    pub cluster_write_timeout_ms: u64,
+    /// A write lease whose holder died is taken over after this, ms.
+    pub cluster_lease_ms: u64,
 }
 
 /// What a map holds.
@@ -186,6 +204,13 @@ impl Default for Settings {
             grpc_max_streams_per_connection: 64,
             shutdown_grace_ms: 10_000,
             recent_localisations: 200,
+            cluster: Vec::new(),
+            cluster_bucket: "objloc_map".into(),
+            cluster_replicas: 1,
+            cluster_node: None,
+            cluster_max_lag_records: 1000,
+            cluster_write_timeout_ms: 5000,
+            cluster_lease_ms: 10_000,
             tls_cert: None,
             tls_key: None,
         }
@@ -193,6 +218,14 @@ impl Default for Settings {
 }
 
 impl Settings {
+    /// This node's name in a cluster: `cluster_node`, else host and HTTP port.
+    pub fn cluster_node_name(&self) -> String {
+        self.cluster_node.clone().unwrap_or_else(|| {
+            let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_default();
+            format!("{}:{}", if host.is_empty() { "node" } else { &host }, self.http_addr)
+        })
+    }
+
     /// Reads a TOML file over the defaults.
     ///
     /// # Errors
@@ -207,6 +240,14 @@ impl Settings {
     /// # Errors
     /// The first setting out of range.
     pub fn validate(&self) -> Result<(), String> {
+        if !self.cluster.is_empty() {
+            if self.cluster_replicas == 0 || self.cluster_write_timeout_ms == 0 || self.cluster_lease_ms == 0 {
+                return Err("cluster_replicas, cluster_write_timeout_ms and cluster_lease_ms must be ≥ 1".into());
+            }
+            if self.cluster_lease_ms <= self.cluster_write_timeout_ms {
+                return Err("cluster_lease_ms must exceed cluster_write_timeout_ms (a write finishes inside its lease)".into());
+            }
+        }
         if self.max_in_flight == 0 || self.max_keyframes_tried == 0 || self.max_objects == 0 {
             return Err("max_in_flight, max_keyframes_tried and max_objects must be ≥ 1".into());
         }

@@ -41,6 +41,9 @@ pub struct Readiness {
     pub version: &'static str,
     /// Bytes of the map's records (keyframes or landmarks) in the store.
     pub map_bytes: u64,
+    /// In a cluster: where this node's copy of the shared map stands.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cluster: Option<crate::store::Replication>,
     /// Why not ready.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
@@ -149,9 +152,18 @@ impl Service {
     /// Readiness: the store answers (no token needed: load balancers ask).
     pub fn readiness(&self) -> Readiness {
         let matcher = self.matcher_name().to_string();
+        let cluster = self.store.replication();
+        // A node far behind the shared map answers from an old one: not ready.
+        let behind = cluster.filter(|r| r.lag_records > self.settings.cluster_max_lag_records).map(|r| {
+            format!(
+                "this node's copy of the map is {} records behind the cluster (more than cluster_max_lag_records = {})",
+                r.lag_records, self.settings.cluster_max_lag_records
+            )
+        });
         match self.totals() {
             Ok(s) => Readiness {
-                ready: true,
+                ready: behind.is_none(),
+                cluster,
                 keyframes: s.keyframes,
                 tiles: s.tiles,
                 map_kind: s.map_kind.to_string(),
@@ -161,7 +173,7 @@ impl Service {
                 map_version: self.map_version(),
                 version: env!("CARGO_PKG_VERSION"),
                 map_bytes: s.map_bytes,
-                reason: None,
+                reason: behind,
             },
             Err(e) => Readiness {
                 ready: false,
@@ -174,6 +186,7 @@ impl Service {
                 map_version: self.map_version(),
                 version: env!("CARGO_PKG_VERSION"),
                 map_bytes: 0,
+                cluster,
                 reason: Some(e.to_string()),
             },
         }

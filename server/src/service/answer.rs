@@ -78,6 +78,8 @@ pub struct LocalizeAnswer {
     pub reason_code: Option<ReasonCode>,
     /// The map version that answered.
     pub map_version: u64,
+    /// In a cluster: the stream sequence this node's copy had applied.
+    pub map_sequence: Option<u64>,
 }
 
 /// The reason code of a registration's refusal.
@@ -132,6 +134,11 @@ pub struct UploadOutcome {
     pub unchanged: u32,
     /// Every id of the request (durable).
     pub acknowledged: Vec<u64>,
+    /// In a cluster: the stream sequence this node had applied when it
+    /// answered (the upload included); a node whose `/readyz`
+    /// `cluster.applied_sequence` is at least this has it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub map_sequence: Option<u64>,
 }
 
 /// Map totals.

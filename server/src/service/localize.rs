@@ -126,6 +126,7 @@ impl Service {
         };
         answer.request_id = request.request_id;
         answer.map_version = self.map_version();
+        answer.map_sequence = self.store.replication().map(|r| r.applied_sequence);
         answer.timestamp_ns = request.timestamp_ns;
         answer.times.decode_ms = decode_ms;
         answer.times.total_ms = ms(start);

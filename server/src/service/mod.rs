@@ -278,7 +278,7 @@ impl Service {
 }
 
 /// Now, Unix milliseconds (0 before 1970: a clock that wrong is not ours to fix).
-fn unix_ms() -> u64 {
+pub fn unix_ms() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))

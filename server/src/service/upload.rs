@@ -137,7 +137,8 @@ impl Service {
             "upload",
             serde_json::json!({"keyframes": acknowledged.len(), "stored": outcome.stored, "unchanged": outcome.unchanged, "fusion": fusion}),
         );
-        Ok(UploadOutcome { stored: outcome.stored, unchanged: outcome.unchanged, acknowledged })
+        let map_sequence = self.store.replication().map(|r| r.applied_sequence);
+        Ok(UploadOutcome { stored: outcome.stored, unchanged: outcome.unchanged, acknowledged, map_sequence })
     }
 }
 

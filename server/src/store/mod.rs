@@ -69,6 +69,9 @@ pub enum StoreError {
     /// The map was built with other settings than this server's.
     #[error("store: {0}")]
     Incompatible(String),
+    /// The shared map store (a cluster's NATS) cannot take the write now.
+    #[error("{0}")]
+    Unavailable(String),
 }
 
 impl From<sled::Error> for StoreError {
@@ -264,10 +267,12 @@ pub struct Write {
 }
 
 impl Write {
-    fn put(tree: Tree, key: &[u8], value: &[u8]) -> Write {
+    /// A value written.
+    pub fn put(tree: Tree, key: &[u8], value: &[u8]) -> Write {
         Write { tree, key: key.to_vec(), value: Some(value.to_vec()) }
     }
-    fn remove(tree: Tree, key: &[u8]) -> Write {
+    /// A record removed.
+    pub fn remove(tree: Tree, key: &[u8]) -> Write {
         Write { tree, key: key.to_vec(), value: None }
     }
 }

@@ -1,0 +1,127 @@
+//! The follower: applies the bucket's entries to the local copy in stream
+//! order, a batch per sled transaction with the last applied sequence in
+//! it, so a restart resumes exactly after the last applied entry (nothing
+//! applied twice, nothing skipped). A broken watch is opened again from the
+//! last applied sequence.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use async_nats::jetstream::kv;
+use futures::{FutureExt, StreamExt};
+
+use super::keys::{self, Key};
+use super::ClusterStore;
+use crate::store::{StoreError, Write};
+
+/// Entries applied in one transaction at most.
+const BATCH: usize = 512;
+
+/// Follows the bucket for ever.
+pub async fn follow(store: Arc<ClusterStore>) {
+    loop {
+        let from = store.progress.applied() + 1;
+        match store.bucket.watch_all_from_revision(from).await {
+            Ok(mut watch) => loop {
+                let first = match watch.next().await {
+                    Some(Ok(e)) => e,
+                    Some(Err(e)) => {
+                        tracing::warn!(error = %e, "cluster: the map watch failed; opening it again");
+                        break;
+                    }
+                    None => break,
+                };
+                let mut batch = vec![first];
+                let mut broken = false;
+                while batch.len() < BATCH && batch.last().is_some_and(|e| e.delta > 0) {
+                    match watch.next().now_or_never() {
+                        Some(Some(Ok(e))) => batch.push(e),
+                        Some(Some(Err(_)) | None) => {
+                            broken = true;
+                            break;
+                        }
+                        None => break,
+                    }
+                }
+                if let Err(e) = apply(&store, batch).await {
+                    tracing::error!(error = %e, "cluster: applying the map's records failed; retrying");
+                    break;
+                }
+                if broken {
+                    break;
+                }
+            },
+            Err(e) => tracing::warn!(error = %e, "cluster: cannot watch the map bucket"),
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// Applies a batch of entries (those at or below the applied sequence are
+/// skipped: a watch opened again may repeat some).
+async fn apply(store: &Arc<ClusterStore>, batch: Vec<kv::Entry>) -> Result<(), StoreError> {
+    let applied = store.progress.applied();
+    let batch: Vec<kv::Entry> = batch.into_iter().filter(|e| e.revision > applied).collect();
+    let Some(last) = batch.last() else { return Ok(()) };
+    let (last_revision, pending, published_ms) = (last.revision, last.delta, unix_ms_of(last));
+    let mut writes: Vec<Write> = Vec::new();
+    for e in &batch {
+        let put = e.operation == kv::Operation::Put;
+        match keys::parse(&e.key) {
+            Some(Key::Record(tree, key)) => writes.push(Write { tree, key, value: put.then(|| e.value.to_vec()) }),
+            Some(Key::Journal) if put => writes.extend(keys::decode_journal(&e.value)?),
+            Some(Key::Journal | Key::Lease) => {}
+            None => tracing::warn!(key = %e.key, "cluster: a key this build does not know; skipped"),
+        }
+    }
+    let tiles: Vec<_> = writes.iter().filter_map(ClusterStore::tile_of).collect();
+    let local = Arc::clone(&store.local);
+    tokio::task::spawn_blocking(move || local.apply(&writes, Some(last_revision)))
+        .await
+        .map_err(|e| StoreError::Engine(format!("apply task failed: {e}")))??;
+    let now = crate::service::unix_ms();
+    for e in &batch {
+        metrics::histogram!("objloc_replication_delay_seconds")
+            .record(now.saturating_sub(unix_ms_of(e)) as f64 / 1e3);
+    }
+    metrics::counter!("objloc_replication_records_total").increment(batch.len() as u64);
+    let p = &store.progress;
+    p.applied.store(last_revision, Ordering::Release);
+    p.behind_since_ms.store(if pending > 0 { published_ms } else { 0 }, Ordering::Release);
+    if pending == 0 {
+        p.stream_last.fetch_max(last_revision, Ordering::AcqRel);
+    }
+    if let Some(tx) = p.applied_tx.get() {
+        tx.send_replace(last_revision);
+    }
+    if let Some(f) = store.on_applied.get() {
+        f(&tiles);
+    }
+    Ok(())
+}
+
+/// When an entry was published, Unix ms.
+fn unix_ms_of(e: &kv::Entry) -> u64 {
+    u64::try_from(e.created.unix_timestamp_nanos() / 1_000_000).unwrap_or(0)
+}
+
+/// Asks the stream's last sequence and the connection state every 500 ms
+/// (the lag the readiness answer and `/metrics` report).
+pub async fn watch_stream(store: Arc<ClusterStore>) {
+    loop {
+        let connected = store.connected();
+        store.progress.connected.store(connected, Ordering::Release);
+        if connected {
+            if let Ok(last) = store.stream_last().await {
+                store.progress.stream_last.store(last, Ordering::Release);
+            }
+        }
+        let r = store.progress.replication();
+        metrics::gauge!("objloc_map_sequence").set(r.applied_sequence as f64);
+        metrics::gauge!("objloc_replication_lag_records").set(r.lag_records as f64);
+        metrics::gauge!("objloc_replication_lag_seconds").set(r.lag_seconds);
+        metrics::gauge!("objloc_cluster_connected").set(if connected { 1.0 } else { 0.0 });
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+}

@@ -1,0 +1,136 @@
+//! How the map's records are named in the JetStream key-value bucket, and
+//! the journal that makes one write section one message.
+//!
+//! A record of tree `t` with key `k` is the bucket key `r{tag}.{hex k}`
+//! (`store::Tree::tag`): one key per record, so the bucket (history 1)
+//! compacts to the current map. Two more keys: `lease` (the write lease,
+//! `lease.rs`) and `journal` (a section's writes, in one message, the
+//! commit point: `store.rs`).
+
+use crate::store::{StoreError, Tree, Write};
+
+/// The write lease's key.
+pub const LEASE: &str = "lease";
+/// The journal's key.
+pub const JOURNAL: &str = "journal";
+
+/// What a bucket key names.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Key {
+    /// A record of the map.
+    Record(Tree, Vec<u8>),
+    /// The write lease.
+    Lease,
+    /// The journal.
+    Journal,
+}
+
+/// The bucket key of a record.
+pub fn record(tree: Tree, key: &[u8]) -> String {
+    let mut s = format!("r{}.", tree.tag());
+    for b in key {
+        s.push_str(&format!("{b:02x}"));
+    }
+    s
+}
+
+/// What a bucket key names, or `None` for a key this build does not know.
+pub fn parse(key: &str) -> Option<Key> {
+    match key {
+        LEASE => return Some(Key::Lease),
+        JOURNAL => return Some(Key::Journal),
+        _ => {}
+    }
+    let (tag, hex) = key.strip_prefix('r')?.split_once('.')?;
+    let tree = Tree::of_tag(tag.parse().ok()?)?;
+    if hex.len() % 2 != 0 || hex.is_empty() {
+        return None;
+    }
+    let bytes = (0..hex.len()).step_by(2).map(|i| u8::from_str_radix(&hex[i..i + 2], 16).ok()).collect::<Option<_>>()?;
+    Some(Key::Record(tree, bytes))
+}
+
+/// A journal: `count u32 LE`, then per write `tag u8 · key len u32 LE · key
+/// · present u8 · value len u32 LE · value`.
+pub fn encode_journal(writes: &[Write]) -> Vec<u8> {
+    let mut out = (writes.len() as u32).to_le_bytes().to_vec();
+    for w in writes {
+        out.push(w.tree.tag());
+        out.extend_from_slice(&(w.key.len() as u32).to_le_bytes());
+        out.extend_from_slice(&w.key);
+        match &w.value {
+            Some(v) => {
+                out.push(1);
+                out.extend_from_slice(&(v.len() as u32).to_le_bytes());
+                out.extend_from_slice(v);
+            }
+            None => out.push(0),
+        }
+    }
+    out
+}
+
+/// Parses [`encode_journal`].
+///
+/// # Errors
+/// A truncated or malformed journal.
+pub fn decode_journal(bytes: &[u8]) -> Result<Vec<Write>, StoreError> {
+    let bad = |d: &str| StoreError::Corrupt { key: JOURNAL.into(), detail: d.into() };
+    let mut pos = 0usize;
+    let mut take = |len: usize| -> Result<&[u8], StoreError> {
+        let s = bytes.get(pos..pos + len).ok_or_else(|| bad("runs past its end"))?;
+        pos += len;
+        Ok(s)
+    };
+    let word = |b: &[u8]| u32::from_le_bytes(b.try_into().expect("4 bytes")) as usize;
+    let n = word(take(4)?);
+    let mut writes = Vec::with_capacity(n.min(1 << 16));
+    for _ in 0..n {
+        let tree = Tree::of_tag(take(1)?[0]).ok_or_else(|| bad("unknown tree"))?;
+        let kl = word(take(4)?);
+        let key = take(kl)?.to_vec();
+        let value = match take(1)?[0] {
+            0 => None,
+            1 => {
+                let vl = word(take(4)?);
+                Some(take(vl)?.to_vec())
+            }
+            _ => return Err(bad("bad presence byte")),
+        };
+        writes.push(Write { tree, key, value });
+    }
+    if pos != bytes.len() {
+        return Err(bad("bytes after its last write"));
+    }
+    Ok(writes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_and_journals_round_trip_and_bad_ones_are_refused() {
+        for tree in Tree::ALL {
+            let k = record(tree, &[0, 1, 0xab, 0xff]);
+            assert_eq!(parse(&k), Some(Key::Record(tree, vec![0, 1, 0xab, 0xff])), "{k}");
+        }
+        assert_eq!(parse("lease"), Some(Key::Lease));
+        for bad in ["r9.00", "r0.0", "r0.", "x0.00", "r0.zz", "r0"] {
+            assert_eq!(parse(bad), None, "{bad}");
+        }
+        let writes = vec![
+            Write { tree: Tree::Keyframes, key: vec![1; 17], value: Some(vec![7; 300]) },
+            Write { tree: Tree::Ids, key: vec![2; 8], value: None },
+            Write { tree: Tree::Meta, key: b"map_version".to_vec(), value: Some(vec![]) },
+        ];
+        let j = encode_journal(&writes);
+        assert_eq!(decode_journal(&j).unwrap(), writes);
+        for cut in 0..j.len() {
+            assert!(decode_journal(&j[..cut]).is_err(), "a journal cut at {cut} is refused");
+        }
+        let mut longer = j.clone();
+        longer.push(0);
+        assert!(decode_journal(&longer).is_err());
+    }
+}

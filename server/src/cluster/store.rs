@@ -1,0 +1,290 @@
+//! [`ClusterStore`]: the local sled copy for reads, the shared bucket for
+//! writes. A write section takes the cluster's write lease, waits until
+//! the copy has applied everything before the lease (so what the section
+//! reads is the map as it is), plans its writes against the copy, and at
+//! commit publishes them: first the whole section as one journal message —
+//! the commit point, which every node applies in one sled transaction —
+//! then each record under its own key (what the bucket compacts to), then
+//! removes the journal. A writer that dies between leaves the journal; the
+//! next lease holder publishes its records again (they are values, so
+//! twice is once) before writing its own.
+
+use std::future::Future;
+use std::sync::{Arc, Mutex, OnceLock, PoisonError};
+use std::time::{Duration, Instant};
+
+use async_nats::jetstream::{self, kv};
+use objloc_core::geo::TileKey;
+
+use super::keys::{self, JOURNAL};
+use super::{lease, OnApplied, Progress};
+use crate::settings::Settings;
+use crate::store::{
+    LandmarkWrite, MapBytes, MapStore, PutOutcome, Replication, SledStore, StoreError, StoredKeyframe, TileStats,
+    Tree, Write,
+};
+
+/// A node's view of the shared map.
+pub struct ClusterStore {
+    pub(super) local: Arc<SledStore>,
+    client: async_nats::Client,
+    js: jetstream::Context,
+    pub(super) bucket: kv::Store,
+    pub(super) progress: Arc<Progress>,
+    runtime: tokio::runtime::Handle,
+    node: String,
+    hold: Duration,
+    write_timeout: Duration,
+    // The lease this node holds (its revision), inside a section.
+    lease: Mutex<Option<u64>>,
+    pub(super) on_applied: OnceLock<OnApplied>,
+}
+
+fn unavailable(what: &str, e: impl std::fmt::Display) -> StoreError {
+    StoreError::Unavailable(format!("map store unavailable: {what}: {e}"))
+}
+
+impl ClusterStore {
+    pub(super) fn new(
+        local: Arc<SledStore>,
+        client: async_nats::Client,
+        js: jetstream::Context,
+        bucket: kv::Store,
+        progress: Arc<Progress>,
+        settings: &Settings,
+    ) -> ClusterStore {
+        ClusterStore {
+            local,
+            client,
+            js,
+            bucket,
+            progress,
+            runtime: tokio::runtime::Handle::current(),
+            node: settings.cluster_node_name(),
+            hold: Duration::from_millis(settings.cluster_lease_ms),
+            write_timeout: Duration::from_millis(settings.cluster_write_timeout_ms),
+            lease: Mutex::new(None),
+            on_applied: OnceLock::new(),
+        }
+    }
+
+    /// Sets what runs after each applied batch (once).
+    pub fn on_applied(&self, f: OnApplied) {
+        let _ = self.on_applied.set(f);
+    }
+
+    /// Whether the NATS connection is up.
+    pub fn connected(&self) -> bool {
+        self.client.connection_state() == async_nats::connection::State::Connected
+    }
+
+    /// The stream's last sequence, asked now.
+    ///
+    /// # Errors
+    /// NATS unreachable.
+    pub async fn stream_last(&self) -> Result<u64, StoreError> {
+        let info = self.bucket.stream.get_info().await.map_err(|e| unavailable("reading the stream", e))?;
+        Ok(info.state.last_sequence)
+    }
+
+    /// Waits until the local copy has applied `sequence`.
+    ///
+    /// # Errors
+    /// Not within `timeout`.
+    pub async fn wait_applied(&self, sequence: u64, timeout: Duration) -> Result<(), StoreError> {
+        let mut rx = self.progress.applied_tx.get().expect("set at open").subscribe();
+        let reached = tokio::time::timeout(timeout, rx.wait_for(|&a| a >= sequence)).await.is_ok_and(|r| r.is_ok());
+        match reached {
+            true => Ok(()),
+            false => Err(StoreError::Unavailable(format!(
+                "map store unavailable: this node's copy did not reach sequence {sequence} within {} ms (it is at {})",
+                timeout.as_millis(),
+                self.progress.applied()
+            ))),
+        }
+    }
+
+    /// Runs async work from the store's synchronous interface (called on
+    /// the blocking pool or, for short writes, a runtime worker).
+    fn block<T>(&self, f: impl Future<Output = T>) -> T {
+        match tokio::runtime::Handle::try_current() {
+            Ok(_) => tokio::task::block_in_place(|| self.runtime.block_on(f)),
+            Err(_) => self.runtime.block_on(f),
+        }
+    }
+
+    fn subject(&self, key: &str) -> String {
+        format!("{}{key}", self.bucket.put_prefix.as_ref().unwrap_or(&self.bucket.prefix))
+    }
+
+    /// Publishes each write under its record key (pipelined: all sent, then
+    /// all acknowledgements awaited).
+    async fn publish_records(&self, writes: &[Write]) -> Result<(), StoreError> {
+        let mut acks = Vec::with_capacity(writes.len());
+        for w in writes {
+            let subject = self.subject(&keys::record(w.tree, &w.key));
+            let sent = match &w.value {
+                Some(v) => self.js.publish(subject, v.clone().into()).await,
+                None => {
+                    let mut headers = async_nats::HeaderMap::new();
+                    headers.insert("KV-Operation", "DEL");
+                    self.js.publish_with_headers(subject, headers, bytes::Bytes::new()).await
+                }
+            };
+            acks.push(sent.map_err(|e| unavailable("publishing a record", e))?);
+        }
+        for ack in acks {
+            ack.await.map_err(|e| unavailable("a record's acknowledgement", e))?;
+        }
+        Ok(())
+    }
+
+    /// Publishes a leftover journal's records (its writer died before it
+    /// removed the journal) and removes it.
+    async fn finish_journal(&self) -> Result<(), StoreError> {
+        let Some(entry) = self.bucket.entry(JOURNAL).await.map_err(|e| unavailable("reading the journal", e))? else {
+            return Ok(());
+        };
+        if entry.operation != kv::Operation::Put {
+            return Ok(());
+        }
+        let writes = keys::decode_journal(&entry.value)?;
+        tracing::warn!(writes = writes.len(), "cluster: finishing a journal its writer left");
+        self.publish_records(&writes).await?;
+        self.bucket.delete(JOURNAL).await.map_err(|e| unavailable("removing the journal", e))
+    }
+
+    async fn begin_async(&self) -> Result<(), StoreError> {
+        if !self.connected() {
+            return Err(StoreError::Unavailable(
+                "map store unavailable: not connected to NATS; writes are refused (localisation goes on from this \
+                 node's copy)"
+                    .into(),
+            ));
+        }
+        let deadline = Instant::now() + self.write_timeout;
+        let revision = lease::take(&self.bucket, &self.node, self.hold, deadline).await?;
+        *self.lease.lock().unwrap_or_else(PoisonError::into_inner) = Some(revision);
+        self.finish_journal().await?;
+        self.wait_applied(revision, deadline.saturating_duration_since(Instant::now())).await
+    }
+
+    async fn commit_async(&self, writes: Vec<Write>) -> Result<(), StoreError> {
+        if writes.is_empty() {
+            return Ok(());
+        }
+        let journal = keys::encode_journal(&writes);
+        let limit = self.client.server_info().max_payload;
+        if journal.len() > limit {
+            return Err(StoreError::Unavailable(format!(
+                "map store unavailable for this write: it is {} bytes, more than NATS's max_payload ({limit}): \
+                 upload fewer keyframes at a time, or raise max_payload",
+                journal.len()
+            )));
+        }
+        let committed =
+            self.bucket.put(JOURNAL, journal.into()).await.map_err(|e| unavailable("writing the journal", e))?;
+        self.publish_records(&writes).await?;
+        self.bucket.delete(JOURNAL).await.map_err(|e| unavailable("removing the journal", e))?;
+        metrics::counter!("objloc_cluster_writes_total").increment(1);
+        self.wait_applied(committed, self.write_timeout).await
+    }
+
+    async fn give_back(&self) {
+        let held = self.lease.lock().unwrap_or_else(PoisonError::into_inner).take();
+        if let Some(revision) = held {
+            lease::give_back(&self.bucket, revision).await;
+        }
+    }
+
+    fn write<T>(&self, plan: impl FnOnce() -> Result<(Vec<Write>, T), StoreError>) -> Result<T, StoreError> {
+        self.local.section().write(|| self.begin(), plan, || self.commit())
+    }
+
+    /// The tiles a record write changes (for the caches).
+    pub fn tile_of(w: &Write) -> Option<TileKey> {
+        match w.tree {
+            Tree::Keyframes | Tree::Landmarks | Tree::Book => TileKey::from_bytes(&w.key),
+            _ => None,
+        }
+    }
+}
+
+impl MapStore for ClusterStore {
+    fn put(&self, keyframes: &[(TileKey, StoredKeyframe)]) -> Result<PutOutcome, StoreError> {
+        self.write(|| self.local.plan_put(keyframes))
+    }
+
+    fn tile(&self, key: TileKey) -> Result<Vec<StoredKeyframe>, StoreError> {
+        self.local.tile(key)
+    }
+
+    fn tiles(&self) -> Result<Vec<TileStats>, StoreError> {
+        self.local.tiles()
+    }
+
+    fn delete_tile(&self, key: TileKey) -> Result<u32, StoreError> {
+        self.write(|| self.local.plan_delete_tile(key))
+    }
+
+    fn meta(&self, name: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        self.local.meta(name)
+    }
+
+    fn set_meta(&self, name: &str, value: &[u8]) -> Result<(), StoreError> {
+        self.write(|| Ok((vec![Write::put(Tree::Meta, name.as_bytes(), value)], ())))
+    }
+
+    fn landmark_record(&self, key: TileKey, book: bool) -> Result<Option<Vec<u8>>, StoreError> {
+        self.local.landmark_record(key, book)
+    }
+
+    fn put_landmarks(&self, write: &LandmarkWrite) -> Result<(), StoreError> {
+        self.write(|| Ok((SledStore::plan_landmarks(write), ())))
+    }
+
+    fn fused(&self, id: u64) -> Result<bool, StoreError> {
+        self.local.fused(id)
+    }
+
+    fn map_bytes(&self) -> Result<MapBytes, StoreError> {
+        self.local.map_bytes()
+    }
+
+    fn mapped_positions(&self) -> Result<Vec<(f64, f64)>, StoreError> {
+        self.local.mapped_positions()
+    }
+
+    fn begin(&self) -> Result<(), StoreError> {
+        self.local.section().begin()?;
+        let begun = self.block(self.begin_async());
+        if begun.is_err() {
+            self.block(self.give_back());
+            self.local.section().end();
+        }
+        begun
+    }
+
+    fn commit(&self) -> Result<(), StoreError> {
+        let writes = self.local.section().take();
+        let done = match writes {
+            Ok(writes) => self.block(async {
+                let done = self.commit_async(writes).await;
+                self.give_back().await;
+                done
+            }),
+            Err(e) => Err(e),
+        };
+        self.local.section().end();
+        done
+    }
+
+    fn abort(&self) {
+        self.block(self.give_back());
+        self.local.section().end();
+    }
+
+    fn replication(&self) -> Option<Replication> {
+        Some(self.progress.replication())
+    }
+}
