@@ -4,8 +4,8 @@
 //! `run(grpc, http, service, shutdown)` takes its listeners and one shutdown
 //! future, so tests bind port 0 and own the server's lifetime.
 
-pub mod connections;
 pub mod cluster;
+pub mod connections;
 pub mod console;
 pub mod convert;
 pub mod error;

@@ -245,7 +245,9 @@ impl Settings {
                 return Err("cluster_replicas, cluster_write_timeout_ms and cluster_lease_ms must be ≥ 1".into());
             }
             if self.cluster_lease_ms <= self.cluster_write_timeout_ms {
-                return Err("cluster_lease_ms must exceed cluster_write_timeout_ms (a write finishes inside its lease)".into());
+                return Err(
+                    "cluster_lease_ms must exceed cluster_write_timeout_ms (a write finishes inside its lease)".into(),
+                );
             }
         }
         if self.max_in_flight == 0 || self.max_keyframes_tried == 0 || self.max_objects == 0 {

@@ -82,8 +82,7 @@ async fn apply(store: &Arc<ClusterStore>, batch: Vec<kv::Entry>) -> Result<(), S
         .map_err(|e| StoreError::Engine(format!("apply task failed: {e}")))??;
     let now = crate::service::unix_ms();
     for e in &batch {
-        metrics::histogram!("objloc_replication_delay_seconds")
-            .record(now.saturating_sub(unix_ms_of(e)) as f64 / 1e3);
+        metrics::histogram!("objloc_replication_delay_seconds").record(now.saturating_sub(unix_ms_of(e)) as f64 / 1e3);
     }
     metrics::counter!("objloc_replication_records_total").increment(batch.len() as u64);
     let p = &store.progress;

@@ -46,7 +46,8 @@ pub fn parse(key: &str) -> Option<Key> {
     if hex.len() % 2 != 0 || hex.is_empty() {
         return None;
     }
-    let bytes = (0..hex.len()).step_by(2).map(|i| u8::from_str_radix(&hex[i..i + 2], 16).ok()).collect::<Option<_>>()?;
+    let bytes =
+        (0..hex.len()).step_by(2).map(|i| u8::from_str_radix(&hex[i..i + 2], 16).ok()).collect::<Option<_>>()?;
     Some(Key::Record(tree, bytes))
 }
 

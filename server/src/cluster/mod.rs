@@ -17,6 +17,7 @@
 mod follow;
 pub mod keys;
 mod lease;
+pub mod local;
 mod store;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -108,10 +109,7 @@ pub async fn open(settings: &Settings, local: Arc<SledStore>) -> anyhow::Result<
             .await
             .with_context(|| format!("creating the JetStream bucket {}", settings.cluster_bucket))?,
     };
-    let applied = local
-        .meta(APPLIED_SEQUENCE_KEY)?
-        .and_then(|v| v.try_into().ok())
-        .map_or(0, u64::from_le_bytes);
+    let applied = local.meta(APPLIED_SEQUENCE_KEY)?.and_then(|v| v.try_into().ok()).map_or(0, u64::from_le_bytes);
     let progress = Arc::new(Progress::default());
     progress.applied.store(applied, Ordering::Release);
     progress.connected.store(true, Ordering::Release);

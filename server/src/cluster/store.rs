@@ -20,8 +20,8 @@ use super::keys::{self, JOURNAL};
 use super::{lease, OnApplied, Progress};
 use crate::settings::Settings;
 use crate::store::{
-    LandmarkWrite, MapBytes, MapStore, PutOutcome, Replication, SledStore, StoreError, StoredKeyframe, TileStats,
-    Tree, Write,
+    LandmarkWrite, MapBytes, MapStore, PutOutcome, Replication, SledStore, StoreError, StoredKeyframe, TileStats, Tree,
+    Write,
 };
 
 /// A node's view of the shared map.
@@ -94,14 +94,14 @@ impl ClusterStore {
     pub async fn wait_applied(&self, sequence: u64, timeout: Duration) -> Result<(), StoreError> {
         let mut rx = self.progress.applied_tx.get().expect("set at open").subscribe();
         let reached = tokio::time::timeout(timeout, rx.wait_for(|&a| a >= sequence)).await.is_ok_and(|r| r.is_ok());
-        match reached {
-            true => Ok(()),
-            false => Err(StoreError::Unavailable(format!(
-                "map store unavailable: this node's copy did not reach sequence {sequence} within {} ms (it is at {})",
-                timeout.as_millis(),
-                self.progress.applied()
-            ))),
+        if reached {
+            return Ok(());
         }
+        Err(StoreError::Unavailable(format!(
+            "map store unavailable: this node's copy did not reach sequence {sequence} within {} ms (it is at {})",
+            timeout.as_millis(),
+            self.progress.applied()
+        )))
     }
 
     /// Runs async work from the store's synchronous interface (called on

@@ -1,0 +1,280 @@
+//! Cluster faults, for real: a `nats-server -js` (scripts/setup-nats.sh
+//! installs it) and `objloc-server` nodes as child processes on loopback.
+//! Each test checks one fault of issue 13: a node killed with -9 while it
+//! replicates, NATS down and back, two nodes writing the same tiles at once.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use objloc_demo::Demo;
+use objloc_server::cluster::local::{nats_server_binary, Nats, Node};
+use serde_json::{json, Value};
+
+const TOKEN: &str = "cluster-test-token";
+
+fn bin() -> &'static Path {
+    Path::new(env!("CARGO_BIN_EXE_objloc-server"))
+}
+
+fn nats_bin() -> std::path::PathBuf {
+    nats_server_binary().expect("a nats-server for the cluster tests (scripts/setup-nats.sh)")
+}
+
+/// The HTTP upload form of demo keyframe `k`, under `id`.
+fn keyframe_json(id: u64, k: &objloc_core::keyframe::KeyframeUpload) -> Value {
+    let set = objloc_core::codec::decode(&k.objects).unwrap();
+    json!({"id": id, "lat": k.lat, "lon": k.lon, "height_m": k.height_m, "q_wxyz": k.q_wxyz, "objects": objects(&set)})
+}
+
+fn objects(set: &objloc_core::ObjectSet) -> Vec<Value> {
+    set.objects
+        .iter()
+        .map(|o| json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
+        .collect()
+}
+
+async fn readyz(http: &reqwest::Client, node: &Node) -> Option<Value> {
+    let r = http.get(format!("{}/readyz", node.url())).timeout(Duration::from_secs(2)).send().await.ok()?;
+    r.json().await.ok()
+}
+
+fn applied(r: &Value) -> u64 {
+    r["cluster"]["applied_sequence"].as_u64().unwrap_or(0)
+}
+
+/// Waits until `node` answers ready (at most 30 s).
+async fn wait_ready(http: &reqwest::Client, node: &mut Node) -> Value {
+    let start = Instant::now();
+    loop {
+        if let Some(r) = readyz(http, node).await.filter(|r| r["ready"] == true) {
+            return r;
+        }
+        assert!(node.exited().is_none(), "the node exited:\n{}", node.log_tail());
+        assert!(start.elapsed() < Duration::from_secs(30), "the node did not get ready:\n{}", node.log_tail());
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Waits until every node has applied what `leader` has (at most 30 s).
+async fn wait_converged(http: &reqwest::Client, leader: &Node, nodes: &[&Node]) -> u64 {
+    let target = applied(&readyz(http, leader).await.expect("the leader answers"));
+    let start = Instant::now();
+    for n in nodes {
+        loop {
+            if readyz(http, n).await.is_some_and(|r| applied(&r) >= target) {
+                break;
+            }
+            assert!(start.elapsed() < Duration::from_secs(30), "a node did not converge:\n{}", n.log_tail());
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    target
+}
+
+async fn upload(http: &reqwest::Client, node: &Node, keyframes: Vec<Value>) -> reqwest::Response {
+    http.post(format!("{}/v1/keyframes", node.url()))
+        .bearer_auth(TOKEN)
+        .json(&json!({"keyframes": keyframes}))
+        .timeout(Duration::from_secs(30))
+        .send()
+        .await
+        .expect("the node answers")
+}
+
+/// The map as a node serves it: every tile's listing and content.
+async fn map_of(http: &reqwest::Client, node: &Node) -> (Value, Vec<Value>) {
+    let tiles: Value = http.get(format!("{}/v1/tiles", node.url())).send().await.unwrap().json().await.unwrap();
+    let mut content = Vec::new();
+    for t in tiles["tiles"].as_array().unwrap() {
+        let key = t["key"].as_str().unwrap();
+        let mut view: Value =
+            http.get(format!("{}/v1/tiles/{key}/view", node.url())).send().await.unwrap().json().await.unwrap();
+        view.as_object_mut().unwrap().remove("updated");
+        content.push(view);
+    }
+    (tiles, content)
+}
+
+/// Every keyframe id a keyframe map holds, with how often it is there.
+async fn ids_of(http: &reqwest::Client, node: &Node) -> Vec<u64> {
+    let tiles: Value = http.get(format!("{}/v1/tiles", node.url())).send().await.unwrap().json().await.unwrap();
+    let mut ids = Vec::new();
+    for t in tiles["tiles"].as_array().unwrap() {
+        let key = t["key"].as_str().unwrap();
+        let d: Value = http.get(format!("{}/v1/tiles/{key}", node.url())).send().await.unwrap().json().await.unwrap();
+        ids.extend(d["keyframe_list"].as_array().unwrap().iter().map(|k| k["id"].as_u64().unwrap()));
+    }
+    ids
+}
+
+#[test]
+fn a_node_killed_during_replication_restarts_and_converges_with_nothing_lost_or_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    let _nats = Nats::start(&nats_bin(), &dir.path().join("nats")).unwrap();
+    let url = _nats.url();
+    let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &["--token", TOKEN]).unwrap();
+    let mut b = Node::start(bin(), &dir.path().join("b"), &url, "b", &["--token", TOKEN]).unwrap();
+    let base = Demo::load().keyframes();
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        wait_ready(&http, &mut a).await;
+        wait_ready(&http, &mut b).await;
+        // Node a takes 40 uploads of 20 new keyframes, one after another, while
+        // node b is killed again and again as soon as it has caught up — i.e.
+        // while it applies the records streaming in.
+        let uploads = {
+            let (http, url, base) = (http.clone(), a.url(), base.clone());
+            tokio::spawn(async move {
+                let mut expected = BTreeSet::new();
+                for batch in 0u64..40 {
+                    let kfs: Vec<Value> = base
+                        .iter()
+                        .skip((batch as usize * 8) % 200)
+                        .take(20)
+                        .enumerate()
+                        .map(|(i, k)| keyframe_json(batch * 1000 + i as u64, k))
+                        .collect();
+                    let r = http
+                        .post(format!("{url}/v1/keyframes"))
+                        .bearer_auth(TOKEN)
+                        .json(&json!({"keyframes": kfs}))
+                        .send()
+                        .await
+                        .unwrap();
+                    assert!(r.status().is_success(), "{}", r.text().await.unwrap());
+                    expected.extend((0..20).map(|i| batch * 1000 + i));
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                }
+                expected
+            })
+        };
+        let mut kills = Vec::new();
+        while !uploads.is_finished() {
+            tokio::time::sleep(Duration::from_millis(15)).await;
+            let behind = readyz(&http, &b).await.map(|r| applied(&r));
+            b.kill9();
+            kills.push(behind);
+            b.restart().unwrap();
+            wait_ready(&http, &mut b).await;
+        }
+        let expected = uploads.await.unwrap();
+        eprintln!("node b killed {} times, at applied sequences {kills:?}", kills.len());
+        assert!(kills.len() >= 2, "node b was killed during the uploads ({kills:?})");
+        b.restart().unwrap();
+        wait_ready(&http, &mut b).await;
+        let sequence = wait_converged(&http, &a, &[&b]).await;
+        assert!(sequence > 600, "30 uploads of 20 keyframes are more than 600 records ({sequence})");
+        for node in [&a, &b] {
+            let ids = ids_of(&http, node).await;
+            let unique: BTreeSet<u64> = ids.iter().copied().collect();
+            assert_eq!(unique.len(), ids.len(), "no keyframe twice");
+            assert_eq!(unique, expected, "every acknowledged keyframe, none other");
+        }
+        assert_eq!(map_of(&http, &a).await, map_of(&http, &b).await, "the same map on both nodes");
+    });
+}
+
+#[test]
+fn without_nats_localisation_goes_on_uploads_fail_fast_and_after_it_returns_all_converge() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut nats = Nats::start(&nats_bin(), &dir.path().join("nats")).unwrap();
+    let url = nats.url();
+    let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &["--token", TOKEN, "--demo"]).unwrap();
+    let demo = Demo::load();
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        wait_ready(&http, &mut a).await;
+        let mut b = Node::start(bin(), &dir.path().join("b"), &url, "b", &["--token", TOKEN]).unwrap();
+        wait_ready(&http, &mut b).await;
+        wait_converged(&http, &a, &[&b]).await;
+        nats.kill();
+        let start = Instant::now();
+        while readyz(&http, &b).await.is_some_and(|r| r["cluster"]["connected"] == true) {
+            assert!(start.elapsed() < Duration::from_secs(10), "the node did not notice NATS is gone");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        // Localisation from the local copy, on both nodes.
+        for node in [&a, &b] {
+            let q = &demo.queries[0];
+            let body = json!({"lat": q.lat, "lon": q.lon, "accuracy_m": 5.0, "objects": objects(&q.objects)});
+            let r: Value = http
+                .post(format!("{}/v1/localize", node.url()))
+                .json(&body)
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
+            assert_eq!(r["status"], "localised", "{r}");
+            assert!(r["map_sequence"].as_u64().unwrap() > 0);
+            let ready = readyz(&http, node).await.unwrap();
+            assert_eq!(ready["ready"], true, "a node without NATS still serves: {ready}");
+        }
+        // Writes fail at once, clearly, and write nothing locally.
+        let before = map_of(&http, &a).await;
+        let kf = keyframe_json(777_000, &demo.keyframes()[0]);
+        let t = Instant::now();
+        let r = upload(&http, &a, vec![kf.clone()]).await;
+        let took = t.elapsed();
+        assert_eq!(r.status(), reqwest::StatusCode::SERVICE_UNAVAILABLE);
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["error"], "map_store_unavailable", "{body}");
+        assert!(body["message"].as_str().unwrap().contains("map store unavailable"), "{body}");
+        assert!(took < Duration::from_secs(2), "fails fast ({took:?})");
+        assert_eq!(map_of(&http, &a).await, before, "nothing written locally");
+        // NATS back: the write goes through and both nodes have it.
+        nats.restart().unwrap();
+        let start = Instant::now();
+        loop {
+            let r = upload(&http, &a, vec![kf.clone()]).await;
+            if r.status().is_success() {
+                let o: Value = r.json().await.unwrap();
+                assert_eq!(o["stored"], 1, "{o}");
+                break;
+            }
+            assert!(start.elapsed() < Duration::from_secs(20), "uploads did not recover after NATS returned");
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        wait_converged(&http, &a, &[&b]).await;
+        assert!(ids_of(&http, &b).await.contains(&777_000), "the other node has the write made after NATS returned");
+        assert_eq!(map_of(&http, &a).await, map_of(&http, &b).await);
+    });
+}
+
+#[test]
+fn two_nodes_fusing_into_the_same_tiles_at_once_end_in_one_state_with_both_writes() {
+    let dir = tempfile::tempdir().unwrap();
+    let _nats = Nats::start(&nats_bin(), &dir.path().join("nats")).unwrap();
+    let url = _nats.url();
+    let args = ["--token", TOKEN, "--map-kind", "landmarks"];
+    let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &args).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let base = Demo::load().keyframes();
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        wait_ready(&http, &mut a).await;
+        let mut b = Node::start(bin(), &dir.path().join("b"), &url, "b", &args).unwrap();
+        wait_ready(&http, &mut b).await;
+        // The same drive split between the nodes: every tile gets both halves at once.
+        let half = |parity: usize| -> Vec<Value> {
+            base.iter().enumerate().filter(|(i, _)| i % 2 == parity).map(|(i, k)| keyframe_json(i as u64, k)).collect()
+        };
+        let (ra, rb) = tokio::join!(upload(&http, &a, half(0)), upload(&http, &b, half(1)));
+        let (oa, ob): (Value, Value) = (ra.json().await.unwrap(), rb.json().await.unwrap());
+        assert_eq!(oa["stored"].as_u64().unwrap() + ob["stored"].as_u64().unwrap(), base.len() as u64, "{oa} {ob}");
+        wait_converged(&http, &a, &[&b]).await;
+        wait_converged(&http, &b, &[&a]).await;
+        let (map_a, map_b) = (map_of(&http, &a).await, map_of(&http, &b).await);
+        assert!(!map_a.1.is_empty());
+        assert_eq!(map_a, map_b, "one state on both nodes");
+        // Both writes are in the map: the whole drive again changes nothing.
+        let all: Vec<Value> = base.iter().enumerate().map(|(i, k)| keyframe_json(i as u64, k)).collect();
+        let again: Value = upload(&http, &b, all).await.json().await.unwrap();
+        assert_eq!(again["stored"], 0, "{again}");
+        assert_eq!(again["unchanged"], base.len(), "{again}");
+    });
+}
