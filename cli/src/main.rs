@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 mod bandwidth;
 mod bench_load;
 mod centroid_noise;
+mod cluster_demo;
 mod demo;
 mod eval;
 mod eval_map;
@@ -85,6 +86,8 @@ enum Command {
     Localize(localize::Args),
     /// Load-test a server's Localize over loopback gRPC.
     BenchLoad(bench_load::Args),
+    /// A cluster on loopback (nats-server + nodes): replication lag, kill -9, convergence, load.
+    ClusterDemo(cluster_demo::Args),
     /// Build map files.
     #[command(subcommand)]
     Map(MapCommand),
@@ -129,6 +132,7 @@ fn main() -> ExitCode {
         Command::Demo(a) => demo::run(a),
         Command::Localize(a) => localize::run(a),
         Command::BenchLoad(a) => bench_load::run(a),
+        Command::ClusterDemo(a) => cluster_demo::run(a),
         Command::Map(MapCommand::Build(a)) => map::build(a),
         Command::Map(MapCommand::Demo(a)) => map::demo(a),
         Command::Upload(a) => map::upload(a),

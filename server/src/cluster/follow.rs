@@ -112,8 +112,9 @@ pub async fn watch_stream(store: Arc<ClusterStore>) {
         let connected = store.connected();
         store.progress.connected.store(connected, Ordering::Release);
         if connected {
-            if let Ok(last) = store.stream_last().await {
-                store.progress.stream_last.store(last, Ordering::Release);
+            if let Ok(info) = store.bucket.stream.get_info().await {
+                store.progress.stream_last.store(info.state.last_sequence, Ordering::Release);
+                store.progress.stream_records.store(info.state.messages, Ordering::Release);
             }
         }
         let r = store.progress.replication();

@@ -192,3 +192,15 @@ fn wait_listening(port: u16) -> io::Result<()> {
     }
     Ok(())
 }
+
+/// The map bucket's stream as NATS has it now: (messages, last sequence).
+///
+/// # Errors
+/// NATS unreachable or no such bucket.
+pub async fn stream_state(nats_url: &str, bucket: &str) -> anyhow::Result<(u64, u64)> {
+    let client = async_nats::connect(nats_url).await?;
+    let js = async_nats::jetstream::new(client);
+    let kv = js.get_key_value(bucket).await?;
+    let info = kv.stream.get_info().await?;
+    Ok((info.state.messages, info.state.last_sequence))
+}

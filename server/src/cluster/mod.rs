@@ -42,6 +42,7 @@ pub type OnApplied = Box<dyn Fn(&[TileKey]) + Send + Sync>;
 struct Progress {
     applied: AtomicU64,
     stream_last: AtomicU64,
+    stream_records: AtomicU64,
     // Unix ms of the last applied entry's publication, while entries are
     // pending (0 when caught up).
     behind_since_ms: AtomicU64,
@@ -67,6 +68,7 @@ impl Progress {
             connected: self.connected.load(Ordering::Acquire),
             applied_sequence: applied,
             stream_sequence: stream,
+            stream_records: self.stream_records.load(Ordering::Acquire),
             lag_records: stream - applied,
             lag_seconds,
         }

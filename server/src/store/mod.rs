@@ -216,6 +216,8 @@ pub struct Replication {
     pub applied_sequence: u64,
     /// The stream's last sequence when last asked.
     pub stream_sequence: u64,
+    /// Messages the stream holds (it compacts to one per record key; removed records leave a marker).
+    pub stream_records: u64,
     /// Records the copy is behind.
     pub lag_records: u64,
     /// Age of the oldest record not yet applied (0 when caught up), seconds.
