@@ -19,6 +19,10 @@ if [ "$#" -eq 0 ]; then
   # The operator console in Debian's Chromium (playwright-core): tiles drawn,
   # a localisation shown live, a tile deleted and uploaded again with a token.
   ./scripts/browser-test.sh
+  # Half a minute of mixed and hostile load on a real server (fails on any
+  # error or a map that differs from what was acknowledged).
+  ./scripts/soak.sh --minutes 0.5 --json out/soak.json > out/soak.log
+  python3 -c 'import json; d = json.load(open("out/soak.json")); print("soak:", {k: d[k] for k in ("requests", "errors", "p50_ms", "p99_ms", "rss_mib_start", "rss_mib_end", "map_equals_acknowledged")})'
   # Three nodes on one NATS: replication, kill -9, convergence (fails unless
   # converged with nothing lost or twice).
   mkdir -p out

@@ -19,6 +19,7 @@ mod map;
 mod plot;
 mod register_scans;
 mod round_trip;
+mod soak;
 
 /// Which classes a run keeps.
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -88,6 +89,8 @@ enum Command {
     BenchLoad(bench_load::Args),
     /// A cluster on loopback (nats-server + nodes): replication lag, kill -9, convergence, load.
     ClusterDemo(cluster_demo::Args),
+    /// A real server under mixed and hostile load for M minutes: errors, latency, RSS, the map checked.
+    Soak(soak::Args),
     /// Build map files.
     #[command(subcommand)]
     Map(MapCommand),
@@ -133,6 +136,7 @@ fn main() -> ExitCode {
         Command::Localize(a) => localize::run(a),
         Command::BenchLoad(a) => bench_load::run(a),
         Command::ClusterDemo(a) => cluster_demo::run(a),
+        Command::Soak(a) => soak::run(a),
         Command::Map(MapCommand::Build(a)) => map::build(a),
         Command::Map(MapCommand::Demo(a)) => map::demo(a),
         Command::Upload(a) => map::upload(a),

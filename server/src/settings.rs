@@ -309,4 +309,25 @@ mod tests {
         let bad: Result<Settings, _> = toml::from_str("[fusion]\nmin_observations = 0\n");
         assert!(bad.unwrap().validate().unwrap_err().contains("min_observations"));
     }
+
+    #[test]
+    fn the_cluster_manifests_settings_read_and_validate() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/k8s/cluster/objloc-cluster.yaml");
+        let yaml = std::fs::read_to_string(path).unwrap();
+        // The ConfigMap's objloc.toml: the indented block after its key.
+        let block: String = yaml
+            .split("objloc.toml: |\n")
+            .nth(1)
+            .unwrap()
+            .lines()
+            .take_while(|l| l.starts_with("    "))
+            .map(|l| format!("{}\n", &l[4..]))
+            .collect();
+        let s: Settings = toml::from_str(&block).unwrap();
+        s.validate().unwrap();
+        assert_eq!(s.cluster, vec!["nats://nats:4222".to_string()]);
+        assert_eq!(s.cluster_replicas, 3);
+        let bad = Settings { cluster_lease_ms: 1000, ..s };
+        assert!(bad.validate().unwrap_err().contains("cluster_lease_ms"));
+    }
 }

@@ -1,4 +1,4 @@
-//! A cluster on loopback, for `objloc cluster-demo` and the cluster tests:
+//! A cluster on loopback, for `objloc cluster-demo`, `objloc soak` and the tests:
 //! a real `nats-server -js` and real `objloc-server` nodes as child
 //! processes, each on free ports, killed with -9 and restarted on the same
 //! data folders. Nothing here is used by a serving node.
@@ -111,6 +111,17 @@ impl Node {
     /// # Errors
     /// It cannot be spawned.
     pub fn start(bin: &Path, data: &Path, nats: &str, name: &str, args: &[&str]) -> io::Result<Node> {
+        let mut all = vec!["--cluster", nats, "--node", name];
+        all.extend_from_slice(args);
+        Node::alone(bin, data, &all)
+    }
+
+    /// Starts a server on `data` with `args` and no cluster (unless `args`
+    /// name one); its output goes to `data.log`.
+    ///
+    /// # Errors
+    /// It cannot be spawned.
+    pub fn alone(bin: &Path, data: &Path, args: &[&str]) -> io::Result<Node> {
         let (http, grpc) = (free_port(), free_port());
         let mut all: Vec<String> = vec![
             "--data".into(),
@@ -119,10 +130,6 @@ impl Node {
             format!("127.0.0.1:{http}"),
             "--grpc".into(),
             format!("127.0.0.1:{grpc}"),
-            "--cluster".into(),
-            nats.into(),
-            "--node".into(),
-            name.into(),
         ];
         all.extend(args.iter().map(|a| a.to_string()));
         let mut n = Node { bin: bin.into(), args: all, http, grpc, child: None, log: data.with_extension("log") };

@@ -256,7 +256,14 @@ impl MapStore for ClusterStore {
     }
 
     fn begin(&self) -> Result<(), StoreError> {
-        self.local.section().begin()?;
+        // Waiting for this process's section blocks too: on a runtime worker
+        // it must not hold the worker (the section's holder needs the runtime
+        // to reach NATS).
+        let wait = || self.local.section().begin();
+        match tokio::runtime::Handle::try_current() {
+            Ok(_) => tokio::task::block_in_place(wait)?,
+            Err(_) => wait()?,
+        }
         let begun = self.block(self.begin_async());
         if begun.is_err() {
             self.block(self.give_back());
