@@ -73,6 +73,7 @@ impl ServiceError {
             ServiceError::Overloaded(_) | ServiceError::RateLimited(_) => tonic::Code::ResourceExhausted,
             ServiceError::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
             ServiceError::Store(StoreError::Unavailable(_)) => tonic::Code::Unavailable,
+            ServiceError::Store(StoreError::Full(_)) => tonic::Code::ResourceExhausted,
             ServiceError::Store(_) | ServiceError::Internal(_) => tonic::Code::Internal,
         }
     }
@@ -89,6 +90,7 @@ impl ServiceError {
             ServiceError::RateLimited(_) => StatusCode::TOO_MANY_REQUESTS,
             ServiceError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
             ServiceError::Store(StoreError::Unavailable(_)) => StatusCode::SERVICE_UNAVAILABLE,
+            ServiceError::Store(StoreError::Full(_)) => StatusCode::INSUFFICIENT_STORAGE,
             ServiceError::Store(_) | ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -106,6 +108,7 @@ impl ServiceError {
             ServiceError::RateLimited(_) => "rate_limited",
             ServiceError::DeadlineExceeded(_) => "deadline_exceeded",
             ServiceError::Store(StoreError::Unavailable(_)) => "map_store_unavailable",
+            ServiceError::Store(StoreError::Full(_)) => "store_full",
             ServiceError::Store(_) | ServiceError::Internal(_) => "internal",
         }
     }

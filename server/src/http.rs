@@ -243,6 +243,8 @@ async fn localize(
         (status = 409, description = "label set or extraction parameters differ from the map's", body = crate::error::ErrorBody),
         (status = 413, description = "body too large", body = crate::error::ErrorBody),
         (status = 429, description = "too many failed authentications from this address", body = crate::error::ErrorBody),
+        (status = 503, description = "the cluster's map store (NATS) cannot take writes now (nothing stored)", body = crate::error::ErrorBody),
+        (status = 507, description = "the store's disk is below min_free_bytes (nothing stored)", body = crate::error::ErrorBody),
     ))]
 async fn upload(
     State(s): State<HttpState>,

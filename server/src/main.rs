@@ -125,6 +125,7 @@ async fn serve(args: Args) -> anyhow::Result<()> {
     let store = SledStore::open(&settings.data_dir).with_context(|| {
         format!("opening store {} (is another objloc-server using it?)", settings.data_dir.display())
     })?;
+    store.set_min_free_bytes(settings.min_free_bytes);
     if let Some(file) = &args.export {
         let n = store.export(file)?;
         println!("exported {n} records from {} to {}", settings.data_dir.display(), file.display());

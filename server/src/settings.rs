@@ -107,6 +107,10 @@ pub struct Settings {
     pub tls_cert: Option<PathBuf>,
     /// TLS private key (PEM); with `tls_cert`.
     pub tls_key: Option<PathBuf>,
+    /// Free space (bytes) a write must leave on the store's disk; below it
+    /// uploads are refused with 507 / RESOURCE_EXHAUSTED, nothing written
+    /// (deletes still run). Localisation goes on.
+    pub min_free_bytes: u64,
     /// NATS servers of a cluster (`nats://HOST:PORT`); empty: this node's
     /// sled store alone is the map (the default). With them, the map is
     /// the JetStream bucket `cluster_bucket` and sled a copy (cluster/).
@@ -204,6 +208,7 @@ impl Default for Settings {
             grpc_max_streams_per_connection: 64,
             shutdown_grace_ms: 10_000,
             recent_localisations: 200,
+            min_free_bytes: crate::store::DEFAULT_MIN_FREE_BYTES,
             cluster: Vec::new(),
             cluster_bucket: "objloc_map".into(),
             cluster_replicas: 1,

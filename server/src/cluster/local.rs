@@ -72,7 +72,16 @@ impl Nats {
             .arg(&self.dir)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
-            .spawn()?;
+            .spawn()
+            .map_err(|e| {
+                io::Error::new(
+                    e.kind(),
+                    format!(
+                        "starting {} ({e}): run scripts/setup-nats.sh or set OBJLOC_NATS_SERVER",
+                        self.bin.display()
+                    ),
+                )
+            })?;
         self.child = Some(child);
         wait_listening(self.port)
     }

@@ -173,6 +173,9 @@ impl ClusterStore {
         if writes.is_empty() {
             return Ok(());
         }
+        // Every node copies the map: a write this node has no room for
+        // would stall its own copy, so it is refused before it is published.
+        self.local.check_room(&writes)?;
         let journal = keys::encode_journal(&writes);
         let limit = self.client.server_info().max_payload;
         if journal.len() > limit {

@@ -72,11 +72,20 @@ pub enum StoreError {
     /// The shared map store (a cluster's NATS) cannot take the write now.
     #[error("{0}")]
     Unavailable(String),
+    /// The store's disk has no room for the write (nothing was written).
+    #[error("{0}")]
+    Full(String),
 }
 
 impl From<sled::Error> for StoreError {
     fn from(e: sled::Error) -> Self {
-        StoreError::Engine(e.to_string())
+        match &e {
+            sled::Error::Io(io) if io.kind() == std::io::ErrorKind::StorageFull => StoreError::Full(format!(
+                "the map store's disk is full ({e}): this write may not be kept; free space, then retry (uploads are \
+                 idempotent)"
+            )),
+            _ => StoreError::Engine(e.to_string()),
+        }
     }
 }
 
@@ -337,7 +346,13 @@ pub struct SledStore {
     // The write section: held from begin to commit/abort; writes outside a
     // section take it for themselves.
     section: Section,
+    dir: std::path::PathBuf,
+    // Writes that add bytes need this much free space left after them.
+    min_free_bytes: std::sync::atomic::AtomicU64,
 }
+
+/// Free space a server's writes must leave by default (`min_free_bytes`).
+pub const DEFAULT_MIN_FREE_BYTES: u64 = 64 << 20;
 
 impl SledStore {
     /// Opens (or creates) the store in `dir`.
@@ -352,7 +367,20 @@ impl SledStore {
         let book = db.open_tree("landmark_book")?;
         let fused = db.open_tree("fused")?;
         let ids = db.open_tree("keyframe_ids")?;
-        let store = SledStore { db, keyframes, meta, landmarks, book, fused, ids, section: Section::default() };
+        let store = SledStore {
+            db,
+            keyframes,
+            meta,
+            landmarks,
+            book,
+            fused,
+            ids,
+            section: Section::default(),
+            dir: dir.to_path_buf(),
+            // Off until the server sets it (tools writing a store offline
+            // have no reserve to keep).
+            min_free_bytes: std::sync::atomic::AtomicU64::new(0),
+        };
         store.index_ids()?;
         match store.meta("schema_version")? {
             None => store.set_meta("schema_version", &[SCHEMA_VERSION])?,
@@ -562,11 +590,45 @@ impl SledStore {
         writes
     }
 
+    /// Sets the free space a write that adds bytes must leave on the store's disk.
+    pub fn set_min_free_bytes(&self, bytes: u64) {
+        self.min_free_bytes.store(bytes, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Refuses new writes that would leave less than `min_free_bytes` free on
+    /// the store's disk. A write that removes records (a tile delete: it also
+    /// bumps the map version) may use the reserve — that is what the reserve
+    /// is kept for, so that an operator can still delete on a full disk. A
+    /// cluster follower does not check (it must apply what the stream holds).
+    ///
+    /// # Errors
+    /// [`StoreError::Full`], naming what is free and what is needed.
+    pub fn check_room(&self, writes: &[Write]) -> Result<(), StoreError> {
+        let adds: u64 = writes.iter().filter_map(|w| w.value.as_ref().map(|v| (v.len() + w.key.len()) as u64)).sum();
+        if adds == 0 {
+            return Ok(());
+        }
+        let removes = writes.iter().any(|w| w.value.is_none());
+        let reserve = if removes { 0 } else { self.min_free_bytes.load(std::sync::atomic::Ordering::Relaxed) };
+        let free = fs2::available_space(&self.dir).map_err(|e| StoreError::Engine(format!("free space: {e}")))?;
+        // sled appends: a write costs about twice its bytes on disk until it
+        // compacts, counted as 4× for slack.
+        let needed = reserve.saturating_add(adds.saturating_mul(4));
+        if free < needed {
+            metrics::counter!("objloc_store_full_refusals_total").increment(1);
+            return Err(StoreError::Full(format!(
+                "the map store's disk is full: {free} bytes free, this write needs {needed} (min_free_bytes {reserve} \
+                 + 4 × {adds}); nothing was written — free space or grow the volume, then retry"
+            )));
+        }
+        Ok(())
+    }
+
     /// Applies writes in one transaction and flushes (the durability point),
     /// recording `applied` (a cluster stream sequence) with them.
     ///
     /// # Errors
-    /// Engine failure; then nothing was written.
+    /// Engine failure (a full disk included); then nothing was written.
     pub fn apply(&self, writes: &[Write], applied: Option<u64>) -> Result<(), StoreError> {
         use sled::transaction::{TransactionError, Transactional};
         if writes.is_empty() && applied.is_none() {
@@ -620,7 +682,7 @@ impl MapStore for SledStore {
 
     fn commit(&self) -> Result<(), StoreError> {
         let writes = self.section.take()?;
-        let done = self.apply(&writes, None);
+        let done = self.check_room(&writes).and_then(|()| self.apply(&writes, None));
         self.section.end();
         done
     }
