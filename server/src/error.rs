@@ -45,6 +45,9 @@ pub enum ServiceError {
     /// The request ran past its deadline.
     #[error("deadline of {0} ms exceeded")]
     DeadlineExceeded(u64),
+    /// The request's body did not arrive within the body read timeout (ms).
+    #[error("the request body did not arrive within {0} ms (http_body_read_timeout_ms)")]
+    BodyTimeout(u64),
     /// The request body is larger than allowed.
     #[error("request of {size} bytes exceeds the limit of {limit} bytes")]
     TooLarge {
@@ -71,7 +74,7 @@ impl ServiceError {
             ServiceError::NotFound(_) => tonic::Code::NotFound,
             ServiceError::LabelSetMismatch(_) | ServiceError::ExtractionMismatch(_) => tonic::Code::FailedPrecondition,
             ServiceError::Overloaded(_) | ServiceError::RateLimited(_) => tonic::Code::ResourceExhausted,
-            ServiceError::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
+            ServiceError::DeadlineExceeded(_) | ServiceError::BodyTimeout(_) => tonic::Code::DeadlineExceeded,
             ServiceError::Store(StoreError::Unavailable(_)) => tonic::Code::Unavailable,
             ServiceError::Store(StoreError::Full(_)) => tonic::Code::ResourceExhausted,
             ServiceError::Store(_) | ServiceError::Internal(_) => tonic::Code::Internal,
@@ -89,6 +92,7 @@ impl ServiceError {
             ServiceError::Overloaded(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::RateLimited(_) => StatusCode::TOO_MANY_REQUESTS,
             ServiceError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
+            ServiceError::BodyTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             ServiceError::Store(StoreError::Unavailable(_)) => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Store(StoreError::Full(_)) => StatusCode::INSUFFICIENT_STORAGE,
             ServiceError::Store(_) | ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
@@ -107,6 +111,7 @@ impl ServiceError {
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::RateLimited(_) => "rate_limited",
             ServiceError::DeadlineExceeded(_) => "deadline_exceeded",
+            ServiceError::BodyTimeout(_) => "body_timeout",
             ServiceError::Store(StoreError::Unavailable(_)) => "map_store_unavailable",
             ServiceError::Store(StoreError::Full(_)) => "store_full",
             ServiceError::Store(_) | ServiceError::Internal(_) => "internal",

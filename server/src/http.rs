@@ -6,7 +6,7 @@
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::body::{Body, Bytes};
 use axum::extract::{ConnectInfo, DefaultBodyLimit, MatchedPath, Path, Query, Request, State};
@@ -25,6 +25,7 @@ use crate::json::{
 };
 use crate::service::observe::{self, REQUEST_ID};
 use crate::service::{validate, Caller, Fix, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service};
+use crate::settings::Settings;
 
 /// Shared state of the HTTP routes.
 #[derive(Clone)]
@@ -82,11 +83,19 @@ pub(crate) fn caller(headers: &HeaderMap, peer: Option<SocketAddr>) -> Caller {
     Caller { authorization: headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).map(str::to_string), peer }
 }
 
-/// The body, refused past `limit` bytes without reading further.
-async fn read_body(body: Body, limit: usize) -> Result<Bytes, ServiceError> {
+/// The body, refused past `limit` bytes without reading further, or when it
+/// has not all arrived within `http_body_read_timeout_ms`.
+async fn read_body(body: Body, limit: usize, settings: &Settings) -> Result<Bytes, ServiceError> {
+    let timeout = settings.http_body_read_timeout_ms;
     // `to_bytes` stops reading at `limit`: the body's real size is unknown
     // then, at least one byte more.
-    axum::body::to_bytes(body, limit).await.map_err(|_| ServiceError::TooLarge { size: limit + 1, limit })
+    match tokio::time::timeout(Duration::from_millis(timeout), axum::body::to_bytes(body, limit)).await {
+        Ok(read) => read.map_err(|_| ServiceError::TooLarge { size: limit + 1, limit }),
+        Err(_) => {
+            metrics::counter!("objloc_body_timeouts_total").increment(1);
+            Err(ServiceError::BodyTimeout(timeout))
+        }
+    }
 }
 
 fn json_body<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ServiceError> {
@@ -199,6 +208,7 @@ fn json_request(b: LocalizeBody) -> Result<LocalizeRequest, ServiceError> {
         (status = 400, description = "invalid request", body = crate::error::ErrorBody),
         (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody),
         (status = 409, description = "label set or extraction parameters differ from the map's", body = crate::error::ErrorBody),
+        (status = 408, description = "the body did not arrive within http_body_read_timeout_ms", body = crate::error::ErrorBody),
         (status = 413, description = "body too large", body = crate::error::ErrorBody),
         (status = 429, description = "over the client's rate limit", body = crate::error::ErrorBody),
         (status = 503, description = "too many localisations in flight", body = crate::error::ErrorBody),
@@ -211,7 +221,7 @@ async fn localize(
     Query(q): Query<HashMap<String, String>>,
     body: Body,
 ) -> Result<Response, ServiceError> {
-    let body = read_body(body, s.service.settings().max_request_bytes).await?;
+    let body = read_body(body, s.service.settings().max_request_bytes, s.service.settings()).await?;
     let query = query_fix(&q)?;
     let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
     let request = if content_type.starts_with("application/octet-stream") {
@@ -241,6 +251,7 @@ async fn localize(
         (status = 400, description = "invalid keyframe (nothing stored)", body = crate::error::ErrorBody),
         (status = 401, description = "missing or wrong token", body = crate::error::ErrorBody),
         (status = 409, description = "label set or extraction parameters differ from the map's", body = crate::error::ErrorBody),
+        (status = 408, description = "the body did not arrive within http_body_read_timeout_ms", body = crate::error::ErrorBody),
         (status = 413, description = "body too large", body = crate::error::ErrorBody),
         (status = 429, description = "too many failed authentications from this address", body = crate::error::ErrorBody),
         (status = 503, description = "the cluster's map store (NATS) cannot take writes now (nothing stored)", body = crate::error::ErrorBody),
@@ -254,7 +265,7 @@ async fn upload(
 ) -> Result<Json<UploadJson>, ServiceError> {
     // The token first: the body is not read without one.
     let actor = s.service.authorize_upload(&caller(&headers, Some(peer)))?;
-    let body = read_body(body, s.service.settings().max_upload_bytes).await?;
+    let body = read_body(body, s.service.settings().max_upload_bytes, s.service.settings()).await?;
     let req: UploadBody = json_body(&body)?;
     let keyframes = req
         .keyframes

@@ -90,6 +90,10 @@ pub struct Settings {
     /// An HTTP request's head must arrive within this, ms (and a TLS
     /// handshake): a client holding a connection with half a head is dropped.
     pub http_header_read_timeout_ms: u64,
+    /// An HTTP request's body must arrive within this after its head, ms
+    /// (408 `body_timeout` otherwise): a client trickling a body holds no
+    /// buffer longer. Size it for the largest upload on the slowest link.
+    pub http_body_read_timeout_ms: u64,
     /// Connections open at once, both transports together; more are closed
     /// as they are accepted.
     pub max_connections: usize,
@@ -203,6 +207,7 @@ impl Default for Settings {
             landmark_range_m: 50.0,
             region_matcher: objloc_core::registration::GeometricParams::region(),
             http_header_read_timeout_ms: 10_000,
+            http_body_read_timeout_ms: 60_000,
             max_connections: 4_096,
             max_connections_per_client: 64,
             grpc_max_streams_per_connection: 64,
@@ -285,8 +290,8 @@ impl Settings {
             return Err("fix_gate_sigmas and landmark_range_m must be > 0".into());
         }
         self.fusion.validate()?;
-        if self.http_header_read_timeout_ms == 0 {
-            return Err("http_header_read_timeout_ms must be ≥ 1".into());
+        if self.http_header_read_timeout_ms == 0 || self.http_body_read_timeout_ms == 0 {
+            return Err("http_header_read_timeout_ms and http_body_read_timeout_ms must be ≥ 1".into());
         }
         if self.max_connections == 0 || self.grpc_max_streams_per_connection == 0 {
             return Err("max_connections and grpc_max_streams_per_connection must be ≥ 1".into());

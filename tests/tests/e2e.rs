@@ -861,6 +861,71 @@ async fn a_client_that_never_finishes_its_request_head_is_dropped() {
     s.stop().await;
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_trickles_its_body_gets_408_and_is_dropped() {
+    // Issue 14 (no body read timeout): a client that sent a head and then
+    // its body a byte at a time held the connection and its buffer as long
+    // as it kept trickling.
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| st.http_body_read_timeout_ms = 400).await;
+    let mut tcp = tokio::net::TcpStream::connect(s.http).await.unwrap();
+    tcp.write_all(b"POST /v1/localize HTTP/1.1\r\nhost: objloc\r\ncontent-type: application/json\r\ncontent-length: 100000\r\n\r\n{")
+        .await
+        .unwrap();
+    let started = std::time::Instant::now();
+    let (mut read, mut write) = tcp.into_split();
+    // One byte every 50 ms, for far longer than the timeout.
+    let trickle = tokio::spawn(async move {
+        for _ in 0..200 {
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            if write.write_all(b" ").await.is_err() {
+                break;
+            }
+        }
+    });
+    let mut answer = Vec::new();
+    let closed = tokio::time::timeout(std::time::Duration::from_secs(5), read.read_to_end(&mut answer)).await;
+    trickle.abort();
+    assert!(closed.is_ok(), "the server still reads a trickled body after 5 s");
+    let elapsed = started.elapsed();
+    assert!(elapsed >= std::time::Duration::from_millis(350), "answered before the timeout ({elapsed:?})");
+    let text = String::from_utf8_lossy(&answer);
+    assert!(text.starts_with("HTTP/1.1 408"), "{text}");
+    assert!(text.contains("\"error\":\"body_timeout\""), "the JSON error shape: {text}");
+    let metrics = reqwest::get(s.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("objloc_body_timeouts_total 1"), "counted");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_keep_alive_connection_is_closed_after_the_header_timeout() {
+    // Issue 14 (no idle timeout): a client that made one request and kept
+    // its connection open without another held it for ever. hyper's header
+    // read timer also runs while a kept-alive connection waits for its next
+    // request head, so `http_header_read_timeout_ms` is the idle bound; this
+    // test pins that (it fails if a hyper upgrade changes it).
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| st.http_header_read_timeout_ms = 300).await;
+    let mut tcp = tokio::net::TcpStream::connect(s.http).await.unwrap();
+    tcp.write_all(b"GET /healthz HTTP/1.1\r\nhost: objloc\r\n\r\n").await.unwrap();
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 4096];
+    while complete_response(&buf).is_none() {
+        let n = tcp.read(&mut chunk).await.unwrap();
+        assert!(n > 0, "closed before answering");
+        buf.extend_from_slice(&chunk[..n]);
+    }
+    assert!(String::from_utf8_lossy(&buf).starts_with("HTTP/1.1 200"));
+    let idle_from = std::time::Instant::now();
+    let mut rest = Vec::new();
+    let closed = tokio::time::timeout(std::time::Duration::from_secs(5), tcp.read_to_end(&mut rest)).await;
+    assert!(closed.is_ok(), "an idle kept-alive connection is still open after 5 s");
+    assert!(idle_from.elapsed() >= std::time::Duration::from_millis(250), "closed before the timeout");
+    s.stop().await;
+}
+
 /// A message that does not decode is the caller's error: INVALID_ARGUMENT
 /// (tonic-prost says INTERNAL), unary and streamed, and the map is unchanged.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
