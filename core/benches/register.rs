@@ -45,6 +45,34 @@ fn bench_register(c: &mut Criterion) {
 
 struct ObjectsKey(objloc_core::ObjectSet);
 
+/// The worst a client can send: a set of the server's `max_objects` (512)
+/// against a map region as large, both prepared per call (the server's
+/// deadline can only stop a job between these calls).
+fn bench_max_size(c: &mut Criterion) {
+    use objloc_core::{Class, Object, ObjectSet};
+    let classes = ["car", "trunk", "pole"].map(|n| Class::from_name(n).expect("a SemanticKITTI class"));
+    // A deterministic scatter over 120 m × 120 m (a low-discrepancy walk).
+    let set = ObjectSet::new(
+        (0..512u32)
+            .map(|i| Object {
+                position_m: [
+                    ((i * 7919) % 12_000) as f32 / 100.0 - 60.0,
+                    ((i * 104_729) % 12_000) as f32 / 100.0 - 60.0,
+                    0.5,
+                ],
+                class: classes[i as usize % 3],
+            })
+            .collect(),
+    );
+    let turn = Pose::new(Vector3::new(1.0, 2.0, 0.0), Vector3::z() * 30f64.to_radians());
+    let query = set.transformed(&turn);
+    let matcher = GeometricMatcher::default();
+    let params = RegistrationParams::default();
+    c.bench_function("register/max_objects_512", |b| {
+        b.iter(|| register(&PreparedSet::new(&query), &PreparedSet::new(&set), &matcher, &params).expect("geometric"))
+    });
+}
+
 fn bench_codecs(c: &mut Criterion) {
     let path = objloc_core::fixtures::fixtures_dir().join("objects/kitti07/frames/000700.csv");
     let set = objloc_core::io::read_frame_csv(&path).expect("fixture frame");
@@ -55,5 +83,5 @@ fn bench_codecs(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, bench_register, bench_codecs);
+criterion_group!(benches, bench_register, bench_codecs, bench_max_size);
 criterion_main!(benches);

@@ -62,6 +62,9 @@ impl Service {
         let noise = &self.params.centroid_noise;
         let map = PreparedSet::with_noise(&ObjectSet::new(region), noise);
         let vehicle = PreparedSet::with_noise(&vehicle_set, noise);
+        // Preparing the sets is the n² part: a caller gone meanwhile gets no
+        // matching (a job overruns its deadline by one registration at most).
+        self.check_deadline(query.deadline)?;
         let gate = FixGate { x: 0.0, y: 0.0, radius_m: gate_m };
         let reg = register_gated(&vehicle, &map, self.region_matcher.as_ref(), &self.params, Some(&gate))
             .map_err(|e| ServiceError::Internal(e.to_string()))?;
