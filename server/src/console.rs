@@ -75,6 +75,7 @@ async fn asset(Path(file): Path<String>) -> Result<Response, ServiceError> {
         (status = 200, description = "the tile's content", body = TileView),
         (status = 400, description = "malformed key", body = crate::error::ErrorBody),
         (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody),
+        (status = 429, description = "too many failed authentications from this address (when reads need a token)", body = crate::error::ErrorBody),
         (status = 404, description = "no such tile", body = crate::error::ErrorBody),
     ))]
 async fn tile_view(
@@ -96,7 +97,8 @@ pub struct TrajectoryJson {
 /// The mapped trajectory: where the map's keyframes (or fused frames) were.
 #[utoipa::path(get, path = "/v1/trajectory", tag = "console", responses(
     (status = 200, description = "the positions", body = TrajectoryJson),
-    (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody)))]
+    (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody),
+        (status = 429, description = "too many failed authentications from this address (when reads need a token)", body = crate::error::ErrorBody)))]
 async fn trajectory(
     State(s): State<HttpState>,
     ConnectInfo(peer): ConnectInfo<SocketAddr>,
@@ -119,7 +121,8 @@ pub struct RecentQuery {
 #[utoipa::path(get, path = "/v1/recent", tag = "console", params(RecentQuery), responses(
     (status = 200, description = "entries after `after`", body = RecentPage),
     (status = 400, description = "a malformed parameter", body = crate::error::ErrorBody),
-    (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody)))]
+    (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody),
+        (status = 429, description = "too many failed authentications from this address (when reads need a token)", body = crate::error::ErrorBody)))]
 async fn recent(
     State(s): State<HttpState>,
     ConnectInfo(peer): ConnectInfo<SocketAddr>,

@@ -210,7 +210,7 @@ fn json_request(b: LocalizeBody) -> Result<LocalizeRequest, ServiceError> {
         (status = 409, description = "label set or extraction parameters differ from the map's", body = crate::error::ErrorBody),
         (status = 408, description = "the body did not arrive within http_body_read_timeout_ms", body = crate::error::ErrorBody),
         (status = 413, description = "body too large", body = crate::error::ErrorBody),
-        (status = 429, description = "over the client's rate limit", body = crate::error::ErrorBody),
+        (status = 429, description = "over the client's rate limit, or too many failed authentications from this address", body = crate::error::ErrorBody),
         (status = 503, description = "too many localisations in flight", body = crate::error::ErrorBody),
         (status = 504, description = "past the deadline", body = crate::error::ErrorBody),
     ))]
@@ -289,6 +289,7 @@ async fn upload(
 #[utoipa::path(get, path = "/v1/tiles", tag = "map", responses(
     (status = 200, description = "every tile", body = TileListJson),
     (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody),
+        (status = 429, description = "too many failed authentications from this address (when reads need a token)", body = crate::error::ErrorBody),
 ))]
 async fn list_tiles(
     State(s): State<HttpState>,
@@ -316,6 +317,7 @@ pub(crate) struct TileKeyPath {
         (status = 200, description = "the tile", body = TileDetailJson),
         (status = 400, description = "malformed key", body = crate::error::ErrorBody),
         (status = 401, description = "reads need a token and it is missing or wrong", body = crate::error::ErrorBody),
+        (status = 429, description = "too many failed authentications from this address (when reads need a token)", body = crate::error::ErrorBody),
         (status = 404, description = "no such tile", body = crate::error::ErrorBody),
     ))]
 async fn get_tile(
