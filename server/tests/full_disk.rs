@@ -132,19 +132,12 @@ fn a_full_disk_refuses_uploads_with_store_full_and_keeps_serving() {
         let message = body["message"].as_str().unwrap();
         assert!(message.contains("nothing was written") && message.contains("min_free_bytes"), "{message}");
 
-        // Nothing of the refused upload is visible, and it stays refused.
+        // Nothing of the refused upload is visible. (Retrying it is not
+        // asserted: a smaller write may still fit above the reserve, and
+        // sled may reclaim space between two requests.)
         let tiles_after: Value = client.get(format!("{url}/v1/tiles")).send().await.unwrap().json().await.unwrap();
         assert_eq!(tiles_after, tiles_before, "the refused upload changed the map");
-        let again = client
-            .post(format!("{url}/v1/keyframes"))
-            .bearer_auth(TOKEN)
-            .json(&json!({"keyframes": [{"id": drive * 100_000, "lat": base[0].lat + 0.01 * drive as f64,
-                "lon": base[0].lon, "height_m": 0.0, "q_wxyz": [1.0, 0.0, 0.0, 0.0],
-                "objects": objects_json(&objloc_core::codec::decode(&base[0].objects).unwrap())}]}))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(again.status().as_u16(), 507);
+        eprintln!("drive {drive} refused after {stored_drives} stored: {}", body["message"]);
 
         // Serving goes on: localisation, readiness, tile reads, deletes.
         let after: Value = localise().send().await.unwrap().json().await.unwrap();

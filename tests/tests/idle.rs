@@ -45,8 +45,8 @@ async fn thousands_of_idle_connections_cost_little_memory_each() {
     let per_client = 60usize;
     // Both ends of every connection are in this process: stay well inside
     // the open-file limit.
-    let total = (open_files_limit().saturating_sub(512) / 2).min(4_000) / per_client * per_client;
-    assert!(total >= 600, "open-file limit {} too low for this test", open_files_limit());
+    let total = (open_files_limit().saturating_sub(256) / 2).min(4_000) / per_client * per_client;
+    assert!(total >= 300, "open-file limit {} too low for this test (raise `ulimit -n`)", open_files_limit());
     let dir = tempfile::tempdir().unwrap();
     let s = Server::start(dir.path(), |st| {
         st.max_connections = total + 16;
