@@ -160,6 +160,8 @@ impl Node {
         let child = Command::new(&self.bin)
             .args(&self.args)
             .env("RUST_LOG", "warn")
+            // A start-up error is then one line, the last of the log.
+            .env("RUST_BACKTRACE", "0")
             .stdout(Stdio::null())
             .stderr(log)
             .spawn()?;

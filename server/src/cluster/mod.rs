@@ -104,12 +104,26 @@ pub async fn open(settings: &Settings, local: Arc<SledStore>) -> anyhow::Result<
         num_replicas: settings.cluster_replicas,
         ..Default::default()
     };
-    let bucket = match js.get_key_value(&settings.cluster_bucket).await {
-        Ok(b) => b,
-        Err(_) => js
-            .create_key_value(config)
-            .await
-            .with_context(|| format!("creating the JetStream bucket {}", settings.cluster_bucket))?,
+    // JetStream can answer a little after NATS accepts connections (it
+    // recovers its streams first), and nodes may start together: retry for
+    // a while — a second node's create finds the first one's bucket.
+    let give_up = std::time::Instant::now() + Duration::from_secs(30);
+    let bucket = loop {
+        let opened = match js.get_key_value(&settings.cluster_bucket).await {
+            Ok(b) => Ok(b),
+            Err(_) => js
+                .create_key_value(config.clone())
+                .await
+                .with_context(|| format!("creating the JetStream bucket {}", settings.cluster_bucket)),
+        };
+        match opened {
+            Ok(b) => break b,
+            Err(e) if std::time::Instant::now() < give_up => {
+                tracing::warn!(error = format!("{e:#}"), "cluster: JetStream not ready; retrying");
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+            Err(e) => return Err(e),
+        }
     };
     let applied = local.meta(APPLIED_SEQUENCE_KEY)?.and_then(|v| v.try_into().ok()).map_or(0, u64::from_le_bytes);
     let progress = Arc::new(Progress::default());
@@ -118,7 +132,16 @@ pub async fn open(settings: &Settings, local: Arc<SledStore>) -> anyhow::Result<
     let (tx, _) = tokio::sync::watch::channel(applied);
     let _ = progress.applied_tx.set(tx);
     let store = Arc::new(ClusterStore::new(local, client, js, bucket, Arc::clone(&progress), settings));
-    let last = store.stream_last().await.context("reading the map stream's state")?;
+    let last = loop {
+        match store.stream_last().await {
+            Ok(last) => break last,
+            Err(e) if std::time::Instant::now() < give_up => {
+                tracing::warn!(error = %e, "cluster: the map stream's state did not come; retrying");
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+            Err(e) => return Err(anyhow::Error::new(e).context("reading the map stream's state")),
+        }
+    };
     tracing::info!(applied, stream = last, bucket = %settings.cluster_bucket, "cluster: catching up with the shared map");
     tokio::spawn(follow::follow(Arc::clone(&store)));
     tokio::spawn(follow::watch_stream(Arc::clone(&store)));
