@@ -6,11 +6,8 @@ use std::time::{Duration, Instant};
 
 use objloc_core::geo::TileKey;
 use objloc_demo::Demo;
+use objloc_server::cluster::local::free_port;
 use objloc_server::store::{MapStore, SledStore};
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
 
 /// The HTTP upload body's form of demo keyframe `k`, under `id`.
 fn keyframe_json(id: u64, k: &objloc_core::keyframe::KeyframeUpload) -> serde_json::Value {

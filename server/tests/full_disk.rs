@@ -12,13 +12,10 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use objloc_demo::Demo;
+use objloc_server::cluster::local::free_port;
 use serde_json::{json, Value};
 
 const TOKEN: &str = "full-disk-token";
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
 
 fn objects_json(set: &objloc_core::object::ObjectSet) -> Vec<Value> {
     set.objects
