@@ -43,9 +43,10 @@ fn bench_region(c: &mut Criterion) {
         .collect();
     let matcher = GeometricMatcher::new(GeometricParams::region());
     let reg = RegistrationParams::default();
-    // σ 3 m (a good GNSS fix), 10 m (a city canyon), 30 m (a cell fix):
-    // bigger gates, bigger regions.
-    for gps_sigma_m in [3.0, 10.0, 30.0] {
+    // σ 3 m (a good GNSS fix), 10 m (a city canyon), 30 m (a cell fix),
+    // 60 m (a region of about the whole fixture map, ~500 landmarks: the
+    // issue's bound): bigger gates, bigger regions.
+    for gps_sigma_m in [3.0, 10.0, 30.0, 60.0] {
         let gate_m = GATE_SIGMAS * gps_sigma_m;
         let cases: Vec<(ObjectSet, ObjectSet, FixGate)> = queries
             .iter()

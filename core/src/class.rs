@@ -91,6 +91,10 @@ impl ClassFilter {
 }
 
 impl Class {
+    /// A value for unused slots of fixed-size arrays (id 0, `unlabeled`, which
+    /// no object carries); never compared as a real class.
+    pub(crate) const PLACEHOLDER: Class = Class(0);
+
     /// The class with canonical SemanticKITTI id `id`, if the label set has it.
     pub fn from_id(id: u16) -> Option<Class> {
         LABEL_SET.iter().any(|c| c.id == id).then_some(Class(id))

@@ -28,8 +28,20 @@ impl FixGate {
     /// Whether query object `q` (sensor frame) may be map object `m`;
     /// `slack_m` covers their centroid noise.
     pub fn admits(&self, q: &Point3<f64>, m: &Point3<f64>, slack_m: f64) -> bool {
-        let ring = (m.x - self.x).hypot(m.y - self.y);
-        (ring - q.x.hypot(q.y)).abs() <= self.radius_m + slack_m
+        self.admits_ranges(range_m(q), self.ring_m(m), slack_m)
+    }
+
+    /// Map object `m`'s horizontal distance from the fix, metres (what
+    /// [`FixGate::admits_ranges`] takes, for a caller that asks about
+    /// one map object many times).
+    pub fn ring_m(&self, m: &Point3<f64>) -> f64 {
+        (m.x - self.x).hypot(m.y - self.y)
+    }
+
+    /// [`FixGate::admits`] on a query object's [`range_m`] and a map
+    /// object's [`FixGate::ring_m`].
+    pub fn admits_ranges(&self, query_range_m: f64, map_ring_m: f64, slack_m: f64) -> bool {
+        (map_ring_m - query_range_m).abs() <= self.radius_m + slack_m
     }
 
     /// Whether a pose `t_map_from_query` puts the sensor within the fix's radius.
@@ -37,6 +49,11 @@ impl FixGate {
         let t = pose.translation.vector;
         (t.x - self.x).hypot(t.y - self.y) <= self.radius_m
     }
+}
+
+/// A query object's horizontal range from its sensor, metres.
+pub fn range_m(q: &Point3<f64>) -> f64 {
+    q.x.hypot(q.y)
 }
 
 #[cfg(test)]

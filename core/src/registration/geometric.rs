@@ -6,9 +6,9 @@
 use serde::{Deserialize, Serialize};
 
 use super::clique::{max_clique, BitGraph};
-use super::gate::FixGate;
-use super::matcher::{gate_admits, Correspondence, Hypothesis, MatchError, Matcher, Matches};
-use super::prepared::{signature_similarity, PreparedSet};
+use super::gate::{range_m, FixGate};
+use super::matcher::{Correspondence, Hypothesis, MatchError, Matcher, Matches};
+use super::prepared::{signature_similarity_over, PreparedSet, Windows};
 
 /// Parameters of [`GeometricMatcher`].
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -77,24 +77,38 @@ impl GeometricMatcher {
     /// keeps the right partners in the running.
     pub fn candidates_gated(&self, q: &PreparedSet, m: &PreparedSet, gate: Option<&FixGate>) -> Vec<Correspondence> {
         let p = &self.params;
+        // Ranges and rings once per set, not once per pair (a region of
+        // hundreds of landmarks meets every query object of its class).
+        let rings: Vec<f64> = gate.map_or_else(Vec::new, |g| m.points.iter().map(|p| g.ring_m(p)).collect());
+        let keep = p.candidates_per_object;
         let mut all = Vec::new();
+        let mut mine: Vec<Correspondence> = Vec::with_capacity(keep + 1);
         for i in 0..q.len() {
-            let mut mine: Vec<Correspondence> = (0..m.len())
-                .filter(|&j| m.classes[j] == q.classes[i])
-                .filter(|&j| {
-                    gate.is_none_or(|g| {
-                        gate_admits(g, q, m, &Correspondence { query: i as u32, map: j as u32, score: 0.0 })
-                    })
-                })
-                .map(|j| Correspondence {
-                    query: i as u32,
-                    map: j as u32,
-                    score: signature_similarity(&q.signatures[i], &m.signatures[j], p.signature_tol_m) as f32,
-                })
-                .collect();
-            mine.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.map.cmp(&b.map)));
-            mine.truncate(p.candidates_per_object);
-            all.extend(mine);
+            if keep == 0 {
+                break;
+            }
+            let range = gate.map_or(0.0, |_| range_m(&q.points[i]));
+            // The `keep` best by (score desc, map index asc), kept sorted as
+            // the class's objects come in index order: once `keep` are held,
+            // a newcomer must beat the worst strictly (a tie loses on index),
+            // so its comparison stops as soon as it cannot.
+            mine.clear();
+            let windows = Windows::new(&q.signatures[i], p.signature_tol_m);
+            for &j in m.of_class(q.classes[i]) {
+                let j = j as usize;
+                if gate.is_some_and(|g| !g.admits_ranges(range, rings[j], q.sigma_m[i] + m.sigma_m[j])) {
+                    continue;
+                }
+                let floor = (mine.len() == keep).then(|| mine[keep - 1].score as u32);
+                let Some(score) = signature_similarity_over(&windows, &m.signatures[j], floor) else {
+                    continue;
+                };
+                let score = score as f32;
+                let at = mine.partition_point(|c| c.score >= score);
+                mine.insert(at, Correspondence { query: i as u32, map: j as u32, score });
+                mine.truncate(keep);
+            }
+            all.extend_from_slice(&mine);
         }
         if all.len() > p.max_candidates {
             all.sort_by(|a, b| b.score.total_cmp(&a.score).then((a.query, a.map).cmp(&(b.query, b.map))));

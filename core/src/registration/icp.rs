@@ -1,6 +1,6 @@
 //! Class-aware ICP on object centroids (Besl & McKay 1992, point-to-point):
 //! each query object pairs with the nearest map object *of its class*
-//! (a scan of that class), residuals above the stage's gate are dropped
+//! (within the stage's gate, from the set's grid), residuals above the stage's gate are dropped
 //! (trimming), the rest are weighted by class reliability and a Cauchy kernel,
 //! and the gate shrinks stage by stage (coarse to fine). A planar mode solves
 //! 4 DoF (yaw, x, y, z) for ground vehicles whose roll/pitch the centroids
@@ -98,11 +98,9 @@ fn associate(query: &PreparedSet, map: &PreparedSet, pose: &Pose, gate_m: f64, p
     let mut pairs = Vec::with_capacity(query.len());
     for ((p, c), sigma) in query.points.iter().zip(&query.classes).zip(&query.sigma_m) {
         let moved = pose * p;
-        if let Some((j, d)) = map.nearest_of_class(*c, &moved) {
-            if d <= gate_m {
-                let robust = 1.0 / (1.0 + (d / (params.cauchy_scale_of_gate * gate_m)).powi(2));
-                pairs.push((*p, map.points[j], weight_of_sigma(*sigma, params) * robust));
-            }
+        if let Some((j, d)) = map.nearest_of_class_within(*c, &moved, gate_m) {
+            let robust = 1.0 / (1.0 + (d / (params.cauchy_scale_of_gate * gate_m)).powi(2));
+            pairs.push((*p, map.points[j], weight_of_sigma(*sigma, params) * robust));
         }
     }
     pairs
@@ -206,7 +204,7 @@ pub fn inliers_of<'a>(
 ) -> impl Iterator<Item = Inlier> + 'a {
     query.points.iter().zip(&query.classes).zip(&query.sigma_m).filter_map(move |((p, c), sigma)| {
         let moved = pose * p;
-        map.nearest_of_class(*c, &moved).filter(|(_, d)| *d <= base_m + sigma).map(|(j, _)| (*c, moved, map.points[j]))
+        map.nearest_of_class_within(*c, &moved, base_m + sigma).map(|(j, _)| (*c, moved, map.points[j]))
     })
 }
 

@@ -11,6 +11,7 @@
 mod clique;
 mod gate;
 mod geometric;
+mod grid;
 mod icp;
 mod kabsch;
 mod matcher;

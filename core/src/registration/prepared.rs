@@ -1,12 +1,17 @@
-//! An object set prepared for registration: f64 points, per-class index
-//! lists for ICP's nearest-neighbour queries, pairwise distances, and a rotation-invariant
-//! neighbourhood signature per object for candidate pruning. A map keyframe is
-//! prepared once and reused by every query against it.
+//! An object set prepared for registration: f64 points, a grid over them
+//! for the local questions (signature neighbours, ICP's nearest partner), and
+//! a rotation-invariant neighbourhood signature per object for candidate
+//! pruning. A map keyframe is prepared once and reused by every query
+//! against it; a landmark region is prepared per query, so preparation is
+//! kept near linear in the set's size: the pairwise-distance table the
+//! consistency graph reads is built for small sets only (a keyframe's few
+//! dozen objects), a region's distances are computed when asked.
 
 use nalgebra::Point3;
 
 use std::time::Instant;
 
+use super::grid::Grid;
 use super::noise::CentroidNoise;
 use crate::class::Class;
 use crate::object::ObjectSet;
@@ -17,8 +22,49 @@ pub const SIGNATURE_NEIGHBOURS: usize = 12;
 pub const SIGNATURE_RADIUS_M: f64 = 25.0;
 
 /// One object's signature: its nearest neighbours as (distance m, class),
-/// sorted by distance — unchanged by any rotation or translation.
-pub type Signature = Vec<(f64, Class)>;
+/// sorted by distance — unchanged by any rotation or translation. Held
+/// inline (no allocation per object): matching a region compares one
+/// query object's signature with hundreds of map objects' in a row.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Signature {
+    len: u8,
+    /// Distances, metres (f32, as the distances they are taken from).
+    dist_m: [f32; SIGNATURE_NEIGHBOURS],
+    class: [Class; SIGNATURE_NEIGHBOURS],
+}
+
+impl Signature {
+    /// From (distance m, class) pairs sorted by distance; past
+    /// [`SIGNATURE_NEIGHBOURS`] they are dropped.
+    pub fn from_sorted(neighbours: impl IntoIterator<Item = (f32, Class)>) -> Signature {
+        let mut s = Signature {
+            len: 0,
+            dist_m: [0.0; SIGNATURE_NEIGHBOURS],
+            class: [Class::PLACEHOLDER; SIGNATURE_NEIGHBOURS],
+        };
+        for (d, c) in neighbours.into_iter().take(SIGNATURE_NEIGHBOURS) {
+            s.dist_m[s.len as usize] = d;
+            s.class[s.len as usize] = c;
+            s.len += 1;
+        }
+        s
+    }
+
+    /// How many neighbours it holds.
+    pub fn len(&self) -> usize {
+        self.len as usize
+    }
+
+    /// Whether it holds none (a lone object).
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Its (distance m, class) pairs, nearest first.
+    pub fn iter(&self) -> impl Iterator<Item = (f64, Class)> + '_ {
+        self.dist_m[..self.len()].iter().zip(&self.class[..self.len()]).map(|(d, c)| (f64::from(*d), *c))
+    }
+}
 
 /// An object set ready to be matched.
 pub struct PreparedSet {
@@ -30,13 +76,13 @@ pub struct PreparedSet {
     pub signatures: Vec<Signature>,
     /// Per-object centroid uncertainty, metres (its class's σ in [`CentroidNoise`]).
     pub sigma_m: Vec<f64>,
-    /// Row-major n×n matrix of pairwise distances, metres.
-    pub distances_m: Vec<f32>,
-    /// Object indices per class. Sets are small (≤ a few thousand, a few
-    /// dozen per class), so a scan of the class beats a tree — and kiddo's
-    /// tree panics on construction when more than a bucket of objects share
-    /// one coordinate value, which hostile or quantised input can do.
+    /// Row-major n×n pairwise distances, metres, for sets of at most
+    /// [`DISTANCE_TABLE_MAX`] objects; empty for larger ones.
+    distances_m: Vec<f32>,
+    /// Object indices per class.
     by_class: Vec<(Class, Vec<u32>)>,
+    /// The objects bucketed by x, y ([`Grid`]).
+    grid: Grid,
     /// Time preparing took, milliseconds (reported as `prepare_ms`).
     pub prepare_ms: f64,
 }
@@ -60,43 +106,59 @@ impl PreparedSet {
             }
         }
         let n = points.len();
-        let mut distances_m = vec![0f32; n * n];
-        for i in 0..n {
-            for j in i + 1..n {
-                let d = (points[i] - points[j]).norm() as f32;
-                distances_m[i * n + j] = d;
-                distances_m[j * n + i] = d;
+        let mut distances_m = Vec::new();
+        if n <= DISTANCE_TABLE_MAX {
+            distances_m = vec![0f32; n * n];
+            for i in 0..n {
+                for j in i + 1..n {
+                    let d = pair_distance_m(&points, i, j);
+                    distances_m[i * n + j] = d;
+                    distances_m[j * n + i] = d;
+                }
             }
         }
-        let signatures = (0..n)
+        let grid = Grid::new(&points, GRID_CELL_M);
+        let mut near: Vec<(f64, u32)> = Vec::new();
+        let signatures = (0..points.len())
             .map(|i| {
-                let mut s: Signature = (0..n)
-                    .filter(|&j| j != i)
-                    .map(|j| (f64::from(distances_m[i * n + j]), classes[j]))
-                    .filter(|(d, _)| *d <= SIGNATURE_RADIUS_M)
-                    .collect();
-                s.sort_by(|a, b| a.0.total_cmp(&b.0));
-                s.truncate(SIGNATURE_NEIGHBOURS);
-                s
+                near.clear();
+                grid.for_each_near(&points[i], SIGNATURE_RADIUS_M, |j| {
+                    // The square root only for those near the radius or
+                    // inside (the margin keeps the f32 test's verdict).
+                    if j == i || (points[i] - points[j]).norm_squared() > SIGNATURE_RADIUS_M.powi(2) * (1.0 + 1e-5) {
+                        return;
+                    }
+                    let d = f64::from(pair_distance_m(&points, i, j));
+                    if d <= SIGNATURE_RADIUS_M {
+                        near.push((d, j as u32));
+                    }
+                });
+                // Nearest first, ties by index: the order of a stable sort of
+                // all objects by distance.
+                let keep = SIGNATURE_NEIGHBOURS.min(near.len());
+                if keep < near.len() {
+                    near.select_nth_unstable_by(keep, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                }
+                near[..keep].sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                Signature::from_sorted(near[..keep].iter().map(|&(d, j)| (d as f32, classes[j as usize])))
             })
             .collect();
         let sigma_m = classes.iter().map(|c| noise.sigma_m(*c)).collect();
         let prepare_ms = start.elapsed().as_secs_f64() * 1e3;
-        PreparedSet { points, classes, signatures, sigma_m, distances_m, by_class, prepare_ms }
+        PreparedSet { points, classes, signatures, sigma_m, distances_m, by_class, grid, prepare_ms }
     }
 
-    /// Bytes it holds on the heap (what a cache of prepared sets is bounded
-    /// by: the pairwise table makes it grow with the square of its size).
+    /// Bytes it holds on the heap (what a cache of prepared sets is bounded by).
     pub fn heap_bytes(&self) -> usize {
         use std::mem::size_of;
-        let signatures: usize =
-            self.signatures.iter().map(|s| size_of::<Signature>() + s.capacity() * size_of::<(f64, Class)>()).sum();
+        let signatures = self.signatures.capacity() * size_of::<Signature>();
         let by_class: usize =
             self.by_class.iter().map(|(_, v)| size_of::<(Class, Vec<u32>)>() + v.capacity() * size_of::<u32>()).sum();
         self.points.capacity() * size_of::<Point3<f64>>()
             + self.classes.capacity() * size_of::<Class>()
             + self.sigma_m.capacity() * size_of::<f64>()
             + self.distances_m.capacity() * size_of::<f32>()
+            + self.grid.heap_bytes()
             + signatures
             + by_class
     }
@@ -113,17 +175,25 @@ impl PreparedSet {
 
     /// Distance between objects `i` and `j`, metres.
     pub fn distance_m(&self, i: usize, j: usize) -> f32 {
-        self.distances_m[i * self.points.len() + j]
+        match self.distances_m.is_empty() {
+            false => self.distances_m[i * self.points.len() + j],
+            true => pair_distance_m(&self.points, i, j),
+        }
     }
 
-    /// The nearest object of `class` to `p`: (index, distance m).
-    pub fn nearest_of_class(&self, class: Class, p: &Point3<f64>) -> Option<(usize, f64)> {
-        let (_, members) = self.by_class.iter().find(|(c, _)| *c == class)?;
-        members
-            .iter()
-            .map(|&j| (j as usize, (self.points[j as usize] - p).norm_squared()))
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .map(|(j, d2)| (j, d2.sqrt()))
+    /// The nearest object of `class` to `p` if one lies within `max_m`:
+    /// (index, distance m); of equally near ones the lowest index.
+    pub fn nearest_of_class_within(&self, class: Class, p: &Point3<f64>, max_m: f64) -> Option<(usize, f64)> {
+        let mut best: Option<(usize, f64)> = None;
+        self.grid.for_each_near(p, max_m, |j| {
+            if self.classes[j] == class {
+                let d2 = (self.points[j] - p).norm_squared();
+                if best.is_none_or(|(b, bd2)| d2 < bd2 || (d2 == bd2 && j < b)) {
+                    best = Some((j, d2));
+                }
+            }
+        });
+        best.map(|(j, d2)| (j, d2.sqrt())).filter(|(_, d)| *d <= max_m)
     }
 
     /// Each class present, with the indices of its objects.
@@ -137,22 +207,49 @@ impl PreparedSet {
     }
 }
 
+/// Cell of a prepared set's grid, metres: ICP's gates (≤ 2 m) then look in
+/// at most 2 × 2 cells, a signature (25 m) in about 7 × 7.
+const GRID_CELL_M: f64 = 8.0;
+
+/// Largest set given a pairwise-distance table: the consistency graph reads
+/// a distance per candidate pair, and a lookup beats a square root (measured:
+/// 25 % of a keyframe pair's matching); at 256 objects the table is 256 KiB,
+/// beyond that, O(n²) memory and preparation per landmark region is not.
+const DISTANCE_TABLE_MAX: usize = 256;
+
+/// The distance of objects `i` and `j`, metres (in f32, as the consistency
+/// graph compares them).
+fn pair_distance_m(points: &[Point3<f64>], i: usize, j: usize) -> f32 {
+    (points[i] - points[j]).norm() as f32
+}
+
 /// How many of `a`'s signature neighbours find a same-class neighbour in `b`
 /// at a distance within `tol_m`: a rotation-invariant similarity of two objects'
 /// surroundings.
 pub fn signature_similarity(a: &Signature, b: &Signature, tol_m: f64) -> u32 {
+    signature_similarity_over(&Windows::new(a, tol_m), b, None).unwrap_or(0)
+}
+
+/// [`signature_similarity`] if it exceeds `floor` (`None`: any); gives up
+/// as soon as the neighbours left in `a` cannot lift it above.
+pub fn signature_similarity_over(a: &Windows, b: &Signature, floor: Option<u32>) -> Option<u32> {
     // Both are sorted by distance: only a window of `b` can match each entry
     // of `a`, and the window only moves forward.
     let mut used = [false; SIGNATURE_NEIGHBOURS];
+    let (b_dist, b_class) = (&b.dist_m[..b.len()], &b.class[..b.len()]);
     let mut start = 0;
-    let mut score = 0;
-    for (da, ca) in a {
-        while start < b.len() && b[start].0 < da - tol_m {
+    let mut score = 0u32;
+    let n = a.len as usize;
+    for i in 0..n {
+        if floor.is_some_and(|f| score + (n - i) as u32 <= f) {
+            return None;
+        }
+        while start < b_dist.len() && b_dist[start] < a.lo[i] {
             start += 1;
         }
         let mut k = start;
-        while k < b.len() && b[k].0 <= da + tol_m {
-            if !used[k] && b[k].1 == *ca {
+        while k < b_dist.len() && b_dist[k] <= a.hi[i] {
+            if !used[k] && b_class[k] == a.class[i] {
                 used[k] = true;
                 score += 1;
                 break;
@@ -160,5 +257,99 @@ pub fn signature_similarity(a: &Signature, b: &Signature, tol_m: f64) -> u32 {
             k += 1;
         }
     }
-    score
+    floor.is_none_or(|f| score > f).then_some(score)
+}
+
+/// A signature as the one side of many comparisons: each neighbour's
+/// window `[d − tol, d + tol]` as f32 bounds that give the f64 test's
+/// verdict on any f32 distance (so a comparison is f32 only).
+#[derive(Debug, Clone, Copy)]
+pub struct Windows {
+    len: u8,
+    lo: [f32; SIGNATURE_NEIGHBOURS],
+    hi: [f32; SIGNATURE_NEIGHBOURS],
+    class: [Class; SIGNATURE_NEIGHBOURS],
+}
+
+impl Windows {
+    /// The windows of `s` at tolerance `tol_m`.
+    pub fn new(s: &Signature, tol_m: f64) -> Windows {
+        let mut w =
+            Windows { len: s.len, lo: [0.0; SIGNATURE_NEIGHBOURS], hi: [0.0; SIGNATURE_NEIGHBOURS], class: s.class };
+        for (i, (d, _)) in s.iter().enumerate() {
+            w.lo[i] = f32_at_least(d - tol_m);
+            w.hi[i] = f32_at_most(d + tol_m);
+        }
+        w
+    }
+}
+
+/// The least f32 ≥ `v` (`b < v` ⇔ `b < f32_at_least(v)` for any f32 `b`).
+fn f32_at_least(v: f64) -> f32 {
+    let t = v as f32;
+    if f64::from(t) >= v || t == f32::INFINITY {
+        t
+    } else if t == 0.0 {
+        f32::from_bits(1)
+    } else if t > 0.0 {
+        f32::from_bits(t.to_bits() + 1)
+    } else {
+        f32::from_bits(t.to_bits() - 1)
+    }
+}
+
+/// The greatest f32 ≤ `v` (`b ≤ v` ⇔ `b ≤ f32_at_most(v)` for any f32 `b`).
+fn f32_at_most(v: f64) -> f32 {
+    -f32_at_least(-v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn f32_bounds_give_the_f64_comparison_s_verdict() {
+        let mut state = 7u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..10_000 {
+            let v = next() * 30.0 - 1.0;
+            let lo = f32_at_least(v);
+            let hi = f32_at_most(v);
+            // The f32 neighbours of v and v's own rounding.
+            let t = v as f32;
+            for b in
+                [t, f32::from_bits(t.to_bits().wrapping_add(1)), f32::from_bits(t.to_bits().wrapping_sub(1)), lo, hi]
+            {
+                assert_eq!(f64::from(b) < v, b < lo, "{b} < {v}");
+                assert_eq!(f64::from(b) <= v, b <= hi, "{b} <= {v}");
+            }
+        }
+        assert_eq!(f32_at_least(0.0), 0.0);
+        assert!(f32_at_least(1e-300) > 0.0);
+    }
+
+    #[test]
+    fn a_signature_is_the_nearest_neighbours_in_order_and_similarity_counts_shared_ones() {
+        let pole = Class::from_name("pole").unwrap();
+        let car = Class::from_name("car").unwrap();
+        let objects = [[0.0, 0.0], [3.0, 0.0], [0.0, 5.0], [10.0, 0.0], [40.0, 0.0]]
+            .iter()
+            .enumerate()
+            .map(|(i, p)| crate::Object { position_m: [p[0], p[1], 0.0], class: if i == 3 { car } else { pole } })
+            .collect();
+        let set = PreparedSet::new(&ObjectSet::new(objects));
+        let s: Vec<(f64, Class)> = set.signatures[0].iter().collect();
+        // The object 40 m away is beyond the signature radius.
+        assert_eq!(s, vec![(3.0, pole), (5.0, pole), (10.0, car)]);
+        assert_eq!(signature_similarity(&set.signatures[0], &set.signatures[0], 0.1), 3);
+        // Object 1 sees poles at 3 m and √34 m, the car at 7 m: only the 3 m pole is shared.
+        assert_eq!(signature_similarity(&set.signatures[0], &set.signatures[1], 0.1), 1);
+        assert_eq!(
+            signature_similarity_over(&Windows::new(&set.signatures[0], 0.1), &set.signatures[1], Some(1)),
+            None
+        );
+    }
 }

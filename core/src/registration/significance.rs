@@ -85,6 +85,9 @@ impl SignificanceParams {
     }
 }
 
+/// Most raster rows [`support_area_m2`] sets, over all discs.
+const MAX_RASTER_ROWS: f64 = 4096.0;
+
 /// Area of the union of discs of `radius_m` around the map's objects (x, y),
 /// m², on a raster of `cell_m` (cell centres inside a disc count).
 pub fn support_area_m2(map: &PreparedSet, radius_m: f64, cell_m: f64) -> f64 {
@@ -96,33 +99,70 @@ pub fn support_area_m2(map: &PreparedSet, radius_m: f64, cell_m: f64) -> f64 {
         lo = [lo[0].min(p.x), lo[1].min(p.y)];
         hi = [hi[0].max(p.x), hi[1].max(p.y)];
     }
-    // Bounded work: a hostile map spread over kilometres gets coarser cells.
+    // Bounded work: a hostile map spread over kilometres gets coarser cells,
+    // and so does a region of hundreds of objects (at most ~4096 raster rows
+    // over all discs; a keyframe's hundred objects keep `cell_m`, a 500-
+    // landmark region gets ~1 m cells, measured to move the area < 2 %).
     let span = (hi[0] - lo[0]).max(hi[1] - lo[1]) + 2.0 * radius_m;
-    let cell = cell_m.max(span / 512.0);
+    let cell = cell_m.max(span / 512.0).max(2.0 * radius_m * map.len() as f64 / MAX_RASTER_ROWS);
     let (nx, ny) = (
         ((hi[0] - lo[0] + 2.0 * radius_m) / cell).ceil() as usize + 1,
         ((hi[1] - lo[1] + 2.0 * radius_m) / cell).ceil() as usize + 1,
     );
-    let mut covered = vec![false; nx * ny];
+    // One bit per cell; each disc sets, row by row, the run of cells whose
+    // centres it holds. A run's ends start from the chord's closed form and
+    // are settled with the inside test itself, so the area is a cell-by-cell
+    // scan's to the last cell.
+    let mut covered = vec![0u64; (nx * ny).div_ceil(64)];
     let r_cells = (radius_m / cell).ceil() as i64;
     let r2 = radius_m * radius_m;
+    let centre = |i: i64, lo: f64| lo - radius_m + (i as f64 + 0.5) * cell;
+    let inv_cell = 1.0 / cell;
     for p in &map.points {
-        let (cx, cy) = (((p.x - lo[0] + radius_m) / cell) as i64, ((p.y - lo[1] + radius_m) / cell) as i64);
-        for dy in -r_cells..=r_cells {
-            for dx in -r_cells..=r_cells {
-                let (ix, iy) = (cx + dx, cy + dy);
-                if ix < 0 || iy < 0 || ix >= nx as i64 || iy >= ny as i64 {
-                    continue;
-                }
-                let x = lo[0] - radius_m + (ix as f64 + 0.5) * cell;
-                let y = lo[1] - radius_m + (iy as f64 + 0.5) * cell;
-                if (x - p.x).powi(2) + (y - p.y).powi(2) <= r2 {
-                    covered[iy as usize * nx + ix as usize] = true;
-                }
+        let cy = ((p.y - lo[1] + radius_m) / cell) as i64;
+        for iy in (cy - r_cells).max(0)..=(cy + r_cells).min(ny as i64 - 1) {
+            let dy2 = (centre(iy, lo[1]) - p.y).powi(2);
+            if dy2 > r2 {
+                continue;
+            }
+            let inside = |ix: i64| (centre(ix, lo[0]) - p.x).powi(2) + dy2 <= r2;
+            let half = (r2 - dy2).sqrt();
+            // Truncation, not rounding, and below 0 it is clamped anyway:
+            // an estimate within a cell of the end, which the tests settle.
+            let cell_at = |x: f64| ((x - lo[0] + radius_m) * inv_cell) as i64;
+            let (mut a, mut b) =
+                (cell_at(p.x - half).clamp(0, nx as i64 - 1), cell_at(p.x + half).clamp(0, nx as i64 - 1));
+            while a > 0 && inside(a - 1) {
+                a -= 1;
+            }
+            while a <= b && !inside(a) {
+                a += 1;
+            }
+            while b + 1 < nx as i64 && inside(b + 1) {
+                b += 1;
+            }
+            while b >= a && !inside(b) {
+                b -= 1;
+            }
+            if a <= b {
+                let row = iy as usize * nx;
+                set_bits(&mut covered, row + a as usize, row + b as usize + 1);
             }
         }
     }
-    covered.iter().filter(|c| **c).count() as f64 * cell * cell
+    covered.iter().map(|w| w.count_ones() as usize).sum::<usize>() as f64 * cell * cell
+}
+
+/// Sets bits `start..end` of a bitset, a word at a time.
+fn set_bits(words: &mut [u64], start: usize, end: usize) {
+    let mut i = start;
+    while i < end {
+        let (word, bit) = (i / 64, i % 64);
+        let n = (end - i).min(64 - bit);
+        let mask = if n == 64 { u64::MAX } else { ((1u64 << n) - 1) << bit };
+        words[word] |= mask;
+        i += n;
+    }
 }
 
 /// log₁₀ P(X ≥ k) for X a sum of independent Bernoulli(pᵢ) (exact, by
@@ -208,5 +248,69 @@ mod tests {
         assert_eq!(log10_tail(&p, 0), 0.0);
         assert_eq!(log10_tail(&p, 11), f64::NEG_INFINITY);
         assert!((log10_tail(&p, 10) - 10.0 * 0.1f64.log10()).abs() < 1e-9);
+    }
+
+    /// The cell-by-cell scan the run-based raster must agree with.
+    fn area_by_scan(points: &[[f64; 2]], radius_m: f64, cell: f64, lo: [f64; 2], n: [usize; 2]) -> f64 {
+        let mut count = 0usize;
+        for iy in 0..n[1] {
+            for ix in 0..n[0] {
+                let x = lo[0] - radius_m + (ix as f64 + 0.5) * cell;
+                let y = lo[1] - radius_m + (iy as f64 + 0.5) * cell;
+                if points.iter().any(|p| (x - p[0]).powi(2) + (y - p[1]).powi(2) <= radius_m * radius_m) {
+                    count += 1;
+                }
+            }
+        }
+        count as f64 * cell * cell
+    }
+
+    #[test]
+    fn the_support_area_is_the_cell_scan_s_and_near_the_discs_area() {
+        use crate::class::Class;
+        use crate::object::{Object, ObjectSet};
+        use crate::registration::PreparedSet;
+        // A small pseudo-random cloud with overlapping discs, and a lone disc.
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let points: Vec<[f64; 2]> = (0..40).map(|_| [next() * 60.0 - 7.3, next() * 25.0 + 3.1]).collect();
+        let set = |pts: &[[f64; 2]]| {
+            let objects = pts
+                .iter()
+                .map(|p| Object {
+                    position_m: [p[0] as f32, p[1] as f32, 0.0],
+                    class: Class::from_name("pole").unwrap(),
+                })
+                .collect();
+            PreparedSet::new(&ObjectSet::new(objects))
+        };
+        let prepared = set(&points);
+        let pts: Vec<[f64; 2]> = prepared.points.iter().map(|p| [p.x, p.y]).collect();
+        let (radius, cell) = (4.0, 0.5);
+        let lo = [pts.iter().map(|p| p[0]).fold(f64::MAX, f64::min), pts.iter().map(|p| p[1]).fold(f64::MAX, f64::min)];
+        let hi = [pts.iter().map(|p| p[0]).fold(f64::MIN, f64::max), pts.iter().map(|p| p[1]).fold(f64::MIN, f64::max)];
+        let n = [
+            ((hi[0] - lo[0] + 2.0 * radius) / cell).ceil() as usize + 1,
+            ((hi[1] - lo[1] + 2.0 * radius) / cell).ceil() as usize + 1,
+        ];
+        assert_eq!(support_area_m2(&prepared, radius, cell), area_by_scan(&pts, radius, cell, lo, n));
+        // A region of hundreds gets a coarser raster, its area within 2 %.
+        let many: Vec<[f64; 2]> = (0..600).map(|_| [next() * 400.0, next() * 300.0]).collect();
+        let prepared = set(&many);
+        let pts: Vec<[f64; 2]> = prepared.points.iter().map(|p| [p.x, p.y]).collect();
+        let lo = [pts.iter().map(|p| p[0]).fold(f64::MAX, f64::min), pts.iter().map(|p| p[1]).fold(f64::MAX, f64::min)];
+        let hi = [pts.iter().map(|p| p[0]).fold(f64::MIN, f64::max), pts.iter().map(|p| p[1]).fold(f64::MIN, f64::max)];
+        let n = [
+            ((hi[0] - lo[0] + 2.0 * radius) / cell).ceil() as usize + 1,
+            ((hi[1] - lo[1] + 2.0 * radius) / cell).ceil() as usize + 1,
+        ];
+        let (coarse, fine) = (support_area_m2(&prepared, radius, cell), area_by_scan(&pts, radius, cell, lo, n));
+        assert!((coarse - fine).abs() < 0.02 * fine, "{coarse} vs {fine}");
+        let lone = support_area_m2(&set(&[[3.3, -1.7]]), radius, cell);
+        let disc = std::f64::consts::PI * radius * radius;
+        assert!((lone - disc).abs() < 0.05 * disc, "{lone} vs {disc}");
     }
 }

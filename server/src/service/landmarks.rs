@@ -62,7 +62,7 @@ impl Service {
         let noise = &self.params.centroid_noise;
         let map = PreparedSet::with_noise(&ObjectSet::new(region), noise);
         let vehicle = PreparedSet::with_noise(&vehicle_set, noise);
-        // Preparing the sets is the n² part: a caller gone meanwhile gets no
+        // Preparing the sets is a third of the work: a caller gone meanwhile gets no
         // matching (a job overruns its deadline by one registration at most).
         self.check_deadline(query.deadline)?;
         let gate = FixGate { x: 0.0, y: 0.0, radius_m: gate_m };

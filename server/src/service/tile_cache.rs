@@ -1,7 +1,8 @@
 //! Decoded tiles in memory (moka, a maintained concurrent cache with TinyLFU
 //! admission and LRU eviction), bounded by the bytes they hold: a prepared
-//! keyframe's pairwise table grows with the square of its objects, so a
-//! count of keyframes or tiles bounds nothing. Tiles that hold nothing (most
+//! keyframe's pairwise table grows with the square of its objects (up to
+//! 256 of them; a larger set holds its signatures instead), so a count of
+//! keyframes or tiles bounds nothing. Tiles that hold nothing (most
 //! of the Earth) are remembered apart, bounded by count: a client asking at
 //! thousands of empty places costs a few bytes each and cannot evict the
 //! mapped tiles. Concurrent misses of one tile load it once (the others wait
@@ -237,17 +238,29 @@ mod tests {
         assert_eq!(empty.get_or_load(tile(7), || Ok(keyframes(1))).unwrap().len(), 1);
     }
 
-    /// The pairwise table makes a large keyframe weigh what it holds: a
-    /// 2 000-object set is 16 MB of distances alone.
+    /// A prepared keyframe weighs what its preparation holds: a small set
+    /// its pairwise table (256 objects: 256 KiB of distances alone), a large
+    /// one its points and inline signatures.
     #[test]
-    fn a_large_keyframe_weighs_its_pairwise_table() {
+    fn a_keyframe_weighs_what_its_preparation_holds() {
         let class = Class::from_raw_label(80).unwrap();
-        let set = ObjectSet::new((0..2_000).map(|i| Object { position_m: [i as f32, 0.0, 0.0], class }).collect());
-        let stored =
-            StoredKeyframe { id: 1, lat: 49.0, lon: 8.4, t_tile_from_keyframe: Pose::identity(), objects: Vec::new() };
-        let big = CachedKeyframe { stored, prepared: PreparedSet::new(&set) };
-        assert!(big.heap_bytes() > 16_000_000, "{}", big.heap_bytes());
-        let cache = TileCache::new(8 << 20, 10);
+        let cached = |n: usize| {
+            let set = ObjectSet::new((0..n).map(|i| Object { position_m: [i as f32, 0.0, 0.0], class }).collect());
+            let stored = StoredKeyframe {
+                id: 1,
+                lat: 49.0,
+                lon: 8.4,
+                t_tile_from_keyframe: Pose::identity(),
+                objects: Vec::new(),
+            };
+            CachedKeyframe { stored, prepared: PreparedSet::new(&set) }
+        };
+        let small = cached(256);
+        assert!(small.heap_bytes() > 256 * 256 * 4, "{}", small.heap_bytes());
+        let big = cached(20_000);
+        let per_object = size_of::<nalgebra::Point3<f64>>() + size_of::<objloc_core::registration::Signature>();
+        assert!(big.heap_bytes() > 20_000 * per_object, "{}", big.heap_bytes());
+        let cache = TileCache::new(1 << 20, 10);
         cache.get_or_load(tile(1), || Ok(vec![big])).unwrap();
         assert_eq!(cache.usage().0, 0, "heavier than the whole cache: not kept");
     }
