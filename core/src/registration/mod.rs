@@ -450,41 +450,59 @@ pub fn register_gated(
         if (hyp.core.len() as f64) < params.rival_core_skip_ratio * params.ambiguity_ratio * best_so_far as f64 {
             continue;
         }
-        let initial = match params.estimator {
+        // Roll and pitch from a handful of centroids overfit their noise
+        // (measured on kitti00 near/far: answers with yaw within 0.6° but 5–8°
+        // of tilt from 4-object cores), yet a real relative tilt of a few
+        // degrees loses inliers when ignored: below the count ICP's 6-DoF
+        // polish needs, both the level and the tilted start are refined and
+        // the tilted one is kept only if it explains more objects.
+        let mut starts: Vec<Pose> = Vec::with_capacity(2);
+        match params.estimator {
             Estimator::Svd => {
                 let pairs: Vec<_> = hyp
                     .core
                     .iter()
                     .map(|c| (query.points[c.query as usize], map.points[c.map as usize], f64::from(c.score)))
                     .collect();
-                if params.gravity_aligned {
-                    kabsch_level(&pairs, params.max_tilt_deg)
+                if !params.gravity_aligned {
+                    starts.extend(kabsch_weighted(&pairs));
+                } else if pairs.len() < params.icp.full_dof_min_correspondences {
+                    starts.extend(kabsch_planar_weighted(&pairs));
+                    starts.extend(kabsch_weighted(&pairs).filter(|p| tilt_deg(p) <= params.max_tilt_deg));
                 } else {
-                    kabsch_weighted(&pairs)
+                    starts.extend(kabsch_level(&pairs, params.max_tilt_deg));
                 }
             }
             Estimator::Ransac => {
                 let pool = if hyp.pool.len() >= 3 { &hyp.pool } else { &hyp.core };
-                estimate_pose_ransac(
-                    query,
-                    map,
-                    pool,
-                    &params.ransac,
-                    params.gravity_aligned.then_some(params.max_tilt_deg),
-                    params.seed.wrapping_add(h as u64),
-                )
-                .map(|r| r.pose)
+                starts.extend(
+                    estimate_pose_ransac(
+                        query,
+                        map,
+                        pool,
+                        &params.ransac,
+                        params.gravity_aligned.then_some(params.max_tilt_deg),
+                        params.seed.wrapping_add(h as u64),
+                    )
+                    .map(|r| r.pose),
+                );
             }
-        };
-        let Some(initial) = initial else { continue };
-        let icp = refine_icp(query, map, &initial, &params.icp);
-        if params.gravity_aligned && tilt_deg(&icp.pose) > params.max_tilt_deg {
-            continue;
         }
-        if gate.is_some_and(|g| !g.holds(&icp.pose)) {
-            continue;
+        let mut best: Option<(usize, IcpResult)> = None;
+        for initial in &starts {
+            let icp = refine_icp(query, map, initial, &params.icp);
+            if params.gravity_aligned && tilt_deg(&icp.pose) > params.max_tilt_deg {
+                continue;
+            }
+            if gate.is_some_and(|g| !g.holds(&icp.pose)) {
+                continue;
+            }
+            let inliers = count_inliers(query, map, &icp.pose, params.inlier_base_m);
+            if best.as_ref().is_none_or(|(b, _)| inliers > *b) {
+                best = Some((inliers, icp));
+            }
         }
-        let inliers = count_inliers(query, map, &icp.pose, params.inlier_base_m);
+        let Some((inliers, icp)) = best else { continue };
         refined.push((inliers, icp, hyp.core.len()));
     }
     refined.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.rmse_m.total_cmp(&b.1.rmse_m)));
