@@ -346,6 +346,23 @@ impl RegistrationParams {
 }
 
 /// Localised, or why not, under `params.decision`.
+/// Whether the tilted fit (6 degrees of freedom, residual sum of squares
+/// `ssr_tilted`) beats the level one (4, `ssr_level`) over `observations`
+/// residual coordinates: an F-test at 5 % on the two extra parameters
+/// (F(2, d) has the closed-form tail (1 + 2f/d)^(−d/2), so the critical
+/// value needs no table). Four centroids always fit better with roll and
+/// pitch free; this asks whether better by more than their noise explains.
+fn tilt_pays(ssr_level: f64, ssr_tilted: f64, observations: usize) -> bool {
+    const ALPHA: f64 = 0.05;
+    let Some(d) = observations.checked_sub(6).filter(|d| *d > 0) else { return false };
+    let d = d as f64;
+    if ssr_tilted <= 0.0 {
+        return ssr_level > 0.0;
+    }
+    let f = ((ssr_level - ssr_tilted) / 2.0) / (ssr_tilted / d);
+    f > d / 2.0 * (ALPHA.powf(-2.0 / d) - 1.0)
+}
+
 fn decide(
     reg: &Registration,
     smaller_set: usize,
@@ -454,9 +471,11 @@ pub fn register_gated(
         // (measured on kitti00 near/far: answers with yaw within 0.6° but 5–8°
         // of tilt from 4-object cores), yet a real relative tilt of a few
         // degrees loses inliers when ignored: below the count ICP's 6-DoF
-        // polish needs, both the level and the tilted start are refined and
-        // the tilted one is kept only if it explains more objects.
-        let mut starts: Vec<Pose> = Vec::with_capacity(2);
+        // polish needs, both the level and the tilted start are refined; the
+        // one that explains more objects wins, and on a tie the tilted one
+        // only if its smaller residual is significant for two more degrees
+        // of freedom ([`tilt_pays`]).
+        let mut starts: Vec<(Pose, usize)> = Vec::with_capacity(2);
         match params.estimator {
             Estimator::Svd => {
                 let pairs: Vec<_> = hyp
@@ -465,12 +484,13 @@ pub fn register_gated(
                     .map(|c| (query.points[c.query as usize], map.points[c.map as usize], f64::from(c.score)))
                     .collect();
                 if !params.gravity_aligned {
-                    starts.extend(kabsch_weighted(&pairs));
+                    starts.extend(kabsch_weighted(&pairs).map(|p| (p, 6)));
                 } else if pairs.len() < params.icp.full_dof_min_correspondences {
-                    starts.extend(kabsch_planar_weighted(&pairs));
-                    starts.extend(kabsch_weighted(&pairs).filter(|p| tilt_deg(p) <= params.max_tilt_deg));
+                    starts.extend(kabsch_planar_weighted(&pairs).map(|p| (p, 4)));
+                    starts
+                        .extend(kabsch_weighted(&pairs).filter(|p| tilt_deg(p) <= params.max_tilt_deg).map(|p| (p, 6)));
                 } else {
-                    starts.extend(kabsch_level(&pairs, params.max_tilt_deg));
+                    starts.extend(kabsch_level(&pairs, params.max_tilt_deg).map(|p| (p, 6)));
                 }
             }
             Estimator::Ransac => {
@@ -484,12 +504,12 @@ pub fn register_gated(
                         params.gravity_aligned.then_some(params.max_tilt_deg),
                         params.seed.wrapping_add(h as u64),
                     )
-                    .map(|r| r.pose),
+                    .map(|r| (r.pose, 6)),
                 );
             }
         }
-        let mut best: Option<(usize, IcpResult)> = None;
-        for initial in &starts {
+        let mut best: Option<(usize, f64, usize, IcpResult)> = None;
+        for (initial, dof) in &starts {
             let icp = refine_icp(query, map, initial, &params.icp);
             if params.gravity_aligned && tilt_deg(&icp.pose) > params.max_tilt_deg {
                 continue;
@@ -497,12 +517,21 @@ pub fn register_gated(
             if gate.is_some_and(|g| !g.holds(&icp.pose)) {
                 continue;
             }
-            let inliers = count_inliers(query, map, &icp.pose, params.inlier_base_m);
-            if best.as_ref().is_none_or(|(b, _)| inliers > *b) {
-                best = Some((inliers, icp));
+            let (mut inliers, mut ssr) = (0usize, 0.0);
+            for (_, moved, partner) in inliers_of(query, map, &icp.pose, params.inlier_base_m) {
+                inliers += 1;
+                ssr += (moved - partner).norm_squared();
+            }
+            let better = match &best {
+                None => true,
+                Some((b, _, _, _)) if inliers != *b => inliers > *b,
+                Some((_, b_ssr, b_dof, _)) => *dof > *b_dof && tilt_pays(*b_ssr, ssr, 3 * inliers),
+            };
+            if better {
+                best = Some((inliers, ssr, *dof, icp));
             }
         }
-        let Some((inliers, icp)) = best else { continue };
+        let Some((inliers, _, _, icp)) = best else { continue };
         refined.push((inliers, icp, hyp.core.len()));
     }
     refined.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.rmse_m.total_cmp(&b.1.rmse_m)));
@@ -540,4 +569,22 @@ pub fn register_gated(
     }
     out.times.total_ms = ms_since(start);
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tilt_pays;
+
+    #[test]
+    fn the_tilt_pays_only_when_it_explains_more_than_noise() {
+        // 4 inliers: 12 coordinates, 6 left to the tilted fit; F(2, 6) at 5 % ≈ 5.14.
+        assert!(!tilt_pays(1.0, 0.9, 12), "10 % less residual is noise");
+        assert!(tilt_pays(1.0, 0.2, 12), "F = 12");
+        assert!(!tilt_pays(1.0, 0.55, 12), "F ≈ 2.5");
+        // More inliers, more power: 20 inliers, F(2, 54) at 5 % ≈ 3.17.
+        assert!(tilt_pays(1.0, 0.85, 60), "F ≈ 4.8");
+        // Nothing left to test with, or nothing to explain.
+        assert!(!tilt_pays(1.0, 0.1, 6));
+        assert!(!tilt_pays(0.0, 0.0, 12));
+    }
 }
