@@ -2,7 +2,8 @@
 //! the kitti00 fixture fused into landmarks (as the server fuses an upload),
 //! then every 10th on-map second-drive frame registered against the region
 //! around a fix 2.5 m off its truth — region preparation included, as the
-//! server prepares a region per query. Prints the region sizes.
+//! server prepares a region per query. Prints the region sizes and the
+//! median time per query (criterion's figure is the mean over the cycle).
 #![allow(missing_docs)]
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -73,6 +74,27 @@ fn bench_region(c: &mut Criterion) {
             median(&sizes),
             sizes.iter().copied().fold(0.0, f64::max),
             served.len()
+        );
+        // The figure is a median per query: each query's own time
+        // (median of 30 runs), then the median over the queries.
+        let per_query: Vec<f64> = cases
+            .iter()
+            .map(|(q, m, gate)| {
+                let runs: Vec<f64> = (0..30)
+                    .map(|_| {
+                        let t = std::time::Instant::now();
+                        let map = PreparedSet::new(m);
+                        register_gated(&PreparedSet::new(q), &map, &matcher, &reg, Some(gate)).expect("geometric");
+                        t.elapsed().as_secs_f64() * 1e3
+                    })
+                    .collect();
+                median(&runs)
+            })
+            .collect();
+        println!(
+            "GPS σ {gps_sigma_m} m: per query {:.2} ms median, {:.2} ms max (median of 30 runs each)",
+            median(&per_query),
+            per_query.iter().copied().fold(0.0, f64::max)
         );
         c.bench_function(&format!("region/kitti00_landmarks_gps{gps_sigma_m}m"), |b| {
             let mut i = 0;
