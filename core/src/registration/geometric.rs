@@ -82,11 +82,11 @@ impl GeometricMatcher {
         let rings: Vec<f64> = gate.map_or_else(Vec::new, |g| m.points.iter().map(|p| g.ring_m(p)).collect());
         let keep = p.candidates_per_object;
         let mut all = Vec::new();
+        if keep == 0 {
+            return all;
+        }
         let mut mine: Vec<Correspondence> = Vec::with_capacity(keep + 1);
         for i in 0..q.len() {
-            if keep == 0 {
-                break;
-            }
             let range = gate.map_or(0.0, |_| range_m(&q.points[i]));
             // The `keep` best by (score desc, map index asc), kept sorted as
             // the class's objects come in index order: once `keep` are held,

@@ -309,13 +309,10 @@ mod tests {
 
     #[test]
     fn f32_bounds_give_the_f64_comparison_s_verdict() {
-        let mut state = 7u64;
-        let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         for _ in 0..10_000 {
-            let v = next() * 30.0 - 1.0;
+            let v: f64 = rng.random_range(-1.0..29.0);
             let lo = f32_at_least(v);
             let hi = f32_at_most(v);
             // The f32 neighbours of v and v's own rounding.

@@ -250,14 +250,24 @@ mod tests {
         assert!((log10_tail(&p, 10) - 10.0 * 0.1f64.log10()).abs() < 1e-9);
     }
 
-    /// The cell-by-cell scan the run-based raster must agree with.
-    fn area_by_scan(points: &[[f64; 2]], radius_m: f64, cell: f64, lo: [f64; 2], n: [usize; 2]) -> f64 {
+    /// The cell-by-cell scan the run-based raster must agree with, on the
+    /// raster of `cell` over the set's extent.
+    fn area_by_scan(set: &PreparedSet, radius_m: f64, cell: f64) -> f64 {
+        let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+        for p in &set.points {
+            lo = [lo[0].min(p.x), lo[1].min(p.y)];
+            hi = [hi[0].max(p.x), hi[1].max(p.y)];
+        }
+        let n = [
+            ((hi[0] - lo[0] + 2.0 * radius_m) / cell).ceil() as usize + 1,
+            ((hi[1] - lo[1] + 2.0 * radius_m) / cell).ceil() as usize + 1,
+        ];
         let mut count = 0usize;
         for iy in 0..n[1] {
             for ix in 0..n[0] {
                 let x = lo[0] - radius_m + (ix as f64 + 0.5) * cell;
                 let y = lo[1] - radius_m + (iy as f64 + 0.5) * cell;
-                if points.iter().any(|p| (x - p[0]).powi(2) + (y - p[1]).powi(2) <= radius_m * radius_m) {
+                if set.points.iter().any(|p| (x - p.x).powi(2) + (y - p.y).powi(2) <= radius_m * radius_m) {
                     count += 1;
                 }
             }
@@ -267,47 +277,27 @@ mod tests {
 
     #[test]
     fn the_support_area_is_the_cell_scan_s_and_near_the_discs_area() {
+        use rand::{Rng, SeedableRng};
+
         use crate::class::Class;
         use crate::object::{Object, ObjectSet};
-        use crate::registration::PreparedSet;
-        // A small pseudo-random cloud with overlapping discs, and a lone disc.
-        let mut state = 12345u64;
-        let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
-        let points: Vec<[f64; 2]> = (0..40).map(|_| [next() * 60.0 - 7.3, next() * 25.0 + 3.1]).collect();
+        let pole = Class::from_name("pole").unwrap();
         let set = |pts: &[[f64; 2]]| {
-            let objects = pts
-                .iter()
-                .map(|p| Object {
-                    position_m: [p[0] as f32, p[1] as f32, 0.0],
-                    class: Class::from_name("pole").unwrap(),
-                })
-                .collect();
+            let objects =
+                pts.iter().map(|p| Object { position_m: [p[0] as f32, p[1] as f32, 0.0], class: pole }).collect();
             PreparedSet::new(&ObjectSet::new(objects))
         };
-        let prepared = set(&points);
-        let pts: Vec<[f64; 2]> = prepared.points.iter().map(|p| [p.x, p.y]).collect();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         let (radius, cell) = (4.0, 0.5);
-        let lo = [pts.iter().map(|p| p[0]).fold(f64::MAX, f64::min), pts.iter().map(|p| p[1]).fold(f64::MAX, f64::min)];
-        let hi = [pts.iter().map(|p| p[0]).fold(f64::MIN, f64::max), pts.iter().map(|p| p[1]).fold(f64::MIN, f64::max)];
-        let n = [
-            ((hi[0] - lo[0] + 2.0 * radius) / cell).ceil() as usize + 1,
-            ((hi[1] - lo[1] + 2.0 * radius) / cell).ceil() as usize + 1,
-        ];
-        assert_eq!(support_area_m2(&prepared, radius, cell), area_by_scan(&pts, radius, cell, lo, n));
+        // A small cloud with overlapping discs: the scan's area to the cell.
+        let few: Vec<[f64; 2]> = (0..40).map(|_| [rng.random_range(-7.3..52.7), rng.random_range(3.1..28.1)]).collect();
+        let prepared = set(&few);
+        assert_eq!(support_area_m2(&prepared, radius, cell), area_by_scan(&prepared, radius, cell));
         // A region of hundreds gets a coarser raster, its area within 2 %.
-        let many: Vec<[f64; 2]> = (0..600).map(|_| [next() * 400.0, next() * 300.0]).collect();
+        let many: Vec<[f64; 2]> =
+            (0..600).map(|_| [rng.random_range(0.0..400.0), rng.random_range(0.0..300.0)]).collect();
         let prepared = set(&many);
-        let pts: Vec<[f64; 2]> = prepared.points.iter().map(|p| [p.x, p.y]).collect();
-        let lo = [pts.iter().map(|p| p[0]).fold(f64::MAX, f64::min), pts.iter().map(|p| p[1]).fold(f64::MAX, f64::min)];
-        let hi = [pts.iter().map(|p| p[0]).fold(f64::MIN, f64::max), pts.iter().map(|p| p[1]).fold(f64::MIN, f64::max)];
-        let n = [
-            ((hi[0] - lo[0] + 2.0 * radius) / cell).ceil() as usize + 1,
-            ((hi[1] - lo[1] + 2.0 * radius) / cell).ceil() as usize + 1,
-        ];
-        let (coarse, fine) = (support_area_m2(&prepared, radius, cell), area_by_scan(&pts, radius, cell, lo, n));
+        let (coarse, fine) = (support_area_m2(&prepared, radius, cell), area_by_scan(&prepared, radius, cell));
         assert!((coarse - fine).abs() < 0.02 * fine, "{coarse} vs {fine}");
         let lone = support_area_m2(&set(&[[3.3, -1.7]]), radius, cell);
         let disc = std::f64::consts::PI * radius * radius;
