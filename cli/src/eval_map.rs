@@ -125,7 +125,9 @@ struct Outcome {
     place: Place,
     error: Option<PoseError>,
     estimate_xy: Option<(f64, f64)>,
-    /// Why not localised (the server's reason, its leading words).
+    /// How far the simulated fix was from the truth, metres.
+    fix_error_m: f64,
+    /// Why not localised (the server's reason).
     reason: Option<String>,
     ms: f64,
 }
@@ -272,7 +274,8 @@ async fn run_async(args: Args) -> Result<()> {
                 place,
                 error: estimate.map(|e| pose_error(&e, &truth)),
                 estimate_xy: estimate.map(|e| (e.translation.vector.x, e.translation.vector.y)),
-                reason: a.reason.as_deref().map(reason_kind),
+                fix_error_m: (fe - t.x).hypot(fn_ - t.y),
+                reason: a.reason.clone(),
                 ms: a.times.total_ms,
             })
         }
@@ -301,12 +304,12 @@ async fn run_async(args: Args) -> Result<()> {
     let missed: Vec<serde_json::Value> = on
         .iter()
         .filter(|o| o.error.is_none_or(|e| !e.within_planar(0.5, 5.0)))
-        .map(|o| json!({"frame": o.frame, "reason": o.reason, "error": o.error}))
+        .map(|o| json!({"frame": o.frame, "fix_error_m": o.fix_error_m, "reason": o.reason, "error": o.error}))
         .collect();
     let mut reasons: std::collections::BTreeMap<String, usize> = Default::default();
     for o in &on {
         if let Some(r) = &o.reason {
-            *reasons.entry(r.clone()).or_default() += 1;
+            *reasons.entry(reason_kind(r)).or_default() += 1;
         }
     }
     let rte: Vec<f64> = on_errors.iter().map(|e| e.rte_planar_m).collect();

@@ -290,6 +290,9 @@ impl Settings {
             return Err("fix_gate_sigmas and landmark_range_m must be > 0".into());
         }
         self.fusion.validate()?;
+        if !(0.0..=45.0).contains(&self.region_matcher.max_tilt_deg) {
+            return Err("region_matcher.max_tilt_deg must be in [0, 45]".into());
+        }
         if self.http_header_read_timeout_ms == 0 || self.http_body_read_timeout_ms == 0 {
             return Err("http_header_read_timeout_ms and http_body_read_timeout_ms must be ≥ 1".into());
         }
@@ -318,6 +321,10 @@ mod tests {
         assert_eq!(s.map_kind, Some(MapKind::Landmarks));
         let bad: Result<Settings, _> = toml::from_str("[fusion]\nmin_observations = 0\n");
         assert!(bad.unwrap().validate().unwrap_err().contains("min_observations"));
+        let bad: Result<Settings, _> = toml::from_str("[fusion.viewpoint]\ngain = 2.0\n");
+        assert!(bad.unwrap().validate().unwrap_err().contains("gain"));
+        let bad: Result<Settings, _> = toml::from_str("[region_matcher]\nmax_tilt_deg = 90.0\n");
+        assert!(bad.unwrap().validate().unwrap_err().contains("max_tilt_deg"));
     }
 
     #[test]

@@ -15,7 +15,7 @@ use std::collections::HashMap;
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::Landmark;
+use super::{Landmark, ViewpointModel};
 use crate::class::Class;
 use crate::object::{ObjectSet, Pose};
 use crate::registration::CentroidNoise;
@@ -45,13 +45,20 @@ pub struct FusionParams {
     /// (what the mapping drives saw most, a query most likely sees), then the
     /// most viewpoint-stable class: a budget of bytes per area, so a street
     /// lined with parked cars costs no more than one with poles. (Measured on
-    /// kitti00 against stable-class-first: equal at the default, 0.4–2 points
-    /// of recall better at tighter budgets.)
+    /// kitti00 against stable-class-first: equal, 0.4–2 points of recall
+    /// better at tighter budgets. 25 m / 12 sits inside a plateau: every
+    /// budget from 20 m / 10 to 30 m / 18 localised all on-map queries of
+    /// the dev drive's map and ≥ 99.1 % the other way round; README.)
     pub serve_cell_m: f64,
     /// See `serve_cell_m`.
     pub serve_per_cell: usize,
+
     /// Centroid σ per class (the association radius scales with it).
     pub noise: CentroidNoise,
+    /// Where a vehicle's centre lies from its visible side's centroid: what
+    /// fusion associates and stores, and what the server moves a query's
+    /// objects to before registering them against the map.
+    pub viewpoint: ViewpointModel,
 }
 
 impl Default for FusionParams {
@@ -64,9 +71,10 @@ impl Default for FusionParams {
             max_range_m: 30.0,
             view_range_m: 20.0,
             max_misses: 2,
-            serve_cell_m: 20.0,
-            serve_per_cell: 16,
+            serve_cell_m: 25.0,
+            serve_per_cell: 12,
             noise: CentroidNoise::default(),
+            viewpoint: ViewpointModel::default(),
         }
     }
 }
@@ -100,7 +108,8 @@ impl FusionParams {
         {
             return Err("fusion radii and ranges must be finite, > 0, min_radius_m ≤ max_radius_m".into());
         }
-        self.noise.validate()
+        self.noise.validate()?;
+        self.viewpoint.validate()
     }
 }
 
@@ -260,10 +269,10 @@ fn tracks_of(frames: &[PosedFrame], params: &FusionParams, report: &mut FusionRe
     let mut grid: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
     for (f, frame) in frames.iter().enumerate() {
         for o in &frame.objects.objects {
-            let local = o.point();
-            if local.coords.xy().norm() > params.max_range_m {
+            if o.point().coords.xy().norm() > params.max_range_m {
                 continue;
             }
+            let local = params.viewpoint.centre(o).point();
             report.observations += 1;
             let p = frame.t_map_from_frame * local;
             let radius = params.radius_m(o.class);

@@ -3,7 +3,9 @@
 //! road (instead of near the keyframe a mapping car happened to stop at).
 //!
 //! ```text
-//! posed frames of one pass (a drive)  →  fuse (fuse.rs): tracks within the
+//! posed frames of one pass (a drive)  →  each vehicle observation moved to
+//!   its viewpoint-free centre (viewpoint.rs; the server moves a query's
+//!   objects the same way)  →  fuse (fuse.rs): tracks within the
 //!   pass, kept if seen in ≥ min_observations frames, merged into the map's
 //!   landmarks; landmarks the pass should have seen but did not are missed
 //! landmarks  ⇄  tile records (record.rs): 13 B served + 7 B bookkeeping
@@ -12,10 +14,12 @@
 mod fuse;
 mod record;
 mod region;
+mod viewpoint;
 
 pub use fuse::{fuse_pass, served_mask, FusionParams, FusionReport, PosedFrame};
 pub use record::{decode_tile, encode_tile, RecordError, BOOK_BYTES, SERVED_BYTES};
 pub use region::{query_in_range, region_radius_m};
+pub use viewpoint::ViewpointModel;
 
 use nalgebra::Point3;
 
@@ -27,7 +31,7 @@ use crate::class::Class;
 pub struct Landmark {
     /// Semantic class.
     pub class: Class,
-    /// Mean observed centroid, metres.
+    /// Mean observed centroid (a vehicle's: its estimated centre), metres.
     pub position: Point3<f64>,
     /// RMS distance of its observations from `position`, metres: how much
     /// its centroid moves with the viewpoint (a pole hardly, a wall a lot).

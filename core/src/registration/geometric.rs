@@ -19,6 +19,14 @@ pub struct GeometricParams {
     /// Vertical consistency (gravity-aligned sensors): |Δz_query − Δz_map| ≤ this + σ_a + σ_b.
     /// `None` drops the check (for sensors that are not kept level).
     pub vertical_tol_m: Option<f64>,
+    /// Largest tilt between the query's sensor frame and the map's frame the
+    /// vertical check allows, degrees: a tilt θ moves the vertical offset of
+    /// two objects h metres apart horizontally by up to h·sin θ. A keyframe
+    /// was recorded where the query is, on the same slope (0); a landmark
+    /// region is in the tile's level frame, and the query's sensor leans
+    /// with the road (kitti00: up to 3.5° against its world frame, where a
+    /// fixed 0.3 m refused the true pairs 30 m apart).
+    pub max_tilt_deg: f64,
     /// Candidates kept per query object, ranked by signature similarity.
     pub candidates_per_object: usize,
     /// Cap on consistency-graph vertices (bounds memory and time).
@@ -36,7 +44,13 @@ impl GeometricParams {
     /// part, so the right partner ranks lower by signature than against a
     /// keyframe; more candidates per object and in all keep it in the graph.
     pub fn region() -> GeometricParams {
-        GeometricParams { candidates_per_object: 12, max_candidates: 384, ..GeometricParams::default() }
+        GeometricParams {
+            candidates_per_object: 12,
+            max_candidates: 384,
+            // A 10 % grade is 5.7°: steep for a street.
+            max_tilt_deg: 6.0,
+            ..GeometricParams::default()
+        }
     }
 }
 
@@ -45,6 +59,7 @@ impl Default for GeometricParams {
         GeometricParams {
             distance_tol_m: 0.3,
             vertical_tol_m: Some(0.3),
+            max_tilt_deg: 0.0,
             candidates_per_object: 8,
             max_candidates: 192,
             max_clique_steps: 20_000,
@@ -117,7 +132,7 @@ impl GeometricMatcher {
         all
     }
 
-    fn consistent(&self, q: &PreparedSet, m: &PreparedSet, a: &Correspondence, b: &Correspondence) -> bool {
+    fn consistent(&self, q: &PreparedSet, m: &PreparedSet, a: &Correspondence, b: &Correspondence, lean: f64) -> bool {
         if a.query == b.query || a.map == b.map {
             return false;
         }
@@ -130,7 +145,8 @@ impl GeometricMatcher {
             Some(tol) => {
                 let dz_q = q.points[ia].z - q.points[ib].z;
                 let dz_m = m.points[ja].z - m.points[jb].z;
-                (dz_q - dz_m).abs() <= tol + slack
+                let lean = if lean > 0.0 { (q.points[ia].xy() - q.points[ib].xy()).norm() * lean } else { 0.0 };
+                (dz_q - dz_m).abs() <= tol + slack + lean
             }
             None => true,
         }
@@ -160,9 +176,11 @@ impl GeometricMatcher {
     pub fn hypotheses_from(&self, query: &PreparedSet, map: &PreparedSet, candidates: &[Correspondence]) -> Matches {
         let n = candidates.len();
         let mut g = BitGraph::new(n);
+        // Vertical slack per metre of horizontal separation.
+        let lean = self.params.max_tilt_deg.to_radians().sin();
         for a in 0..n {
             for b in a + 1..n {
-                if self.consistent(query, map, &candidates[a], &candidates[b]) {
+                if self.consistent(query, map, &candidates[a], &candidates[b], lean) {
                     g.add_edge(a, b);
                 }
             }
@@ -192,5 +210,45 @@ impl GeometricMatcher {
         }
         out.candidates = n;
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::Vector3;
+
+    use super::*;
+    use crate::class::Class;
+    use crate::object::{Object, ObjectSet, Pose};
+
+    /// Poles along a 60 m street, level in the map frame; the query sees
+    /// them from a sensor pitched 3.5° on a slope (the map frame stays level).
+    fn street() -> (ObjectSet, ObjectSet) {
+        let pole = Class::from_name("pole").unwrap();
+        let map: Vec<Object> = (0..10)
+            .map(|i| {
+                let x = -30.0 + 6.5 * i as f32;
+                let y = if i % 2 == 0 { 5.0 + 0.3 * i as f32 } else { -6.0 - 0.2 * i as f32 };
+                Object { position_m: [x, y, 1.0 + 0.15 * (i % 3) as f32], class: pole }
+            })
+            .collect();
+        let t_map_from_query = Pose::new(Vector3::new(1.0, -2.0, 0.0), Vector3::new(0.0, 3.5f64.to_radians(), 0.4));
+        let map = ObjectSet::new(map);
+        let query = map.transformed(&t_map_from_query.inverse());
+        (map, query)
+    }
+
+    #[test]
+    fn a_tilted_sensor_keeps_its_far_pairs_when_the_tilt_is_allowed() {
+        let (map, query) = street();
+        let (m, q) = (PreparedSet::new(&map), PreparedSet::new(&query));
+        let best = |max_tilt_deg: f64| {
+            let matcher = GeometricMatcher::new(GeometricParams { max_tilt_deg, ..GeometricParams::region() });
+            let found = matcher.match_objects(&q, &m).unwrap();
+            found.hypotheses.first().map_or(0, |h| h.core.len())
+        };
+        // Level check: pairs tens of metres apart differ by metres in Δz.
+        assert!(best(0.0) < 6, "{}", best(0.0));
+        assert_eq!(best(6.0), 10);
     }
 }

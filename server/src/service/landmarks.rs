@@ -31,7 +31,8 @@ impl Service {
         let t_lookup = Instant::now();
         let (lat, lon, sigma_m, used_prior) = self.position_estimate(query);
         let gate_m = self.settings.fix_gate_sigmas * sigma_m;
-        let (vehicle_set, extent_m) = query_in_range(&query.objects, self.settings.landmark_range_m);
+        let (vehicle_set, extent_m) =
+            query_in_range(&query.objects, self.settings.landmark_range_m, &self.settings.fusion.viewpoint);
         let radius_m = region_radius_m(gate_m, extent_m, self.settings.fusion.max_radius_m);
         let here = Enu { lat0: lat, lon0: lon };
         let mut region = Vec::new();
