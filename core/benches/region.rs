@@ -29,8 +29,14 @@ fn bench_region(c: &mut Criterion) {
     let params = FusionParams::default();
     let mut landmarks = Vec::new();
     fuse_pass(&mut landmarks, &posed, 1, &params);
-    let mask = served_mask(&landmarks, &params);
-    let served: Vec<_> = landmarks.iter().zip(&mask).filter(|(_, s)| **s).map(|(l, _)| *l).collect();
+    let served_by = |params: &FusionParams| -> Vec<_> {
+        let mask = served_mask(&landmarks, params);
+        landmarks.iter().zip(&mask).filter(|(_, s)| **s).map(|(l, _)| *l).collect()
+    };
+    let served = served_by(&params);
+    // The same fusion with the served budget lifted: every landmark of the
+    // first drive, a region of the bound (~500) around a σ 60 m fix.
+    let dense = served_by(&FusionParams { serve_per_cell: usize::MAX, ..params.clone() });
     let near_map = |f: &u32| {
         let p = poses[f].translation.vector;
         map.iter().any(|m| (poses[m].translation.vector - p).xy().norm() <= 5.0)
@@ -45,9 +51,15 @@ fn bench_region(c: &mut Criterion) {
     let matcher = GeometricMatcher::new(GeometricParams::region());
     let reg = RegistrationParams::default();
     // σ 3 m (a good GNSS fix), 10 m (a city canyon), 30 m (a cell fix),
-    // 60 m (a region of about the whole fixture map, ~500 landmarks: the
-    // issue's bound): bigger gates, bigger regions.
-    for gps_sigma_m in [3.0, 10.0, 30.0, 60.0] {
+    // 60 m (a region of about the whole fixture map): bigger gates, bigger
+    // regions; then σ 60 m on the unbudgeted map.
+    for (gps_sigma_m, served, label) in [
+        (3.0, &served, ""),
+        (10.0, &served, ""),
+        (30.0, &served, ""),
+        (60.0, &served, ""),
+        (60.0, &dense, ", budget lifted"),
+    ] {
         let gate_m = GATE_SIGMAS * gps_sigma_m;
         let cases: Vec<(ObjectSet, ObjectSet, FixGate)> = queries
             .iter()
@@ -69,7 +81,7 @@ fn bench_region(c: &mut Criterion) {
             .collect();
         let sizes: Vec<f64> = cases.iter().map(|c| c.1.len() as f64).collect();
         println!(
-            "GPS σ {gps_sigma_m} m: {} queries; region landmarks median {:.0}, max {:.0} (of {} served)",
+            "GPS σ {gps_sigma_m} m{label}: {} queries; region landmarks median {:.0}, max {:.0} (of {} served)",
             cases.len(),
             median(&sizes),
             sizes.iter().copied().fold(0.0, f64::max),
@@ -92,19 +104,22 @@ fn bench_region(c: &mut Criterion) {
             })
             .collect();
         println!(
-            "GPS σ {gps_sigma_m} m: per query {:.2} ms median, {:.2} ms max (median of 30 runs each)",
+            "GPS σ {gps_sigma_m} m{label}: per query {:.2} ms median, {:.2} ms max (median of 30 runs each)",
             median(&per_query),
             per_query.iter().copied().fold(0.0, f64::max)
         );
-        c.bench_function(&format!("region/kitti00_landmarks_gps{gps_sigma_m}m"), |b| {
-            let mut i = 0;
-            b.iter(|| {
-                let (q, m, gate) = &cases[i % cases.len()];
-                i += 1;
-                let map = PreparedSet::new(m);
-                register_gated(&PreparedSet::new(q), &map, &matcher, &reg, Some(gate)).expect("geometric")
-            })
-        });
+        c.bench_function(
+            &format!("region/kitti00_landmarks{}_gps{gps_sigma_m}m", if label.is_empty() { "" } else { "_unbudgeted" }),
+            |b| {
+                let mut i = 0;
+                b.iter(|| {
+                    let (q, m, gate) = &cases[i % cases.len()];
+                    i += 1;
+                    let map = PreparedSet::new(m);
+                    register_gated(&PreparedSet::new(q), &map, &matcher, &reg, Some(gate)).expect("geometric")
+                })
+            },
+        );
     }
 }
 
