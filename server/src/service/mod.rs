@@ -33,6 +33,7 @@ use std::sync::Arc;
 
 use objloc_core::extract::ExtractParams;
 use objloc_core::geo::TileKey;
+use objloc_core::landmark::ViewpointModel;
 use objloc_core::registration::{GeometricMatcher, Matcher, RegistrationParams};
 use objloc_learned::{LearnedMatcher, LearnedModel, LearnedParams, Mode};
 use tokio::sync::Semaphore;
@@ -63,6 +64,8 @@ const MAP_VERSION_KEY: &str = "map_version";
 const MAPPED_M_KEY: &str = "mapped_m";
 /// Meta key of the map's kind ([`MapKind::as_str`]).
 const MAP_KIND_KEY: &str = "map_kind";
+/// Meta key of the viewpoint model a landmark map is fused with (JSON).
+const VIEWPOINT_KEY: &str = "fusion_viewpoint";
 
 /// The service every transport calls.
 pub struct Service {
@@ -111,6 +114,40 @@ fn resolve_map_kind(store: &dyn MapStore, wanted: Option<MapKind>) -> Result<Map
     }
 }
 
+/// The viewpoint model of a landmark map. Fusion and queries must use one
+/// model (a landmark fused at a car's centre is not where a query's raw
+/// centroid lies), so the store's wins over the settings' (logged when they
+/// differ); a landmark store from before the model was fused without it
+/// (gain 0); a new one records the settings'. Keyframe maps do not use it.
+fn resolve_viewpoint(
+    store: &dyn MapStore,
+    kind: MapKind,
+    wanted: &ViewpointModel,
+) -> Result<ViewpointModel, StartupError> {
+    if kind != MapKind::Landmarks {
+        return Ok(wanted.clone());
+    }
+    let failed = |e: crate::store::StoreError| StartupError::Settings(format!("reading the viewpoint model: {e}"));
+    if let Some(v) = store.meta(VIEWPOINT_KEY).map_err(failed)? {
+        let stored: ViewpointModel = serde_json::from_slice(&v)
+            .map_err(|e| StartupError::Settings(format!("the store's viewpoint model does not read: {e}")))?;
+        if &stored != wanted {
+            tracing::warn!(
+                store = %String::from_utf8_lossy(&v),
+                "fusion.viewpoint differs from the model this map was fused with: the map's is used (a new --data takes the settings')"
+            );
+        }
+        return Ok(stored);
+    }
+    if !store.tiles().map_err(failed)?.is_empty() {
+        // Unrecorded and not empty: fused before the model, and it stays so.
+        return Ok(ViewpointModel { gain: 0.0, ..wanted.clone() });
+    }
+    let json = serde_json::to_vec(wanted).map_err(|e| StartupError::Settings(e.to_string()))?;
+    store.set_meta(VIEWPOINT_KEY, &json).map_err(failed)?;
+    Ok(wanted.clone())
+}
+
 /// The matcher `kind` names; the learned ones load the model into ONNX
 /// Runtime now, so a missing runtime fails at start with what to install.
 fn build_matcher(settings: &Settings) -> Result<Arc<dyn Matcher>, StartupError> {
@@ -131,12 +168,13 @@ impl Service {
     ///
     /// # Errors
     /// Settings out of range, or a matcher that cannot be loaded.
-    pub fn new(store: Arc<dyn MapStore>, settings: Settings) -> Result<Service, StartupError> {
+    pub fn new(store: Arc<dyn MapStore>, mut settings: Settings) -> Result<Service, StartupError> {
         settings.validate().map_err(StartupError::Settings)?;
         let params = RegistrationParams::default();
         params.validate().map_err(StartupError::Settings)?;
         let matcher = build_matcher(&settings)?;
         let map_kind = resolve_map_kind(store.as_ref(), settings.map_kind)?;
+        settings.fusion.viewpoint = resolve_viewpoint(store.as_ref(), map_kind, &settings.fusion.viewpoint)?;
         let region_matcher: Arc<dyn Matcher> = match settings.matcher {
             MatcherKind::Geometric => Arc::new(GeometricMatcher::new(settings.region_matcher.clone())),
             _ => Arc::clone(&matcher),
@@ -296,4 +334,51 @@ async fn blocking<T: Send + 'static>(
     job: impl FnOnce() -> Result<T, ServiceError> + Send + 'static,
 ) -> Result<T, ServiceError> {
     tokio::task::spawn_blocking(job).await.map_err(|e| ServiceError::Internal(format!("{what} task failed: {e}")))?
+}
+
+#[cfg(test)]
+mod tests {
+    use objloc_core::landmark::{encode_tile, Landmark};
+
+    use super::*;
+    use crate::store::{LandmarkWrite, SledStore};
+
+    fn model(gain: f64) -> ViewpointModel {
+        ViewpointModel { gain, ..ViewpointModel::default() }
+    }
+
+    #[test]
+    fn a_landmark_map_keeps_the_viewpoint_model_it_was_fused_with() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SledStore::open(dir.path()).unwrap();
+        // A new map records the settings' model; later settings do not change it.
+        assert_eq!(resolve_viewpoint(&store, MapKind::Landmarks, &model(0.5)).unwrap(), model(0.5));
+        assert_eq!(resolve_viewpoint(&store, MapKind::Landmarks, &model(0.3)).unwrap(), model(0.5));
+
+        // A landmark map fused before the model existed (tiles, no record)
+        // was fused at the raw centroids, and stays so.
+        let old = tempfile::tempdir().unwrap();
+        let store = SledStore::open(old.path()).unwrap();
+        let pole = Landmark {
+            class: objloc_core::Class::from_name("pole").unwrap(),
+            position: nalgebra::Point3::new(1.0, 2.0, 0.5),
+            spread_m: 0.1,
+            observations: 5,
+            passes: 1,
+            misses: 0,
+            first_seen: 1,
+            last_seen: 1,
+        };
+        let (served, book) = encode_tile(&[pole], &[true]);
+        let tile = TileKey::of(49.011, 8.4237);
+        store
+            .put_landmarks(&LandmarkWrite {
+                tiles: vec![(tile, served, book)],
+                fused: vec![(1, 49.011, 8.4237)],
+                pass: 1,
+            })
+            .unwrap();
+        assert_eq!(resolve_viewpoint(&store, MapKind::Landmarks, &model(0.5)).unwrap(), model(0.0));
+        assert_eq!(store.meta(VIEWPOINT_KEY).unwrap(), None, "an old store is not written at start");
+    }
 }
