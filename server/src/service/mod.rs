@@ -175,6 +175,13 @@ impl Service {
         let matcher = build_matcher(&settings)?;
         let map_kind = resolve_map_kind(store.as_ref(), settings.map_kind)?;
         settings.fusion.viewpoint = resolve_viewpoint(store.as_ref(), map_kind, &settings.fusion.viewpoint)?;
+        if map_kind == MapKind::Landmarks && settings.matcher == MatcherKind::Learned {
+            // Trained on keyframe pairs, the network ranks a region's hundreds
+            // of landmarks poorly (eval-map, kitti00: 3.7 % against hybrid's 98.2).
+            tracing::warn!(
+                "matcher = \"learned\" localises few queries against a landmark map: use geometric or hybrid"
+            );
+        }
         let region_matcher: Arc<dyn Matcher> = match settings.matcher {
             MatcherKind::Geometric => Arc::new(GeometricMatcher::new(settings.region_matcher.clone())),
             _ => Arc::clone(&matcher),
