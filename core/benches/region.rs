@@ -53,12 +53,12 @@ fn bench_region(c: &mut Criterion) {
     // σ 3 m (a good GNSS fix), 10 m (a city canyon), 30 m (a cell fix),
     // 60 m (a region of about the whole fixture map): bigger gates, bigger
     // regions; then σ 60 m on the unbudgeted map.
-    for (gps_sigma_m, served, label) in [
-        (3.0, &served, ""),
-        (10.0, &served, ""),
-        (30.0, &served, ""),
-        (60.0, &served, ""),
-        (60.0, &dense, ", budget lifted"),
+    for (gps_sigma_m, served, label, id) in [
+        (3.0, &served, "", ""),
+        (10.0, &served, "", ""),
+        (30.0, &served, "", ""),
+        (60.0, &served, "", ""),
+        (60.0, &dense, ", budget lifted", "_unbudgeted"),
     ] {
         let gate_m = GATE_SIGMAS * gps_sigma_m;
         let cases: Vec<(ObjectSet, ObjectSet, FixGate)> = queries
@@ -108,18 +108,15 @@ fn bench_region(c: &mut Criterion) {
             median(&per_query),
             per_query.iter().copied().fold(0.0, f64::max)
         );
-        c.bench_function(
-            &format!("region/kitti00_landmarks{}_gps{gps_sigma_m}m", if label.is_empty() { "" } else { "_unbudgeted" }),
-            |b| {
-                let mut i = 0;
-                b.iter(|| {
-                    let (q, m, gate) = &cases[i % cases.len()];
-                    i += 1;
-                    let map = PreparedSet::new(m);
-                    register_gated(&PreparedSet::new(q), &map, &matcher, &reg, Some(gate)).expect("geometric")
-                })
-            },
-        );
+        c.bench_function(&format!("region/kitti00_landmarks{id}_gps{gps_sigma_m}m"), |b| {
+            let mut i = 0;
+            b.iter(|| {
+                let (q, m, gate) = &cases[i % cases.len()];
+                i += 1;
+                let map = PreparedSet::new(m);
+                register_gated(&PreparedSet::new(q), &map, &matcher, &reg, Some(gate)).expect("geometric")
+            })
+        });
     }
 }
 

@@ -52,7 +52,6 @@ pub struct FusionParams {
     pub serve_cell_m: f64,
     /// See `serve_cell_m`.
     pub serve_per_cell: usize,
-
     /// Centroid σ per class (the association radius scales with it).
     pub noise: CentroidNoise,
     /// Where a vehicle's centre lies from its visible side's centroid: what

@@ -12,7 +12,7 @@ use objloc_core::landmark::{decode_tile, encode_tile, fuse_pass, served_mask, Fu
 
 use super::Service;
 use crate::error::ServiceError;
-use crate::store::{LandmarkWrite, PutOutcome, StoreError, StoredKeyframe};
+use crate::store::{LandmarkWrite, PutOutcome, StoreError, StoredKeyframe, FUSION_PASS_KEY};
 
 impl Service {
     /// Fuses checked keyframe records (blocking: call on the blocking pool).
@@ -76,7 +76,7 @@ impl Service {
         }
         let pass = self
             .store
-            .meta("fusion_pass")?
+            .meta(FUSION_PASS_KEY)?
             .and_then(|v| v.try_into().ok())
             .map_or(0, u32::from_le_bytes)
             .saturating_add(1);

@@ -117,8 +117,8 @@ fn resolve_map_kind(store: &dyn MapStore, wanted: Option<MapKind>) -> Result<Map
 /// The viewpoint model of a landmark map. Fusion and queries must use one
 /// model (a landmark fused at a car's centre is not where a query's raw
 /// centroid lies), so the store's wins over the settings' (logged when they
-/// differ); a landmark store from before the model was fused without it
-/// (gain 0); a new one records the settings'. Keyframe maps do not use it.
+/// differ); a landmark store that fused before the model was fused without
+/// it (gain 0); a new one records the settings'. Keyframe maps do not use it.
 fn resolve_viewpoint(
     store: &dyn MapStore,
     kind: MapKind,
@@ -139,8 +139,9 @@ fn resolve_viewpoint(
         }
         return Ok(stored);
     }
-    if !store.tiles().map_err(failed)?.is_empty() {
-        // Unrecorded and not empty: fused before the model, and it stays so.
+    if store.meta(crate::store::FUSION_PASS_KEY).map_err(failed)?.is_some() {
+        // Unrecorded but fused: fused before the model, and it stays so (one
+        // meta read, not a scan of the map at every start).
         return Ok(ViewpointModel { gain: 0.0, ..wanted.clone() });
     }
     let json = serde_json::to_vec(wanted).map_err(|e| StartupError::Settings(e.to_string()))?;
@@ -362,7 +363,7 @@ mod tests {
         assert_eq!(resolve_viewpoint(&store, MapKind::Landmarks, &model(0.5)).unwrap(), model(0.5));
         assert_eq!(resolve_viewpoint(&store, MapKind::Landmarks, &model(0.3)).unwrap(), model(0.5));
 
-        // A landmark map fused before the model existed (tiles, no record)
+        // A landmark map fused before the model existed (fused, no record)
         // was fused at the raw centroids, and stays so.
         let old = tempfile::tempdir().unwrap();
         let store = SledStore::open(old.path()).unwrap();

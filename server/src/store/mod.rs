@@ -35,6 +35,8 @@ pub use section::Section;
 
 /// Version of the record layout.
 pub const SCHEMA_VERSION: u8 = 1;
+/// Meta key of the last fusion pass (u32 LE): present once a landmark map has fused anything.
+pub const FUSION_PASS_KEY: &str = "fusion_pass";
 const RECORD_HEADER: usize = 1 + 8 * 9;
 
 /// A keyframe as stored.
@@ -586,7 +588,7 @@ impl SledStore {
             v.extend_from_slice(&lon.to_le_bytes());
             writes.push(Write::put(Tree::Fused, &id.to_be_bytes(), &v));
         }
-        writes.push(Write::put(Tree::Meta, b"fusion_pass", &write.pass.to_le_bytes()));
+        writes.push(Write::put(Tree::Meta, FUSION_PASS_KEY.as_bytes(), &write.pass.to_le_bytes()));
         writes
     }
 
