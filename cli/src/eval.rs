@@ -98,6 +98,11 @@ pub struct Args {
     /// Keep queries in their own frame (no random yaw).
     #[arg(long)]
     no_perturb: bool,
+    /// Each query carries its roll and pitch relative to the map frame's
+    /// vertical, from the ground truth + N(0, S) degrees each (an IMU's), and
+    /// is levelled with them: registration solves x, y, z and yaw only.
+    #[arg(long)]
+    attitude_sigma_deg: Option<f64>,
     /// Worker threads across pairs (timings are per registration either way).
     #[arg(long, default_value_t = 1)]
     threads: usize,
@@ -271,9 +276,24 @@ pub fn run(args: Args) -> Result<()> {
                 if let Some(codec) = quantize {
                     query = decode(&encode(&query, codec)?)?;
                 }
-                let truth = pair.t_src_from_que * t_perturbed_from_que.inverse();
+                let mut truth = pair.t_src_from_que * t_perturbed_from_que.inverse();
                 let mut p = params.clone();
                 p.seed = rng.random();
+                // The vehicle's IMU: the truth's roll and pitch, noisy; the
+                // query is levelled with them and scored as levelled.
+                let levelled = args.attitude_sigma_deg.map(|s| {
+                    let (roll, pitch, _) = truth.rotation.euler_angles();
+                    let mut noisy = |a: f64| a + s.to_radians() * objloc_core::degrade::gaussian(&mut rng);
+                    Pose::from_parts(
+                        nalgebra::Translation3::identity(),
+                        nalgebra::UnitQuaternion::from_euler_angles(noisy(roll), noisy(pitch), 0.0),
+                    )
+                });
+                if let Some(t_level_from_query) = &levelled {
+                    query = query.transformed(t_level_from_query);
+                    truth *= t_level_from_query.inverse();
+                    p.levelled_query = true;
+                }
                 let t = Instant::now();
                 let q = PreparedSet::with_noise(&query, &noise);
                 let reg = register(&q, &maps[&pair.src_frame], matcher.as_ref(), &p)?;
@@ -484,6 +504,26 @@ pub struct EvalSummary {
     pub threads: usize,
     /// Wall time of the run, s.
     pub wall_s: f64,
+    /// `--attitude-sigma-deg`: queries levelled with a noisy IMU attitude.
+    pub attitude_sigma_deg: Option<f64>,
+    /// The pairs a registration can verify: the ground truth aligns at least
+    /// `min_inliers` (4) objects.
+    pub verifiable: Verifiable,
+}
+
+/// Recall among the verifiable pairs, percent.
+#[derive(Debug, Clone, Serialize)]
+pub struct Verifiable {
+    /// Pairs whose ground truth aligns ≥ 4 objects.
+    pub pairs: usize,
+    /// Localised within 2 m / 5° (3-D).
+    #[serde(rename = "rr_3d_2m_5deg")]
+    pub rr_3d_2m_5deg: f64,
+    /// Localised within 2 m / 5° (planar).
+    pub rr_planar_2m_5deg: f64,
+    /// Localised within 0.5 m / 5° (planar).
+    #[serde(rename = "rr_planar_0.5m_5deg")]
+    pub rr_planar_0_5m_5deg: f64,
 }
 
 fn summarise(
@@ -553,6 +593,26 @@ fn summarise(
         },
         threads: args.threads,
         wall_s,
+        attitude_sigma_deg: args.attitude_sigma_deg,
+        verifiable: {
+            let need = objloc_core::registration::SignificanceParams::default().min_inliers;
+            let v: Vec<&PairResult> = results.iter().filter(|r| r.gt_inliers >= need).collect();
+            let within = |planar: bool, m: f64| {
+                let ok = v
+                    .iter()
+                    .filter(|r| r.localised)
+                    .filter_map(|r| r.error)
+                    .filter(|e| if planar { e.within_planar(m, 5.0) } else { e.rte_3d_m <= m && e.rre_3d_deg <= 5.0 })
+                    .count();
+                100.0 * ok as f64 / v.len().max(1) as f64
+            };
+            Verifiable {
+                pairs: v.len(),
+                rr_3d_2m_5deg: within(false, 2.0),
+                rr_planar_2m_5deg: within(true, 2.0),
+                rr_planar_0_5m_5deg: within(true, 0.5),
+            }
+        },
     }
 }
 
@@ -580,6 +640,13 @@ fn print_table(s: &EvalSummary) {
         s.not_localised,
         serde_json::to_string(&s.not_localised_by_reason).unwrap_or_default(),
         s.wrong_confident
+    );
+    println!(
+        "verifiable pairs (ground truth aligns ≥ 4 objects): {} · RR 3-D 2 m/5° {:.1} % · planar 0.5 m/5° {:.1} %{}",
+        s.verifiable.pairs,
+        s.verifiable.rr_3d_2m_5deg,
+        s.verifiable.rr_planar_0_5m_5deg,
+        s.attitude_sigma_deg.map_or(String::new(), |a| format!(" · levelled by an attitude of σ {a}°"))
     );
     println!(
         "median RTE {:.3} m (planar {:.3}) · RRE {:.3}° (yaw {:.3}°)",

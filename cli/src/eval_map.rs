@@ -20,7 +20,7 @@ use objloc_core::io::{read_poses_csv, Dataset};
 use objloc_core::metrics::{median, percentile, pose_error, recall, PoseError, THRESHOLDS};
 use objloc_core::{ObjectSet, Pose};
 use objloc_server::service::{
-    Actor, Caller, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service,
+    Actor, Attitude, Caller, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service,
 };
 use objloc_server::settings::{MapKind, Settings};
 use objloc_server::store::{MapStore, SledStore};
@@ -56,6 +56,20 @@ pub struct Args {
     /// σ of the simulated fix, per axis, metres (also the fix's stated accuracy).
     #[arg(long, default_value_t = 3.0)]
     gps_sigma_m: f64,
+    /// Every query's fix exactly this far from its true x, y, metres, in a
+    /// direction drawn from (seed, frame) — a fix that lies; its stated
+    /// accuracy stays `--gps-sigma-m`. Without it: truth + N(0, σ) per axis.
+    #[arg(long)]
+    fix_error_m: Option<f64>,
+    /// This share of the queries (drawn from seed and frame) get a fix
+    /// 15–80 m off instead (multipath in an urban canyon), still stating
+    /// `--gps-sigma-m`.
+    #[arg(long, default_value_t = 0.0)]
+    fix_outlier_rate: f64,
+    /// Each query carries the vehicle's roll and pitch (from poses.csv +
+    /// N(0, S) degrees each, drawn from seed and frame), as an IMU gives them.
+    #[arg(long)]
+    attitude_sigma_deg: Option<f64>,
     /// Seed of the fix noise (each frame's noise derives from seed and frame).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -129,6 +143,14 @@ struct Outcome {
     fix_error_m: f64,
     /// Why not localised (the server's reason).
     reason: Option<String>,
+    /// The answer said the fix was off by more than it stated.
+    fix_inconsistent: bool,
+    /// Inliers of the answer (diagnostics of misses and wrong answers).
+    inliers: u32,
+    /// Stages the search made.
+    stages: u32,
+    /// log₁₀ NFA of the answer's support.
+    log10_nfa: f64,
     ms: f64,
 }
 
@@ -146,6 +168,12 @@ pub fn run(args: Args) -> Result<()> {
 }
 
 async fn run_async(args: Args) -> Result<()> {
+    if args.fix_error_m.is_some_and(|d| !(d.is_finite() && d >= 0.0)) {
+        bail!("--fix-error-m must be a distance ≥ 0");
+    }
+    if !(0.0..=1.0).contains(&args.fix_outlier_rate) {
+        bail!("--fix-outlier-rate must be a share in [0, 1]");
+    }
     let map_ranges = parse_ranges(&args.map_frames)?;
     let query_ranges = parse_ranges(&args.query_frames)?;
     let poses_path = args.dataset.join("poses.csv");
@@ -238,6 +266,8 @@ async fn run_async(args: Args) -> Result<()> {
         let bar = &bar;
         let sigma = args.gps_sigma_m;
         let seed = args.seed;
+        let (fix_error_m, fix_outlier_rate) = (args.fix_error_m, args.fix_outlier_rate);
+        let attitude_sigma = args.attitude_sigma_deg;
         async move {
             let t = truth.translation.vector;
             let d = map_xy.iter().map(|&(x, y)| (x - t.x).hypot(y - t.y)).fold(f64::INFINITY, f64::min);
@@ -248,9 +278,7 @@ async fn run_async(args: Args) -> Result<()> {
             } else {
                 Place::Between
             };
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            rng.set_stream(u64::from(frame));
-            let (fe, fn_) = (t.x + sigma * gaussian(&mut rng), t.y + sigma * gaussian(&mut rng));
+            let (fe, fn_) = simulated_fix(seed, frame, (t.x, t.y), sigma, fix_error_m, fix_outlier_rate);
             let (lat, lon) = world.to_geodetic(fe, fn_);
             let request = LocalizeRequest {
                 objects: json_objects(&set),
@@ -259,6 +287,7 @@ async fn run_async(args: Args) -> Result<()> {
                 timestamp_ns: None,
                 extraction_fingerprint: None,
                 prior: None,
+                attitude: attitude_sigma.map(|s| imu_attitude(seed, frame, &truth, s)),
             };
             let a = service.localize(&Caller::default(), request).await;
             bar.inc(1);
@@ -276,6 +305,10 @@ async fn run_async(args: Args) -> Result<()> {
                 estimate_xy: estimate.map(|e| (e.translation.vector.x, e.translation.vector.y)),
                 fix_error_m: (fe - t.x).hypot(fn_ - t.y),
                 reason: a.reason.clone(),
+                fix_inconsistent: a.fix_inconsistent,
+                inliers: a.inliers,
+                stages: a.region.map_or(0, |r| r.stages),
+                log10_nfa: a.log10_nfa,
                 ms: a.times.total_ms,
             })
         }
@@ -304,8 +337,21 @@ async fn run_async(args: Args) -> Result<()> {
     let missed: Vec<serde_json::Value> = on
         .iter()
         .filter(|o| o.error.is_none_or(|e| !e.within_planar(0.5, 5.0)))
-        .map(|o| json!({"frame": o.frame, "fix_error_m": o.fix_error_m, "reason": o.reason, "error": o.error}))
+        .map(|o| {
+            json!({"frame": o.frame, "fix_error_m": o.fix_error_m, "reason": o.reason, "error": o.error,
+                   "inliers": o.inliers, "stages": o.stages,
+                   "log10_nfa": o.log10_nfa.is_finite().then_some(o.log10_nfa)})
+        })
         .collect();
+    let off_wrong_list: Vec<serde_json::Value> = off
+        .iter()
+        .filter(|o| o.error.is_some_and(|e| e.is_wrong_planar()))
+        .map(|o| json!({"frame": o.frame, "fix_error_m": o.fix_error_m, "error": o.error, "inliers": o.inliers}))
+        .collect();
+    let widened_nfa: Vec<f64> = on.iter().filter(|o| o.error.is_some() && o.stages > 1).map(|o| o.log10_nfa).collect();
+    let inliers: Vec<f64> = on.iter().filter(|o| o.error.is_some()).map(|o| f64::from(o.inliers)).collect();
+    let stages: Vec<f64> = outcomes.iter().map(|o| f64::from(o.stages)).collect();
+    let widened_ms: Vec<f64> = outcomes.iter().filter(|o| o.stages > 1).map(|o| o.ms).collect();
     let mut reasons: std::collections::BTreeMap<String, usize> = Default::default();
     for o in &on {
         if let Some(r) = &o.reason {
@@ -343,8 +389,19 @@ async fn run_async(args: Args) -> Result<()> {
         "ms_per_on_map_query_median": median(&ms_on),
         "on_map_not_localised_reasons": reasons,
         "on_map_missed_at_0.5m_5deg": missed,
+        "off_map_wrong_answers": off_wrong_list,
+        "on_map_inliers_median": if inliers.is_empty() { serde_json::Value::Null } else { json!(median(&inliers)) },
+        "on_map_widened_log10_nfa": widened_nfa,
+        "search_stages_mean": stages.iter().sum::<f64>() / stages.len().max(1) as f64,
+        "widened_queries": widened_ms.len(),
+        "ms_per_widened_query_median": if widened_ms.is_empty() { serde_json::Value::Null } else { json!(median(&widened_ms)) },
+        "ms_per_widened_query_p99": if widened_ms.is_empty() { serde_json::Value::Null } else { json!(percentile(&widened_ms, 99.0)) },
         "rte_planar_m_median": if rte.is_empty() { serde_json::Value::Null } else { json!(median(&rte)) },
         "gps_sigma_m": args.gps_sigma_m,
+        "fix_error_m": args.fix_error_m,
+        "fix_outlier_rate": args.fix_outlier_rate,
+        "attitude_sigma_deg": args.attitude_sigma_deg,
+        "on_map_fix_inconsistent": on.iter().filter(|o| o.fix_inconsistent).count(),
         "seed": args.seed,
     });
     println!("{}", serde_json::to_string_pretty(&report)?);
@@ -422,6 +479,48 @@ fn served_landmarks_xy(
         }
     }
     Ok(out)
+}
+
+/// A query's simulated fix (world east, north), from (seed, frame) alone:
+/// truth + N(0, σ) per axis; or exactly `error_m` off in a random direction;
+/// or, for an `outlier_rate` share of the frames, 15–80 m off.
+fn simulated_fix(
+    seed: u64,
+    frame: u32,
+    truth: (f64, f64),
+    sigma_m: f64,
+    error_m: Option<f64>,
+    outlier_rate: f64,
+) -> (f64, f64) {
+    use rand::Rng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(u64::from(frame));
+    let noise = (sigma_m * gaussian(&mut rng), sigma_m * gaussian(&mut rng));
+    // Drawn whatever the flags, so a frame's draws never depend on them.
+    let (outlier, outlier_m, bearing) = (
+        rng.random::<f64>() < outlier_rate,
+        rng.random_range(15.0..80.0),
+        rng.random_range(0.0..std::f64::consts::TAU),
+    );
+    let off = if outlier { Some(outlier_m) } else { error_m };
+    match off {
+        Some(d) => (truth.0 + d * bearing.cos(), truth.1 + d * bearing.sin()),
+        None => (truth.0 + noise.0, truth.1 + noise.1),
+    }
+}
+
+/// The roll and pitch an IMU would give of a frame's world pose, each +
+/// N(0, σ) degrees from (seed, frame) — a stream of its own, so the fix's
+/// draws stay as they are.
+fn imu_attitude(seed: u64, frame: u32, t_world_from_lidar: &Pose, sigma_deg: f64) -> Attitude {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x1a77_17de);
+    rng.set_stream(u64::from(frame));
+    let (roll, pitch, _) = t_world_from_lidar.rotation.euler_angles();
+    Attitude {
+        roll_deg: roll.to_degrees() + sigma_deg * gaussian(&mut rng),
+        pitch_deg: pitch.to_degrees() + sigma_deg * gaussian(&mut rng),
+        sigma_deg: Some(sigma_deg),
+    }
 }
 
 /// Length of a trajectory, km.

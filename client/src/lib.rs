@@ -123,6 +123,7 @@ impl ObjlocClient {
             timestamp_ns: None,
             extraction_fingerprint: None,
             compact_answer: false,
+            attitude: None,
         })
     }
 

@@ -65,7 +65,7 @@ fn bench_region(c: &mut Criterion) {
             .iter()
             .map(|f| {
                 let t = poses[f].translation.vector;
-                let gate = FixGate { x: t.x + 2.0, y: t.y + 1.5, radius_m: gate_m };
+                let gate = FixGate::new(t.x + 2.0, t.y + 1.5, gate_m);
                 let (query, extent) = query_in_range(&frames[f], RANGE_M, &params.viewpoint);
                 let r = region_radius_m(gate_m, extent, params.max_radius_m);
                 let region = served

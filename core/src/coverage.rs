@@ -7,9 +7,9 @@
 //! length unless a keyframe stored before lies within [`SAME_ROAD_M`] of its
 //! midpoint (that road is mapped already).
 
-use std::collections::{HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 
-use crate::geo::Enu;
+use crate::geo::{Enu, TileKey};
 
 /// Consecutive keyframes farther apart than this are not one road, metres.
 pub const MAX_GAP_M: f64 = 50.0;
@@ -19,8 +19,15 @@ pub const SAME_ROAD_M: f64 = 10.0;
 /// Metres of new road that `batch` ((id, lat, lon)) adds to a map whose
 /// keyframes so far lie at `before` ((lat, lon)).
 pub fn added_length_m(before: &[(f64, f64)], batch: &[(u64, f64, f64)]) -> f64 {
+    added_by_tile(before, batch).values().sum()
+}
+
+/// [`added_length_m`] per tile, each new segment in the tile of its
+/// midpoint: what deleting a tile takes away again.
+pub fn added_by_tile(before: &[(f64, f64)], batch: &[(u64, f64, f64)]) -> BTreeMap<TileKey, f64> {
+    let mut by_tile = BTreeMap::new();
     let Some(&(_, lat0, lon0)) = batch.first() else {
-        return 0.0;
+        return by_tile;
     };
     let enu = Enu { lat0, lon0 };
     let cell = |(e, n): (f64, f64)| ((e / SAME_ROAD_M).floor() as i64, (n / SAME_ROAD_M).floor() as i64);
@@ -48,7 +55,7 @@ pub fn added_length_m(before: &[(f64, f64)], batch: &[(u64, f64, f64)]) -> f64 {
     // before" itself).
     const BEHIND_M: f64 = 2.0 * SAME_ROAD_M;
     let points: Vec<(f64, f64)> = sorted.iter().map(|k| enu.to_enu(k.1, k.2)).collect();
-    let (mut total, mut path, mut pending) = (0.0, 0.0, std::collections::VecDeque::new());
+    let (mut path, mut pending) = (0.0, std::collections::VecDeque::new());
     for w in 0..points.len().saturating_sub(1) {
         let (a, b) = (points[w], points[w + 1]);
         pending.push_back((path, a));
@@ -65,11 +72,13 @@ pub fn added_length_m(before: &[(f64, f64)], batch: &[(u64, f64, f64)]) -> f64 {
             continue;
         }
         path += d;
-        if !mapped_before(&grid, ((a.0 + b.0) / 2.0, (a.1 + b.1) / 2.0)) {
-            total += d;
+        let mid = ((a.0 + b.0) / 2.0, (a.1 + b.1) / 2.0);
+        if !mapped_before(&grid, mid) {
+            let (lat, lon) = enu.to_geodetic(mid.0, mid.1);
+            *by_tile.entry(TileKey::of(lat, lon)).or_insert(0.0) += d;
         }
     }
-    total
+    by_tile
 }
 
 #[cfg(test)]

@@ -67,9 +67,12 @@ fn raw_revisit_kitti00_and_predicted_labels() {
     let p = ExtractParams::default();
     let (c, d) =
         (common::objects("kitti00-predicted", "000000", &p), common::objects("kitti00-predicted", "004413", &p));
-    let (_, _, rte_xy, yaw_err) =
-        run(&c, &d, &common::read_gt("kitti00-predicted/T_0_4413_kitti_gt.txt"), -60.0).unwrap();
-    assert!(rte_xy < 2.0 && yaw_err < 2.0, "predicted: {rte_xy:.3} m {yaw_err:.3}°");
+    // Under NFA ≤ 1 its support is refused as possible chance (measured
+    // log₁₀ NFA 0.56: 3.6 false alarms expected); a pose it gives must be right.
+    match run(&c, &d, &common::read_gt("kitti00-predicted/T_0_4413_kitti_gt.txt"), -60.0) {
+        Ok((_, _, rte_xy, yaw_err)) => assert!(rte_xy < 2.0 && yaw_err < 2.0, "predicted: {rte_xy:.3} m {yaw_err:.3}°"),
+        Err(r) => assert!(matches!(r, NotLocalised::NotSignificant { .. }), "predicted: {r}"),
+    }
 }
 
 #[test]

@@ -113,7 +113,9 @@ fn real_positives_are_accepted_and_significant() {
             );
         }
     }
-    assert!(accepted * 100 >= n * 95, "{accepted}/{n} bundled 2–10 m pairs accepted");
+    // Measured 46/50 under NFA ≤ 1 (issue 23; ≥ 48/50 at the old log₁₀ 2.5):
+    // the refused four have 4–6 inliers that could be chance.
+    assert!(accepted * 100 >= n * 90, "{accepted}/{n} bundled 2–10 m pairs accepted");
 }
 
 /// Share of localised pairs whose planar and yaw errors lie within 2σ.

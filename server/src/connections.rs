@@ -8,6 +8,7 @@
 //! bound there (or set it to 0, off) and let the balancer bound clients.
 
 use std::collections::HashMap;
+use std::future::Future;
 use std::io;
 use std::net::{IpAddr, SocketAddr};
 use std::pin::Pin;
@@ -81,17 +82,33 @@ impl Drop for Admitted {
     }
 }
 
+/// The bytes a gRPC client sends before its first call: the HTTP/2 client
+/// preface (24) and a SETTINGS frame's header (9).
+pub const HANDSHAKE_BYTES: usize = 24 + 9;
+
 /// A TCP stream that holds its place while open (the gRPC transport's
-/// connection type: tonic serves whatever it is given).
+/// connection type: tonic serves whatever it is given), and that fails its
+/// reads once `handshake` passes before the peer has sent
+/// [`HANDSHAKE_BYTES`]: a peer that connects and sends nothing (or a
+/// trickle) is closed, as the HTTP port closes one that sends no head —
+/// otherwise 4 100 of them held every place of `max_connections`.
 pub struct CountedStream {
     inner: TcpStream,
     _admitted: Admitted,
+    received: usize,
+    handshake: Option<Pin<Box<tokio::time::Sleep>>>,
 }
 
 impl CountedStream {
-    /// `stream`, holding `admitted` until it closes.
-    pub fn new(inner: TcpStream, admitted: Admitted) -> CountedStream {
-        CountedStream { inner, _admitted: admitted }
+    /// `stream`, holding `admitted` until it closes; its peer must send its
+    /// handshake within `handshake`.
+    pub fn new(inner: TcpStream, admitted: Admitted, handshake: std::time::Duration) -> CountedStream {
+        CountedStream {
+            inner,
+            _admitted: admitted,
+            received: 0,
+            handshake: Some(Box::pin(tokio::time::sleep(handshake))),
+        }
     }
 }
 
@@ -105,7 +122,20 @@ impl tonic::transport::server::Connected for CountedStream {
 
 impl AsyncRead for CountedStream {
     fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.inner).poll_read(cx, buf)
+        let before = buf.filled().len();
+        let this = &mut *self;
+        let read = Pin::new(&mut this.inner).poll_read(cx, buf);
+        if let Some(deadline) = this.handshake.as_mut() {
+            let got = buf.filled().len() - before;
+            this.received += got;
+            if this.received >= HANDSHAKE_BYTES {
+                this.handshake = None;
+            } else if got == 0 && deadline.as_mut().poll(cx).is_ready() {
+                metrics::counter!("objloc_connections_handshake_timeouts_total").increment(1);
+                return Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "no HTTP/2 handshake in time")));
+            }
+        }
+        read
     }
 }
 

@@ -6,7 +6,7 @@ use objloc_core::io::pose_to_row_major;
 use objloc_proto::v1 as pb;
 
 use crate::json::object_count;
-use crate::service::{Fix, KeyframeRequest, LocalizeAnswer, LocalizeRequest, ObjectsPayload, Prior, Stats};
+use crate::service::{Attitude, Fix, KeyframeRequest, LocalizeAnswer, LocalizeRequest, ObjectsPayload, Prior, Stats};
 use crate::store::{StoredKeyframe, TileStats};
 
 /// Row-major 4×4 of a pose, or empty.
@@ -23,6 +23,11 @@ pub fn localize_request(req: pb::LocalizeRequest, prior: Option<Prior>) -> Local
         timestamp_ns: req.timestamp_ns,
         extraction_fingerprint: req.extraction_fingerprint,
         prior,
+        attitude: req.attitude.map(|a| Attitude {
+            roll_deg: a.roll_deg,
+            pitch_deg: a.pitch_deg,
+            sigma_deg: a.sigma_deg,
+        }),
     }
 }
 
@@ -61,6 +66,8 @@ pub fn localize_response(a: &LocalizeAnswer) -> pb::LocalizeResponse {
         map_version: a.map_version,
         map_sequence: a.map_sequence.unwrap_or(0),
         error: None,
+        fix_error_m: a.fix_error_m,
+        fix_inconsistent: a.fix_inconsistent,
     }
 }
 

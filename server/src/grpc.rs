@@ -87,9 +87,7 @@ impl pb::localizer_server::Localizer for GrpcApi {
                 let prior = *last.lock().expect("prior lock");
                 match timed("localize_stream", api.localize_one(&caller, item, prior)).await {
                     Ok((answer, next)) => {
-                        if next.is_some() {
-                            *last.lock().expect("prior lock") = next;
-                        }
+                        *last.lock().expect("prior lock") = next;
                         Ok(answer)
                     }
                     Err(e) => Ok(convert::item_error(&e)),

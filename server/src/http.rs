@@ -24,7 +24,7 @@ use crate::json::{
     DeletedJson, LocalizeBody, LocalizeJson, ReadyJson, TileDetailJson, TileJson, TileListJson, UploadBody, UploadJson,
 };
 use crate::service::observe::{self, REQUEST_ID};
-use crate::service::{validate, Caller, Fix, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service};
+use crate::service::{validate, Attitude, Caller, Fix, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service};
 use crate::settings::Settings;
 
 /// Shared state of the HTTP routes.
@@ -141,6 +141,15 @@ struct LocalizeParams {
     /// 16 hex digits.
     #[param(schema_with = crate::schema::fingerprint)]
     extraction_fingerprint: Option<String>,
+    /// The vehicle's roll, degrees (with `pitch_deg`; ±45).
+    #[param(schema_with = crate::schema::attitude_angle)]
+    roll_deg: Option<f64>,
+    /// The vehicle's pitch, degrees (with `roll_deg`; ±45).
+    #[param(schema_with = crate::schema::attitude_angle)]
+    pitch_deg: Option<f64>,
+    /// 1σ of roll and pitch, degrees ([0, 10]; default 0.5).
+    #[param(schema_with = crate::schema::attitude_sigma)]
+    attitude_sigma_deg: Option<f64>,
 }
 
 /// The fix, request id and fingerprint of a query string, each checked.
@@ -151,6 +160,7 @@ struct QueryFix {
     heading_deg: Option<f64>,
     request_id: String,
     extraction_fingerprint: Option<u64>,
+    attitude: Option<Attitude>,
 }
 
 fn query_fix(q: &HashMap<String, String>) -> Result<QueryFix, ServiceError> {
@@ -161,6 +171,11 @@ fn query_fix(q: &HashMap<String, String>) -> Result<QueryFix, ServiceError> {
         heading_deg: query_f64(q, "heading_deg")?,
         request_id: q.get("request_id").cloned().unwrap_or_default(),
         extraction_fingerprint: fingerprint(q.get("extraction_fingerprint").map(String::as_str))?,
+        attitude: validate::attitude_parts(
+            query_f64(q, "roll_deg")?,
+            query_f64(q, "pitch_deg")?,
+            query_f64(q, "attitude_sigma_deg")?,
+        )?,
     };
     validate::fix_parts(f.lat, f.lon, f.accuracy_m, f.heading_deg)?;
     Ok(f)
@@ -181,6 +196,7 @@ fn octet_request(q: QueryFix, body: Bytes) -> Result<LocalizeRequest, ServiceErr
         timestamp_ns: None,
         extraction_fingerprint: q.extraction_fingerprint,
         prior: None,
+        attitude: q.attitude,
     })
 }
 
@@ -192,6 +208,7 @@ fn json_request(b: LocalizeBody) -> Result<LocalizeRequest, ServiceError> {
         request_id: b.request_id,
         timestamp_ns: b.timestamp_ns,
         prior: None,
+        attitude: validate::attitude_parts(b.roll_deg, b.pitch_deg, b.attitude_sigma_deg)?,
     })
 }
 

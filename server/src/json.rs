@@ -36,6 +36,16 @@ pub struct LocalizeBody {
     /// map's when both are known (409 `extraction_mismatch`).
     #[schema(schema_with = crate::schema::fingerprint)]
     pub extraction_fingerprint: Option<String>,
+    /// The vehicle's roll, degrees (its LiDAR frame against the local level;
+    /// with `pitch_deg`): against a landmark map the query is levelled.
+    #[schema(schema_with = crate::schema::attitude_angle)]
+    pub roll_deg: Option<f64>,
+    /// The vehicle's pitch, degrees (with `roll_deg`).
+    #[schema(schema_with = crate::schema::attitude_angle)]
+    pub pitch_deg: Option<f64>,
+    /// 1σ of roll and pitch, degrees (default 0.5).
+    #[schema(schema_with = crate::schema::attitude_sigma)]
+    pub attitude_sigma_deg: Option<f64>,
     /// The vehicle's objects, its LiDAR frame.
     pub objects: Vec<JsonObject>,
 }
@@ -84,6 +94,12 @@ pub struct LocalizeJson {
     /// A landmark map: the region registered against.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub region: Option<Region>,
+    /// Planar distance from the request's fix to the answer, metres.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fix_error_m: Option<f64>,
+    /// The answer lies beyond the fix's gate (`fix_gate_sigmas` × its
+    /// stated σ): the vehicle's GNSS is off by more than it says.
+    pub fix_inconsistent: bool,
     /// Server time, ms.
     pub server_ms: f64,
     /// Server time per stage.
@@ -122,6 +138,8 @@ impl From<&LocalizeAnswer> for LocalizeJson {
             tile: a.tile.map(|t| t.to_string()),
             keyframes_tried: a.keyframes_tried,
             region: a.region,
+            fix_error_m: a.fix_error_m,
+            fix_inconsistent: a.fix_inconsistent,
             server_ms: a.times.total_ms,
             times: a.times,
             request_id: a.request_id.clone(),
@@ -136,7 +154,9 @@ impl From<&LocalizeAnswer> for LocalizeJson {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct KeyframeJson {
-    /// Unique id.
+    /// Unique id, 0 to 2⁶³ − 1 (JavaScript clients: ids beyond 2⁵³ lose
+    /// precision as JSON numbers).
+    #[schema(schema_with = crate::schema::keyframe_id)]
     pub id: u64,
     /// WGS84 of the LiDAR origin.
     #[schema(schema_with = crate::schema::latitude)]

@@ -61,6 +61,7 @@ pub fn metrics_handle() -> PrometheusHandle {
 fn admitted(
     listener: TcpListener,
     limits: ConnectionLimits,
+    handshake: std::time::Duration,
 ) -> impl futures::Stream<Item = std::io::Result<connections::CountedStream>> {
     use futures::StreamExt;
     tokio_stream::wrappers::TcpListenerStream::new(listener).filter_map(move |s| {
@@ -76,7 +77,7 @@ fn admitted(
             };
             let place = limits.admit(s.peer_addr().ok()?)?;
             s.set_nodelay(true).ok()?;
-            Some(Ok(connections::CountedStream::new(s, place)))
+            Some(Ok(connections::CountedStream::new(s, place, handshake)))
         }
     })
 }
@@ -113,6 +114,8 @@ pub async fn run(
         .build_v1()?;
     let settings = service.settings().clone();
     let limits = ConnectionLimits::new(settings.max_connections, settings.max_connections_per_client);
+    // A gRPC peer's HTTP/2 preface is its "head": the same bound as HTTP's.
+    let handshake = std::time::Duration::from_millis(settings.http_header_read_timeout_ms);
     let mut builder = tonic::transport::Server::builder()
         .max_concurrent_streams(settings.grpc_max_streams_per_connection)
         // A peer that stops answering pings is dropped (a vanished vehicle's
@@ -134,7 +137,7 @@ pub async fn run(
         .add_service(reflection)
         .add_service(LocalizerServer::new(api.clone()).max_decoding_message_size(max))
         .add_service(MapAdminServer::new(api).max_decoding_message_size(service.settings().max_upload_bytes))
-        .serve_with_incoming_shutdown(admitted(grpc, limits.clone()), async move {
+        .serve_with_incoming_shutdown(admitted(grpc, limits.clone(), handshake), async move {
             let _ = grpc_rx.wait_for(|s| *s).await;
         });
     let header_timeout = std::time::Duration::from_millis(service.settings().http_header_read_timeout_ms);

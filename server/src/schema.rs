@@ -53,6 +53,28 @@ pub fn heading() -> Object {
     number(true).minimum(Some(0.0)).exclusive_maximum(Some(360.0)).build()
 }
 
+/// A keyframe id: 0 to 2⁶³ − 1.
+pub fn keyframe_id() -> Object {
+    ObjectBuilder::new()
+        .schema_type(SchemaType::Type(Type::Integer))
+        .format(Some(utoipa::openapi::SchemaFormat::KnownFormat(utoipa::openapi::KnownFormat::Int64)))
+        .minimum(Some(0))
+        .maximum(Some(i64::MAX))
+        .description(Some("0 to 2^63 - 1; JSON numbers beyond 2^53 lose precision in JavaScript"))
+        .build()
+}
+
+/// A roll or pitch, degrees, or null.
+pub fn attitude_angle() -> Object {
+    let max = crate::service::request::MAX_ATTITUDE_DEG;
+    number(true).minimum(Some(-max)).maximum(Some(max)).build()
+}
+
+/// An attitude's σ, degrees, or null.
+pub fn attitude_sigma() -> Object {
+    number(true).minimum(Some(0.0)).maximum(Some(crate::service::request::MAX_ATTITUDE_SIGMA_DEG)).build()
+}
+
 /// A SemanticKITTI id of this server's label set.
 pub fn class_id() -> Object {
     let ids: Vec<u16> = (0..=u16::MAX).filter(|id| objloc_core::Class::from_raw_label(*id).is_some()).collect();

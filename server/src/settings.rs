@@ -32,6 +32,10 @@ pub struct Settings {
     pub max_keyframes_per_upload: usize,
     /// Localisations running at once (on the blocking pool); more are refused.
     pub max_in_flight: usize,
+    /// Of those, at most this many from one client (its verified token, else
+    /// its address), running or waiting; default a quarter of
+    /// `max_in_flight`. Waiting jobs are served round-robin by client.
+    pub max_in_flight_per_client: Option<usize>,
     /// Deadline of one localisation, milliseconds.
     pub deadline_ms: u64,
     /// Fix accuracy assumed when the request gives none, metres.
@@ -61,6 +65,11 @@ pub struct Settings {
     pub auth_failures_per_s: f64,
     /// Failed authentications a peer may make at once.
     pub auth_failure_burst: f64,
+    /// Failed authentications checked per second from all peers together
+    /// (burst: 10 s of it; 0 turns the bound off): a guesser with many
+    /// addresses gets no more; peers that authenticated before are still
+    /// checked while it is spent.
+    pub auth_failures_total_per_s: f64,
     /// Correspondence search: `geometric` (learning-free), `learned` (the
     /// paper's network on ONNX Runtime) or `hybrid` (learned scores checked by
     /// the geometric consistency graph).
@@ -81,6 +90,19 @@ pub struct Settings {
     /// In a landmark map the true position is taken to lie within this many
     /// fix σ of the fix (the correspondence ring and the answer check).
     pub fix_gate_sigmas: f64,
+    /// A landmark map: when nothing within the fix's gate is significant,
+    /// the search widens around the fix to these gates, metres, in order
+    /// (a GNSS in an urban canyon states 3 m and is 15–50 m off). Each
+    /// stage needs more support (its tests are counted), is skipped once it
+    /// spans more than `max_search_tiles` or the matcher's object bound, and
+    /// costs a registration; `[]` trusts the fix.
+    pub fix_widening_m: Vec<f64>,
+    /// The prior share of fixes that lie beyond their gate, in (0, 1]: a
+    /// widened answer must be significant at NFA ≤ ε × this (the false-alarm
+    /// budget split between the fix's gate and beyond it). 0.01: one fix in
+    /// a hundred off by more than 3.5 × what it states — for a Gaussian fix
+    /// it would be 0.2 %; multipath in a street canyon makes it more.
+    pub fix_outlier_prior: f64,
     /// The geometric matcher's bounds against a landmark region.
     pub region_matcher: objloc_core::registration::GeometricParams,
     /// Query objects beyond this horizontal range are not used against a
@@ -88,7 +110,8 @@ pub struct Settings {
     /// the gate, metres.
     pub landmark_range_m: f64,
     /// An HTTP request's head must arrive within this, ms (and a TLS
-    /// handshake): a client holding a connection with half a head is dropped.
+    /// handshake, and on the gRPC port the HTTP/2 preface and SETTINGS): a
+    /// client holding a connection with half a head, or none, is dropped.
     pub http_header_read_timeout_ms: u64,
     /// An HTTP request's body must arrive within this after its head, ms
     /// (408 `body_timeout` otherwise): a client trickling a body holds no
@@ -187,6 +210,7 @@ impl Default for Settings {
             max_objects: 512,
             max_keyframes_per_upload: 10_000,
             max_in_flight: 64,
+            max_in_flight_per_client: None,
             deadline_ms: 2_000,
             default_accuracy_m: 15.0,
             search_margin_m: 5.0,
@@ -198,12 +222,15 @@ impl Default for Settings {
             rate_limit_burst: 50.0,
             auth_failures_per_s: 1.0,
             auth_failure_burst: 10.0,
+            auth_failures_total_per_s: 20.0,
             matcher: MatcherKind::Geometric,
             heading_sigma_deg: 30.0,
             ort_library: None,
             map_kind: None,
             fusion: objloc_core::landmark::FusionParams::default(),
             fix_gate_sigmas: 3.5,
+            fix_widening_m: vec![30.0, 100.0],
+            fix_outlier_prior: 0.01,
             landmark_range_m: 50.0,
             region_matcher: objloc_core::registration::GeometricParams::region(),
             http_header_read_timeout_ms: 10_000,
@@ -260,6 +287,9 @@ impl Settings {
                 );
             }
         }
+        if self.max_in_flight_per_client == Some(0) {
+            return Err("max_in_flight_per_client must be ≥ 1".into());
+        }
         if self.max_in_flight == 0 || self.max_keyframes_tried == 0 || self.max_objects == 0 {
             return Err("max_in_flight, max_keyframes_tried and max_objects must be ≥ 1".into());
         }
@@ -276,6 +306,9 @@ impl Settings {
         if !(self.rate_limit_per_s >= 0.0 && self.rate_limit_burst >= 1.0) {
             return Err("rate_limit_per_s must be ≥ 0 and rate_limit_burst ≥ 1".into());
         }
+        if !(self.auth_failures_total_per_s >= 0.0 && self.auth_failures_total_per_s.is_finite()) {
+            return Err("auth_failures_total_per_s must be ≥ 0".into());
+        }
         if !(self.auth_failures_per_s >= 0.0 && self.auth_failure_burst >= 1.0) {
             return Err("auth_failures_per_s must be ≥ 0 and auth_failure_burst ≥ 1".into());
         }
@@ -288,6 +321,12 @@ impl Settings {
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if !positive(self.fix_gate_sigmas) || !positive(self.landmark_range_m) {
             return Err("fix_gate_sigmas and landmark_range_m must be > 0".into());
+        }
+        if self.fix_widening_m.len() > 8 || !self.fix_widening_m.iter().all(|w| positive(*w) && *w <= 1_000.0) {
+            return Err("fix_widening_m: at most 8 gates, each > 0 and ≤ 1000 m".into());
+        }
+        if !(self.fix_outlier_prior > 0.0 && self.fix_outlier_prior <= 1.0) {
+            return Err("fix_outlier_prior must be in (0, 1]".into());
         }
         self.fusion.validate()?;
         if !(0.0..=45.0).contains(&self.region_matcher.max_tilt_deg) {

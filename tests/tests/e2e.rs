@@ -32,6 +32,7 @@ fn localize_req(q: &DemoQuery, i: usize, codec: Codec) -> pb::LocalizeRequest {
         timestamp_ns: Some(i as i64),
         extraction_fingerprint: None,
         compact_answer: false,
+        attitude: None,
     }
 }
 

@@ -56,6 +56,7 @@ async fn write_the_seed_corpus() {
         timestamp_ns: Some(1),
         extraction_fingerprint: None,
         compact_answer: true,
+        attitude: None,
     };
     put("localize_request", "demo-query", &request.encode_to_vec());
     let upload =

@@ -72,6 +72,7 @@ async fn every_log_line_of_a_request_names_its_request_id() {
         timestamp_ns: None,
         extraction_fingerprint: None,
         compact_answer: false,
+        attitude: None,
     };
     s.localizer().await.localize(msg).await.unwrap();
     s.stop().await;

@@ -29,6 +29,7 @@ fn request(objects: &ObjectSet, lat: f64, lon: f64, accuracy_m: f64) -> pb::Loca
         timestamp_ns: None,
         extraction_fingerprint: None,
         compact_answer: false,
+        attitude: None,
     }
 }
 

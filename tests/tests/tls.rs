@@ -69,6 +69,7 @@ async fn both_transports_serve_tls_and_refuse_plaintext() {
             timestamp_ns: None,
             extraction_fingerprint: None,
             compact_answer: false,
+            attitude: None,
         })
         .await
         .unwrap()

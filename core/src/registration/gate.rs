@@ -19,9 +19,20 @@ pub struct FixGate {
     pub x: f64,
     /// North (y) of the fix, metres.
     pub y: f64,
-    /// How far the true position may lie from the fix, metres (a multiple
-    /// of the fix's σ that the caller chooses).
+    /// How far from the fix the search looks, metres: correspondences must
+    /// agree with a sensor within it (the ring), and poses within it are
+    /// found — answers or rivals.
     pub radius_m: f64,
+    /// How far from the fix an answer may lie, metres (≤ `radius_m`; a
+    /// multiple of the fix's σ, or a widened search's stage). A pose beyond
+    /// it is no answer, but it is a rival when it explains at least as many
+    /// objects as the best answer: a better pose just outside the gate (the
+    /// fix lies) makes an aliased one inside it ambiguous.
+    pub answer_radius_m: f64,
+    /// Two-correspondence poses the earlier stages of a widening search
+    /// already tried (0 for the first): an answer of this stage is tested
+    /// for significance against every pose the search could have produced.
+    pub earlier_tests: f64,
 }
 
 impl FixGate {
@@ -44,10 +55,24 @@ impl FixGate {
         (map_ring_m - query_range_m).abs() <= self.radius_m + slack_m
     }
 
-    /// Whether a pose `t_map_from_query` puts the sensor within the fix's radius.
+    /// Whether a pose `t_map_from_query` puts the sensor within the search's radius.
     pub fn holds(&self, pose: &Pose) -> bool {
+        self.distance_m(pose) <= self.radius_m
+    }
+
+    /// Whether a pose may be an answer (within `answer_radius_m`).
+    pub fn answers(&self, pose: &Pose) -> bool {
+        self.distance_m(pose) <= self.answer_radius_m
+    }
+
+    fn distance_m(&self, pose: &Pose) -> f64 {
         let t = pose.translation.vector;
-        (t.x - self.x).hypot(t.y - self.y) <= self.radius_m
+        (t.x - self.x).hypot(t.y - self.y)
+    }
+
+    /// A gate that answers wherever it looks.
+    pub fn new(x: f64, y: f64, radius_m: f64) -> FixGate {
+        FixGate { x, y, radius_m, answer_radius_m: radius_m, earlier_tests: 0.0 }
     }
 }
 
@@ -64,7 +89,7 @@ mod tests {
 
     #[test]
     fn the_ring_admits_partners_at_the_query_range_whatever_the_heading() {
-        let gate = FixGate { x: 10.0, y: 0.0, radius_m: 3.0 };
+        let gate = FixGate::new(10.0, 0.0, 3.0);
         let q = Point3::new(0.0, 20.0, 1.0); // 20 m to the vehicle's left
         assert!(gate.admits(&q, &Point3::new(30.0, 0.0, 1.0), 0.0)); // 20 m east of the fix
         assert!(gate.admits(&q, &Point3::new(10.0, -22.5, 1.0), 0.0)); // 22.5 m south: within 3 m
@@ -75,6 +100,9 @@ mod tests {
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 2.0),
         );
         assert!(gate.holds(&near));
-        assert!(!gate.holds(&Pose::from_parts(Translation3::new(14.0, 0.0, 0.0), UnitQuaternion::identity())));
+        let beyond = Pose::from_parts(Translation3::new(14.0, 0.0, 0.0), UnitQuaternion::identity());
+        assert!(!gate.holds(&beyond));
+        let narrow = FixGate { answer_radius_m: 1.0, ..gate };
+        assert!(narrow.holds(&near) && !narrow.answers(&near), "2.2 m off: a rival, not an answer");
     }
 }

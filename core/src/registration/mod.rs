@@ -30,7 +30,7 @@ pub use matcher::{gate_admits, Correspondence, Hypothesis, MatchError, Matcher, 
 pub use noise::{centroid_sigma_m, CentroidNoise};
 pub use prepared::{signature_similarity, PreparedSet, Signature};
 pub use ransac::{estimate_pose_ransac, RansacParams, RansacResult};
-pub use significance::{log10_tail, support_area_m2, ChanceModel, SignificanceParams};
+pub use significance::{log10_tail, search_tests, support_area_m2, ChanceModel, SignificanceParams};
 pub use uncertainty::{pose_uncertainty, ClassNoise, Inlier, PairNoise, PoseUncertainty, UncertaintyParams};
 
 use std::time::Instant;
@@ -125,6 +125,11 @@ pub struct RegistrationParams {
     pub gravity_aligned: bool,
     /// Largest roll/pitch difference a pose may have when `gravity_aligned`, degrees.
     pub max_tilt_deg: f64,
+    /// The query was levelled into the map's vertical with the vehicle's
+    /// own roll and pitch (an IMU knows them to a fraction of a degree; 4–8
+    /// centroids do not): poses are level — x, y, z and yaw only — from the
+    /// initial estimate to ICP.
+    pub levelled_query: bool,
 }
 
 impl Default for RegistrationParams {
@@ -148,6 +153,7 @@ impl Default for RegistrationParams {
             seed: 0,
             gravity_aligned: true,
             max_tilt_deg: 10.0,
+            levelled_query: false,
         }
     }
 }
@@ -273,6 +279,8 @@ pub struct Registration {
     pub log10_nfa: f64,
     /// The same for the best rival pose (∞ without one).
     pub rival_log10_nfa: f64,
+    /// The rival lies beyond the gate's answer radius: the map outvotes the fix.
+    pub rival_beyond_gate: bool,
     /// Time per stage.
     pub times: StageTimes,
 }
@@ -301,6 +309,7 @@ impl Registration {
             sigma_yaw_deg: f64::INFINITY,
             log10_nfa: f64::INFINITY,
             rival_log10_nfa: f64::INFINITY,
+            rival_beyond_gate: false,
             times: StageTimes { total_ms: ms_since(start), ..StageTimes::default() },
         }
     }
@@ -409,6 +418,12 @@ fn decide(
     }
 }
 
+/// A pose with its roll and pitch taken out: the same translation and yaw.
+pub fn level(pose: &Pose) -> Pose {
+    let (_, _, yaw) = pose.rotation.euler_angles();
+    Pose::from_parts(pose.translation, nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, yaw))
+}
+
 fn poses_differ(a: &Pose, b: &Pose, params: &RegistrationParams) -> bool {
     let d = a.inverse() * b;
     d.translation.vector.norm() > params.rival_distance_m || d.rotation.angle().to_degrees() > params.rival_angle_deg
@@ -458,8 +473,14 @@ pub fn register_gated(
     let match_ms = ms_since(t_match);
 
     let t_est = Instant::now();
-    // (inliers, −rmse) ranks the refined hypotheses.
-    let mut refined: Vec<(usize, IcpResult, usize)> = Vec::new();
+    let icp_params = if params.levelled_query {
+        IcpParams { mode: IcpMode::Planar, ..params.icp.clone() }
+    } else {
+        params.icp.clone()
+    };
+    // (inliers, −rmse) ranks the refined hypotheses: (inliers, ICP, core
+    // size, whether the pose may be an answer — a gate's rivals may not).
+    let mut refined: Vec<(usize, IcpResult, usize, bool)> = Vec::new();
     for (h, hyp) in matches.hypotheses.iter().enumerate() {
         // A rival whose consistent core is well below the best pose's support
         // cannot reach the ambiguity ratio after ICP in practice: skip its ICP.
@@ -483,7 +504,9 @@ pub fn register_gated(
                     .iter()
                     .map(|c| (query.points[c.query as usize], map.points[c.map as usize], f64::from(c.score)))
                     .collect();
-                if !params.gravity_aligned {
+                if params.levelled_query {
+                    starts.extend(kabsch_planar_weighted(&pairs).map(|p| (p, 4)));
+                } else if !params.gravity_aligned {
                     starts.extend(kabsch_weighted(&pairs).map(|p| (p, 6)));
                 } else if pairs.len() < params.icp.full_dof_min_correspondences {
                     starts.extend(kabsch_planar_weighted(&pairs).map(|p| (p, 4)));
@@ -504,13 +527,13 @@ pub fn register_gated(
                         params.gravity_aligned.then_some(params.max_tilt_deg),
                         params.seed.wrapping_add(h as u64),
                     )
-                    .map(|r| (r.pose, 6)),
+                    .map(|r| if params.levelled_query { (level(&r.pose), 4) } else { (r.pose, 6) }),
                 );
             }
         }
         let mut best: Option<(usize, f64, usize, IcpResult)> = None;
         for (initial, dof) in &starts {
-            let icp = refine_icp(query, map, initial, &params.icp);
+            let icp = refine_icp(query, map, initial, &icp_params);
             if params.gravity_aligned && tilt_deg(&icp.pose) > params.max_tilt_deg {
                 continue;
             }
@@ -532,9 +555,17 @@ pub fn register_gated(
             }
         }
         let Some((inliers, _, _, icp)) = best else { continue };
-        refined.push((inliers, icp, hyp.core.len()));
+        let answers = gate.is_none_or(|g| g.answers(&icp.pose));
+        refined.push((inliers, icp, hyp.core.len(), answers));
     }
     refined.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.rmse_m.total_cmp(&b.1.rmse_m)));
+    // The best pose that may be an answer; every other (beyond the answer
+    // radius too) may be its rival.
+    if let Some(i) = refined.iter().position(|r| r.3) {
+        refined[..=i].rotate_right(1);
+    } else {
+        refined.clear();
+    }
     let estimate_ms = ms_since(t_est);
 
     let mut out = Registration::refused(NotLocalised::NoConsistentMatches, start);
@@ -542,12 +573,16 @@ pub fn register_gated(
     out.candidates = matches.candidates;
     out.search_truncated = matches.truncated;
     out.times = StageTimes { prepare_ms: query.prepare_ms, match_ms, estimate_ms, total_ms: 0.0 };
-    if let Some((inliers, best, size)) = refined.first() {
+    if let Some((inliers, best, size, _)) = refined.first() {
+        // Inside the answer radius the fix's prior holds: a rival there needs
+        // only similar support. Beyond it the map must outvote the fix: a
+        // pose there is a rival when it explains at least as many objects
+        // (the fix lies), not when it is an alias the fix rules out.
         let rival = refined[1..]
             .iter()
-            .filter(|(_, r, _)| poses_differ(&r.pose, &best.pose, params))
-            .max_by_key(|(i, _, _)| *i);
-        let rival_inliers = rival.map_or(0, |(i, _, _)| *i);
+            .filter(|(i, r, _, answers)| (*answers || i >= inliers) && poses_differ(&r.pose, &best.pose, params))
+            .max_by_key(|(i, _, _, _)| *i);
+        let rival_inliers = rival.map_or(0, |(i, _, _, _)| *i);
         out.t_map_from_query = Some(best.pose);
         out.inliers = *inliers;
         out.rival_inliers = rival_inliers;
@@ -555,11 +590,14 @@ pub fn register_gated(
         out.icp_iterations = best.iterations;
         out.hypothesis_size = *size;
         out.confidence = confidence(*inliers, rival_inliers, params.min_inliers);
-        let chance = ChanceModel::new(query, map, params.inlier_base_m, &params.significance);
+        let chance = ChanceModel::gated(query, map, params.inlier_base_m, &params.significance, gate);
         out.log10_nfa = chance.log10_nfa(*inliers);
-        out.rival_log10_nfa = rival.map_or(f64::INFINITY, |(i, _, _)| chance.log10_nfa(*i));
+        out.rival_log10_nfa = rival.map_or(f64::INFINITY, |(i, _, _, _)| chance.log10_nfa(*i));
+        out.rival_beyond_gate = rival.is_some_and(|r| !r.3);
         let inliers_at_best: Vec<Inlier> = inliers_of(query, map, &best.pose, params.inlier_base_m).collect();
-        let uncertainty = pose_uncertainty(&best.pose, &inliers_at_best, &params.uncertainty);
+        // A region's frame is centred on the fix, not on a sensor.
+        let baseline = gate.map(|_| params.uncertainty.region_baseline_m);
+        let uncertainty = pose_uncertainty(&best.pose, &inliers_at_best, baseline, &params.uncertainty);
         if let Some(u) = &uncertainty {
             out.covariance = Some(u.covariance);
             out.sigma_position_m = u.sigma_position_m;

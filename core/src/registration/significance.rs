@@ -16,19 +16,26 @@
 //! inliers two are given by the fit: the tail is P(X ≥ k − 2) over the other
 //! query objects (the two with the largest p set aside, conservatively). The
 //! search could have produced a pose from any two same-class candidate
-//! correspondences: N_tests = C(Σ_c n_c·m_c, 2). NFA = N_tests · P; the
-//! answer is significant when log₁₀ NFA ≤ `max_log10_nfa`.
+//! correspondences: N_tests = C(Σ_c n_c·m_c, 2) — against a landmark region
+//! with a fix, the pairs the fix's ring admits (what the search really
+//! considered), plus every pose the earlier stages of a widening search
+//! tried ([`super::FixGate::earlier_tests`]): a wider search needs more
+//! support. NFA = N_tests · P; the answer is significant when
+//! log₁₀ NFA ≤ `max_log10_nfa`.
 //!
-//! Chosen on the **training side** of the place-disjoint split only
-//! (train/split/*_train.csv, kitti00 revisits, 2–10 m and 10–20 m pairs,
-//! kitti07 revisits; random yaw, geometric matcher): the most permissive
-//! setting with no wrong answer there — `max_log10_nfa` 2.5, at least 4
+//! `max_log10_nfa` is 0 — NFA ≤ ε = 1, the a-contrario convention
+//! (Desolneux, Moisan & Morel: at most one detection expected by chance in
+//! the whole search of one query): a rule, not a fit. Until issue 23 it was
+//! 2.5, the most permissive value with no wrong answer on the training side,
+//! which let 4–5 chance inliers through where a lying fix put the search
+//! (≈ 300 false alarms expected). The other bounds stay as chosen on the
+//! training side of the place-disjoint split (issue 12's note): at least 4
 //! inliers, a rival pose is ambiguous from 0.8 of the best's support when it
 //! is significant itself, and 2σ of the heading ≤ 2° (`UncertaintyParams`).
-//! The test side was measured only after the choice (issue 12's note).
 
 use serde::{Deserialize, Serialize};
 
+use super::gate::{range_m, FixGate};
 use super::prepared::PreparedSet;
 
 /// Parameters of the significance test.
@@ -55,7 +62,7 @@ impl Default for SignificanceParams {
         SignificanceParams {
             support_radius_m: 4.0,
             support_cell_m: 0.5,
-            max_log10_nfa: 2.5,
+            max_log10_nfa: 0.0,
             min_inliers: 4,
             rival_ratio: 0.8,
         }
@@ -207,22 +214,38 @@ impl ChanceModel {
     /// The model of `query` on `map`, inliers counted within `inlier_base_m` +
     /// the object's σ (as [`super::count_inliers`] does).
     pub fn new(query: &PreparedSet, map: &PreparedSet, inlier_base_m: f64, params: &SignificanceParams) -> ChanceModel {
+        ChanceModel::gated(query, map, inlier_base_m, params, None)
+    }
+
+    /// [`ChanceModel::new`] for a search a fix gated: the candidate pairs
+    /// are those the gate's ring admits (as the matcher prunes them), and
+    /// the earlier stages' tests are added.
+    pub fn gated(
+        query: &PreparedSet,
+        map: &PreparedSet,
+        inlier_base_m: f64,
+        params: &SignificanceParams,
+        gate: Option<&FixGate>,
+    ) -> ChanceModel {
         let area = support_area_m2(map, params.support_radius_m, params.support_cell_m).max(1.0);
         let mut p_sorted: Vec<f64> = Vec::with_capacity(query.len());
-        let mut candidates = 0f64;
         for (class, members) in map.classes_with_members() {
             let m = members.len() as f64;
             for (c, sigma) in query.classes.iter().zip(&query.sigma_m) {
                 if *c == class {
                     let r = inlier_base_m + sigma;
                     p_sorted.push((m * std::f64::consts::PI * r * r / area).min(1.0));
-                    candidates += m;
                 }
             }
         }
         p_sorted.sort_by(|a, b| b.total_cmp(a));
-        let log10_tests = (candidates * (candidates - 1.0) / 2.0).max(1.0).log10();
+        let log10_tests = search_tests(query, map, gate).max(1.0).log10();
         ChanceModel { p_sorted, log10_tests }
+    }
+
+    /// The number of poses the search could have tried (its tests).
+    pub fn tests(&self) -> f64 {
+        10f64.powf(self.log10_tests)
     }
 
     /// log₁₀ of the number of false alarms of a pose with `inliers` inliers
@@ -233,6 +256,26 @@ impl ChanceModel {
         }
         self.log10_tests + log10_tail(&self.p_sorted[2..], inliers - 2)
     }
+}
+
+/// The two-correspondence poses a search of `query` on `map` could produce:
+/// C(N, 2) over its N candidate correspondences — every same-class pair, or
+/// those a fix's ring admits — plus the earlier stages' of a widening search.
+pub fn search_tests(query: &PreparedSet, map: &PreparedSet, gate: Option<&FixGate>) -> f64 {
+    let rings: Vec<f64> = gate.map_or_else(Vec::new, |g| map.points.iter().map(|p| g.ring_m(p)).collect());
+    let mut candidates = 0f64;
+    for (i, (class, sigma)) in query.classes.iter().zip(&query.sigma_m).enumerate() {
+        let members = map.of_class(*class);
+        candidates += match gate {
+            None => members.len() as f64,
+            Some(g) => {
+                let range = range_m(&query.points[i]);
+                let slack = |j: u32| sigma + map.sigma_m[j as usize];
+                members.iter().filter(|&&j| g.admits_ranges(range, rings[j as usize], slack(j))).count() as f64
+            }
+        };
+    }
+    candidates * (candidates - 1.0) / 2.0 + gate.map_or(0.0, |g| g.earlier_tests)
 }
 
 #[cfg(test)]

@@ -91,6 +91,12 @@ pub struct UncertaintyParams {
     pub max_2sigma_position_m: f64,
     /// …or 2σ of its heading exceeds this, degrees (within the 2 m / 5° budget).
     pub max_2sigma_yaw_deg: f64,
+    /// The baseline of a registration against a landmark region, metres. A
+    /// keyframe's is the distance between its sensor and the query's; a
+    /// region's frame is centred on the fix (which may be far off), and its
+    /// landmarks were fused from the mapping drives' views, which pass within
+    /// a lane or two of a vehicle on the mapped road: eval-map's on-map bound.
+    pub region_baseline_m: f64,
 }
 
 impl Default for UncertaintyParams {
@@ -135,6 +141,7 @@ impl Default for UncertaintyParams {
             // (see significance.rs): few-inlier answers whose heading the
             // inliers barely hold are where the wrong ones were.
             max_2sigma_yaw_deg: 2.0,
+            region_baseline_m: 5.0,
         }
     }
 }
@@ -203,13 +210,15 @@ pub type Inlier = (Class, Point3<f64>, Point3<f64>);
 pub fn pose_uncertainty(
     t_map_from_query: &Pose,
     inliers: &[Inlier],
+    baseline_m: Option<f64>,
     params: &UncertaintyParams,
 ) -> Option<PoseUncertainty> {
     if inliers.len() < 2 {
         return None;
     }
     let t = t_map_from_query.translation.vector;
-    let baseline_m = t.xy().norm();
+    // A keyframe's baseline is where the query's sensor is in its frame.
+    let baseline_m = baseline_m.unwrap_or_else(|| t.xy().norm());
     let mut h = Matrix6::zeros();
     let mut chi2 = 0.0;
     for (class, p, partner) in inliers {
@@ -269,8 +278,8 @@ mod tests {
                 })
                 .collect()
         };
-        let near = pose_uncertainty(&pose, &ring(1.5), &params).unwrap();
-        let far = pose_uncertainty(&pose, &ring(20.0), &params).unwrap();
+        let near = pose_uncertainty(&pose, &ring(1.5), None, &params).unwrap();
+        let far = pose_uncertainty(&pose, &ring(20.0), None, &params).unwrap();
         assert!(far.sigma_yaw_deg * 5.0 < near.sigma_yaw_deg, "{} vs {}", far.sigma_yaw_deg, near.sigma_yaw_deg);
         // σ_yaw ≈ σ / √(Σ r²) for a ring around the sensor, plus the pair floor.
         let (s, _) = params.noise(pole()).at(5.0);
@@ -290,8 +299,8 @@ mod tests {
         let pose = Pose::identity();
         let (a, b) = (Point3::new(0.5, 0.0, 0.0), Point3::new(0.8, 0.0, 0.0));
         let pair = vec![(pole(), a, a), (pole(), b, b)];
-        let u = pose_uncertainty(&pose, &pair, &params).unwrap();
+        let u = pose_uncertainty(&pose, &pair, None, &params).unwrap();
         assert!(!u.within_budget(&params), "σ_yaw {} σ_xy {}", u.sigma_yaw_deg, u.sigma_position_m);
-        assert!(pose_uncertainty(&pose, &pair[..1], &params).is_none());
+        assert!(pose_uncertainty(&pose, &pair[..1], None, &params).is_none());
     }
 }

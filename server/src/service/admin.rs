@@ -98,6 +98,7 @@ impl Service {
             if n > 0 {
                 self.bump_map_version()?;
                 self.clear_updated(key)?;
+                self.remove_mapped(key)?;
             }
             Ok(n)
         })?;
@@ -123,7 +124,39 @@ impl Service {
     /// # Errors
     /// Store failure.
     pub fn mapped_m(&self) -> Result<f64, ServiceError> {
-        Ok(self.store.meta(super::MAPPED_M_KEY)?.and_then(|v| v.try_into().ok()).map_or(0.0, f64::from_le_bytes))
+        self.meta_f64(super::MAPPED_M_KEY)
+    }
+
+    fn meta_f64(&self, key: &str) -> Result<f64, ServiceError> {
+        Ok(self.store.meta(key)?.and_then(|v| v.try_into().ok()).map_or(0.0, f64::from_le_bytes))
+    }
+
+    /// Adds new road to the mapped length, per tile (inside the write's
+    /// section, so the total and the tiles' shares move together).
+    pub(super) fn add_mapped(&self, by_tile: &std::collections::BTreeMap<TileKey, f64>) -> Result<(), ServiceError> {
+        if by_tile.is_empty() {
+            return Ok(());
+        }
+        for (tile, m) in by_tile {
+            let key = mapped_tile_key(*tile);
+            let share = self.meta_f64(&key)? + m;
+            self.store.set_meta(&key, &share.to_le_bytes())?;
+        }
+        let total = self.mapped_m()? + by_tile.values().sum::<f64>();
+        self.store.set_meta(super::MAPPED_M_KEY, &total.to_le_bytes())?;
+        Ok(())
+    }
+
+    /// Takes a deleted tile's share off the mapped length (same section).
+    fn remove_mapped(&self, tile: TileKey) -> Result<(), ServiceError> {
+        let key = mapped_tile_key(tile);
+        let share = self.meta_f64(&key)?;
+        if share > 0.0 {
+            self.store.set_meta(&key, &0f64.to_le_bytes())?;
+            let total = (self.mapped_m()? - share).max(0.0);
+            self.store.set_meta(super::MAPPED_M_KEY, &total.to_le_bytes())?;
+        }
+        Ok(())
     }
 
     fn totals(&self) -> Result<Stats, ServiceError> {
@@ -202,4 +235,9 @@ impl Service {
         metrics::gauge!("objloc_cache_bytes").set(bytes as f64);
         metrics::gauge!("objloc_cache_empty_tiles").set(empty as f64);
     }
+}
+
+/// Meta key of a tile's share of the mapped length (f64 LE, metres).
+fn mapped_tile_key(tile: TileKey) -> String {
+    format!("{}/{tile}", super::MAPPED_M_KEY)
 }

@@ -15,8 +15,12 @@ pub struct Region {
     pub landmarks: u32,
     /// Tiles they came from.
     pub tiles: u32,
-    /// Its radius around the fix, metres.
+    /// Its radius around the fix, metres (the widest stage searched).
     pub radius_m: f64,
+    /// Stages of the search made: 1 when the fix's area answered, more when
+    /// the search widened (settings `fix_widening_m`) or a stream's prior
+    /// and the fix disagreed.
+    pub stages: u32,
 }
 
 /// Server time per stage, ms.
@@ -76,6 +80,17 @@ pub struct LocalizeAnswer {
     pub used_prior: bool,
     /// Why not localised, as a code (`None` when localised).
     pub reason_code: Option<ReasonCode>,
+    /// log₁₀ of the number of false alarms of the answer's support (∞ without a pose).
+    pub log10_nfa: f64,
+    /// Planar distance from the request's fix to the answer, metres (a
+    /// landmark map's localised answer).
+    pub fix_error_m: Option<f64>,
+    /// The answer lies beyond the fix's gate (`fix_gate_sigmas` × its stated
+    /// σ): the vehicle's GNSS is off by more than it says.
+    pub fix_inconsistent: bool,
+    /// A stream's prior disagreed with the fix and the answer did not confirm
+    /// it: the stream forgets it.
+    pub prior_dropped: bool,
     /// The map version that answered.
     pub map_version: u64,
     /// In a cluster: the stream sequence this node's copy had applied.
@@ -118,10 +133,18 @@ impl LocalizeAnswer {
         CompactAnswer { map_version: self.map_version, reason, pose }
     }
 
-    /// The prior this answer gives the next query of a stream (`previous`:
-    /// the stream's prior before it), if it localised.
+    /// The prior of a stream after this answer (`previous`: its prior
+    /// before it): from the answer when it localised; none when the answer
+    /// dropped the previous one; else the previous one (it ages out).
     pub fn prior(&self, previous: Option<Prior>) -> Option<Prior> {
-        self.localised.then(|| Prior::next(previous, self.lat, self.lon, self.timestamp_ns))
+        if self.localised {
+            let previous = previous.filter(|_| !self.prior_dropped);
+            Some(Prior::next(previous, self.lat, self.lon, self.timestamp_ns))
+        } else if self.prior_dropped {
+            None
+        } else {
+            previous
+        }
     }
 }
 

@@ -1,11 +1,21 @@
-//! Localisation in a landmark map: `region → register_gated → answer`.
+//! Localisation in a landmark map: `stages → region → register_gated → answer`.
 //!
-//! The fix (fused with a stream's fresh prior, each weighted by 1/σ²) names
-//! a region: the served landmarks within the gate (`fix_gate_sigmas` × σ)
-//! plus the query's extent, read from every tile the circle touches and
-//! moved into the ENU frame at the fix. The query registers against that
-//! region once, with the fix as a prior (`FixGate`): a correspondence must
-//! agree with the fix, and so must the pose.
+//! A fix is a hint, not a fact: receivers in urban canyons state 3 m and
+//! are 15–50 m off. The search starts where the fix (fused with a stream's
+//! fresh prior when the two agree) says, within the gate (`fix_gate_sigmas`
+//! × σ), and when nothing there is significant it widens around the fix
+//! (`fix_widening_m`, e.g. 30 m then 100 m) until a stage localises or the
+//! widest gives up. Each stage registers the query once against the served
+//! landmarks within its gate plus the query's extent, moved into the ENU
+//! frame at its centre, with its gate as a prior (`FixGate`: a
+//! correspondence must agree with it, and so must the pose). Significance
+//! counts every pose the search could have tried, earlier stages included
+//! (`FixGate::earlier_tests`): a wider search needs more support.
+//!
+//! A stream's prior and the fix check each other: when they disagree beyond
+//! their gates, they are not fused; the prior's area is searched first, then
+//! the fix's, and the answer says which one lied (`fix_inconsistent`, or the
+//! prior dropped when only the fix's area localises or nothing does).
 
 use std::time::Instant;
 
@@ -13,31 +23,230 @@ use nalgebra::{Point3, Translation3, UnitQuaternion};
 use objloc_core::codec::answer::ReasonCode;
 use objloc_core::geo::{Enu, TileKey};
 use objloc_core::landmark::{decode_tile, query_in_range, region_radius_m, Landmark};
-use objloc_core::registration::{register_gated, FixGate, PreparedSet};
+use objloc_core::registration::{register_gated, search_tests, FixGate, PreparedSet, Registration};
 use objloc_core::{Object, ObjectSet, Pose};
 
 use super::answer::{LocalizeAnswer, Region, Times};
 use super::localize::{Query, Reference};
+use super::request::DEFAULT_ATTITUDE_SIGMA_DEG;
 use super::{ms, Service};
 use crate::error::ServiceError;
 use crate::store::StoreError;
 
+/// Where one stage of the search looks: a centre, how far from it an
+/// answer may lie (`gate_m`) and how far rivals are sought (`ring_m`: the
+/// next stage's gate — a better pose just outside the gate, where a lying
+/// fix put the vehicle, makes an aliased one inside it ambiguous), metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Stage {
+    lat: f64,
+    lon: f64,
+    gate_m: f64,
+    ring_m: f64,
+    /// Whether the stage is around a stream's prior (the fix not used).
+    prior_only: bool,
+    /// Whether the stage answers beyond the fix's own gate (a widening).
+    widened: bool,
+}
+
+/// The stages of one query's search, in order.
+struct Plan {
+    stages: Vec<Stage>,
+    /// A fresh prior was used (fused, or searched on its own).
+    used_prior: bool,
+    /// The prior and the fix disagree: an answer outside the prior's stage drops it.
+    disagree: bool,
+}
+
 impl Service {
-    /// Localises `query` against the landmarks around its fix.
+    /// Localises `query` against the landmarks around its fix, widening the
+    /// search when nothing near the fix is significant.
     ///
     /// # Errors
-    /// Store failure, a corrupt record, a matcher failure.
+    /// Store failure, a corrupt record, a matcher failure, a fix whose first
+    /// area spans more tiles than `max_search_tiles`, the deadline.
     pub(super) fn localize_in_landmarks(&self, query: &Query) -> Result<LocalizeAnswer, ServiceError> {
         let t_lookup = Instant::now();
-        let (lat, lon, sigma_m, used_prior) = self.position_estimate(query);
-        let gate_m = self.settings.fix_gate_sigmas * sigma_m;
-        let (vehicle_set, extent_m) =
+        let plan = self.plan(query);
+        let (mut vehicle_set, extent_m) =
             query_in_range(&query.objects, self.settings.landmark_range_m, &self.settings.fusion.viewpoint);
-        let radius_m = region_radius_m(gate_m, extent_m, self.settings.fusion.max_radius_m);
-        let here = Enu { lat0: lat, lon0: lon };
+        // With the vehicle's roll and pitch the query is levelled into the
+        // region's ENU vertical: the pose left to find is x, y, z and yaw.
+        let levelled = query.attitude.map(|a| a.t_level_from_vehicle());
+        let mut params = std::borrow::Cow::Borrowed(&self.params);
+        if let Some(t_level_from_vehicle) = &levelled {
+            vehicle_set = vehicle_set.transformed(t_level_from_vehicle);
+            params.to_mut().levelled_query = true;
+        }
+        // The false-alarm budget ε is split between the fix's own gate and
+        // beyond it by the prior share of fixes that lie beyond their gate
+        // (`fix_outlier_prior`, weighted Bonferroni): a widened answer needs
+        // NFA ≤ ε·w. Without it an alias along a row of parked cars, 16 m
+        // from an honest fix on a sparsely mapped stretch, was accepted.
+        let mut widened = params.clone().into_owned();
+        widened.significance.max_log10_nfa += self.settings.fix_outlier_prior.log10();
+        let noise = &self.params.centroid_noise;
+        let vehicle = PreparedSet::with_noise(&vehicle_set, noise);
+        let mut answer = LocalizeAnswer {
+            times: Times { lookup_ms: ms(t_lookup), ..Times::default() },
+            used_prior: plan.used_prior,
+            ..LocalizeAnswer::default()
+        };
+        // The refusal to report when no stage localises: the one with the
+        // most support (the fix's own area on a tie).
+        let mut best: Option<(Registration, Reference)> = None;
+        let mut earlier_tests = 0.0;
+        let mut searched = 0u32;
+        for stage in &plan.stages {
+            self.check_deadline(query.deadline)?;
+            let radius_m = region_radius_m(stage.ring_m, extent_m, self.settings.fusion.max_radius_m);
+            // The fix's own area beyond the tile bound is the caller's error;
+            // a wider stage beyond it (or beyond the matcher's object bound)
+            // is a search the server does not make.
+            let own = !stage.widened && !stage.prior_only;
+            let region = match self.region(stage, radius_m) {
+                Ok(r) => r,
+                Err(e) if own => return Err(e),
+                Err(_) if stage.prior_only => continue,
+                Err(_) => break,
+            };
+            if !own && region.0.len() > self.params.max_objects {
+                continue;
+            }
+            searched += 1;
+            answer.region =
+                Some(Region { landmarks: region.0.len() as u32, tiles: region.1, radius_m, stages: searched });
+            if region.0.is_empty() {
+                continue;
+            }
+            let t_register = Instant::now();
+            let map = PreparedSet::with_noise(&ObjectSet::new(region.0), noise);
+            // Preparing the sets is a third of the work: a caller gone meanwhile gets no
+            // matching (a job overruns its deadline by one registration at most).
+            self.check_deadline(query.deadline)?;
+            let gate = FixGate { x: 0.0, y: 0.0, radius_m: stage.ring_m, answer_radius_m: stage.gate_m, earlier_tests };
+            let params = if stage.widened { &widened } else { &params };
+            let mut reg = register_gated(&vehicle, &map, self.region_matcher.as_ref(), params, Some(&gate))
+                .map_err(|e| ServiceError::Internal(e.to_string()))?;
+            if let (Some(t_level_from_vehicle), Some(a)) = (&levelled, &query.attitude) {
+                reg.t_map_from_query = reg.t_map_from_query.map(|t| t * t_level_from_vehicle);
+                // Roll and pitch are the IMU's: their variance is its.
+                let s = a.sigma_deg.unwrap_or(DEFAULT_ATTITUDE_SIGMA_DEG).to_radians().powi(2);
+                if let Some(c) = reg.covariance.as_mut() {
+                    for i in 3..5 {
+                        for j in 0..6 {
+                            c[(i, j)] = 0.0;
+                            c[(j, i)] = 0.0;
+                        }
+                        c[(i, i)] = s;
+                    }
+                }
+            }
+            earlier_tests = search_tests(&vehicle, &map, Some(&gate));
+            answer.times.register_ms += ms(t_register);
+            answer.keyframes_tried += 1;
+            let reference = reference(stage, &reg);
+            let done = reg.is_localised();
+            // Something significant where the fix says, outvoted by a pose
+            // beyond the fix's gate: the fix and the map disagree, and one
+            // query cannot tell an honest fix on a sparse stretch from a
+            // lying one beside an alias. The search widens only when
+            // nothing near the fix is significant.
+            let outvoted =
+                !stage.prior_only && reg.rival_beyond_gate && reg.log10_nfa <= params.significance.max_log10_nfa;
+            if done || outvoted || best.as_ref().is_none_or(|(b, _)| reg.inliers > b.inliers) {
+                best = Some((reg, reference));
+            }
+            if done || outvoted {
+                break;
+            }
+        }
+        let Some((reg, reference)) = best else {
+            let radius_m = answer.region.map_or(0.0, |r| r.radius_m);
+            answer.reason = Some(format!("no map landmark within {radius_m:.0} m of the fix"));
+            answer.reason_code = Some(ReasonCode::NoMapHere);
+            answer.prior_dropped = plan.disagree;
+            return Ok(answer);
+        };
+        self.answer(&mut answer, &reg, &reference, query.fix.heading_deg);
+        if answer.localised {
+            let fix = Enu { lat0: query.fix.lat, lon0: query.fix.lon };
+            let (e, n) = fix.to_enu(answer.lat, answer.lon);
+            let error_m = e.hypot(n);
+            answer.fix_error_m = Some(error_m);
+            answer.fix_inconsistent = error_m > self.settings.fix_gate_sigmas * self.fix_sigma_m(query);
+            answer.prior_dropped =
+                plan.disagree && !plan.stages.first().is_some_and(|s| s.prior_only && reg_in(s, &answer));
+        } else {
+            answer.prior_dropped = plan.disagree;
+            if searched > 1 {
+                let widest = answer.region.map_or(0.0, |r| r.radius_m);
+                let reason = answer.reason.take().unwrap_or_default();
+                answer.reason =
+                    Some(format!("{reason} (searched {searched} stages, up to {widest:.0} m from the fix)"));
+            }
+        }
+        Ok(answer)
+    }
+
+    /// The fix's stated σ (the settings' default when it states none), metres.
+    fn fix_sigma_m(&self, query: &Query) -> f64 {
+        query.fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m)
+    }
+
+    /// The search's stages: the fix's area (fused with a stream's fresh
+    /// prior when they agree; after the prior's own when they do not), then
+    /// the widening around the fix. Each fix stage seeks rivals out to the
+    /// next one's gate; a stage whose ring equals the next one's would give
+    /// no answer the next would not, and is left out.
+    fn plan(&self, query: &Query) -> Plan {
+        let k = self.settings.fix_gate_sigmas;
+        let fix = query.fix;
+        let s_fix = self.fix_sigma_m(query);
+        let mut plan = Plan { stages: Vec::new(), used_prior: false, disagree: false };
+        let mut first = (fix.lat, fix.lon, k * s_fix);
+        if let Some(p) = query.prior.and_then(|p| p.predict(query.timestamp_ns)) {
+            plan.used_prior = true;
+            let (e, n) = Enu { lat0: fix.lat, lon0: fix.lon }.to_enu(p.lat, p.lon);
+            // Both within their gates of one position: the gates overlap.
+            if e.hypot(n) <= k * (s_fix + p.sigma_m) {
+                let (lat, lon, sigma) = p.fused_with(fix.lat, fix.lon, s_fix);
+                first = (lat, lon, k * sigma);
+            } else {
+                plan.disagree = true;
+                let gate_m = k * p.sigma_m;
+                let (lat, lon) = (p.lat, p.lon);
+                plan.stages.push(Stage { lat, lon, gate_m, ring_m: gate_m, prior_only: true, widened: false });
+            }
+        }
+        let mut gates = vec![first.2];
+        for &w in &self.settings.fix_widening_m {
+            if w > *gates.last().expect("one gate") {
+                gates.push(w);
+            }
+        }
+        let n = gates.len();
+        for (i, &gate_m) in gates.iter().enumerate() {
+            let ring_m = gates[(i + 1).min(n - 1)];
+            // The last but one stage seeks rivals as far as the last one
+            // answers: the last gives every answer it would (the first is
+            // kept: it is the cheap one, and may be centred elsewhere).
+            if i > 0 && i + 2 == n {
+                continue;
+            }
+            let (lat, lon) = if i == 0 { (first.0, first.1) } else { (fix.lat, fix.lon) };
+            plan.stages.push(Stage { lat, lon, gate_m, ring_m, prior_only: false, widened: i > 0 });
+        }
+        plan
+    }
+
+    /// The served landmarks within `radius_m` of a stage's centre, in the
+    /// ENU frame there, and how many tiles they came from.
+    fn region(&self, stage: &Stage, radius_m: f64) -> Result<(Vec<Object>, u32), ServiceError> {
+        let here = Enu { lat0: stage.lat, lon0: stage.lon };
         let mut region = Vec::new();
         let mut tiles = 0;
-        for tile in self.search_tiles(lat, lon, radius_m)? {
+        for tile in self.search_tiles(stage.lat, stage.lon, radius_m)? {
             let before = region.len();
             for l in self.served_landmarks(tile)?.iter() {
                 let p = tile.enu().moved(&l.position, &here);
@@ -47,59 +256,7 @@ impl Service {
             }
             tiles += u32::from(region.len() > before);
         }
-        let mut answer = LocalizeAnswer {
-            times: Times { lookup_ms: ms(t_lookup), ..Times::default() },
-            used_prior,
-            region: Some(Region { landmarks: region.len() as u32, tiles, radius_m }),
-            ..LocalizeAnswer::default()
-        };
-        if region.is_empty() {
-            answer.reason = Some(format!("no map landmark within {radius_m:.0} m of the fix"));
-            answer.reason_code = Some(ReasonCode::NoMapHere);
-            return Ok(answer);
-        }
-        self.check_deadline(query.deadline)?;
-        let t_register = Instant::now();
-        let noise = &self.params.centroid_noise;
-        let map = PreparedSet::with_noise(&ObjectSet::new(region), noise);
-        let vehicle = PreparedSet::with_noise(&vehicle_set, noise);
-        // Preparing the sets is a third of the work: a caller gone meanwhile gets no
-        // matching (a job overruns its deadline by one registration at most).
-        self.check_deadline(query.deadline)?;
-        let gate = FixGate { x: 0.0, y: 0.0, radius_m: gate_m };
-        let reg = register_gated(&vehicle, &map, self.region_matcher.as_ref(), &self.params, Some(&gate))
-            .map_err(|e| ServiceError::Internal(e.to_string()))?;
-        answer.times.register_ms = ms(t_register);
-        answer.keyframes_tried = 1;
-        // The answer's tile: the one under the pose (else under the fix).
-        let at = reg.t_map_from_query.map_or((lat, lon), |p| {
-            let t = p.translation.vector;
-            here.to_geodetic(t.x, t.y)
-        });
-        let tile = TileKey::of(at.0, at.1);
-        let origin = here.moved(&Point3::origin(), &tile.enu());
-        let reference = Reference {
-            tile,
-            keyframe: None,
-            t_tile_from_reference: Pose::from_parts(Translation3::from(origin.coords), UnitQuaternion::identity()),
-        };
-        self.answer(&mut answer, &reg, &reference, query.fix.heading_deg);
-        Ok(answer)
-    }
-
-    /// The best guess of the vehicle's position and its σ: the fix, fused
-    /// with a stream's fresh prior when there is one. Returns (lat, lon, σ
-    /// m, whether a prior was used).
-    fn position_estimate(&self, query: &Query) -> (f64, f64, f64, bool) {
-        let fix = query.fix;
-        let s_fix = fix.accuracy_m.unwrap_or(self.settings.default_accuracy_m);
-        match query.prior.and_then(|p| p.predict(query.timestamp_ns)) {
-            None => (fix.lat, fix.lon, s_fix, false),
-            Some(p) => {
-                let (lat, lon, sigma) = p.fused_with(fix.lat, fix.lon, s_fix);
-                (lat, lon, sigma, true)
-            }
-        }
+        Ok((region, tiles))
     }
 
     /// A tile's served landmarks (tile frame), from the cache or the store.
@@ -110,4 +267,27 @@ impl Service {
                 .map_err(|e| ServiceError::Store(StoreError::Corrupt { key: tile.to_string(), detail: e.to_string() })),
         })
     }
+}
+
+/// The answer's frame for a stage's registration: the tile under the pose
+/// (else under the stage's centre), the stage's ENU frame placed in it.
+fn reference(stage: &Stage, reg: &Registration) -> Reference {
+    let here = Enu { lat0: stage.lat, lon0: stage.lon };
+    let at = reg.t_map_from_query.map_or((stage.lat, stage.lon), |p| {
+        let t = p.translation.vector;
+        here.to_geodetic(t.x, t.y)
+    });
+    let tile = TileKey::of(at.0, at.1);
+    let origin = here.moved(&Point3::origin(), &tile.enu());
+    Reference {
+        tile,
+        keyframe: None,
+        t_tile_from_reference: Pose::from_parts(Translation3::from(origin.coords), UnitQuaternion::identity()),
+    }
+}
+
+/// Whether a localised answer lies within a stage's gate.
+fn reg_in(stage: &Stage, answer: &LocalizeAnswer) -> bool {
+    let (e, n) = Enu { lat0: stage.lat, lon0: stage.lon }.to_enu(answer.lat, answer.lon);
+    e.hypot(n) <= stage.gate_m
 }

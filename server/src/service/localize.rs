@@ -54,6 +54,8 @@ pub(super) struct Query {
     pub objects: ObjectSet,
     pub fix: Fix,
     pub prior: Option<super::prior::Prior>,
+    /// The vehicle's roll and pitch (checked), when it sent them.
+    pub attitude: Option<super::request::Attitude>,
     pub timestamp_ns: Option<i64>,
     /// When the caller stops waiting: work not begun by then is not begun.
     pub deadline: Instant,
@@ -87,38 +89,46 @@ impl Service {
         request: LocalizeRequest,
         start: Instant,
     ) -> Result<LocalizeAnswer, ServiceError> {
-        self.auth.read(caller)?;
-        self.rate.check(&caller.client_key())?;
+        let client = self.auth.read(caller)?;
+        self.rate.check(&client.0)?;
         let fix = validate::fix(request.fix)?;
+        let attitude = match request.attitude {
+            Some(a) => validate::attitude_parts(Some(a.roll_deg), Some(a.pitch_deg), a.sigma_deg)?,
+            None => None,
+        };
         let objects = validate::object_set(&request.objects, &self.set_limits()?)?;
         self.check_fingerprint(request.extraction_fingerprint, "the query")?;
         let decode_ms = ms(start);
-        let permit = self
-            .in_flight
-            .clone()
-            .try_acquire_owned()
-            .map_err(|_| ServiceError::Overloaded(self.settings.max_in_flight))?;
+        let ticket = self.work.admit(&client.0)?;
         let this = Arc::clone(self);
         let deadline = Duration::from_millis(self.settings.deadline_ms);
         let query = Query {
             objects,
             fix,
             prior: request.prior,
+            attitude,
             timestamp_ns: request.timestamp_ns,
             deadline: start + deadline,
         };
         // Matching and ICP are CPU work: on the blocking pool, bounded by the
         // semaphore, inside the request's span so its log lines carry the id.
         let span = tracing::info_span!("localize", client_request_id = %request.request_id);
-        let job = tokio::task::spawn_blocking(move || {
-            let _permit = permit;
-            let _in = span.enter();
-            this.localize_blocking(query)
-        });
+        let work = Arc::clone(&self.work);
+        let job = async move {
+            // In the client's turn; the deadline covers the wait.
+            let slot = work.run(&ticket).await?;
+            let job = tokio::task::spawn_blocking(move || {
+                let _running = (slot, ticket);
+                let _in = span.enter();
+                this.localize_blocking(query)
+            });
+            Ok::<_, ServiceError>(job.await)
+        };
         let mut answer = match tokio::time::timeout(deadline, job).await {
             Err(_) => return Err(ServiceError::DeadlineExceeded(self.settings.deadline_ms)),
-            Ok(Err(join)) => return Err(ServiceError::Internal(format!("localisation task failed: {join}"))),
-            Ok(Ok(r)) => r.inspect_err(|e| {
+            Ok(Err(e)) => return Err(e),
+            Ok(Ok(Err(join))) => return Err(ServiceError::Internal(format!("localisation task failed: {join}"))),
+            Ok(Ok(Ok(r))) => r.inspect_err(|e| {
                 if matches!(e, ServiceError::Internal(_)) {
                     metrics::counter!("objloc_matcher_failures_total").increment(1);
                 }
@@ -271,6 +281,7 @@ impl Service {
     ) {
         answer.inliers = reg.inliers as u32;
         answer.rmse_m = reg.rmse_m;
+        answer.log10_nfa = reg.log10_nfa;
         answer.confidence = reg.confidence;
         answer.keyframe = reference.keyframe;
         answer.tile = Some(reference.tile);

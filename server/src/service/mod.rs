@@ -16,6 +16,7 @@ mod admin;
 pub mod answer;
 pub mod audit;
 pub mod auth;
+pub mod fair;
 mod fuse;
 mod landmarks;
 mod localize;
@@ -36,13 +37,12 @@ use objloc_core::geo::TileKey;
 use objloc_core::landmark::ViewpointModel;
 use objloc_core::registration::{GeometricMatcher, Matcher, RegistrationParams};
 use objloc_learned::{LearnedMatcher, LearnedModel, LearnedParams, Mode};
-use tokio::sync::Semaphore;
 
 pub use admin::{Readiness, TileDetail};
 pub use answer::{LocalizeAnswer, Region, Stats, Times, UploadOutcome};
 pub use auth::{Actor, Caller};
 pub use prior::Prior;
-pub use request::{Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload};
+pub use request::{Attitude, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload};
 pub use upload::UploadCheck;
 
 use crate::error::{ServiceError, StartupError};
@@ -82,7 +82,8 @@ pub struct Service {
     landmarks: TileCache<objloc_core::landmark::Landmark>,
     map_kind: MapKind,
     audit: AuditLog,
-    in_flight: Arc<Semaphore>,
+    /// The matching work, shared fairly between clients.
+    work: Arc<fair::FairGate>,
     /// The last localisations (the console's list).
     recent: recent::RecentLog,
 }
@@ -199,11 +200,16 @@ impl Service {
                 settings.auth_reads,
                 settings.auth_failures_per_s,
                 settings.auth_failure_burst,
+                settings.auth_failures_total_per_s,
             ),
             rate: RateLimiter::new(settings.rate_limit_per_s, settings.rate_limit_burst),
             cache: TileCache::new(settings.cache_bytes, settings.cache_empty_tiles),
             audit: AuditLog::new(settings.data_dir.join("audit.log")),
-            in_flight: Arc::new(Semaphore::new(settings.max_in_flight)),
+            work: fair::FairGate::new(
+                std::thread::available_parallelism().map_or(2, std::num::NonZeroUsize::get),
+                settings.max_in_flight,
+                settings.max_in_flight_per_client.unwrap_or(settings.max_in_flight.div_ceil(4)),
+            ),
             recent: recent::RecentLog::new(settings.recent_localisations),
             settings,
         })

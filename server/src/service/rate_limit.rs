@@ -1,5 +1,6 @@
 //! Per-client token buckets: `rate` requests per second sustained, `burst`
-//! at once. Clients are keyed by [`super::auth::Caller::client_key`].
+//! at once. Clients are keyed by what was verified of them
+//! ([`super::auth::ClientKey`]: a checked token, else the peer address).
 
 use std::collections::HashMap;
 use std::sync::Mutex;

@@ -22,6 +22,36 @@ pub struct Fix {
     pub heading_deg: Option<f64>,
 }
 
+/// The vehicle's roll and pitch (an IMU's): its LiDAR frame against the
+/// local level, R_enu_from_lidar = Rz(yaw)·Ry(pitch)·Rx(roll).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Attitude {
+    /// Degrees, within ±45.
+    pub roll_deg: f64,
+    /// Degrees, within ±45.
+    pub pitch_deg: f64,
+    /// 1σ of each, degrees ([0, 10]; [`DEFAULT_ATTITUDE_SIGMA_DEG`] when absent).
+    pub sigma_deg: Option<f64>,
+}
+
+/// An attitude's σ when the vehicle states none, degrees (a consumer IMU's
+/// roll and pitch).
+pub const DEFAULT_ATTITUDE_SIGMA_DEG: f64 = 0.5;
+/// Largest roll or pitch accepted, degrees (a vehicle on a road).
+pub const MAX_ATTITUDE_DEG: f64 = 45.0;
+/// Largest attitude σ accepted, degrees.
+pub const MAX_ATTITUDE_SIGMA_DEG: f64 = 10.0;
+
+impl Attitude {
+    /// The rotation that levels the vehicle's frame (keeps its yaw).
+    pub fn t_level_from_vehicle(&self) -> objloc_core::Pose {
+        objloc_core::Pose::from_parts(
+            nalgebra::Translation3::identity(),
+            nalgebra::UnitQuaternion::from_euler_angles(self.roll_deg.to_radians(), self.pitch_deg.to_radians(), 0.0),
+        )
+    }
+}
+
 /// One object of a JSON request.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -64,7 +94,14 @@ pub struct LocalizeRequest {
     pub extraction_fingerprint: Option<u64>,
     /// A stream's previous localised position, if any.
     pub prior: Option<Prior>,
+    /// The vehicle's roll and pitch, when it knows them.
+    pub attitude: Option<Attitude>,
 }
+
+/// Largest keyframe id (2⁶³ − 1): the OpenAPI document's `int64`, and
+/// what every transport accepts (gRPC's `uint64` included). JSON numbers
+/// beyond 2⁵³ lose precision in JavaScript clients.
+pub const MAX_KEYFRAME_ID: u64 = i64::MAX as u64;
 
 /// One keyframe of an upload.
 #[derive(Debug, Clone)]

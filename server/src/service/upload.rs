@@ -13,8 +13,8 @@ use objloc_core::{Pose, LABEL_SET_VERSION};
 
 use super::answer::UploadOutcome;
 use super::auth::{Actor, Caller};
-use super::request::KeyframeRequest;
-use super::{blocking, validate, Service, FINGERPRINT_KEY, LABEL_SET_KEY, MAPPED_M_KEY};
+use super::request::{KeyframeRequest, MAX_KEYFRAME_ID};
+use super::{blocking, validate, Service, FINGERPRINT_KEY, LABEL_SET_KEY};
 use crate::error::ServiceError;
 use crate::settings::MapKind;
 use crate::store::StoredKeyframe;
@@ -106,10 +106,8 @@ impl Service {
                         (outcome, Some(report), written)
                     }
                 };
-                let added = coverage::added_length_m(&before, &batch);
-                if outcome.stored > 0 && added > 0.0 {
-                    let mapped = this.mapped_m()? + added;
-                    store.set_meta(MAPPED_M_KEY, &mapped.to_le_bytes())?;
+                if outcome.stored > 0 {
+                    this.add_mapped(&coverage::added_by_tile(&before, &batch))?;
                 }
                 if outcome.stored > 0 {
                     let version = this.bump_map_version()?;
@@ -223,6 +221,9 @@ fn record(
     limits: &validate::SetLimits,
 ) -> Result<(TileKey, StoredKeyframe), ServiceError> {
     let at = |m: String| ServiceError::InvalidArgument(format!("keyframe {} (#{i}): {m}", k.id));
+    if k.id > MAX_KEYFRAME_ID {
+        return Err(at(format!("id is beyond {MAX_KEYFRAME_ID} (2⁶³ − 1, the API's int64 range)")));
+    }
     if !valid_lat_lon(k.lat, k.lon) || !k.height_m.is_finite() {
         return Err(at(format!("lat {} lon {} height {} is not a valid position", k.lat, k.lon, k.height_m)));
     }
@@ -301,5 +302,9 @@ mod tests {
             let e = record(3, &bad, &LIMITS).unwrap_err().to_string();
             assert!(e.contains("keyframe 7 (#3)") && e.contains(what), "{e}");
         }
+        // One id range on every transport: the OpenAPI document's int64.
+        let e = record(0, &KeyframeRequest { id: 1 << 63, ..keyframe() }, &LIMITS).unwrap_err().to_string();
+        assert!(e.contains("beyond 9223372036854775807"), "{e}");
+        assert!(record(0, &KeyframeRequest { id: MAX_KEYFRAME_ID, ..keyframe() }, &LIMITS).is_ok());
     }
 }

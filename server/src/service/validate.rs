@@ -5,7 +5,7 @@ use objloc_core::codec::{decode, MAX_ABS_COORD_M};
 use objloc_core::geo::{valid_lat_lon, MAX_LAT_DEG};
 use objloc_core::{Class, Object, ObjectSet, LABEL_SET_VERSION};
 
-use super::request::{Fix, JsonObject, ObjectsPayload};
+use super::request::{Attitude, Fix, JsonObject, ObjectsPayload, MAX_ATTITUDE_DEG, MAX_ATTITUDE_SIGMA_DEG};
 use crate::error::ServiceError;
 
 /// The limits a set is checked against.
@@ -101,6 +101,32 @@ pub fn fix(fix: Option<Fix>) -> Result<Fix, ServiceError> {
     }
     fix_parts(None, None, fix.accuracy_m, fix.heading_deg)?;
     Ok(fix)
+}
+
+/// The vehicle's attitude from its parts: none, or roll and pitch together
+/// (each within ±45°) with an optional σ in [0, 10]°.
+///
+/// # Errors
+/// One of roll and pitch without the other, a σ without them, a value out
+/// of range, named.
+pub fn attitude_parts(
+    roll_deg: Option<f64>,
+    pitch_deg: Option<f64>,
+    sigma_deg: Option<f64>,
+) -> Result<Option<Attitude>, ServiceError> {
+    let bad = |m: &str| Err(ServiceError::InvalidArgument(m.to_string()));
+    let (roll_deg, pitch_deg) = match (roll_deg, pitch_deg) {
+        (None, None) if sigma_deg.is_none() => return Ok(None),
+        (Some(r), Some(p)) => (r, p),
+        _ => return bad("an attitude needs both roll_deg and pitch_deg"),
+    };
+    if ![roll_deg, pitch_deg].iter().all(|a| a.is_finite() && a.abs() <= MAX_ATTITUDE_DEG) {
+        return bad(&format!("roll_deg and pitch_deg must be within ±{MAX_ATTITUDE_DEG}°"));
+    }
+    if sigma_deg.is_some_and(|s| !(0.0..=MAX_ATTITUDE_SIGMA_DEG).contains(&s)) {
+        return bad(&format!("attitude_sigma_deg must be within [0, {MAX_ATTITUDE_SIGMA_DEG}]°"));
+    }
+    Ok(Some(Attitude { roll_deg, pitch_deg, sigma_deg }))
 }
 
 /// Checks whichever parts of a fix are given (each on its own: an HTTP
