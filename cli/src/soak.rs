@@ -3,7 +3,8 @@
 //! and tile deletes (one writer, so the expected map is exact), tile reads,
 //! plus hostile clients: fixes a kilometre wide anywhere on Earth, sets of
 //! the largest accepted size, undecodable bodies, wrong tokens, request
-//! heads that never finish, connections held idle. It reports requests,
+//! heads that never finish, connections held idle, gRPC peers that send
+//! nothing, made-up tokens (issue 26). It reports requests,
 //! errors by kind, p50/p99 per operation, the server's RSS at start, end and
 //! peak, and whether the map equals what was acknowledged: the demo tiles
 //! untouched, the soak's own tiles holding exactly the acknowledged
@@ -323,18 +324,20 @@ async fn soak(args: &Args, server: &std::path::Path, dir: &std::path::Path) -> R
                 .collect();
             // Idle connections held for the whole soak (well within the per-client bound).
             let mut idle = Vec::new();
-            let connect = move || async move {
+            let grpc_port = node.grpc;
+            let connect_to = move |port: u16| async move {
                 let sock = tokio::net::TcpSocket::new_v4()?;
                 sock.bind((hostile_ip, 0).into())?;
-                sock.connect(([127, 0, 0, 1], http_port).into()).await
+                sock.connect(([127, 0, 0, 1], port).into()).await
             };
+            let connect = move || connect_to(http_port);
             for _ in 0..24 {
                 if let Ok(s) = connect().await {
                     idle.push(s);
                 }
             }
             while Instant::now() < stop_at {
-                let kind = next() % 6;
+                let kind = next() % 8;
                 let t = Instant::now();
                 let r: Result<(), String> = match kind {
                     // A fix a kilometre wide anywhere: refused (search area) or answered.
@@ -378,6 +381,26 @@ async fn soak(args: &Args, server: &std::path::Path, dir: &std::path::Path) -> R
                         Ok(r) => expect(r.status(), &[401, 429]),
                         Err(e) => Err(transport(e)),
                     },
+                    // A gRPC peer that connects and sends nothing (closed after the head bound).
+                    6 => match connect_to(grpc_port).await {
+                        Ok(s) => {
+                            idle.push(s);
+                            if idle.len() > 40 {
+                                idle.drain(24..);
+                            }
+                            Ok(())
+                        }
+                        Err(e) => Err(transport(e)),
+                    },
+                    // A made-up token on a read: counted as no token (its address's budget).
+                    7 => {
+                        let body = json!({"lat": 49.0107, "lon": 8.4235, "accuracy_m": 10.0, "objects": big[..20].to_vec()});
+                        let token = format!("made-up-{:016x}", next());
+                        match http.post(format!("{url}/v1/localize")).bearer_auth(token).json(&body).send().await {
+                            Ok(r) => expect(r.status(), &[200, 429]),
+                            Err(e) => Err(transport(e)),
+                        }
+                    }
                     // A request head that never finishes (the server drops it after its header timeout).
                     _ => match connect().await {
                         Ok(mut s) => {
@@ -392,7 +415,16 @@ async fn soak(args: &Args, server: &std::path::Path, dir: &std::path::Path) -> R
                         Err(e) => Err(transport(e)),
                     },
                 };
-                let op = ["hostile_wide_fix", "hostile_max_set", "hostile_junk_bytes", "hostile_bad_json", "hostile_wrong_token", "hostile_slow_head"][kind as usize];
+                let op = [
+                    "hostile_wide_fix",
+                    "hostile_max_set",
+                    "hostile_junk_bytes",
+                    "hostile_bad_json",
+                    "hostile_wrong_token",
+                    "hostile_slow_head",
+                    "hostile_silent_grpc",
+                    "hostile_made_up_token",
+                ][kind as usize];
                 record(&tally, op, t, r);
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }

@@ -1,18 +1,28 @@
 //! How many connections the server holds: at most `max_connections` in
 //! all and `max_connections_per_client` from one IP address, on both
-//! transports together. A connection over either bound is closed as soon as
-//! it is accepted (counted in `objloc_connections_refused_total`), before a
-//! byte is read: thousands of idle sockets from one client cannot take the
-//! file descriptors and memory every other vehicle needs. Behind a load
-//! balancer every connection comes from its address: raise the per-client
-//! bound there (or set it to 0, off) and let the balancer bound clients.
+//! transports together. A connection over the per-client bound is closed as
+//! soon as it is accepted (counted in `objloc_connections_refused_total`),
+//! before a byte is read: thousands of idle sockets from one client cannot
+//! take the file descriptors and memory every other vehicle needs. At the
+//! total bound a new connection pushes out the oldest **silent** one — one
+//! that has not sent its handshake yet (`objloc_connections_evicted_total`)
+//! — and is refused only when none is silent: a real client handshakes in
+//! milliseconds, a silent one holds a place without having asked for
+//! anything, and the oldest is the nearest its handshake deadline anyway
+//! (4 100 silent sockets from 65 addresses otherwise locked every other
+//! client out). Behind a load balancer every connection comes from its
+//! address: raise the per-client bound there (or set it to 0, off) and let
+//! the balancer bound clients.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::future::Future;
 use std::io;
 use std::net::{IpAddr, SocketAddr};
 use std::pin::Pin;
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, Weak};
+
+use futures::task::AtomicWaker;
 use std::task::{Context, Poll};
 
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
@@ -30,12 +40,34 @@ pub struct ConnectionLimits {
 struct Open {
     total: usize,
     per_client: HashMap<IpAddr, usize>,
+    /// Connections in the order they came, to find the oldest silent one.
+    arrivals: VecDeque<Weak<Quiet>>,
+}
+
+/// Whether a connection has been heard from, and its eviction.
+#[derive(Default)]
+pub struct Quiet {
+    heard: AtomicBool,
+    evicted: AtomicBool,
+    waker: AtomicWaker,
+}
+
+impl Quiet {
+    fn silent(&self) -> bool {
+        !self.heard.load(Ordering::Acquire) && !self.evicted.load(Ordering::Acquire)
+    }
+
+    fn evict(&self) {
+        self.evicted.store(true, Ordering::Release);
+        self.waker.wake();
+    }
 }
 
 /// One admitted connection; dropping it gives its place back.
 pub struct Admitted {
     limits: ConnectionLimits,
     ip: IpAddr,
+    quiet: Arc<Quiet>,
 }
 
 impl ConnectionLimits {
@@ -45,21 +77,40 @@ impl ConnectionLimits {
         ConnectionLimits { inner: Arc::new(Mutex::new(Open::default())), max_total, max_per_client }
     }
 
-    /// Admits a connection from `peer`, or `None` when a bound is reached.
+    /// Admits a connection from `peer` (at the total bound, in place of
+    /// the oldest silent one), or `None` when a bound is reached.
     pub fn admit(&self, peer: SocketAddr) -> Option<Admitted> {
         let ip = peer.ip();
         let mut open = self.inner.lock().expect("connection count lock");
         let mine = open.per_client.get(&ip).copied().unwrap_or(0);
-        if open.total >= self.max_total || (self.max_per_client > 0 && mine >= self.max_per_client) {
-            drop(open);
+        let refuse = |why: &str| {
             metrics::counter!("objloc_connections_refused_total").increment(1);
-            tracing::debug!(%peer, "connection refused: connection bound reached");
-            return None;
+            tracing::debug!(%peer, why, "connection refused");
+            None
+        };
+        if self.max_per_client > 0 && mine >= self.max_per_client {
+            return refuse("per-client bound");
+        }
+        // Places of evicted connections come back as their tasks see it
+        // (one poll): until then the count may pass the bound by those.
+        let evicting =
+            open.arrivals.iter().filter(|q| q.upgrade().is_some_and(|q| q.evicted.load(Ordering::Acquire))).count();
+        if open.total.saturating_sub(evicting) >= self.max_total {
+            let oldest =
+                std::iter::from_fn(|| open.arrivals.pop_front()).find_map(|q| q.upgrade().filter(|q| q.silent()));
+            let Some(oldest) = oldest else { return refuse("total bound, no silent connection to push out") };
+            oldest.evict();
+            metrics::counter!("objloc_connections_evicted_total").increment(1);
         }
         open.total += 1;
         *open.per_client.entry(ip).or_insert(0) += 1;
+        let quiet = Arc::new(Quiet::default());
+        open.arrivals.push_back(Arc::downgrade(&quiet));
+        if open.arrivals.len() > 2 * self.max_total.max(16) {
+            open.arrivals.retain(|q| q.upgrade().is_some_and(|q| q.silent()));
+        }
         metrics::gauge!("objloc_connections_open").set(open.total as f64);
-        Some(Admitted { limits: self.clone(), ip })
+        Some(Admitted { limits: self.clone(), ip, quiet })
     }
 
     /// Connections open now.
@@ -94,21 +145,26 @@ pub const HANDSHAKE_BYTES: usize = 24 + 9;
 /// otherwise 4 100 of them held every place of `max_connections`.
 pub struct CountedStream {
     inner: TcpStream,
-    _admitted: Admitted,
+    admitted: Admitted,
     received: usize,
+    /// Bytes that make the handshake: [`HANDSHAKE_BYTES`] on the gRPC port,
+    /// 1 on HTTP's (whose head hyper bounds itself).
+    handshake_bytes: usize,
     handshake: Option<Pin<Box<tokio::time::Sleep>>>,
 }
 
 impl CountedStream {
-    /// `stream`, holding `admitted` until it closes; its peer must send its
-    /// handshake within `handshake`.
-    pub fn new(inner: TcpStream, admitted: Admitted, handshake: std::time::Duration) -> CountedStream {
-        CountedStream {
-            inner,
-            _admitted: admitted,
-            received: 0,
-            handshake: Some(Box::pin(tokio::time::sleep(handshake))),
-        }
+    /// `stream`, holding `admitted` until it closes; its peer must send
+    /// `handshake_bytes` within `handshake`, and is silent (may be pushed
+    /// out) until it has.
+    pub fn new(
+        inner: TcpStream,
+        admitted: Admitted,
+        handshake: std::time::Duration,
+        handshake_bytes: usize,
+    ) -> CountedStream {
+        let handshake = Some(Box::pin(tokio::time::sleep(handshake)));
+        CountedStream { inner, admitted, received: 0, handshake_bytes, handshake }
     }
 }
 
@@ -124,15 +180,23 @@ impl AsyncRead for CountedStream {
     fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
         let before = buf.filled().len();
         let this = &mut *self;
+        let quiet = &this.admitted.quiet;
+        if this.handshake.is_some() {
+            quiet.waker.register(cx.waker());
+            if quiet.evicted.load(Ordering::Acquire) {
+                return Poll::Ready(Err(io::Error::new(io::ErrorKind::ConnectionReset, "pushed out while silent")));
+            }
+        }
         let read = Pin::new(&mut this.inner).poll_read(cx, buf);
         if let Some(deadline) = this.handshake.as_mut() {
             let got = buf.filled().len() - before;
             this.received += got;
-            if this.received >= HANDSHAKE_BYTES {
+            if this.received >= this.handshake_bytes {
                 this.handshake = None;
+                quiet.heard.store(true, Ordering::Release);
             } else if got == 0 && deadline.as_mut().poll(cx).is_ready() {
                 metrics::counter!("objloc_connections_handshake_timeouts_total").increment(1);
-                return Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "no HTTP/2 handshake in time")));
+                return Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "no handshake in time")));
             }
         }
         read
@@ -177,11 +241,23 @@ mod tests {
         let a1 = limits.admit(a).unwrap();
         let _a2 = limits.admit(a).unwrap();
         assert!(limits.admit(a).is_none(), "a third from one client");
-        let _b1 = limits.admit(b).unwrap();
-        assert!(limits.admit(b).is_none(), "a fourth in all");
+        let b1 = limits.admit(b).unwrap();
+        for heard in [&a1, &_a2, &b1] {
+            heard.quiet.heard.store(true, Ordering::Release);
+        }
+        assert!(limits.admit(b).is_none(), "a fourth in all, none of the three silent");
         drop(a1);
         assert_eq!(limits.open(), 2);
         assert!(limits.admit(b).is_some());
+        // At the bound the oldest silent connection makes room.
+        let full = ConnectionLimits::new(2, 0);
+        let (first, second) = (full.admit(a).unwrap(), full.admit(a).unwrap());
+        second.quiet.heard.store(true, Ordering::Release);
+        let third = full.admit(b).expect("the oldest silent one is pushed out");
+        assert!(first.quiet.evicted.load(Ordering::Acquire) && !second.quiet.evicted.load(Ordering::Acquire));
+        third.quiet.heard.store(true, Ordering::Release);
+        assert!(full.admit(b).is_none(), "the evicted one's place is taken, the others are heard");
+        drop((first, second, third));
         let off = ConnectionLimits::new(10, 0);
         let held: Vec<_> = (0..10).filter_map(|_| off.admit(a)).collect();
         assert_eq!(held.len(), 10);

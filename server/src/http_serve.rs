@@ -53,9 +53,11 @@ pub async fn serve(
         while connections.try_join_next().is_some() {}
         let Some(place) = limits.admit(peer) else { continue }; // dropping `tcp` closes it
         let _ = tcp.set_nodelay(true);
+        // Silent until its first byte (then hyper bounds the head): may be
+        // pushed out for a new connection when the server is full.
+        let tcp = crate::connections::CountedStream::new(tcp, place, header_read_timeout, 1);
         let (tls, app, stop) = (tls.clone(), app.clone(), shutdown.clone());
         connections.spawn(async move {
-            let _place = place;
             match tls {
                 None => connection(tcp, peer, app, header_read_timeout, stop).await,
                 Some(acceptor) => match tokio::time::timeout(header_read_timeout, acceptor.accept(tcp)).await {

@@ -77,7 +77,7 @@ fn admitted(
             };
             let place = limits.admit(s.peer_addr().ok()?)?;
             s.set_nodelay(true).ok()?;
-            Some(Ok(connections::CountedStream::new(s, place, handshake)))
+            Some(Ok(connections::CountedStream::new(s, place, handshake, connections::HANDSHAKE_BYTES)))
         }
     })
 }

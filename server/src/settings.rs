@@ -32,9 +32,11 @@ pub struct Settings {
     pub max_keyframes_per_upload: usize,
     /// Localisations running at once (on the blocking pool); more are refused.
     pub max_in_flight: usize,
-    /// Of those, at most this many from one client (its verified token, else
-    /// its address), running or waiting; default a quarter of
-    /// `max_in_flight`. Waiting jobs are served round-robin by client.
+    /// A client's share of those (its verified token, else its address;
+    /// default a quarter of `max_in_flight`): within it a client is admitted
+    /// even when others fill `max_in_flight` (up to twice it in all), beyond
+    /// it only into capacity no one else uses. Waiting jobs are served
+    /// round-robin by client, on as many workers as cores.
     pub max_in_flight_per_client: Option<usize>,
     /// Deadline of one localisation, milliseconds.
     pub deadline_ms: u64,

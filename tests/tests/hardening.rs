@@ -223,6 +223,39 @@ async fn one_address_flooding_with_the_largest_sets_leaves_another_its_answers()
         ms[(ms.len() * 99 / 100).min(ms.len() - 1)]
     );
     assert!(ms.len() >= 10, "{} victim queries in 3.7 s", ms.len());
-    assert!(refused > 0 && ok > 0, "the hog holds its share, no more: {ok} answered, {refused} refused");
+    assert!(ok > 0, "the hog is served too, in its turns: {ok} answered, {refused} refused");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn silent_sockets_filling_the_server_make_room_for_a_real_client() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| {
+        st.max_connections = 200;
+        st.max_connections_per_client = 64;
+    })
+    .await;
+    // 200 zero-byte connections from four addresses (50 each, within the
+    // per-client bound), half on each port: the server is full.
+    let mut silent = Vec::new();
+    for i in 0..200u32 {
+        let socket = tokio::net::TcpSocket::new_v4().unwrap();
+        socket.bind(std::net::SocketAddr::from(([127, 0, 0, 10 + (i % 4) as u8], 0))).unwrap();
+        let to = if i % 2 == 0 { s.grpc } else { s.http };
+        silent.push(socket.connect(to).await.unwrap());
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    // A real client, on both transports, is answered: each new connection
+    // pushes out the oldest silent one.
+    for round in 0..5 {
+        let r = reqwest::Client::new().post(s.url("/v1/localize")).json(&query()).send().await;
+        assert_eq!(r.map(|r| r.status().as_u16()).ok(), Some(200), "HTTP round {round}");
+        let mut c = s.localizer().await;
+        let e = c.localize(pb::LocalizeRequest { request_id: format!("r{round}"), ..Default::default() }).await;
+        assert_eq!(e.unwrap_err().code(), tonic::Code::InvalidArgument, "gRPC round {round}: answered");
+    }
+    let metrics = reqwest::get(s.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("objloc_connections_evicted_total"), "evictions are counted");
+    drop(silent);
     s.stop().await;
 }

@@ -2,12 +2,14 @@
 //! most `workers` blocking threads at once (the cores: more would only
 //! share them), and what waits is served round-robin by client — a client
 //! being its verified key ([`super::auth::ClientKey`]: a checked token, else
-//! the peer address). A client may have at most `max_per_client` of the
-//! `max_admitted` jobs admitted (running or waiting); beyond either bound a
-//! request is refused as overloaded at once. One connection sending
-//! 512-object queries as fast as it can therefore holds at most its share,
-//! and another client's query waits for one job per busy client, not for
-//! the whole queue.
+//! the peer address). A client within its share (`max_per_client` jobs
+//! admitted, running or waiting) is admitted while fewer than twice
+//! `max_admitted` are (the memory bound); beyond its share only while fewer
+//! than `max_admitted` are — capacity no one else is using. A client alone
+//! may thus use it all, and a newcomer still gets in and is served in its
+//! turn: one connection sending 512-object queries as fast as it can makes
+//! another client's query wait for one job per busy client, not for the
+//! whole queue. Refused requests are answered "overloaded" at once.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -67,7 +69,8 @@ impl FairGate {
     pub fn admit(self: &Arc<Self>, client: &str) -> Result<Ticket, ServiceError> {
         let mut s = self.state.lock().expect("fair gate lock");
         let mine = s.per_client.get(client).copied().unwrap_or(0);
-        if s.admitted >= self.max_admitted || mine >= self.max_per_client {
+        let room = if mine < self.max_per_client { 2 * self.max_admitted } else { self.max_admitted };
+        if s.admitted >= room {
             metrics::counter!("objloc_fair_share_refused_total").increment(1);
             return Err(ServiceError::Overloaded(self.max_admitted));
         }
@@ -156,10 +159,10 @@ mod tests {
 
     #[tokio::test]
     async fn a_busy_client_holds_its_share_and_others_go_in_turn() {
-        let gate = FairGate::new(1, 8, 4);
-        // The hog fills its share: one running, three waiting.
+        let gate = FairGate::new(1, 4, 2);
+        // The hog alone may fill the gate: one running, three waiting…
         let hog: Vec<Ticket> = (0..4).map(|_| gate.admit("hog").unwrap()).collect();
-        assert!(matches!(gate.admit("hog"), Err(ServiceError::Overloaded(_))), "beyond its share");
+        assert!(matches!(gate.admit("hog"), Err(ServiceError::Overloaded(_))), "beyond its share, the gate full");
         let running = gate.run(&hog[0]).await.unwrap();
         let order = Arc::new(Mutex::new(Vec::new()));
         let mut waits = Vec::new();
@@ -172,6 +175,7 @@ mod tests {
             }));
             tokio::task::yield_now().await;
         }
+        // …and a newcomer within its share still gets in, and its turn comes.
         let victim = gate.admit("victim").unwrap();
         let (g, o) = (Arc::clone(&gate), Arc::clone(&order));
         waits.push(tokio::spawn(async move {
