@@ -10,7 +10,8 @@
 #   4. the learned matcher (ONNX Runtime) beside the geometric one on the
 #      fixtures' share of the test split (places the network never saw),
 #   5. `eval-map`: a landmark map and a keyframe map of the first drive,
-#      second-drive queries anywhere on it (and off it).
+#      second-drive queries anywhere on it (and off it); then fixes 20 m off
+#      that state 3 m, without and with the vehicle's roll and pitch.
 # Outputs (JSON, PNG) go to ./out/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -48,4 +49,9 @@ for m in "landmarks" "keyframes --keyframe-spacing-m 2"; do
   $bin eval-map --dataset $fx/objects/kitti00 --map-frames 628-1424 --query-frames 3578-4396 --map $m \
     --json "out/eval_map_${m%% *}.json" --plot "out/eval_map_${m%% *}.png"
 done
+echo; echo "## Fixes that lie: every fix 20 m off while stating 3 m (an urban canyon), then with the vehicle's roll/pitch"
+$bin eval-map --dataset $fx/objects/kitti00 --map-frames 628-1424 --query-frames 3578-4396 --fix-error-m 20 \
+  --json out/eval_map_fix_20m.json
+$bin eval-map --dataset $fx/objects/kitti00 --map-frames 628-1424 --query-frames 3578-4396 --fix-error-m 20 \
+  --attitude-sigma-deg 0.2 --json out/eval_map_fix_20m_attitude.json
 echo; echo "results in out/ (JSON + PNG)"

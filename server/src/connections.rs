@@ -24,6 +24,7 @@ use std::sync::{Arc, Mutex, Weak};
 
 use futures::task::AtomicWaker;
 use std::task::{Context, Poll};
+use std::time::Duration;
 
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::TcpStream;
@@ -151,20 +152,96 @@ pub struct CountedStream {
     /// 1 on HTTP's (whose head hyper bounds itself).
     handshake_bytes: usize,
     handshake: Option<Pin<Box<tokio::time::Sleep>>>,
+    /// A cleartext HTTP/2 connection's frames, to close it once it has
+    /// opened no stream for `idle_for` (pings keep it alive otherwise).
+    frames: H2Frames,
+    idle_for: Duration,
+    idle: Pin<Box<tokio::time::Sleep>>,
+}
+
+/// The HTTP/2 client preface.
+const H2_PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
+
+/// Reads a client's HTTP/2 frame headers off its bytes: whether it is
+/// HTTP/2 at all (its first bytes the preface; under TLS they are not, and
+/// this stays off) and when it last sent a frame of a stream (HEADERS,
+/// DATA, CONTINUATION, RST_STREAM — not PING or SETTINGS).
+#[derive(Default)]
+struct H2Frames {
+    /// `None` until the preface is settled; then whether it matched.
+    h2: Option<bool>,
+    preface_seen: usize,
+    header: [u8; 9],
+    header_have: usize,
+    payload_left: usize,
+}
+
+impl H2Frames {
+    /// Takes `bytes`; returns whether a stream frame was among them.
+    fn feed(&mut self, mut bytes: &[u8]) -> bool {
+        let mut stream_frame = false;
+        while !bytes.is_empty() {
+            match self.h2 {
+                Some(false) => return false,
+                None => {
+                    let n = (H2_PREFACE.len() - self.preface_seen).min(bytes.len());
+                    if bytes[..n] != H2_PREFACE[self.preface_seen..self.preface_seen + n] {
+                        self.h2 = Some(false);
+                        return false;
+                    }
+                    self.preface_seen += n;
+                    bytes = &bytes[n..];
+                    if self.preface_seen == H2_PREFACE.len() {
+                        self.h2 = Some(true);
+                    }
+                }
+                Some(true) if self.payload_left > 0 => {
+                    let n = self.payload_left.min(bytes.len());
+                    self.payload_left -= n;
+                    bytes = &bytes[n..];
+                }
+                Some(true) => {
+                    let n = (9 - self.header_have).min(bytes.len());
+                    self.header[self.header_have..self.header_have + n].copy_from_slice(&bytes[..n]);
+                    self.header_have += n;
+                    bytes = &bytes[n..];
+                    if self.header_have == 9 {
+                        let h = self.header;
+                        self.payload_left = (usize::from(h[0]) << 16) | (usize::from(h[1]) << 8) | usize::from(h[2]);
+                        stream_frame |= matches!(h[3], 0 | 1 | 3 | 9);
+                        self.header_have = 0;
+                    }
+                }
+            }
+        }
+        stream_frame
+    }
 }
 
 impl CountedStream {
     /// `stream`, holding `admitted` until it closes; its peer must send
     /// `handshake_bytes` within `handshake`, and is silent (may be pushed
     /// out) until it has.
-    pub fn new(
-        inner: TcpStream,
-        admitted: Admitted,
-        handshake: std::time::Duration,
-        handshake_bytes: usize,
-    ) -> CountedStream {
-        let handshake = Some(Box::pin(tokio::time::sleep(handshake)));
-        CountedStream { inner, admitted, received: 0, handshake_bytes, handshake }
+    pub fn new(inner: TcpStream, admitted: Admitted, handshake: Duration, handshake_bytes: usize) -> CountedStream {
+        CountedStream {
+            inner,
+            admitted,
+            received: 0,
+            handshake_bytes,
+            handshake: Some(Box::pin(tokio::time::sleep(handshake))),
+            frames: H2Frames::default(),
+            idle_for: Duration::MAX,
+            idle: Box::pin(tokio::time::sleep(Duration::from_secs(86_400 * 365))),
+        }
+    }
+
+    /// Closes the connection once, as cleartext HTTP/2, it has sent no
+    /// stream frame for `idle_for` (a stream-less connection kept alive by
+    /// pings holds a place for nothing).
+    pub fn with_idle_bound(mut self, idle_for: Duration) -> CountedStream {
+        self.idle_for = idle_for;
+        self.idle.as_mut().reset(tokio::time::Instant::now() + idle_for);
+        self
     }
 }
 
@@ -188,6 +265,15 @@ impl AsyncRead for CountedStream {
             }
         }
         let read = Pin::new(&mut this.inner).poll_read(cx, buf);
+        if this.idle_for != Duration::MAX && this.frames.h2 != Some(false) {
+            if this.frames.feed(&buf.filled()[before..]) {
+                this.idle.as_mut().reset(tokio::time::Instant::now() + this.idle_for);
+            }
+            if this.frames.h2 == Some(true) && read.is_pending() && this.idle.as_mut().poll(cx).is_ready() {
+                metrics::counter!("objloc_connections_idle_closed_total").increment(1);
+                return Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "no HTTP/2 stream for too long")));
+            }
+        }
         if let Some(deadline) = this.handshake.as_mut() {
             let got = buf.filled().len() - before;
             this.received += got;
@@ -232,6 +318,20 @@ impl AsyncWrite for CountedStream {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn http2_frames_are_read_off_the_bytes_pings_are_not_streams() {
+        let mut f = H2Frames::default();
+        let settings = [0u8, 0, 0, 4, 0, 0, 0, 0, 0];
+        let ping = [0u8, 0, 8, 6, 0, 0, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8];
+        let headers = [0u8, 0, 2, 1, 4, 0, 0, 0, 1, 0x82, 0x86];
+        assert!(!f.feed(&H2_PREFACE[..10]) && f.h2.is_none());
+        assert!(!f.feed(&H2_PREFACE[10..]) && f.h2 == Some(true));
+        assert!(!f.feed(&settings) && !f.feed(&ping[..5]) && !f.feed(&ping[5..]), "SETTINGS and PING open no stream");
+        assert!(f.feed(&headers), "HEADERS do");
+        let mut http1 = H2Frames::default();
+        assert!(!http1.feed(b"GET / HTTP/1.1\r\n") && http1.h2 == Some(false));
+    }
 
     #[test]
     fn bounds_per_client_and_in_all_and_places_come_back() {

@@ -62,6 +62,7 @@ fn admitted(
     listener: TcpListener,
     limits: ConnectionLimits,
     handshake: std::time::Duration,
+    idle: std::time::Duration,
 ) -> impl futures::Stream<Item = std::io::Result<connections::CountedStream>> {
     use futures::StreamExt;
     tokio_stream::wrappers::TcpListenerStream::new(listener).filter_map(move |s| {
@@ -77,7 +78,8 @@ fn admitted(
             };
             let place = limits.admit(s.peer_addr().ok()?)?;
             s.set_nodelay(true).ok()?;
-            Some(Ok(connections::CountedStream::new(s, place, handshake, connections::HANDSHAKE_BYTES)))
+            let s = connections::CountedStream::new(s, place, handshake, connections::HANDSHAKE_BYTES);
+            Some(Ok(s.with_idle_bound(idle)))
         }
     })
 }
@@ -116,6 +118,7 @@ pub async fn run(
     let limits = ConnectionLimits::new(settings.max_connections, settings.max_connections_per_client);
     // A gRPC peer's HTTP/2 preface is its "head": the same bound as HTTP's.
     let handshake = std::time::Duration::from_millis(settings.http_header_read_timeout_ms);
+    let h2_idle = std::time::Duration::from_millis(settings.http2_idle_timeout_ms);
     let mut builder = tonic::transport::Server::builder()
         .max_concurrent_streams(settings.grpc_max_streams_per_connection)
         // A peer that stops answering pings is dropped (a vanished vehicle's
@@ -137,14 +140,14 @@ pub async fn run(
         .add_service(reflection)
         .add_service(LocalizerServer::new(api.clone()).max_decoding_message_size(max))
         .add_service(MapAdminServer::new(api).max_decoding_message_size(service.settings().max_upload_bytes))
-        .serve_with_incoming_shutdown(admitted(grpc, limits.clone(), handshake), async move {
+        .serve_with_incoming_shutdown(admitted(grpc, limits.clone(), handshake, h2_idle), async move {
             let _ = grpc_rx.wait_for(|s| *s).await;
         });
     let header_timeout = std::time::Duration::from_millis(service.settings().http_header_read_timeout_ms);
     let state = http::HttpState { service, metrics: metrics_handle() };
     let router = http::router(state);
     let http_server = async move {
-        http_serve::serve(http, router, tls.map(|t| t.acceptor()), header_timeout, limits, rx).await?;
+        http_serve::serve(http, router, tls.map(|t| t.acceptor()), header_timeout, h2_idle, limits, rx).await?;
         anyhow::Ok(())
     };
     tokio::spawn(async move {

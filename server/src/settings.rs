@@ -115,6 +115,11 @@ pub struct Settings {
     /// handshake, and on the gRPC port the HTTP/2 preface and SETTINGS): a
     /// client holding a connection with half a head, or none, is dropped.
     pub http_header_read_timeout_ms: u64,
+    /// A cleartext HTTP/2 connection (gRPC, or h2c on the HTTP port) that
+    /// opens no stream for this long is closed, ms (pings alone would keep
+    /// it forever; a LocalizeStream sending items slower than this is cut
+    /// too). Under TLS the frames are not visible: pings and the counts bound it.
+    pub http2_idle_timeout_ms: u64,
     /// An HTTP request's body must arrive within this after its head, ms
     /// (408 `body_timeout` otherwise): a client trickling a body holds no
     /// buffer longer. Size it for the largest upload on the slowest link.
@@ -237,6 +242,7 @@ impl Default for Settings {
             region_matcher: objloc_core::registration::GeometricParams::region(),
             http_header_read_timeout_ms: 10_000,
             http_body_read_timeout_ms: 60_000,
+            http2_idle_timeout_ms: 300_000,
             max_connections: 4_096,
             max_connections_per_client: 64,
             grpc_max_streams_per_connection: 64,

@@ -259,3 +259,36 @@ async fn silent_sockets_filling_the_server_make_room_for_a_real_client() {
     drop(silent);
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_http2_connection_without_streams_is_closed_after_the_idle_bound() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |st| st.http2_idle_timeout_ms = 1_000).await;
+    // A gRPC peer that handshakes (preface + SETTINGS, then SETTINGS ACK)
+    // and opens no stream: closed after the idle bound, pings or not.
+    let mut peer = tokio::net::TcpStream::connect(s.grpc).await.unwrap();
+    peer.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00").await.unwrap();
+    peer.write_all(b"\x00\x00\x00\x04\x01\x00\x00\x00\x00").await.unwrap();
+    let start = std::time::Instant::now();
+    let mut buf = [0u8; 1024];
+    let closed = tokio::time::timeout(std::time::Duration::from_secs(5), async {
+        loop {
+            match peer.read(&mut buf).await {
+                Ok(0) | Err(_) => break,
+                Ok(_) => continue,
+            }
+        }
+    })
+    .await;
+    assert!(closed.is_ok(), "a stream-less HTTP/2 connection still open after 5 s");
+    assert!(start.elapsed() >= std::time::Duration::from_millis(900), "closed before the bound: {:?}", start.elapsed());
+    // A client that calls is not cut between calls shorter than the bound.
+    let mut c = s.localizer().await;
+    for i in 0..3 {
+        let r = c.localize(pb::LocalizeRequest { request_id: format!("i{i}"), ..Default::default() }).await;
+        assert_eq!(r.unwrap_err().code(), tonic::Code::InvalidArgument, "call {i} answered");
+        tokio::time::sleep(std::time::Duration::from_millis(600)).await;
+    }
+    s.stop().await;
+}
