@@ -1,7 +1,8 @@
 //! Localisation against a landmark region on one core: the first drive of
 //! the kitti00 fixture fused into landmarks (as the server fuses an upload),
 //! then every 10th on-map second-drive frame registered against the region
-//! around a fix 2.5 m off its truth — region preparation included, as the
+//! around a fix 2.5 m off its truth (and the 100 m widened stage around a
+//! fix 20 m off) — region preparation included, as the
 //! server prepares a region per query. Prints the region sizes and the
 //! median time per query (criterion's figure is the mean over the cycle).
 #![allow(missing_docs)]
@@ -53,19 +54,26 @@ fn bench_region(c: &mut Criterion) {
     // σ 3 m (a good GNSS fix), 10 m (a city canyon), 30 m (a cell fix),
     // 60 m (a region of about the whole fixture map): bigger gates, bigger
     // regions; then σ 60 m on the unbudgeted map.
+    // Then the server's widened stage for a fix that lies (20 m off while
+    // stating 3 m): the 100 m gate around the fix (issue 23).
     for (gps_sigma_m, served, label, id) in [
         (3.0, &served, "", ""),
         (10.0, &served, "", ""),
         (30.0, &served, "", ""),
         (60.0, &served, "", ""),
         (60.0, &dense, ", budget lifted", "_unbudgeted"),
+        (100.0 / GATE_SIGMAS, &served, ", widened stage, fix 20 m off", "_widened_fix20m"),
     ] {
         let gate_m = GATE_SIGMAS * gps_sigma_m;
+        let widened = id == "_widened_fix20m";
+        let off = if widened { (16.0, 12.0) } else { (2.0, 1.5) };
+        let name =
+            if widened { "fix 20 m off, 100 m stage".to_string() } else { format!("GPS σ {gps_sigma_m} m{label}") };
         let cases: Vec<(ObjectSet, ObjectSet, FixGate)> = queries
             .iter()
             .map(|f| {
                 let t = poses[f].translation.vector;
-                let gate = FixGate::new(t.x + 2.0, t.y + 1.5, gate_m);
+                let gate = FixGate::new(t.x + off.0, t.y + off.1, gate_m);
                 let (query, extent) = query_in_range(&frames[f], RANGE_M, &params.viewpoint);
                 let r = region_radius_m(gate_m, extent, params.max_radius_m);
                 let region = served
@@ -81,7 +89,7 @@ fn bench_region(c: &mut Criterion) {
             .collect();
         let sizes: Vec<f64> = cases.iter().map(|c| c.1.len() as f64).collect();
         println!(
-            "GPS σ {gps_sigma_m} m{label}: {} queries; region landmarks median {:.0}, max {:.0} (of {} served)",
+            "{name}: {} queries; region landmarks median {:.0}, max {:.0} (of {} served)",
             cases.len(),
             median(&sizes),
             sizes.iter().copied().fold(0.0, f64::max),
@@ -104,11 +112,16 @@ fn bench_region(c: &mut Criterion) {
             })
             .collect();
         println!(
-            "GPS σ {gps_sigma_m} m{label}: per query {:.2} ms median, {:.2} ms max (median of 30 runs each)",
+            "{name}: per query {:.2} ms median, {:.2} ms max (median of 30 runs each)",
             median(&per_query),
             per_query.iter().copied().fold(0.0, f64::max)
         );
-        c.bench_function(&format!("region/kitti00_landmarks{id}_gps{gps_sigma_m}m"), |b| {
+        let bench_id = if widened {
+            format!("region/kitti00_landmarks{id}")
+        } else {
+            format!("region/kitti00_landmarks{id}_gps{gps_sigma_m}m")
+        };
+        c.bench_function(&bench_id, |b| {
             let mut i = 0;
             b.iter(|| {
                 let (q, m, gate) = &cases[i % cases.len()];
