@@ -284,10 +284,7 @@ pub fn run(args: Args) -> Result<()> {
                 let levelled = args.attitude_sigma_deg.map(|s| {
                     let (roll, pitch, _) = truth.rotation.euler_angles();
                     let mut noisy = |a: f64| a + s.to_radians() * objloc_core::degrade::gaussian(&mut rng);
-                    Pose::from_parts(
-                        nalgebra::Translation3::identity(),
-                        nalgebra::UnitQuaternion::from_euler_angles(noisy(roll), noisy(pitch), 0.0),
-                    )
+                    objloc_core::registration::t_level_from_tilted(noisy(roll), noisy(pitch))
                 });
                 if let Some(t_level_from_query) = &levelled {
                     query = query.transformed(t_level_from_query);

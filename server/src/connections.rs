@@ -14,7 +14,7 @@
 //! address: raise the per-client bound there (or set it to 0, off) and let
 //! the balancer bound clients.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 use std::future::Future;
 use std::io;
 use std::net::{IpAddr, SocketAddr};
@@ -23,6 +23,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, Weak};
 
 use futures::task::AtomicWaker;
+
+use crate::per_key::PerKey;
 use std::task::{Context, Poll};
 use std::time::Duration;
 
@@ -40,9 +42,11 @@ pub struct ConnectionLimits {
 #[derive(Default)]
 struct Open {
     total: usize,
-    per_client: HashMap<IpAddr, usize>,
+    per_client: PerKey<IpAddr>,
     /// Connections in the order they came, to find the oldest silent one.
     arrivals: VecDeque<Weak<Quiet>>,
+    /// Of `total`, those pushed out whose tasks have not closed them yet.
+    evicting: usize,
 }
 
 /// Whether a connection has been heard from, and its eviction.
@@ -83,7 +87,7 @@ impl ConnectionLimits {
     pub fn admit(&self, peer: SocketAddr) -> Option<Admitted> {
         let ip = peer.ip();
         let mut open = self.inner.lock().expect("connection count lock");
-        let mine = open.per_client.get(&ip).copied().unwrap_or(0);
+        let mine = open.per_client.get(&ip);
         let refuse = |why: &str| {
             metrics::counter!("objloc_connections_refused_total").increment(1);
             tracing::debug!(%peer, why, "connection refused");
@@ -94,17 +98,16 @@ impl ConnectionLimits {
         }
         // Places of evicted connections come back as their tasks see it
         // (one poll): until then the count may pass the bound by those.
-        let evicting =
-            open.arrivals.iter().filter(|q| q.upgrade().is_some_and(|q| q.evicted.load(Ordering::Acquire))).count();
-        if open.total.saturating_sub(evicting) >= self.max_total {
+        if open.total - open.evicting >= self.max_total {
             let oldest =
                 std::iter::from_fn(|| open.arrivals.pop_front()).find_map(|q| q.upgrade().filter(|q| q.silent()));
             let Some(oldest) = oldest else { return refuse("total bound, no silent connection to push out") };
             oldest.evict();
+            open.evicting += 1;
             metrics::counter!("objloc_connections_evicted_total").increment(1);
         }
         open.total += 1;
-        *open.per_client.entry(ip).or_insert(0) += 1;
+        open.per_client.add(ip);
         let quiet = Arc::new(Quiet::default());
         open.arrivals.push_back(Arc::downgrade(&quiet));
         if open.arrivals.len() > 2 * self.max_total.max(16) {
@@ -124,12 +127,8 @@ impl Drop for Admitted {
     fn drop(&mut self) {
         let mut open = self.limits.inner.lock().expect("connection count lock");
         open.total -= 1;
-        if let Some(n) = open.per_client.get_mut(&self.ip) {
-            *n -= 1;
-            if *n == 0 {
-                open.per_client.remove(&self.ip);
-            }
-        }
+        open.evicting -= usize::from(self.quiet.evicted.load(Ordering::Acquire));
+        open.per_client.remove(&self.ip);
         metrics::gauge!("objloc_connections_open").set(open.total as f64);
     }
 }
@@ -221,8 +220,16 @@ impl H2Frames {
 impl CountedStream {
     /// `stream`, holding `admitted` until it closes; its peer must send
     /// `handshake_bytes` within `handshake`, and is silent (may be pushed
-    /// out) until it has.
-    pub fn new(inner: TcpStream, admitted: Admitted, handshake: Duration, handshake_bytes: usize) -> CountedStream {
+    /// out) until it has. As cleartext HTTP/2 it is closed once it has sent
+    /// no stream frame for `idle_for` (a stream-less connection kept alive by
+    /// pings holds a place for nothing).
+    pub fn new(
+        inner: TcpStream,
+        admitted: Admitted,
+        handshake: Duration,
+        handshake_bytes: usize,
+        idle_for: Duration,
+    ) -> CountedStream {
         CountedStream {
             inner,
             admitted,
@@ -230,18 +237,9 @@ impl CountedStream {
             handshake_bytes,
             handshake: Some(Box::pin(tokio::time::sleep(handshake))),
             frames: H2Frames::default(),
-            idle_for: Duration::MAX,
-            idle: Box::pin(tokio::time::sleep(Duration::from_secs(86_400 * 365))),
+            idle_for,
+            idle: Box::pin(tokio::time::sleep(idle_for)),
         }
-    }
-
-    /// Closes the connection once, as cleartext HTTP/2, it has sent no
-    /// stream frame for `idle_for` (a stream-less connection kept alive by
-    /// pings holds a place for nothing).
-    pub fn with_idle_bound(mut self, idle_for: Duration) -> CountedStream {
-        self.idle_for = idle_for;
-        self.idle.as_mut().reset(tokio::time::Instant::now() + idle_for);
-        self
     }
 }
 
@@ -265,7 +263,7 @@ impl AsyncRead for CountedStream {
             }
         }
         let read = Pin::new(&mut this.inner).poll_read(cx, buf);
-        if this.idle_for != Duration::MAX && this.frames.h2 != Some(false) {
+        if this.frames.h2 != Some(false) {
             if this.frames.feed(&buf.filled()[before..]) {
                 this.idle.as_mut().reset(tokio::time::Instant::now() + this.idle_for);
             }

@@ -56,7 +56,7 @@ pub async fn serve(
         let _ = tcp.set_nodelay(true);
         // Silent until its first byte (then hyper bounds the head): may be
         // pushed out for a new connection when the server is full.
-        let tcp = crate::connections::CountedStream::new(tcp, place, header_read_timeout, 1).with_idle_bound(h2_idle);
+        let tcp = crate::connections::CountedStream::new(tcp, place, header_read_timeout, 1, h2_idle);
         let (tls, app, stop) = (tls.clone(), app.clone(), shutdown.clone());
         connections.spawn(async move {
             match tls {

@@ -14,6 +14,7 @@ pub mod http;
 pub mod http_serve;
 pub mod json;
 pub mod openapi;
+pub mod per_key;
 pub mod schema;
 pub mod service;
 pub mod settings;
@@ -78,8 +79,7 @@ fn admitted(
             };
             let place = limits.admit(s.peer_addr().ok()?)?;
             s.set_nodelay(true).ok()?;
-            let s = connections::CountedStream::new(s, place, handshake, connections::HANDSHAKE_BYTES);
-            Some(Ok(s.with_idle_bound(idle)))
+            Some(Ok(connections::CountedStream::new(s, place, handshake, connections::HANDSHAKE_BYTES, idle)))
         }
     })
 }

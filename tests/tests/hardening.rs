@@ -128,9 +128,23 @@ async fn keyframe_ids_beyond_int64_are_refused_on_both_transports() {
     s.stop().await;
 }
 
+/// Whether the server closes `peer` within `secs` seconds (what it sends
+/// before, HTTP/2 SETTINGS or pings, is read and dropped).
+async fn closed_within(peer: &mut tokio::net::TcpStream, secs: u64) -> bool {
+    use tokio::io::AsyncReadExt;
+    let mut buf = [0u8; 1024];
+    let read_to_end = async {
+        while let Ok(n) = peer.read(&mut buf).await {
+            if n == 0 {
+                break;
+            }
+        }
+    };
+    tokio::time::timeout(std::time::Duration::from_secs(secs), read_to_end).await.is_ok()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_silent_peer_is_closed_on_both_ports_within_the_head_bound() {
-    use tokio::io::AsyncReadExt;
     let dir = tempfile::tempdir().unwrap();
     let s = Server::start(dir.path(), |st| st.http_header_read_timeout_ms = 1_000).await;
     // Peers that connect and send nothing, and one that sends half a preface.
@@ -140,18 +154,8 @@ async fn a_silent_peer_is_closed_on_both_ports_within_the_head_bound() {
     tokio::io::AsyncWriteExt::write_all(&mut trickle, b"PRI * HTTP/2.0\r\n").await.unwrap();
     let start = std::time::Instant::now();
     for (name, peer) in [("gRPC", &mut grpc), ("HTTP", &mut http), ("gRPC, half a preface", &mut trickle)] {
-        let mut buf = [0u8; 256];
-        // The server's answer, if any (HTTP/2 SETTINGS), then its close.
-        let closed = tokio::time::timeout(std::time::Duration::from_secs(5), async {
-            loop {
-                match peer.read(&mut buf).await {
-                    Ok(0) | Err(_) => break,
-                    Ok(_) => continue,
-                }
-            }
-        })
-        .await;
-        assert!(closed.is_ok(), "{name}: a silent peer still open after {:.1} s", start.elapsed().as_secs_f64());
+        let closed = closed_within(peer, 5).await;
+        assert!(closed, "{name}: a silent peer still open after {:.1} s", start.elapsed().as_secs_f64());
     }
     assert!(start.elapsed() < std::time::Duration::from_secs(4), "{:?}", start.elapsed());
     // A real client is served as before.
@@ -262,7 +266,7 @@ async fn silent_sockets_filling_the_server_make_room_for_a_real_client() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_http2_connection_without_streams_is_closed_after_the_idle_bound() {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    use tokio::io::AsyncWriteExt;
     let dir = tempfile::tempdir().unwrap();
     let s = Server::start(dir.path(), |st| st.http2_idle_timeout_ms = 1_000).await;
     // A gRPC peer that handshakes (preface + SETTINGS, then SETTINGS ACK)
@@ -271,17 +275,7 @@ async fn an_http2_connection_without_streams_is_closed_after_the_idle_bound() {
     peer.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00").await.unwrap();
     peer.write_all(b"\x00\x00\x00\x04\x01\x00\x00\x00\x00").await.unwrap();
     let start = std::time::Instant::now();
-    let mut buf = [0u8; 1024];
-    let closed = tokio::time::timeout(std::time::Duration::from_secs(5), async {
-        loop {
-            match peer.read(&mut buf).await {
-                Ok(0) | Err(_) => break,
-                Ok(_) => continue,
-            }
-        }
-    })
-    .await;
-    assert!(closed.is_ok(), "a stream-less HTTP/2 connection still open after 5 s");
+    assert!(closed_within(&mut peer, 5).await, "a stream-less HTTP/2 connection still open after 5 s");
     assert!(start.elapsed() >= std::time::Duration::from_millis(900), "closed before the bound: {:?}", start.elapsed());
     // A client that calls is not cut between calls shorter than the bound.
     let mut c = s.localizer().await;

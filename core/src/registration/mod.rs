@@ -281,6 +281,9 @@ pub struct Registration {
     pub rival_log10_nfa: f64,
     /// The rival lies beyond the gate's answer radius: the map outvotes the fix.
     pub rival_beyond_gate: bool,
+    /// The poses the search could have tried ([`search_tests`]: earlier
+    /// stages of a widening search included), what its significance counts.
+    pub search_tests: f64,
     /// Time per stage.
     pub times: StageTimes,
 }
@@ -310,6 +313,7 @@ impl Registration {
             log10_nfa: f64::INFINITY,
             rival_log10_nfa: f64::INFINITY,
             rival_beyond_gate: false,
+            search_tests: 0.0,
             times: StageTimes { total_ms: ms_since(start), ..StageTimes::default() },
         }
     }
@@ -418,6 +422,17 @@ fn decide(
     }
 }
 
+/// The rotation that levels a sensor of roll and pitch (radians, its frame
+/// against the local level, R = Rz(yaw)·Ry(pitch)·Rx(roll)): the frame with
+/// the same yaw and z up, what a query's IMU attitude is applied with
+/// before a [`RegistrationParams::levelled_query`] registration.
+pub fn t_level_from_tilted(roll_rad: f64, pitch_rad: f64) -> Pose {
+    Pose::from_parts(
+        nalgebra::Translation3::identity(),
+        nalgebra::UnitQuaternion::from_euler_angles(roll_rad, pitch_rad, 0.0),
+    )
+}
+
 /// A pose with its roll and pitch taken out: the same translation and yaw.
 pub fn level(pose: &Pose) -> Pose {
     let (_, _, yaw) = pose.rotation.euler_angles();
@@ -461,9 +476,12 @@ pub fn register_gated(
     if query.is_empty() || map.is_empty() {
         return Ok(Registration::refused(NotLocalised::EmptyInput, start));
     }
+    let tests = search_tests(query, map, gate);
     let objects = query.len().max(map.len());
     if objects > params.max_objects {
-        return Ok(Registration::refused(NotLocalised::TooManyObjects { objects, limit: params.max_objects }, start));
+        let mut out = Registration::refused(NotLocalised::TooManyObjects { objects, limit: params.max_objects }, start);
+        out.search_tests = tests;
+        return Ok(out);
     }
     let t_match = Instant::now();
     let matches = match gate {
@@ -572,6 +590,7 @@ pub fn register_gated(
     out.hypotheses = matches.hypotheses.len();
     out.candidates = matches.candidates;
     out.search_truncated = matches.truncated;
+    out.search_tests = tests;
     out.times = StageTimes { prepare_ms: query.prepare_ms, match_ms, estimate_ms, total_ms: 0.0 };
     if let Some((inliers, best, size, _)) = refined.first() {
         // Inside the answer radius the fix's prior holds: a rival there needs
@@ -590,7 +609,7 @@ pub fn register_gated(
         out.icp_iterations = best.iterations;
         out.hypothesis_size = *size;
         out.confidence = confidence(*inliers, rival_inliers, params.min_inliers);
-        let chance = ChanceModel::gated(query, map, params.inlier_base_m, &params.significance, gate);
+        let chance = ChanceModel::new(query, map, params.inlier_base_m, &params.significance, tests);
         out.log10_nfa = chance.log10_nfa(*inliers);
         out.rival_log10_nfa = rival.map_or(f64::INFINITY, |(i, _, _, _)| chance.log10_nfa(*i));
         out.rival_beyond_gate = rival.is_some_and(|r| !r.3);

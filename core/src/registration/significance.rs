@@ -212,20 +212,14 @@ pub struct ChanceModel {
 
 impl ChanceModel {
     /// The model of `query` on `map`, inliers counted within `inlier_base_m` +
-    /// the object's σ (as [`super::count_inliers`] does).
-    pub fn new(query: &PreparedSet, map: &PreparedSet, inlier_base_m: f64, params: &SignificanceParams) -> ChanceModel {
-        ChanceModel::gated(query, map, inlier_base_m, params, None)
-    }
-
-    /// [`ChanceModel::new`] for a search a fix gated: the candidate pairs
-    /// are those the gate's ring admits (as the matcher prunes them), and
-    /// the earlier stages' tests are added.
-    pub fn gated(
+    /// the object's σ (as [`super::count_inliers`] does), for a search that
+    /// could have tried `tests` poses ([`search_tests`]).
+    pub fn new(
         query: &PreparedSet,
         map: &PreparedSet,
         inlier_base_m: f64,
         params: &SignificanceParams,
-        gate: Option<&FixGate>,
+        tests: f64,
     ) -> ChanceModel {
         let area = support_area_m2(map, params.support_radius_m, params.support_cell_m).max(1.0);
         let mut p_sorted: Vec<f64> = Vec::with_capacity(query.len());
@@ -239,13 +233,7 @@ impl ChanceModel {
             }
         }
         p_sorted.sort_by(|a, b| b.total_cmp(a));
-        let log10_tests = search_tests(query, map, gate).max(1.0).log10();
-        ChanceModel { p_sorted, log10_tests }
-    }
-
-    /// The number of poses the search could have tried (its tests).
-    pub fn tests(&self) -> f64 {
-        10f64.powf(self.log10_tests)
+        ChanceModel { p_sorted, log10_tests: tests.max(1.0).log10() }
     }
 
     /// log₁₀ of the number of false alarms of a pose with `inliers` inliers

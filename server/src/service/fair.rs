@@ -16,6 +16,8 @@ use std::sync::{Arc, Mutex};
 
 use tokio::sync::oneshot;
 
+use crate::per_key::PerKey;
+
 use crate::error::ServiceError;
 
 /// The gate every localisation passes.
@@ -30,7 +32,7 @@ pub struct FairGate {
 struct State {
     running: usize,
     admitted: usize,
-    per_client: HashMap<String, usize>,
+    per_client: PerKey<String>,
     /// Each client's waiting jobs, first come first served…
     waiting: HashMap<String, VecDeque<oneshot::Sender<Slot>>>,
     /// …and the clients with waiting jobs, in turn.
@@ -68,14 +70,14 @@ impl FairGate {
     /// [`ServiceError::Overloaded`].
     pub fn admit(self: &Arc<Self>, client: &str) -> Result<Ticket, ServiceError> {
         let mut s = self.state.lock().expect("fair gate lock");
-        let mine = s.per_client.get(client).copied().unwrap_or(0);
+        let mine = s.per_client.get(client);
         let room = if mine < self.max_per_client { 2 * self.max_admitted } else { self.max_admitted };
         if s.admitted >= room {
             metrics::counter!("objloc_fair_share_refused_total").increment(1);
             return Err(ServiceError::Overloaded(self.max_admitted));
         }
         s.admitted += 1;
-        *s.per_client.entry(client.to_string()).or_insert(0) += 1;
+        s.per_client.add(client.to_string());
         Ok(Ticket { gate: Arc::clone(self), client: client.to_string() })
     }
 
@@ -115,12 +117,7 @@ impl Drop for Ticket {
     fn drop(&mut self) {
         let mut s = self.gate.state.lock().expect("fair gate lock");
         s.admitted -= 1;
-        if let Some(n) = s.per_client.get_mut(&self.client) {
-            *n -= 1;
-            if *n == 0 {
-                s.per_client.remove(&self.client);
-            }
-        }
+        s.per_client.remove(&self.client);
     }
 }
 

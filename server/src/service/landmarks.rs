@@ -17,13 +17,14 @@
 //! the fix's, and the answer says which one lied (`fix_inconsistent`, or the
 //! prior dropped when only the fix's area localises or nothing does).
 
+use std::borrow::Cow;
 use std::time::Instant;
 
 use nalgebra::{Point3, Translation3, UnitQuaternion};
 use objloc_core::codec::answer::ReasonCode;
 use objloc_core::geo::{Enu, TileKey};
 use objloc_core::landmark::{decode_tile, query_in_range, region_radius_m, Landmark};
-use objloc_core::registration::{register_gated, search_tests, FixGate, PreparedSet, Registration};
+use objloc_core::registration::{register_gated, FixGate, PreparedSet, Registration, RegistrationParams};
 use objloc_core::{Object, ObjectSet, Pose};
 
 use super::answer::{LocalizeAnswer, Region, Times};
@@ -73,18 +74,9 @@ impl Service {
         // With the vehicle's roll and pitch the query is levelled into the
         // region's ENU vertical: the pose left to find is x, y, z and yaw.
         let levelled = query.attitude.map(|a| a.t_level_from_vehicle());
-        let mut params = std::borrow::Cow::Borrowed(&self.params);
         if let Some(t_level_from_vehicle) = &levelled {
             vehicle_set = vehicle_set.transformed(t_level_from_vehicle);
-            params.to_mut().levelled_query = true;
         }
-        // The false-alarm budget ε is split between the fix's own gate and
-        // beyond it by the prior share of fixes that lie beyond their gate
-        // (`fix_outlier_prior`, weighted Bonferroni): a widened answer needs
-        // NFA ≤ ε·w. Without it an alias along a row of parked cars, 16 m
-        // from an honest fix on a sparsely mapped stretch, was accepted.
-        let mut widened = params.clone().into_owned();
-        widened.significance.max_log10_nfa += self.settings.fix_outlier_prior.log10();
         let noise = &self.params.centroid_noise;
         let vehicle = PreparedSet::with_noise(&vehicle_set, noise);
         let mut answer = LocalizeAnswer {
@@ -125,8 +117,8 @@ impl Service {
             // matching (a job overruns its deadline by one registration at most).
             self.check_deadline(query.deadline)?;
             let gate = FixGate { x: 0.0, y: 0.0, radius_m: stage.ring_m, answer_radius_m: stage.gate_m, earlier_tests };
-            let params = if stage.widened { &widened } else { &params };
-            let mut reg = register_gated(&vehicle, &map, self.region_matcher.as_ref(), params, Some(&gate))
+            let params = self.stage_params(stage, levelled.is_some());
+            let mut reg = register_gated(&vehicle, &map, self.region_matcher.as_ref(), &params, Some(&gate))
                 .map_err(|e| ServiceError::Internal(e.to_string()))?;
             if let (Some(t_level_from_vehicle), Some(a)) = (&levelled, &query.attitude) {
                 reg.t_map_from_query = reg.t_map_from_query.map(|t| t * t_level_from_vehicle);
@@ -142,7 +134,7 @@ impl Service {
                     }
                 }
             }
-            earlier_tests = search_tests(&vehicle, &map, Some(&gate));
+            earlier_tests = reg.search_tests;
             answer.times.register_ms += ms(t_register);
             answer.keyframes_tried += 1;
             let reference = reference(stage, &reg);
@@ -175,18 +167,28 @@ impl Service {
             let error_m = e.hypot(n);
             answer.fix_error_m = Some(error_m);
             answer.fix_inconsistent = error_m > self.settings.fix_gate_sigmas * self.fix_sigma_m(query);
-            answer.prior_dropped =
-                plan.disagree && !plan.stages.first().is_some_and(|s| s.prior_only && reg_in(s, &answer));
-        } else {
-            answer.prior_dropped = plan.disagree;
-            if searched > 1 {
-                let widest = answer.region.map_or(0.0, |r| r.radius_m);
-                let reason = answer.reason.take().unwrap_or_default();
-                answer.reason =
-                    Some(format!("{reason} (searched {searched} stages, up to {widest:.0} m from the fix)"));
-            }
+        } else if searched > 1 {
+            let widest = answer.region.map_or(0.0, |r| r.radius_m);
+            let reason = answer.reason.take().unwrap_or_default();
+            answer.reason = Some(format!("{reason} (searched {searched} stages, up to {widest:.0} m from the fix)"));
         }
+        let kept = answer.localised && plan.stages.first().is_some_and(|s| s.prior_only && reg_in(s, &answer));
+        answer.prior_dropped = plan.disagree && !kept;
         Ok(answer)
+    }
+
+    /// A stage's registration parameters. The false-alarm budget ε is split
+    /// between the fix's own gate and beyond it by the prior share of fixes
+    /// that lie beyond their gate (`fix_outlier_prior`, weighted Bonferroni):
+    /// a widened answer needs NFA ≤ ε·w (without it an alias along a row of
+    /// parked cars, 16 m from an honest fix on a sparsely mapped stretch, was
+    /// accepted). A levelled query solves x, y, z and yaw only.
+    fn stage_params(&self, stage: &Stage, levelled: bool) -> Cow<'_, RegistrationParams> {
+        let base = if stage.widened { &self.widened_params } else { &self.params };
+        if !levelled {
+            return Cow::Borrowed(base);
+        }
+        Cow::Owned(RegistrationParams { levelled_query: true, ..base.clone() })
     }
 
     /// The fix's stated σ (the settings' default when it states none), metres.

@@ -72,6 +72,9 @@ pub struct Service {
     store: Arc<dyn MapStore>,
     settings: Settings,
     params: RegistrationParams,
+    /// `params` for a widened search's answers beyond the fix's gate: the
+    /// false-alarm budget ε·`fix_outlier_prior` (`service/landmarks.rs`).
+    widened_params: RegistrationParams,
     matcher: Arc<dyn Matcher>,
     // Against a landmark region: the geometric matcher with the region's
     // bounds, or the learned one (which filters by the fix afterwards).
@@ -174,6 +177,8 @@ impl Service {
         settings.validate().map_err(StartupError::Settings)?;
         let params = RegistrationParams::default();
         params.validate().map_err(StartupError::Settings)?;
+        let mut widened_params = params.clone();
+        widened_params.significance.max_log10_nfa += settings.fix_outlier_prior.log10();
         let matcher = build_matcher(&settings)?;
         let map_kind = resolve_map_kind(store.as_ref(), settings.map_kind)?;
         settings.fusion.viewpoint = resolve_viewpoint(store.as_ref(), map_kind, &settings.fusion.viewpoint)?;
@@ -193,6 +198,7 @@ impl Service {
             map_kind,
             store,
             params,
+            widened_params,
             matcher,
             region_matcher,
             auth: Auth::new(

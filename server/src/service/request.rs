@@ -45,10 +45,7 @@ pub const MAX_ATTITUDE_SIGMA_DEG: f64 = 10.0;
 impl Attitude {
     /// The rotation that levels the vehicle's frame (keeps its yaw).
     pub fn t_level_from_vehicle(&self) -> objloc_core::Pose {
-        objloc_core::Pose::from_parts(
-            nalgebra::Translation3::identity(),
-            nalgebra::UnitQuaternion::from_euler_angles(self.roll_deg.to_radians(), self.pitch_deg.to_radians(), 0.0),
-        )
+        objloc_core::registration::t_level_from_tilted(self.roll_deg.to_radians(), self.pitch_deg.to_radians())
     }
 }
 
