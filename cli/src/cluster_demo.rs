@@ -48,6 +48,9 @@ pub struct Args {
     json: Option<PathBuf>,
 }
 
+/// The second drive of step 3 (the same frames under new ids).
+const SECOND_DRIVE: &str = "kitti00-demo-second";
+
 fn server_bin(args: &Args) -> Result<PathBuf> {
     if let Some(p) = &args.server_bin {
         return Ok(p.clone());
@@ -169,9 +172,12 @@ async fn demo(
     // 1. The demo map, uploaded to node 1 a batch at a time; each batch's lag to every other node.
     let mut lags = Vec::new();
     let mut expected: Vec<u64> = Vec::new();
-    for chunk in keyframes.chunks(args.batch.max(1)) {
+    let n_chunks = keyframes.len().div_ceil(args.batch.max(1));
+    for (i, chunk) in keyframes.chunks(args.batch.max(1)).enumerate() {
         let msgs: Vec<_> = chunk.iter().map(keyframe_message).collect();
-        let answer = writer.upload(msgs).await?;
+        // The last batch ends the drive: a landmark map fuses it then.
+        let close = if i + 1 == n_chunks { vec![objloc_demo::DEMO_DRIVE.to_string()] } else { Vec::new() };
+        let answer = writer.upload(msgs, close).await?;
         let acked = Instant::now();
         expected.extend(chunk.iter().map(|k| k.id));
         for n in &nodes[1..] {
@@ -213,13 +219,15 @@ async fn demo(
         .map(|k| {
             let mut k = k.clone();
             k.id += 1_000_000;
+            k.drive = SECOND_DRIVE.to_string();
             k
         })
         .collect();
     let chunks: Vec<_> = second.chunks(args.batch.max(1)).collect();
     let mut killed_at = None;
     for (i, chunk) in chunks.iter().enumerate() {
-        writer.upload(chunk.iter().map(keyframe_message).collect()).await?;
+        let close = if i + 1 == chunks.len() { vec![SECOND_DRIVE.to_string()] } else { Vec::new() };
+        writer.upload(chunk.iter().map(keyframe_message).collect(), close).await?;
         expected.extend(chunk.iter().map(|k| k.id));
         if i == chunks.len() / 3 {
             killed_at = readyz(&http, &nodes[last]).await.map(|r| applied(&r));

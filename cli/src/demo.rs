@@ -99,10 +99,9 @@ async fn run_async(args: Args) -> Result<()> {
     bar.set_style(
         ProgressStyle::with_template("upload map [{bar:40}] {pos}/{len} keyframes").expect("static template"),
     );
-    for chunk in keyframes.chunks(40) {
-        client.upload(chunk.iter().map(keyframe_message).collect()).await?;
-        bar.inc(chunk.len() as u64);
-    }
+    let messages: Vec<_> = keyframes.iter().map(keyframe_message).collect();
+    let mut log = objloc_client::upload::AckLog::in_memory();
+    objloc_client::upload::upload_drives(&mut client, &messages, 40, &mut log, |n| bar.inc(n as u64)).await?;
     bar.finish_and_clear();
     let stats = client.stats().await?;
     if stats.map_kind == "landmarks" {

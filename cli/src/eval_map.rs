@@ -1,8 +1,11 @@
 //! `objloc eval-map`: build a map from some frames of a dataset folder and
 //! localise other frames against it with a simulated GPS fix, through the
 //! server's own code: an in-process [`Service`] on a sled store in a
-//! temporary folder, the map uploaded as an operator would (a landmark map
-//! fuses it on the server), each query sent to `Service::localize`.
+//! temporary folder, served on loopback; the map uploaded as an operator
+//! uploads it — `objloc upload`'s client code over gRPC, in requests of
+//! `--upload-batch`, each drive ended after its last request (a landmark
+//! map fuses it then) — and each query sent to `Service::localize` (one
+//! query's own time, no transport).
 //!
 //! The dataset's world frame (`poses.csv`) is taken as east/north/up of a
 //! fixed origin ([`WORLD_ORIGIN`]); answers come back in WGS84 and tile
@@ -14,14 +17,16 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::{Point3, UnitQuaternion};
+use objloc_client::upload::{upload_drives, AckLog};
+use objloc_client::{keyframe_message, ObjlocClient};
+use objloc_core::codec::{encode, Codec, CompactParams};
 use objloc_core::degrade::gaussian;
 use objloc_core::geo::Enu;
 use objloc_core::io::{read_poses_csv, Dataset};
+use objloc_core::keyframe::KeyframeUpload;
 use objloc_core::metrics::{median, percentile, pose_error, recall, PoseError, THRESHOLDS};
 use objloc_core::{ObjectSet, Pose};
-use objloc_server::service::{
-    Actor, Attitude, Caller, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service,
-};
+use objloc_server::service::{Attitude, Caller, Fix, JsonObject, LocalizeRequest, ObjectsPayload, Service};
 use objloc_server::settings::{MapKind, Settings};
 use objloc_server::store::{MapStore, SledStore};
 use rand::SeedableRng;
@@ -50,6 +55,14 @@ pub struct Args {
     /// Map kind.
     #[arg(long, value_enum, default_value = "landmarks")]
     map: MapKindArg,
+    /// Keyframes per upload request (through `objloc upload`'s client code).
+    #[arg(long, default_value_t = crate::map::DEFAULT_UPLOAD_BATCH)]
+    upload_batch: usize,
+    /// Each comma-separated range of `--map-frames` is a drive of its own,
+    /// uploaded and ended in the order given (a fleet's drives of the same
+    /// streets); without it, the map frames are one drive.
+    #[arg(long)]
+    drive_per_range: bool,
     /// Keyframe map: one keyframe per this much travel, metres.
     #[arg(long, default_value_t = 2.0)]
     keyframe_spacing_m: f64,
@@ -209,32 +222,46 @@ async fn run_async(args: Args) -> Result<()> {
     settings.data_dir = tmp.path().to_owned();
     settings.map_kind = Some(kind);
     settings.deadline_ms = settings.deadline_ms.max(60_000);
+    settings.tokens = vec![UPLOAD_TOKEN.to_string()];
     let store = Arc::new(SledStore::open(tmp.path())?);
     let service = Arc::new(Service::new(store.clone(), settings.clone()).map_err(|e| anyhow::anyhow!("{e}"))?);
 
-    // The map, uploaded as an operator would: a keyframe every S m, or every
-    // frame for fusion (one upload = one pass of the drive).
-    let mut keyframes = Vec::new();
-    let mut last: Option<Point3<f64>> = None;
-    for (f, pose, set) in &map_frames {
-        let at = Point3::from(pose.translation.vector);
-        let keep = kind == MapKind::Landmarks || last.is_none_or(|l| (at - l).norm() >= args.keyframe_spacing_m);
-        if keep {
-            keyframes.push(keyframe(*f, pose, set, &world));
-            last = Some(at);
+    // The map's keyframes, drive by drive: a keyframe every S m, or every
+    // frame for fusion.
+    let drives: Vec<(String, Vec<(u32, Pose, &ObjectSet)>)> = if args.drive_per_range {
+        map_ranges.iter().map(|&r| (format!("eval-map-{}-{}", r.0, r.1), posed(&[r]))).collect()
+    } else {
+        vec![(format!("eval-map-{}", args.map_frames.replace(',', "_")), map_frames.clone())]
+    };
+    let mut messages = Vec::new();
+    let mut keyframe_objects = 0u64;
+    for (drive, frames) in &drives {
+        let mut last: Option<Point3<f64>> = None;
+        for (f, pose, set) in frames {
+            let at = Point3::from(pose.translation.vector);
+            if kind == MapKind::Landmarks || last.is_none_or(|l| (at - l).norm() >= args.keyframe_spacing_m) {
+                messages.push(keyframe_message(&keyframe(drive, *f, pose, set, &world)?));
+                keyframe_objects += set.len() as u64;
+                last = Some(at);
+            }
         }
     }
-    let uploaded = keyframes.len();
+    let uploaded = messages.len();
+    let (url, stop, server) = serve_loopback(Arc::clone(&service)).await?;
+    let mut client = ObjlocClient::connect(&url, std::time::Duration::from_secs(120)).await?.with_token(UPLOAD_TOKEN);
     let t_build = std::time::Instant::now();
-    for chunk in keyframes.chunks(settings.max_keyframes_per_upload) {
-        service.upload_as(&Actor::system("eval-map"), chunk.to_vec()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let up = upload_drives(&mut client, &messages, args.upload_batch, &mut AckLog::in_memory(), |_| {}).await?;
+    if !up.conflicts.is_empty() {
+        bail!("the map's upload was refused: {}", up.conflicts.join("; "));
     }
+    let _ = stop.send(());
+    server.await??;
     let build_s = t_build.elapsed().as_secs_f64();
     let bytes = store.map_bytes()?;
     let tiles = store.tiles()?;
     let map_objects: u64 = match kind {
         MapKind::Landmarks => tiles.iter().map(|t| u64::from(t.landmarks)).sum(),
-        MapKind::Keyframes => keyframes.iter().map(|k| objects_of(k) as u64).sum(),
+        MapKind::Keyframes => keyframe_objects,
     };
     let map_bytes = bytes.keyframes + bytes.landmarks;
     let by_class = landmarks_by_class(store.as_ref(), &tiles, &settings.fusion)?;
@@ -404,6 +431,17 @@ async fn run_async(args: Args) -> Result<()> {
         "on_map_fix_inconsistent": on.iter().filter(|o| o.fix_inconsistent).count(),
         "seed": args.seed,
     });
+    let mut report = report;
+    // The operator's path the map came by (issue 24).
+    for (k, v) in [
+        ("upload_batch", json!(args.upload_batch)),
+        ("upload_requests", json!(up.requests)),
+        ("upload_keyframes_per_s", json!(uploaded as f64 / build_s.max(1e-9))),
+        ("drives", json!(up.drives)),
+        ("map_digest", json!(format!("{:016x}", objloc_server::store::served_digest(store.as_ref())?))),
+    ] {
+        report[k] = v;
+    }
     println!("{}", serde_json::to_string_pretty(&report)?);
     if let Some(p) = &args.json {
         std::fs::write(p, serde_json::to_string_pretty(&report)? + "\n").with_context(|| p.display().to_string())?;
@@ -542,27 +580,47 @@ fn json_objects(set: &ObjectSet) -> ObjectsPayload {
     )
 }
 
-fn objects_of(k: &KeyframeRequest) -> usize {
-    match &k.objects {
-        ObjectsPayload::Json(v) => v.len(),
-        ObjectsPayload::Encoded(_) => 0,
-    }
+/// The write token of eval-map's own loopback server.
+const UPLOAD_TOKEN: &str = "eval-map-upload";
+
+/// Serves `service` on loopback ports; returns its gRPC URL, the stop
+/// signal and the server's task.
+async fn serve_loopback(
+    service: Arc<Service>,
+) -> Result<(String, tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<Result<()>>)> {
+    let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let http = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let url = format!("http://{}", grpc.local_addr()?);
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(objloc_server::run(grpc, http, service, async move {
+        let _ = stopped.await;
+    }));
+    Ok((url, stop, server))
 }
 
-/// A map frame as an upload keyframe: its world pose as WGS84 + ENU rotation.
-fn keyframe(frame: u32, t_world_from_lidar: &Pose, set: &ObjectSet, world: &Enu) -> KeyframeRequest {
+/// A map frame as an upload keyframe of `drive`: its world pose as WGS84 +
+/// ENU rotation, its objects in the compact codec (what `objloc upload` sends).
+fn keyframe(
+    drive: &str,
+    frame: u32,
+    t_world_from_lidar: &Pose,
+    set: &ObjectSet,
+    world: &Enu,
+) -> Result<KeyframeUpload> {
     let t = t_world_from_lidar.translation.vector;
     let (lat, lon) = world.to_geodetic(t.x, t.y);
     let q: UnitQuaternion<f64> = t_world_from_lidar.rotation;
-    KeyframeRequest {
+    Ok(KeyframeUpload {
+        drive: drive.to_string(),
         id: u64::from(frame),
-        objects: json_objects(set),
+        objects: encode(set, Codec::Compact(CompactParams::default()))
+            .with_context(|| format!("frame {frame}: encoding its objects"))?,
         lat,
         lon,
         height_m: t.z,
         q_wxyz: [q.w, q.i, q.j, q.k],
         extraction_fingerprint: None,
-    }
+    })
 }
 
 #[cfg(test)]

@@ -2,11 +2,14 @@
 //! folder and its poses to keyframes on a server.
 //!
 //! A map file is JSON lines, one keyframe a line, in the shape of the HTTP
-//! upload (`POST /v1/keyframes`): `{"id", "lat", "lon", "height_m",
-//! "q_wxyz", "objects": [{"x", "y", "z", "class"}]}`. Uploads are resumable:
-//! acknowledged ids are appended to `MAP.acked` and not sent again.
+//! upload (`POST /v1/keyframes`): `{"drive", "id", "lat", "lon",
+//! "height_m", "q_wxyz", "objects": [{"x", "y", "z", "class"}]}`. A build is
+//! one drive: its name is the dataset's, the frame range and a hash of what
+//! was built (the same build names the same drive; another, another), or
+//! `--drive`. Uploads are resumable per server: acknowledged keyframes are
+//! appended to `MAP.acked` with the server's map id
+//! (`objloc_client::upload`), and ended drives are fused by the server.
 
-use std::collections::HashSet;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -36,6 +39,9 @@ struct MapObject {
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct MapKeyframe {
+    /// The drive (absent in files from before drives: the unnamed one).
+    #[serde(default)]
+    drive: String,
     id: u64,
     lat: f64,
     lon: f64,
@@ -79,6 +85,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     for k in &keyframes {
         let set = objloc_core::codec::decode(&k.objects).context("the bundled demo keyframe")?;
         let line = MapKeyframe {
+            drive: k.drive.clone(),
             id: k.id,
             lat: k.lat,
             lon: k.lon,
@@ -136,6 +143,10 @@ pub struct BuildArgs {
     /// Output map file.
     #[arg(short = 'o', long, default_value = "map.jsonl")]
     output: PathBuf,
+    /// The drive the keyframes name (letters, digits, . _ - :). Default:
+    /// `<dataset folder>-<first frame>-<last frame>-<hash of the build>`.
+    #[arg(long)]
+    drive: Option<String>,
     /// Fuse the frames offline into a landmark map (every frame, the
     /// server's fusion) and write its landmarks instead of keyframes:
     /// JSON lines `{"lat", "lon", "height_m", "class", "observations",
@@ -163,7 +174,8 @@ pub fn build(args: BuildArgs) -> Result<()> {
     if args.landmarks {
         return build_landmarks(&args, &origin, &poses, &frames, &mut out);
     }
-    let (mut kept, mut last): (usize, Option<nalgebra::Vector3<f64>>) = (0, None);
+    let mut kept: Vec<MapKeyframe> = Vec::new();
+    let mut last: Option<nalgebra::Vector3<f64>> = None;
     for (frame, set) in &frames {
         let t = poses[frame];
         let pos = t.translation.vector;
@@ -173,7 +185,8 @@ pub fn build(args: BuildArgs) -> Result<()> {
         last = Some(pos);
         let (lat, lon) = origin.to_geodetic(pos.x, pos.y);
         let q = t.rotation.quaternion();
-        let k = MapKeyframe {
+        kept.push(MapKeyframe {
+            drive: String::new(),
             id: u64::from(*frame),
             lat,
             lon,
@@ -181,19 +194,47 @@ pub fn build(args: BuildArgs) -> Result<()> {
             q_wxyz: [q.w, q.i, q.j, q.k],
             extraction_fingerprint: args.extraction_fingerprint.clone(),
             objects: map_objects(set),
-        };
-        serde_json::to_writer(&mut out, &k)?;
+        });
+    }
+    let drive = match &args.drive {
+        Some(d) => d.clone(),
+        None => default_drive(&args.dataset, &kept)?,
+    };
+    for k in &mut kept {
+        k.drive.clone_from(&drive);
+        serde_json::to_writer(&mut out, &*k)?;
         out.write_all(b"\n")?;
-        kept += 1;
     }
     out.flush()?;
     println!(
-        "{kept} keyframes of {} frames (one per {} m) → {}",
+        "{} keyframes of {} frames (one per {} m), drive {drive} → {}",
+        kept.len(),
         frames.len(),
         args.min_spacing_m,
         args.output.display()
     );
     Ok(())
+}
+
+/// A build's drive name: the dataset folder's name, the frame range, and a
+/// hash of the keyframes (positions, objects): the same build names the same
+/// drive, a build of other frames or poses another.
+fn default_drive(dataset: &Path, keyframes: &[MapKeyframe]) -> Result<String> {
+    let stem: String = dataset
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-') { c } else { '_' })
+        .take(32)
+        .collect();
+    let mut bytes = Vec::new();
+    for k in keyframes {
+        serde_json::to_writer(&mut bytes, k)?;
+    }
+    let hash = objloc_core::hash::fnv1a64(&bytes);
+    let (first, last) = (keyframes.first().map_or(0, |k| k.id), keyframes.last().map_or(0, |k| k.id));
+    Ok(format!("{}-{first}-{last}-{:08x}", if stem.is_empty() { "drive" } else { &stem }, hash >> 32))
 }
 
 /// Each frame's LiDAR pose in the local ENU frame at `--origin`: from KITTI
@@ -323,9 +364,17 @@ pub struct UploadArgs {
     /// Map file from `objloc map build`.
     map: PathBuf,
     /// Keyframes per request.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = DEFAULT_UPLOAD_BATCH)]
     batch: usize,
+    /// The drive of keyframes whose line names none (files from before
+    /// drives); without it they are the unnamed drive, fused request by
+    /// request.
+    #[arg(long)]
+    drive: Option<String>,
 }
+
+/// `objloc upload`'s keyframes per request (and `eval-map`'s, by default).
+pub const DEFAULT_UPLOAD_BATCH: usize = 50;
 
 fn acked_path(map: &Path) -> PathBuf {
     let mut p = map.as_os_str().to_owned();
@@ -335,55 +384,36 @@ fn acked_path(map: &Path) -> PathBuf {
 
 /// Runs `objloc upload`.
 pub fn upload(args: UploadArgs) -> Result<()> {
-    let text = std::fs::read_to_string(&args.map).with_context(|| format!("reading {}", args.map.display()))?;
-    let mut keyframes = Vec::new();
-    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let k: MapKeyframe =
-            serde_json::from_str(line).with_context(|| format!("{} line {}", args.map.display(), i + 1))?;
-        keyframes.push(k);
-    }
-    let acked_file = acked_path(&args.map);
-    let acked: HashSet<u64> = std::fs::read_to_string(&acked_file)
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| l.trim().parse().ok())
-        .collect();
-    let todo: Vec<&MapKeyframe> = keyframes.iter().filter(|k| !acked.contains(&k.id)).collect();
-    if todo.is_empty() {
-        println!("all {} keyframes already acknowledged ({})", keyframes.len(), acked_file.display());
-        return Ok(());
-    }
-    let mut messages = Vec::with_capacity(todo.len());
-    for k in &todo {
-        let mut objects = Vec::with_capacity(k.objects.len());
-        for (j, o) in k.objects.iter().enumerate() {
-            let class = Class::from_raw_label(o.class)
-                .with_context(|| format!("keyframe {}: object {j}: unknown class {}", k.id, o.class))?;
-            objects.push(Object { position_m: [o.x, o.y, o.z], class });
-        }
-        let payload = encode(&ObjectSet::new(objects), Codec::Compact(CompactParams::default()))
-            .with_context(|| format!("keyframe {}", k.id))?;
-        let [qw, qx, qy, qz] = k.q_wxyz;
-        messages.push(pb::Keyframe {
-            id: k.id,
-            objects: Some(pb::ObjectSet { payload: payload.into() }),
-            lat: k.lat,
-            lon: k.lon,
-            height_m: k.height_m,
-            qw,
-            qx,
-            qy,
-            qz,
-            extraction_fingerprint: k
-                .extraction_fingerprint
-                .as_deref()
-                .map(ExtractParams::parse_fingerprint)
-                .transpose()
-                .map_err(|e| anyhow::anyhow!("keyframe {}: {e}", k.id))?,
-        });
-    }
     if args.batch == 0 {
         bail!("--batch must be ≥ 1");
+    }
+    let text = std::fs::read_to_string(&args.map).with_context(|| format!("reading {}", args.map.display()))?;
+    let mut messages = Vec::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let mut k: MapKeyframe =
+            serde_json::from_str(line).with_context(|| format!("{} line {}", args.map.display(), i + 1))?;
+        if k.drive.is_empty() {
+            k.drive = args.drive.clone().unwrap_or_default();
+        }
+        messages.push(keyframe_message(&k)?);
+    }
+    let unnamed = messages.iter().filter(|k| k.drive.is_empty()).count();
+    if unnamed > 0 {
+        eprintln!(
+            "warning: {unnamed} keyframes name no drive: a landmark map fuses each request of them on its own, so \
+             the map depends on --batch (rebuild with `objloc map build`, or pass --drive NAME)"
+        );
+    }
+    let acked_file = acked_path(&args.map);
+    let mut log = objloc_client::upload::AckLog::open(&acked_file)
+        .with_context(|| format!("reading {}", acked_file.display()))?;
+    if log.legacy_lines > 0 {
+        eprintln!(
+            "note: {} lines of {} are from before per-map acknowledgements and are ignored (a server that holds \
+             those keyframes answers them unchanged)",
+            log.legacy_lines,
+            acked_file.display()
+        );
     }
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     rt.block_on(async {
@@ -394,24 +424,68 @@ pub fn upload(args: UploadArgs) -> Result<()> {
             ProgressStyle::with_template("upload [{bar:40}] {pos}/{len} keyframes, {eta} left")
                 .expect("static template"),
         );
-        let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&acked_file)?;
-        let (mut stored, mut unchanged) = (0, 0);
-        for chunk in messages.chunks(args.batch) {
-            let r = client.upload(chunk.to_vec()).await?;
-            stored += r.stored;
-            unchanged += r.unchanged;
-            for id in &r.acknowledged {
-                writeln!(log, "{id}")?;
-            }
-            log.flush()?;
-            bar.inc(chunk.len() as u64);
-        }
+        let started = std::time::Instant::now();
+        let r = objloc_client::upload::upload_drives(&mut client, &messages, args.batch, &mut log, |n| {
+            bar.inc(n as u64);
+        })
+        .await?;
         bar.finish_and_clear();
         println!(
-            "uploaded {} keyframes: {stored} stored, {unchanged} unchanged ({} already acknowledged before)",
-            messages.len(),
-            acked.len()
+            "uploaded {} keyframes in {} requests ({:.1} s) to map {}: {} stored, {} unchanged, {} fused ({} \
+             acknowledged by this map before); drives {}: {}",
+            r.sent,
+            r.requests,
+            started.elapsed().as_secs_f64(),
+            if r.map_id.is_empty() { "(new)" } else { &r.map_id },
+            r.stored,
+            r.unchanged,
+            r.fused,
+            r.already_acknowledged,
+            if r.ended { "ended" } else { "left open" },
+            r.drives.join(", ")
         );
+        if !r.conflicts.is_empty() {
+            for c in &r.conflicts {
+                eprintln!("conflict: {c}");
+            }
+            bail!(
+                "{} of {} requests were refused as conflicts (nothing of them was written); the drives were left \
+                 open and end after the server's drive_quiet_s",
+                r.conflicts.len(),
+                r.requests
+            );
+        }
         anyhow::Ok(())
+    })
+}
+
+/// A map file's keyframe as an upload message.
+fn keyframe_message(k: &MapKeyframe) -> Result<pb::Keyframe> {
+    let mut objects = Vec::with_capacity(k.objects.len());
+    for (j, o) in k.objects.iter().enumerate() {
+        let class = Class::from_raw_label(o.class)
+            .with_context(|| format!("keyframe {}: object {j}: unknown class {}", k.id, o.class))?;
+        objects.push(Object { position_m: [o.x, o.y, o.z], class });
+    }
+    let payload = encode(&ObjectSet::new(objects), Codec::Compact(CompactParams::default()))
+        .with_context(|| format!("keyframe {}", k.id))?;
+    let [qw, qx, qy, qz] = k.q_wxyz;
+    Ok(pb::Keyframe {
+        drive: k.drive.clone(),
+        id: k.id,
+        objects: Some(pb::ObjectSet { payload: payload.into() }),
+        lat: k.lat,
+        lon: k.lon,
+        height_m: k.height_m,
+        qw,
+        qx,
+        qy,
+        qz,
+        extraction_fingerprint: k
+            .extraction_fingerprint
+            .as_deref()
+            .map(ExtractParams::parse_fingerprint)
+            .transpose()
+            .map_err(|e| anyhow::anyhow!("keyframe {}: {e}", k.id))?,
     })
 }

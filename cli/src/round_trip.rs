@@ -230,8 +230,10 @@ pub fn measure() -> Result<RoundTrips> {
         let store = objloc_server::store::SledStore::open(tmp.path())?;
         let service = Arc::new(objloc_server::service::Service::new(Arc::new(store), settings)?);
         let demo = Demo::load();
-        let keyframes = demo.keyframes().into_iter().map(Into::into).collect();
-        service.upload_as(&objloc_server::service::Actor::system("bench"), keyframes).await?;
+        let keyframes: Vec<objloc_server::service::KeyframeRequest> =
+            demo.keyframes().into_iter().map(Into::into).collect();
+        let drives = objloc_server::service::drives_of(&keyframes);
+        service.upload_as(&objloc_server::service::Actor::system("bench"), keyframes, drives).await?;
         let grpc = TcpListener::bind("127.0.0.1:0").await?;
         let http = TcpListener::bind("127.0.0.1:0").await?;
         let (grpc_addr, http_addr) = (grpc.local_addr()?, http.local_addr()?);

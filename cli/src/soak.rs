@@ -252,7 +252,8 @@ async fn soak(args: &Args, server: &std::path::Path, dir: &std::path::Path) -> R
                         })
                         .collect();
                     let t = Instant::now();
-                    let r = match client.upload(chunk.iter().map(keyframe_message).collect()).await {
+                    // (A keyframe map stores each upload as it comes: no drive to end.)
+                    let r = match client.upload(chunk.iter().map(keyframe_message).collect(), Vec::new()).await {
                         Ok(_) => {
                             for k in &chunk {
                                 expected.entry(TileKey::of(k.lat, k.lon)).or_default().insert(k.id);

@@ -274,8 +274,10 @@ fn bench_load_sends_the_frames_of_a_dataset_with_fixes_from_its_poses() {
         let store = objloc_server::store::SledStore::open(&dir.path().join("store")).unwrap();
         let service =
             std::sync::Arc::new(objloc_server::service::Service::new(std::sync::Arc::new(store), settings).unwrap());
-        let keyframes = objloc_demo::Demo::load().keyframes().into_iter().map(Into::into).collect();
-        service.upload_as(&objloc_server::service::Actor::system("test"), keyframes).await.unwrap();
+        let keyframes: Vec<objloc_server::service::KeyframeRequest> =
+            objloc_demo::Demo::load().keyframes().into_iter().map(Into::into).collect();
+        let drives = objloc_server::service::drives_of(&keyframes);
+        service.upload_as(&objloc_server::service::Actor::system("test"), keyframes, drives).await.unwrap();
         let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let url = format!("http://{}", grpc.local_addr().unwrap());

@@ -3,6 +3,8 @@
 //! are retried with exponential backoff on transient failures; errors carry
 //! the server's reason.
 
+pub mod upload;
+
 use std::time::Duration;
 
 use objloc_core::codec::{encode, Codec};
@@ -160,15 +162,23 @@ impl ObjlocClient {
         }
     }
 
-    /// Uploads keyframes in one atomic request (retried: uploads are idempotent).
+    /// Uploads keyframes in one atomic request, then ends the drives
+    /// `close_drives` names (retried: uploads are idempotent). An upload
+    /// that is a whole drive names its drive; see [`upload::upload_drives`]
+    /// for a drive in batches, resumable.
     ///
     /// # Errors
-    /// The server's refusal (e.g. a wrong token), or exhausted retries.
-    pub async fn upload(&mut self, keyframes: Vec<pb::Keyframe>) -> Result<pb::UploadResponse, ClientError> {
+    /// The server's refusal (e.g. a wrong token, a conflict), or exhausted retries.
+    pub async fn upload(
+        &mut self,
+        keyframes: Vec<pb::Keyframe>,
+        close_drives: Vec<String>,
+    ) -> Result<pb::UploadResponse, ClientError> {
         let mut backoff = Duration::from_millis(50);
         let mut attempt = 0;
         loop {
-            let req = self.authed(futures::stream::iter(vec![pb::UploadRequest { keyframes: keyframes.clone() }]));
+            let msg = pb::UploadRequest { keyframes: keyframes.clone(), close_drives: close_drives.clone() };
+            let req = self.authed(futures::stream::iter(vec![msg]));
             match self.admin.upload_keyframes(req).await {
                 Ok(r) => return Ok(r.into_inner()),
                 Err(s) if transient(s.code()) && attempt < self.retries => {
@@ -193,6 +203,7 @@ impl ObjlocClient {
 /// The wire form of an uploaded keyframe.
 pub fn keyframe_message(k: &objloc_core::keyframe::KeyframeUpload) -> pb::Keyframe {
     pb::Keyframe {
+        drive: k.drive.clone(),
         id: k.id,
         objects: Some(pb::ObjectSet { payload: k.objects.clone().into() }),
         lat: k.lat,

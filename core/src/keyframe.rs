@@ -5,7 +5,9 @@
 /// One keyframe of an upload.
 #[derive(Debug, Clone, PartialEq)]
 pub struct KeyframeUpload {
-    /// Unique id.
+    /// The drive that recorded it (empty: unnamed).
+    pub drive: String,
+    /// Unique in its drive.
     pub id: u64,
     /// Encoded object set (see [`crate::codec`]).
     pub objects: Vec<u8>,

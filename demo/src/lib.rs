@@ -21,6 +21,9 @@ use objloc_core::keyframe::KeyframeUpload;
 /// not part of the odometry benchmark).
 pub const DEMO_ORIGIN: (f64, f64) = (49.011_25, 8.423_30);
 
+/// The drive the demo map's keyframes name.
+pub const DEMO_DRIVE: &str = "kitti00-demo";
+
 const MAP_OBJECTS: &str = include_str!("../../tests/fixtures/demo/map_objects.csv");
 const QUERY_OBJECTS: &str = include_str!("../../tests/fixtures/demo/query_objects.csv");
 const POSES: &str = include_str!("../../tests/fixtures/demo/poses.txt");
@@ -120,7 +123,7 @@ impl Demo {
         self.poses.get(&f)
     }
 
-    /// The map keyframes as an upload.
+    /// The map keyframes as an upload (one drive, [`DEMO_DRIVE`]).
     pub fn keyframes(&self) -> Vec<KeyframeUpload> {
         let origin = Enu { lat0: DEMO_ORIGIN.0, lon0: DEMO_ORIGIN.1 };
         self.map
@@ -131,6 +134,7 @@ impl Demo {
                 let (lat, lon) = origin.to_geodetic(p.x, p.y);
                 let q = t.rotation.quaternion();
                 KeyframeUpload {
+                    drive: DEMO_DRIVE.to_string(),
                     id: u64::from(*frame),
                     objects: encode(set, Codec::Wire13).expect("bundled demo data encodes"),
                     lat,

@@ -94,6 +94,7 @@ pub fn item_error(e: &crate::error::ServiceError) -> pb::LocalizeResponse {
 /// A keyframe of an upload.
 pub fn keyframe_request(k: pb::Keyframe) -> KeyframeRequest {
     KeyframeRequest {
+        drive: k.drive,
         id: k.id,
         objects: ObjectsPayload::Encoded(k.objects.map(|o| o.payload).unwrap_or_default()),
         lat: k.lat,
@@ -135,5 +136,10 @@ pub fn stats(s: &Stats) -> pb::StatsResponse {
         map_bytes: s.map_bytes,
         bookkeeping_bytes: s.bookkeeping_bytes,
         map_bytes_per_km: s.map_bytes_per_km,
+        map_id: s.map_id.clone(),
+        map_digest: s.map_digest.clone(),
+        open_drives: s.drives.open,
+        staged_keyframes: s.drives.staged,
+        drives: s.drives.known,
     }
 }

@@ -56,6 +56,9 @@ pub enum ServiceError {
         /// The limit.
         limit: usize,
     },
+    /// A drive bound (open drives, keyframes per drive) would be passed.
+    #[error("drive limit: {0}")]
+    DriveLimit(String),
     /// The store failed.
     #[error("{0}")]
     Store(#[from] StoreError),
@@ -76,7 +79,8 @@ impl ServiceError {
             ServiceError::Overloaded(_) | ServiceError::RateLimited(_) => tonic::Code::ResourceExhausted,
             ServiceError::DeadlineExceeded(_) | ServiceError::BodyTimeout(_) => tonic::Code::DeadlineExceeded,
             ServiceError::Store(StoreError::Unavailable(_)) => tonic::Code::Unavailable,
-            ServiceError::Store(StoreError::Full(_)) => tonic::Code::ResourceExhausted,
+            ServiceError::Store(StoreError::Full(_)) | ServiceError::DriveLimit(_) => tonic::Code::ResourceExhausted,
+            ServiceError::Store(StoreError::Conflict(_)) => tonic::Code::AlreadyExists,
             ServiceError::Store(_) | ServiceError::Internal(_) => tonic::Code::Internal,
         }
     }
@@ -95,6 +99,8 @@ impl ServiceError {
             ServiceError::BodyTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             ServiceError::Store(StoreError::Unavailable(_)) => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Store(StoreError::Full(_)) => StatusCode::INSUFFICIENT_STORAGE,
+            ServiceError::Store(StoreError::Conflict(_)) => StatusCode::CONFLICT,
+            ServiceError::DriveLimit(_) => StatusCode::TOO_MANY_REQUESTS,
             ServiceError::Store(_) | ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -114,6 +120,8 @@ impl ServiceError {
             ServiceError::BodyTimeout(_) => "body_timeout",
             ServiceError::Store(StoreError::Unavailable(_)) => "map_store_unavailable",
             ServiceError::Store(StoreError::Full(_)) => "store_full",
+            ServiceError::Store(StoreError::Conflict(_)) => "keyframe_conflict",
+            ServiceError::DriveLimit(_) => "drive_limit",
             ServiceError::Store(_) | ServiceError::Internal(_) => "internal",
         }
     }

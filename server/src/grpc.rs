@@ -117,6 +117,7 @@ impl pb::map_admin_server::MapAdmin for GrpcApi {
                 for k in msg.keyframes {
                     check.push(&self.service, convert::keyframe_request(k))?;
                 }
+                check.close_drives(msg.close_drives)?;
             }
             let o = self.service.upload_checked(&actor, check).await?;
             Ok(Response::new(pb::UploadResponse {
@@ -124,6 +125,9 @@ impl pb::map_admin_server::MapAdmin for GrpcApi {
                 unchanged: o.unchanged,
                 acknowledged: o.acknowledged,
                 map_sequence: o.map_sequence.unwrap_or(0),
+                fused: o.fused,
+                staged: o.staged,
+                map_id: o.map_id,
             }))
         })
         .await

@@ -260,17 +260,19 @@ async fn localize(
     Ok(Json(LocalizeJson::from(&answer)).into_response())
 }
 
-/// Upload map keyframes (atomic, durable, idempotent).
+/// Upload map keyframes (atomic, durable, idempotent). In a landmark map a
+/// named drive's keyframes are staged and fused when the drive ends.
 #[utoipa::path(post, path = "/v1/keyframes", tag = "map", security(("bearer" = [])),
     request_body(content = UploadBody, content_type = "application/json"),
     responses(
         (status = 200, description = "stored", body = UploadJson),
         (status = 400, description = "invalid keyframe (nothing stored)", body = crate::error::ErrorBody),
         (status = 401, description = "missing or wrong token", body = crate::error::ErrorBody),
-        (status = 409, description = "label set or extraction parameters differ from the map's", body = crate::error::ErrorBody),
+        (status = 404, description = "close_drives names a drive this map does not know", body = crate::error::ErrorBody),
+        (status = 409, description = "a keyframe's (drive, id) is held with other content (`keyframe_conflict`, both named, nothing stored), or the label set or extraction parameters differ from the map's", body = crate::error::ErrorBody),
         (status = 408, description = "the body did not arrive within http_body_read_timeout_ms", body = crate::error::ErrorBody),
         (status = 413, description = "body too large", body = crate::error::ErrorBody),
-        (status = 429, description = "too many failed authentications from this address", body = crate::error::ErrorBody),
+        (status = 429, description = "too many failed authentications from this address, or a drive bound (max_open_drives, max_keyframes_per_drive; nothing stored)", body = crate::error::ErrorBody),
         (status = 503, description = "the cluster's map store (NATS) cannot take writes now (nothing stored)", body = crate::error::ErrorBody),
         (status = 507, description = "the store's disk is below min_free_bytes (nothing stored)", body = crate::error::ErrorBody),
     ))]
@@ -289,6 +291,7 @@ async fn upload(
         .into_iter()
         .map(|k| {
             Ok(KeyframeRequest {
+                drive: k.drive,
                 id: k.id,
                 extraction_fingerprint: fingerprint(k.extraction_fingerprint.as_deref())?,
                 objects: ObjectsPayload::Json(k.objects),
@@ -299,7 +302,7 @@ async fn upload(
             })
         })
         .collect::<Result<Vec<_>, ServiceError>>()?;
-    Ok(Json(s.service.upload_as(&actor, keyframes).await?))
+    Ok(Json(s.service.upload_as(&actor, keyframes, req.close_drives).await?))
 }
 
 /// List tiles.

@@ -154,7 +154,14 @@ impl From<&LocalizeAnswer> for LocalizeJson {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct KeyframeJson {
-    /// Unique id, 0 to 2⁶³ − 1 (JavaScript clients: ids beyond 2⁵³ lose
+    /// The drive that recorded it: a keyframe is (drive, id). Keyframes of a
+    /// named drive are fused when the drive ends (`close_drives`, or
+    /// `drive_quiet_s` without an upload of it); without one, with their
+    /// upload.
+    #[serde(default)]
+    #[schema(schema_with = crate::schema::drive_name)]
+    pub drive: String,
+    /// Id, unique in its drive: 0 to 2⁶³ − 1 (JavaScript clients: ids beyond 2⁵³ lose
     /// precision as JSON numbers).
     #[schema(schema_with = crate::schema::keyframe_id)]
     pub id: u64,
@@ -184,6 +191,10 @@ pub struct KeyframeJson {
 pub struct UploadBody {
     /// The keyframes, stored atomically.
     pub keyframes: Vec<KeyframeJson>,
+    /// Drives this upload ends: fused once its keyframes are written.
+    #[serde(default)]
+    #[schema(schema_with = crate::schema::close_drives)]
+    pub close_drives: Vec<String>,
 }
 
 /// The answer of an upload.

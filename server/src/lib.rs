@@ -84,6 +84,15 @@ fn admitted(
     })
 }
 
+/// A task that ends with the scope that spawned it.
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
 /// Serves gRPC on `grpc` and HTTP on `http` until `shutdown` resolves, then
 /// stops accepting and lets in-flight requests finish, for at most
 /// `shutdown_grace_ms`.
@@ -144,6 +153,7 @@ pub async fn run(
             let _ = grpc_rx.wait_for(|s| *s).await;
         });
     let header_timeout = std::time::Duration::from_millis(service.settings().http_header_read_timeout_ms);
+    let sweep_service = Arc::clone(&service);
     let state = http::HttpState { service, metrics: metrics_handle() };
     let router = http::router(state);
     let http_server = async move {
@@ -154,6 +164,9 @@ pub async fn run(
         shutdown.await;
         let _ = tx.send(true);
     });
+    // A landmark map fuses a drive when it ends; one that goes quiet ends by
+    // itself (service/drives.rs).
+    let _sweeper = AbortOnDrop(tokio::spawn(sweep_service.end_quiet_drives()));
     let grace = std::time::Duration::from_millis(settings.shutdown_grace_ms);
     let mut stopping = grace_rx;
     tokio::select! {

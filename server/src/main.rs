@@ -159,9 +159,11 @@ async fn serve(args: Args) -> anyhow::Result<()> {
     };
     if args.demo {
         let demo = objloc_demo::Demo::load();
-        let keyframes = demo.keyframes().into_iter().map(Into::into).collect();
+        let keyframes: Vec<objloc_server::service::KeyframeRequest> =
+            demo.keyframes().into_iter().map(Into::into).collect();
+        let drives = objloc_server::service::drives_of(&keyframes);
         let o = service
-            .upload_as(&objloc_server::service::Actor::system("demo"), keyframes)
+            .upload_as(&objloc_server::service::Actor::system("demo"), keyframes, drives)
             .await
             .map_err(|e| anyhow::anyhow!("loading the demo map: {e}"))?;
         tracing::info!(stored = o.stored, unchanged = o.unchanged, "demo map loaded (KITTI 00, first drive)");

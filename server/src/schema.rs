@@ -93,6 +93,32 @@ pub fn fingerprint() -> Object {
         .build()
 }
 
+/// A drive name: letters, digits and `. _ - :`, at most 64 bytes (empty:
+/// the unnamed drive). Kept equal to `service::validate::drive_name`.
+pub fn drive_name() -> Object {
+    ObjectBuilder::new()
+        .schema_type(SchemaType::new(Type::String))
+        .pattern(Some(DRIVE_NAME_PATTERN))
+        .max_length(Some(crate::store::MAX_DRIVE_NAME))
+        .build()
+}
+
+/// What a drive name may hold (empty included).
+pub const DRIVE_NAME_PATTERN: &str = "^[A-Za-z0-9._:-]*$";
+
+/// The drives an upload ends.
+pub fn close_drives() -> utoipa::openapi::schema::Array {
+    utoipa::openapi::schema::ArrayBuilder::new()
+        .items(
+            ObjectBuilder::new()
+                .schema_type(SchemaType::new(Type::String))
+                .pattern(Some("^[A-Za-z0-9._:-]+$"))
+                .min_length(Some(1))
+                .max_length(Some(crate::store::MAX_DRIVE_NAME)),
+        )
+        .build()
+}
+
 /// A rotation quaternion (w, x, y, z): four numbers in [−1, 1] (of unit norm,
 /// which JSON Schema cannot state: a norm off 1 by more than 10⁻³ is refused).
 pub fn quaternion() -> utoipa::openapi::schema::Array {

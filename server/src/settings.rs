@@ -30,6 +30,15 @@ pub struct Settings {
     pub max_objects: usize,
     /// Most keyframes in one upload request.
     pub max_keyframes_per_upload: usize,
+    /// A landmark map fuses a named drive when it ends: when an upload says
+    /// so (`close_drives`), or after this many seconds without a keyframe of
+    /// it. Until then its keyframes are staged, not served.
+    pub drive_quiet_s: u64,
+    /// Named drives open (staged, not yet fused) at once; an upload that
+    /// would open one more is refused until one ends.
+    pub max_open_drives: usize,
+    /// Keyframes one drive may stage before it ends.
+    pub max_keyframes_per_drive: usize,
     /// Localisations running at once (on the blocking pool); more are refused.
     pub max_in_flight: usize,
     /// A client's share of those (its verified token, else its address;
@@ -216,6 +225,13 @@ impl Default for Settings {
             max_upload_bytes: 64 << 20,
             max_objects: 512,
             max_keyframes_per_upload: 10_000,
+            // A mapping car's drive is minutes of keyframes; ten minutes
+            // without one is a drive that ended (or a link that broke:
+            // what arrives later is fused as a continuation).
+            drive_quiet_s: 600,
+            max_open_drives: 64,
+            // 200 km of keyframes at one per metre: a day's drive.
+            max_keyframes_per_drive: 200_000,
             max_in_flight: 64,
             max_in_flight_per_client: None,
             deadline_ms: 2_000,
@@ -300,6 +316,9 @@ impl Settings {
         }
         if self.max_in_flight == 0 || self.max_keyframes_tried == 0 || self.max_objects == 0 {
             return Err("max_in_flight, max_keyframes_tried and max_objects must be ≥ 1".into());
+        }
+        if self.drive_quiet_s == 0 || self.max_open_drives == 0 || self.max_keyframes_per_drive == 0 {
+            return Err("drive_quiet_s, max_open_drives and max_keyframes_per_drive must be ≥ 1".into());
         }
         let backstop = objloc_core::registration::RegistrationParams::default().max_objects;
         if self.max_objects > backstop {

@@ -59,8 +59,10 @@ async fn write_the_seed_corpus() {
         attitude: None,
     };
     put("localize_request", "demo-query", &request.encode_to_vec());
-    let upload =
-        pb::UploadRequest { keyframes: demo.keyframes().iter().take(3).map(objloc_client::keyframe_message).collect() };
+    let upload = pb::UploadRequest {
+        keyframes: demo.keyframes().iter().take(3).map(objloc_client::keyframe_message).collect(),
+        ..Default::default()
+    };
     put("upload_request", "demo-keyframes", &upload.encode_to_vec());
     let objects: Vec<serde_json::Value> = q
         .objects
@@ -93,8 +95,10 @@ async fn write_the_seed_corpus() {
     s.stop().await;
     let dir = tempfile::tempdir().unwrap();
     let s = common::Server::start(dir.path(), |_| {}).await;
-    let small =
-        pb::UploadRequest { keyframes: demo.keyframes().iter().take(2).map(objloc_client::keyframe_message).collect() };
+    let small = pb::UploadRequest {
+        keyframes: demo.keyframes().iter().take(2).map(objloc_client::keyframe_message).collect(),
+        ..Default::default()
+    };
     let req = common::with_token(futures::stream::iter([small]), common::TOKEN);
     s.admin().await.upload_keyframes(req).await.unwrap();
     s.stop().await;

@@ -96,13 +96,19 @@ async fn keyframe_ids_beyond_int64_are_refused_on_both_transports() {
     let demo = Demo::load();
     let mut k = demo.keyframes().remove(0);
     k.id = 1 << 63;
-    let req = with_token(futures::stream::iter([pb::UploadRequest { keyframes: vec![keyframe_message(&k)] }]), TOKEN);
+    let req = with_token(
+        futures::stream::iter([pb::UploadRequest { keyframes: vec![keyframe_message(&k)], ..Default::default() }]),
+        TOKEN,
+    );
     let e = s.admin().await.upload_keyframes(req).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     assert!(e.message().contains("9223372036854775807"), "{}", e.message());
     // The largest int64 is an id like any other.
     k.id = (1 << 63) - 1;
-    let req = with_token(futures::stream::iter([pb::UploadRequest { keyframes: vec![keyframe_message(&k)] }]), TOKEN);
+    let req = with_token(
+        futures::stream::iter([pb::UploadRequest { keyframes: vec![keyframe_message(&k)], ..Default::default() }]),
+        TOKEN,
+    );
     assert_eq!(s.admin().await.upload_keyframes(req).await.unwrap().into_inner().stored, 1);
     // HTTP JSON: 2⁶³ is refused with a 400, naming the range.
     let objects: Vec<serde_json::Value> =

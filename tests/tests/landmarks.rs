@@ -70,8 +70,9 @@ impl Fixture {
             .fold(f64::INFINITY, f64::min)
     }
 
-    /// A map frame as an upload keyframe (id = frame + `id_offset`, so one
-    /// drive can be uploaded as another), with `extra` objects added.
+    /// A map frame as an upload keyframe of drive [`drive_name`]`(id_offset)`
+    /// (id = frame + `id_offset`, so one drive can be uploaded as another),
+    /// with `extra` objects added.
     fn keyframe(&self, f: u32, id_offset: u64, extra: &[Object]) -> KeyframeUpload {
         let t = self.poses[&f];
         let p = t.translation.vector;
@@ -80,6 +81,7 @@ impl Fixture {
         let mut set = self.frames[&f].clone();
         set.objects.extend_from_slice(extra);
         KeyframeUpload {
+            drive: drive_name(id_offset),
             id: u64::from(f) + id_offset,
             objects: encode(&set, Codec::Wire13).unwrap(),
             lat,
@@ -121,11 +123,23 @@ impl Fixture {
     }
 }
 
+/// The fixture's drive of keyframes `id_offset` above their frames.
+fn drive_name(id_offset: u64) -> String {
+    format!("fixture-{id_offset}")
+}
+
+/// Uploads keyframes as one gRPC stream of 100-keyframe messages; the last
+/// ends their drives (a landmark map fuses each then).
 async fn upload(s: &Server, keyframes: &[KeyframeUpload]) -> pb::UploadResponse {
-    let chunks: Vec<pb::UploadRequest> = keyframes
+    let mut chunks: Vec<pb::UploadRequest> = keyframes
         .chunks(100)
-        .map(|c| pb::UploadRequest { keyframes: c.iter().map(keyframe_message).collect() })
+        .map(|c| pb::UploadRequest { keyframes: c.iter().map(keyframe_message).collect(), ..Default::default() })
         .collect();
+    let mut drives: Vec<String> = keyframes.iter().map(|k| k.drive.clone()).collect();
+    drives.dedup();
+    if let Some(last) = chunks.last_mut() {
+        last.close_drives = drives;
+    }
     s.admin().await.upload_keyframes(with_token(futures::stream::iter(chunks), TOKEN)).await.unwrap().into_inner()
 }
 
@@ -236,9 +250,12 @@ async fn a_car_seen_twice_is_transient_and_one_gone_from_later_drives_decays() {
     upload(&s, &drive(2_000_000, false)).await;
     let three = stats(&s).await;
     assert_eq!(three.landmarks, base);
-    // The third drive adds its fused ids (key 8 B + pass and position 20 B
-    // each) and takes one landmark's bookkeeping away.
-    let removed = two.bookkeeping_bytes + (frames.len() as u64) * (8 + 20) - three.bookkeeping_bytes;
+    // The third drive adds its fused identities (key: name length, name, id
+    // 8 B; value: pass, position and content hash 28 B) and its drive record
+    // (name, 21 B), and takes one landmark's bookkeeping away.
+    let name = drive_name(2_000_000).len() as u64;
+    let added = (frames.len() as u64) * (1 + name + 8 + 28) + name + 21;
+    let removed = two.bookkeeping_bytes + added - three.bookkeeping_bytes;
     assert_eq!(removed, objloc_core::landmark::BOOK_BYTES as u64, "exactly one landmark's bookkeeping went");
     assert!((0.5..0.7).contains(&three.mapped_km), "three drives of one road are one road: {} km", three.mapped_km);
     s.stop().await;

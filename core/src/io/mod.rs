@@ -5,6 +5,7 @@
 //! and *what* is wrong, so a user can fix the file without a debugger.
 
 mod dataset;
+pub mod http_json;
 mod kitti;
 
 pub use dataset::{

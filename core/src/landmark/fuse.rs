@@ -168,6 +168,21 @@ pub struct FusionReport {
     pub removed: usize,
 }
 
+impl FusionReport {
+    /// Two passes' reports together.
+    pub fn plus(&self, o: &FusionReport) -> FusionReport {
+        FusionReport {
+            observations: self.observations + o.observations,
+            tracks: self.tracks + o.tracks,
+            transient: self.transient + o.transient,
+            merged: self.merged + o.merged,
+            added: self.added + o.added,
+            missed: self.missed + o.missed,
+            removed: self.removed + o.removed,
+        }
+    }
+}
+
 /// A within-pass track: running sums of its observations.
 struct Track {
     class: Class,

@@ -246,8 +246,16 @@ impl MapStore for ClusterStore {
         self.write(|| Ok((SledStore::plan_landmarks(write), ())))
     }
 
-    fn fused(&self, id: u64) -> Result<bool, StoreError> {
-        self.local.fused(id)
+    fn get(&self, tree: Tree, key: &[u8]) -> Result<Option<Vec<u8>>, StoreError> {
+        self.local.get(tree, key)
+    }
+
+    fn scan(&self, tree: Tree, prefix: &[u8]) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError> {
+        self.local.scan(tree, prefix)
+    }
+
+    fn put_records(&self, writes: Vec<Write>) -> Result<(), StoreError> {
+        self.write(|| Ok((writes, ())))
     }
 
     fn map_bytes(&self) -> Result<MapBytes, StoreError> {

@@ -116,7 +116,7 @@ impl Service {
     /// Auth or store failure.
     pub fn stats(&self, caller: &Caller) -> Result<Stats, ServiceError> {
         self.auth.read(caller)?;
-        self.totals()
+        self.totals(true)
     }
 
     /// Metres of road the map covers (see `objloc_core::coverage`).
@@ -159,7 +159,9 @@ impl Service {
         Ok(())
     }
 
-    fn totals(&self) -> Result<Stats, ServiceError> {
+    /// The map's totals; with `digest`, its digest too (a read of every
+    /// served record: the stats call's, not readiness polling's).
+    fn totals(&self, digest: bool) -> Result<Stats, ServiceError> {
         let tiles = self.store.tiles()?;
         let bytes = self.store.map_bytes()?;
         let mapped_km = self.mapped_m()? / 1000.0;
@@ -176,6 +178,13 @@ impl Service {
             map_bytes,
             bookkeeping_bytes: bytes.bookkeeping,
             map_bytes_per_km: if mapped_km > 0.0 { map_bytes as f64 / mapped_km } else { 0.0 },
+            map_id: self.map_id()?,
+            map_digest: if digest {
+                format!("{:016x}", crate::store::served_digest(self.store.as_ref())?)
+            } else {
+                String::new()
+            },
+            drives: self.drive_totals()?,
         };
         metrics::gauge!("objloc_store_keyframes").set(s.keyframes as f64);
         metrics::gauge!("objloc_store_bytes").set(s.bytes as f64);
@@ -193,7 +202,7 @@ impl Service {
                 r.lag_records, self.settings.cluster_max_lag_records
             )
         });
-        match self.totals() {
+        match self.totals(false) {
             Ok(s) => Readiness {
                 ready: behind.is_none(),
                 cluster,
@@ -227,7 +236,7 @@ impl Service {
 
     /// Refreshes the store gauges (before `/metrics` renders).
     pub fn refresh_gauges(&self) {
-        let _ = self.totals();
+        let _ = self.totals(false);
         let (bytes, empty) = match self.map_kind {
             MapKind::Keyframes => self.cache.usage(),
             MapKind::Landmarks => self.landmarks.usage(),

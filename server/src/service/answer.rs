@@ -162,6 +162,16 @@ pub struct UploadOutcome {
     /// `cluster.applied_sequence` is at least this has it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub map_sequence: Option<u64>,
+    /// Keyframes fused into the landmarks by this request (the unnamed
+    /// drive's, and the drives it ended).
+    pub fused: u32,
+    /// Keyframes still staged in the named drives of the request: fused
+    /// when their drive ends (`close_drives`, or `drive_quiet_s` without an
+    /// upload), not served until then.
+    pub staged: u32,
+    /// The map's identity: an uploader keeps its acknowledgements against
+    /// it (a wiped or other server has another).
+    pub map_id: String,
 }
 
 /// Map totals.
@@ -189,4 +199,10 @@ pub struct Stats {
     pub bookkeeping_bytes: u64,
     /// `map_bytes` per km of mapped road (0 before any).
     pub map_bytes_per_km: f64,
+    /// The map's identity (empty before its first write).
+    pub map_id: String,
+    /// `store::served_digest` in hex: equal maps, equal digests.
+    pub map_digest: String,
+    /// Named drives open, keyframes staged in them, drives known.
+    pub drives: super::DriveTotals,
 }

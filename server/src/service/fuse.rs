@@ -1,9 +1,9 @@
-//! Upload into a landmark map: the checked keyframes of one upload are one
-//! pass of fusion (core/src/landmark). Keyframes fused before (by id) are
-//! skipped, so a re-upload changes nothing; the landmarks of every tile the
-//! pass can reach are read, merged in one working frame, and written back
-//! with the fused ids in the upload's write section (one transaction; one
-//! writer at a time, cluster-wide in a cluster).
+//! Fusion into a landmark map: one pass of core/src/landmark over a drive's
+//! keyframes (or an unnamed upload's), in drive order (by id). The
+//! landmarks of every tile the pass can reach are read, merged in one
+//! working frame, and written back with the fused identities, the drive's
+//! record and the staged records' removal in the caller's write section
+//! (one transaction; one writer at a time, cluster-wide in a cluster).
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -12,38 +12,28 @@ use objloc_core::landmark::{decode_tile, encode_tile, fuse_pass, served_mask, Fu
 
 use super::Service;
 use crate::error::ServiceError;
-use crate::store::{LandmarkWrite, PutOutcome, StoreError, StoredKeyframe, FUSION_PASS_KEY};
+use crate::store::{
+    content_hash, encode_record, identity, DriveRecord, FusedRecord, LandmarkWrite, StoreError, StoredKeyframe,
+    FUSION_PASS_KEY,
+};
 
 impl Service {
-    /// Fuses checked keyframe records (blocking: call on the blocking pool).
-    /// Returns what was stored (fused keyframes) and the fusion's report.
+    /// Fuses keyframes new to the map as one pass (blocking, inside a write
+    /// section), with `drive`'s record after it (a named drive).
     ///
     /// # Errors
     /// Store failure or a corrupt record; then nothing was written.
     pub(super) fn fuse_blocking(
         &self,
-        records: Vec<(TileKey, StoredKeyframe)>,
-    ) -> Result<(PutOutcome, FusionReport, Vec<TileKey>), ServiceError> {
-        // (Inside the upload's write section: no other write, here or on
-        // another node of a cluster, runs between the reads and the write.)
-        let mut fresh: Vec<(TileKey, StoredKeyframe)> = Vec::new();
-        let mut unchanged = 0;
-        // (An id twice in one upload was refused before: upload.rs.)
-        for r in records {
-            if self.store.fused(r.1.id)? {
-                unchanged += 1;
-            } else {
-                fresh.push(r);
-            }
-        }
+        mut fresh: Vec<(TileKey, StoredKeyframe)>,
+        drive: Option<(String, DriveRecord)>,
+    ) -> Result<FusionReport, ServiceError> {
         if fresh.is_empty() {
-            return Ok((
-                PutOutcome { stored: 0, unchanged, moved_from: Vec::new() },
-                FusionReport::default(),
-                Vec::new(),
-            ));
+            return Ok(FusionReport::default());
         }
-        // Ids are taken as drive order (a mapping car numbers its frames).
+        let before = self.store.mapped_positions()?;
+        // Ids are drive order (a mapping car numbers its frames): the pass
+        // is the same however the drive's keyframes were batched.
         fresh.sort_by_key(|r| r.1.id);
         let work = fresh[0].0.enu();
         let sets = fresh
@@ -101,12 +91,21 @@ impl Service {
                     (t, served, book)
                 })
                 .collect(),
-            fused: fresh.iter().map(|r| (r.1.id, r.1.lat, r.1.lon)).collect(),
+            fused: fresh
+                .iter()
+                .map(|(_, k)| {
+                    let hash = Some(content_hash(&encode_record(k)));
+                    (identity(&k.drive, k.id), FusedRecord { pass, lat: k.lat, lon: k.lon, hash })
+                })
+                .collect(),
             pass,
+            drive,
         };
         self.store.put_landmarks(&write)?;
         let written: Vec<TileKey> = by_tile.keys().copied().collect();
-        Ok((PutOutcome { stored: fresh.len() as u32, unchanged, moved_from: Vec::new() }, report, written))
+        let batch: Vec<(u64, f64, f64)> = fresh.iter().map(|(_, k)| (k.id, k.lat, k.lon)).collect();
+        self.served_changed(&before, &batch, &written)?;
+        Ok(report)
     }
 
     /// A tile's bookkeeping landmarks (all of them, served or not).

@@ -16,6 +16,7 @@ mod admin;
 pub mod answer;
 pub mod audit;
 pub mod auth;
+mod drives;
 pub mod fair;
 mod fuse;
 mod landmarks;
@@ -41,9 +42,10 @@ use objloc_learned::{LearnedMatcher, LearnedModel, LearnedParams, Mode};
 pub use admin::{Readiness, TileDetail};
 pub use answer::{LocalizeAnswer, Region, Stats, Times, UploadOutcome};
 pub use auth::{Actor, Caller};
+pub use drives::DriveTotals;
 pub use prior::Prior;
 pub use request::{Attitude, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload};
-pub use upload::UploadCheck;
+pub use upload::{drives_of, UploadCheck};
 
 use crate::error::{ServiceError, StartupError};
 use crate::settings::{MapKind, MatcherKind, Settings};
@@ -394,8 +396,12 @@ mod tests {
         store
             .put_landmarks(&LandmarkWrite {
                 tiles: vec![(tile, served, book)],
-                fused: vec![(1, 49.011, 8.4237)],
+                fused: vec![(
+                    crate::store::identity("", 1),
+                    crate::store::FusedRecord { pass: 1, lat: 49.011, lon: 8.4237, hash: None },
+                )],
                 pass: 1,
+                drive: None,
             })
             .unwrap();
         assert_eq!(resolve_viewpoint(&store, MapKind::Landmarks, &model(0.5)).unwrap(), model(0.0));

@@ -103,7 +103,9 @@ pub const MAX_KEYFRAME_ID: u64 = i64::MAX as u64;
 /// One keyframe of an upload.
 #[derive(Debug, Clone)]
 pub struct KeyframeRequest {
-    /// Unique id.
+    /// The drive that recorded it (empty: unnamed, fused with its upload).
+    pub drive: String,
+    /// Unique in its drive.
     pub id: u64,
     /// Its object set.
     pub objects: ObjectsPayload,
@@ -122,6 +124,7 @@ pub struct KeyframeRequest {
 impl From<KeyframeUpload> for KeyframeRequest {
     fn from(k: KeyframeUpload) -> Self {
         KeyframeRequest {
+            drive: k.drive,
             id: k.id,
             objects: ObjectsPayload::Encoded(k.objects.into()),
             lat: k.lat,

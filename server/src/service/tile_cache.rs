@@ -162,6 +162,7 @@ mod tests {
         (0..n)
             .map(|i| CachedKeyframe {
                 stored: StoredKeyframe {
+                    drive: String::new(),
                     id: i as u64,
                     lat: 49.0,
                     lon: 8.4,
@@ -247,6 +248,7 @@ mod tests {
         let cached = |n: usize| {
             let set = ObjectSet::new((0..n).map(|i| Object { position_m: [i as f32, 0.0, 0.0], class }).collect());
             let stored = StoredKeyframe {
+                drive: String::new(),
                 id: 1,
                 lat: 49.0,
                 lon: 8.4,

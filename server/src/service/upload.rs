@@ -14,11 +14,12 @@ use objloc_core::{Pose, LABEL_SET_VERSION};
 use super::answer::UploadOutcome;
 use super::auth::{Actor, Caller};
 use super::request::{KeyframeRequest, MAX_KEYFRAME_ID};
-use super::{blocking, validate, Service, FINGERPRINT_KEY, LABEL_SET_KEY};
+use super::{blocking, unix_ms, validate, Service, FINGERPRINT_KEY, LABEL_SET_KEY};
 use crate::error::ServiceError;
 use crate::settings::MapKind;
-use crate::store::StoredKeyframe;
+use crate::store::{StoredKeyframe, MAP_ID_KEY};
 use objloc_core::coverage;
+use objloc_core::landmark::FusionReport;
 
 /// Largest |quaternion norm − 1| accepted: a rotation, rounded, not a scale.
 const QUATERNION_NORM_TOL: f64 = 1e-3;
@@ -36,7 +37,8 @@ impl Service {
 
     /// Stores keyframes (atomic, durable, idempotent) on behalf of `actor`:
     /// a caller [`Service::authorize_upload`] accepted, or an internal actor
-    /// (the demo loader).
+    /// (the demo loader), then ends the drives `close_drives` names (a
+    /// whole drive uploaded at once names its own: [`drives_of`]).
     ///
     /// # Errors
     /// As [`Service::upload_checked`], and every check of [`UploadCheck::push`].
@@ -44,11 +46,13 @@ impl Service {
         self: &Arc<Self>,
         actor: &Actor,
         keyframes: Vec<KeyframeRequest>,
+        close_drives: Vec<String>,
     ) -> Result<UploadOutcome, ServiceError> {
         let mut check = self.upload_check()?;
         for k in keyframes {
             check.push(self, k)?;
         }
+        check.close_drives(close_drives)?;
         self.upload_checked(actor, check).await
     }
 
@@ -65,79 +69,163 @@ impl Service {
             records: Vec::new(),
             first_at: std::collections::HashMap::new(),
             fingerprint: None,
+            close_drives: Vec::new(),
         })
     }
 
-    /// Writes an upload every keyframe of which passed its checks.
+    /// Writes an upload every keyframe of which passed its checks: in a
+    /// keyframe map, the keyframes; in a landmark map, a named drive's
+    /// keyframes are staged until the drive ends (`drives.rs`), the unnamed
+    /// drive's fused now, and the drives the upload closes fused after.
+    /// Nothing is written when a keyframe's identity is held with other
+    /// content.
     ///
     /// # Errors
-    /// Store or fusion failure.
+    /// A conflict, a drive bound, store or fusion failure.
     pub async fn upload_checked(
         self: &Arc<Self>,
         actor: &Actor,
         check: UploadCheck,
     ) -> Result<UploadOutcome, ServiceError> {
-        let UploadCheck { records, fingerprint, .. } = check;
+        let UploadCheck { records, fingerprint, close_drives, .. } = check;
         let acknowledged: Vec<u64> = records.iter().map(|r| r.1.id).collect();
         let this = Arc::clone(self);
-        let store = Arc::clone(&self.store);
         let tiles: Vec<TileKey> = records.iter().map(|r| r.0).collect();
         let (outcome, fusion) = blocking("upload", move || {
-            this.in_section(|| {
+            let (mut outcome, mut fusion) = this.in_section(|| {
                 if !records.is_empty() {
-                    if store.meta(LABEL_SET_KEY)?.is_none() {
-                        store.set_meta(LABEL_SET_KEY, &LABEL_SET_VERSION.to_le_bytes())?;
-                    }
-                    if let Some(f) = fingerprint {
-                        if store.meta(FINGERPRINT_KEY)?.is_none() {
-                            store.set_meta(FINGERPRINT_KEY, &f.to_le_bytes())?;
-                        }
-                    }
+                    this.first_write_meta(fingerprint)?;
                 }
-                let before = store.mapped_positions()?;
-                let batch: Vec<(u64, f64, f64)> = records.iter().map(|(_, k)| (k.id, k.lat, k.lon)).collect();
-                let (outcome, report, written) = match this.map_kind {
+                match this.map_kind {
                     MapKind::Keyframes => {
+                        let before = this.store.mapped_positions()?;
                         let written: Vec<TileKey> = records.iter().map(|r| r.0).collect();
-                        (store.put(&records)?, None, written)
+                        let batch: Vec<(u64, f64, f64)> = records.iter().map(|(_, k)| (k.id, k.lat, k.lon)).collect();
+                        let outcome = this.store.put(&records)?;
+                        if outcome.stored > 0 {
+                            this.served_changed(&before, &batch, &written)?;
+                        }
+                        Ok((
+                            Written { stored: outcome.stored, unchanged: outcome.unchanged, ..Written::default() },
+                            None,
+                        ))
                     }
-                    MapKind::Landmarks => {
-                        let (outcome, report, written) = this.fuse_blocking(records)?;
-                        (outcome, Some(report), written)
+                    MapKind::Landmarks => this.stage_blocking(records),
+                }
+            })?;
+            if this.map_kind == MapKind::Landmarks {
+                // Each drive the upload ends, in a section of its own (a
+                // fusion reads what the last one wrote).
+                for name in &close_drives {
+                    if let Some(closed) = this.close_drive_blocking(name, false)? {
+                        outcome.fused += closed.keyframes;
+                        fusion = Some(fusion.map_or(closed.report, |f: FusionReport| f.plus(&closed.report)));
                     }
-                };
-                if outcome.stored > 0 {
-                    this.add_mapped(&coverage::added_by_tile(&before, &batch))?;
                 }
-                if outcome.stored > 0 {
-                    let version = this.bump_map_version()?;
-                    let changed: Vec<TileKey> =
-                        written.iter().copied().chain(outcome.moved_from.iter().copied()).collect();
-                    this.mark_updated(&changed, version)?;
-                }
-                this.tiles_changed(&written);
-                Ok((outcome, report))
-            })
+                outcome.staged = this.staged_in(&outcome.drives)?;
+            }
+            Ok((outcome, fusion))
         })
         .await?;
         if let Some(r) = &fusion {
-            tracing::info!(?r, "fused an upload into the landmark map");
+            tracing::info!(?r, "fused into the landmark map");
             metrics::counter!("objloc_landmarks_added_total").increment(r.added as u64);
             metrics::counter!("objloc_landmarks_removed_total").increment(r.removed as u64);
         }
         // Again after the commit: a localisation may have cached a tile
         // between the plan and the commit.
         self.tiles_changed(&tiles);
-        self.tiles_changed(&outcome.moved_from);
         metrics::counter!("objloc_keyframes_stored_total").increment(u64::from(outcome.stored));
         self.audit.record(
             actor,
             "upload",
-            serde_json::json!({"keyframes": acknowledged.len(), "stored": outcome.stored, "unchanged": outcome.unchanged, "fusion": fusion}),
+            serde_json::json!({"keyframes": acknowledged.len(), "stored": outcome.stored, "unchanged": outcome.unchanged, "fused": outcome.fused, "drives": outcome.drives, "fusion": fusion}),
         );
         let map_sequence = self.store.replication().map(|r| r.applied_sequence);
-        Ok(UploadOutcome { stored: outcome.stored, unchanged: outcome.unchanged, acknowledged, map_sequence })
+        Ok(UploadOutcome {
+            stored: outcome.stored,
+            unchanged: outcome.unchanged,
+            acknowledged,
+            map_sequence,
+            fused: outcome.fused,
+            staged: outcome.staged,
+            map_id: self.map_id()?,
+        })
     }
+
+    /// What the first write to a map records: its label set, extraction
+    /// fingerprint and identity, each once.
+    fn first_write_meta(&self, fingerprint: Option<u64>) -> Result<(), ServiceError> {
+        if self.store.meta(LABEL_SET_KEY)?.is_none() {
+            self.store.set_meta(LABEL_SET_KEY, &LABEL_SET_VERSION.to_le_bytes())?;
+        }
+        if let Some(f) = fingerprint {
+            if self.store.meta(FINGERPRINT_KEY)?.is_none() {
+                self.store.set_meta(FINGERPRINT_KEY, &f.to_le_bytes())?;
+            }
+        }
+        if self.store.meta(MAP_ID_KEY)?.is_none() {
+            self.store.set_meta(MAP_ID_KEY, new_map_id().as_bytes())?;
+        }
+        Ok(())
+    }
+
+    /// The map's identity (empty until its first write).
+    ///
+    /// # Errors
+    /// Store failure.
+    pub fn map_id(&self) -> Result<String, ServiceError> {
+        Ok(self.store.meta(MAP_ID_KEY)?.map(|v| String::from_utf8_lossy(&v).into_owned()).unwrap_or_default())
+    }
+
+    /// After a write that changed what is served: the mapped length, the
+    /// map version, the tiles' last update, the caches.
+    pub(super) fn served_changed(
+        &self,
+        before: &[(f64, f64)],
+        batch: &[(u64, f64, f64)],
+        written: &[TileKey],
+    ) -> Result<(), ServiceError> {
+        self.add_mapped(&coverage::added_by_tile(before, batch))?;
+        let version = self.bump_map_version()?;
+        self.mark_updated(written, version)?;
+        self.tiles_changed(written);
+        Ok(())
+    }
+}
+
+/// The named drives of keyframes, each once, in order.
+pub fn drives_of(keyframes: &[KeyframeRequest]) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for k in keyframes {
+        if !k.drive.is_empty() && !out.contains(&k.drive) {
+            out.push(k.drive.clone());
+        }
+    }
+    out
+}
+
+/// A random map identity: 128 bits, hex (std's hasher keys are seeded
+/// from the OS's randomness).
+fn new_map_id() -> String {
+    use std::hash::{BuildHasher, Hasher};
+    let half = || {
+        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+        h.write_u64(unix_ms());
+        h.finish()
+    };
+    format!("{:016x}{:016x}", half(), half())
+}
+
+/// What an upload's write did, before its answer is made.
+#[derive(Debug, Default)]
+pub(super) struct Written {
+    pub stored: u32,
+    pub unchanged: u32,
+    pub fused: u32,
+    pub staged: u32,
+    /// The named drives the upload staged keyframes in.
+    pub drives: Vec<String>,
 }
 
 /// An upload checked as it arrives: each keyframe is checked and made into
@@ -152,8 +240,9 @@ pub struct UploadCheck {
     max_bytes: usize,
     bytes: usize,
     records: Vec<(TileKey, StoredKeyframe)>,
-    first_at: std::collections::HashMap<u64, usize>,
+    first_at: std::collections::HashMap<(String, u64), usize>,
     fingerprint: Option<u64>,
+    close_drives: Vec<String>,
 }
 
 impl UploadCheck {
@@ -172,10 +261,10 @@ impl UploadCheck {
                 self.max_keyframes
             )));
         }
-        if let Some(j) = self.first_at.insert(k.id, i) {
+        if let Some(j) = self.first_at.insert((k.drive.clone(), k.id), i) {
             return Err(ServiceError::InvalidArgument(format!(
-                "keyframe {} appears twice in the upload (#{j} and #{i})",
-                k.id
+                "keyframe {} of drive {:?} appears twice in the upload (#{j} and #{i})",
+                k.id, k.drive
             )));
         }
         if let Some(f) = k.extraction_fingerprint {
@@ -203,6 +292,28 @@ impl UploadCheck {
         Ok(())
     }
 
+    /// Names drives the upload ends (fused once its keyframes are written).
+    ///
+    /// # Errors
+    /// A bad or unnamed drive name; more names than an upload may have keyframes.
+    pub fn close_drives(&mut self, names: Vec<String>) -> Result<(), ServiceError> {
+        for name in names {
+            validate::drive_name(&name)?;
+            if name.is_empty() {
+                return Err(ServiceError::InvalidArgument(
+                    "close_drives names the unnamed drive: it is fused with each upload".into(),
+                ));
+            }
+            if self.close_drives.len() >= self.max_keyframes {
+                return Err(ServiceError::InvalidArgument("more drives to close than an upload may name".into()));
+            }
+            if !self.close_drives.contains(&name) {
+                self.close_drives.push(name);
+            }
+        }
+        Ok(())
+    }
+
     /// Keyframes checked so far.
     pub fn len(&self) -> usize {
         self.records.len()
@@ -221,6 +332,7 @@ fn record(
     limits: &validate::SetLimits,
 ) -> Result<(TileKey, StoredKeyframe), ServiceError> {
     let at = |m: String| ServiceError::InvalidArgument(format!("keyframe {} (#{i}): {m}", k.id));
+    validate::drive_name(&k.drive).map_err(|e| at(e.to_string()))?;
     if k.id > MAX_KEYFRAME_ID {
         return Err(at(format!("id is beyond {MAX_KEYFRAME_ID} (2⁶³ − 1, the API's int64 range)")));
     }
@@ -249,7 +361,10 @@ fn record(
         Translation3::new(e, n, k.height_m),
         UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
     );
-    Ok((tile, StoredKeyframe { id: k.id, lat: k.lat, lon: k.lon, t_tile_from_keyframe, objects }))
+    Ok((
+        tile,
+        StoredKeyframe { drive: k.drive.clone(), id: k.id, lat: k.lat, lon: k.lon, t_tile_from_keyframe, objects },
+    ))
 }
 
 #[cfg(test)]
@@ -262,6 +377,7 @@ mod tests {
 
     fn keyframe() -> KeyframeRequest {
         KeyframeRequest {
+            drive: String::new(),
             id: 7,
             objects: ObjectsPayload::Json(vec![JsonObject { x: 1.0, y: 2.0, z: 0.5, class: 80 }]),
             lat: 49.011,

@@ -7,6 +7,7 @@ use objloc_core::{Class, Object, ObjectSet, LABEL_SET_VERSION};
 
 use super::request::{Attitude, Fix, JsonObject, ObjectsPayload, MAX_ATTITUDE_DEG, MAX_ATTITUDE_SIGMA_DEG};
 use crate::error::ServiceError;
+use crate::store::MAX_DRIVE_NAME;
 
 /// The limits a set is checked against.
 #[derive(Debug, Clone, Copy)]
@@ -54,6 +55,27 @@ pub fn object_set(payload: &ObjectsPayload, limits: &SetLimits) -> Result<Object
         )));
     }
     Ok(set)
+}
+
+/// Checks a drive name: empty (the unnamed drive), or 1 to
+/// [`MAX_DRIVE_NAME`] bytes of letters, digits and `. _ - :` (it is a
+/// store key, a log field and a file-name part).
+///
+/// # Errors
+/// A longer name or another character, named.
+pub fn drive_name(name: &str) -> Result<(), ServiceError> {
+    if name.len() > MAX_DRIVE_NAME {
+        return Err(ServiceError::InvalidArgument(format!(
+            "drive name of {} bytes is longer than {MAX_DRIVE_NAME}",
+            name.len()
+        )));
+    }
+    if let Some(c) = name.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-' | ':'))) {
+        return Err(ServiceError::InvalidArgument(format!(
+            "drive name {name:?} has {c:?}: use letters, digits and . _ - :"
+        )));
+    }
+    Ok(())
 }
 
 fn too_many(n: usize, limit: usize) -> ServiceError {

@@ -68,11 +68,18 @@ pub fn with_token<T>(msg: T, token: &str) -> tonic::Request<T> {
     r
 }
 
+/// The demo drive as an upload stream of 60-keyframe messages, the last
+/// ending the drive (a landmark map fuses it then).
 pub fn pb_keyframes(demo: &Demo) -> Vec<pb::UploadRequest> {
-    demo.keyframes()
+    let mut msgs: Vec<pb::UploadRequest> = demo
+        .keyframes()
         .chunks(60)
-        .map(|c| pb::UploadRequest { keyframes: c.iter().map(keyframe_message).collect() })
-        .collect()
+        .map(|c| pb::UploadRequest { keyframes: c.iter().map(keyframe_message).collect(), ..Default::default() })
+        .collect();
+    if let Some(last) = msgs.last_mut() {
+        last.close_drives = vec![objloc_demo::DEMO_DRIVE.to_string()];
+    }
+    msgs
 }
 
 pub async fn upload_demo(s: &Server, demo: &Demo) -> pb::UploadResponse {

@@ -1,0 +1,170 @@
+//! Drives in the store: each drive's record, its staged keyframes, and how
+//! an uploaded keyframe stands against what the map holds under its
+//! identity (drive, id). Written over [`MapStore`]'s plain record calls, so
+//! the sled store and the cluster store share it.
+
+use objloc_core::geo::TileKey;
+
+use super::keys::{self, content_hash, decode_record, FusedRecord};
+use super::{MapStore, StoreError, StoredKeyframe, Tree};
+
+/// A named drive's state (tree `drives`, key its name).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
+pub struct DriveRecord {
+    /// Keyframes arrived and not yet fused: the drive is open.
+    pub staged: u32,
+    /// When its last keyframe arrived, ms since the Unix epoch (the quiet
+    /// time of `drive_quiet_s` counts from it).
+    pub last_write_ms: u64,
+    /// Keyframes fused so far.
+    pub fused: u32,
+    /// Fusion passes it took (1 unless keyframes arrived after it closed).
+    pub passes: u32,
+}
+
+const DRIVE_RECORD_VERSION: u8 = 1;
+
+impl DriveRecord {
+    /// Whether keyframes wait for the drive's end.
+    pub fn open(&self) -> bool {
+        self.staged > 0
+    }
+
+    /// `version u8 · staged u32 · last_write_ms u64 · fused u32 · passes u32`, LE.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut v = vec![DRIVE_RECORD_VERSION];
+        v.extend_from_slice(&self.staged.to_le_bytes());
+        v.extend_from_slice(&self.last_write_ms.to_le_bytes());
+        v.extend_from_slice(&self.fused.to_le_bytes());
+        v.extend_from_slice(&self.passes.to_le_bytes());
+        v
+    }
+
+    /// The record, or `None` when it does not parse.
+    pub fn decode(v: &[u8]) -> Option<DriveRecord> {
+        if v.len() != 21 || v[0] != DRIVE_RECORD_VERSION {
+            return None;
+        }
+        let u32_at = |at: usize| u32::from_le_bytes(v[at..at + 4].try_into().expect("4 bytes"));
+        Some(DriveRecord {
+            staged: u32_at(1),
+            last_write_ms: u64::from_le_bytes(v[5..13].try_into().expect("8 bytes")),
+            fused: u32_at(13),
+            passes: u32_at(17),
+        })
+    }
+}
+
+/// A drive's record.
+///
+/// # Errors
+/// Engine failure or a corrupt record.
+pub fn drive(store: &dyn MapStore, name: &str) -> Result<Option<DriveRecord>, StoreError> {
+    store
+        .get(Tree::Drives, name.as_bytes())?
+        .map(|v| {
+            DriveRecord::decode(&v).ok_or_else(|| StoreError::Corrupt {
+                key: format!("drive {name:?}"),
+                detail: "bad drive record".into(),
+            })
+        })
+        .transpose()
+}
+
+/// Every named drive and its record, by name.
+///
+/// # Errors
+/// Engine failure or a corrupt record.
+pub fn drives(store: &dyn MapStore) -> Result<Vec<(String, DriveRecord)>, StoreError> {
+    store
+        .scan(Tree::Drives, &[])?
+        .into_iter()
+        .map(|(k, v)| {
+            let name = String::from_utf8_lossy(&k).into_owned();
+            let r = DriveRecord::decode(&v).ok_or_else(|| StoreError::Corrupt {
+                key: format!("drive {name:?}"),
+                detail: "bad drive record".into(),
+            })?;
+            Ok((name, r))
+        })
+        .collect()
+}
+
+/// A named drive's staged keyframes, with their tiles, by id.
+///
+/// # Errors
+/// Engine failure or a corrupt record.
+pub fn staged(store: &dyn MapStore, drive: &str) -> Result<Vec<(TileKey, StoredKeyframe)>, StoreError> {
+    let mut out = Vec::new();
+    for (k, v) in store.scan(Tree::Staged, &keys::drive_prefix(drive))? {
+        // The prefix `len · name` names one drive exactly; the check
+        // guards a corrupt key.
+        let r = decode_record(&k, &v)?;
+        if r.drive == drive {
+            out.push((TileKey::of(r.lat, r.lon), r));
+        }
+    }
+    Ok(out)
+}
+
+/// How an uploaded keyframe stands against the map.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Identified {
+    /// Its identity is new to the map.
+    New,
+    /// The same identity with the same content: nothing to do.
+    Unchanged,
+    /// The same identity with other content: what the map holds, said.
+    Conflict(String),
+}
+
+/// How keyframe `k` (its record bytes `record`) stands against what the map
+/// holds under its identity: a keyframe map's record, a fused keyframe's
+/// hash, or a staged record.
+///
+/// # Errors
+/// Engine failure or a corrupt record.
+pub fn identify(store: &dyn MapStore, k: &StoredKeyframe, record: &[u8]) -> Result<Identified, StoreError> {
+    let id = keys::identity(&k.drive, k.id);
+    let same_or = |held: &[u8], what: String| {
+        if held == record {
+            Identified::Unchanged
+        } else {
+            Identified::Conflict(what)
+        }
+    };
+    if let Some(tile) = store.get(Tree::Ids, &id)? {
+        let tile = TileKey::from_bytes(&tile)
+            .ok_or_else(|| StoreError::Corrupt { key: keys::hex(&id), detail: "keyframe_ids: bad tile".into() })?;
+        let mut key = tile.to_bytes().to_vec();
+        key.extend_from_slice(&id);
+        if let Some(held) = store.get(Tree::Keyframes, &key)? {
+            let old = decode_record(&id, &held)?;
+            return Ok(same_or(&held, format!("stored in tile {tile}: {}", describe(&old))));
+        }
+    }
+    if let Some(v) = store.get(Tree::Fused, &id)? {
+        let f = FusedRecord::decode(&v)
+            .ok_or_else(|| StoreError::Corrupt { key: keys::hex(&id), detail: "bad fused record".into() })?;
+        // A store from before drives kept no hash: the same identity is
+        // taken as the same keyframe, as it was then.
+        return Ok(match f.hash {
+            Some(h) if h != content_hash(record) => {
+                Identified::Conflict(format!("fused in pass {} at {:.6}, {:.6}", f.pass, f.lat, f.lon))
+            }
+            _ => Identified::Unchanged,
+        });
+    }
+    if let Some(held) = store.get(Tree::Staged, &id)? {
+        let old = decode_record(&id, &held)?;
+        return Ok(same_or(&held, format!("staged (its drive is open): {}", describe(&old))));
+    }
+    Ok(Identified::New)
+}
+
+/// A keyframe, for a person: where it is and what it holds.
+pub fn describe(k: &StoredKeyframe) -> String {
+    let objects = objloc_core::codec::decode_header(&k.objects).map_or(0, |(h, _)| h.count);
+    let t = k.t_tile_from_keyframe.translation.vector;
+    format!("at {:.6}, {:.6}, height {:.2} m, {objects} objects", k.lat, k.lon, t.z)
+}

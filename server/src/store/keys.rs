@@ -1,0 +1,174 @@
+//! The byte layouts of the store's keys and records (module doc of
+//! `store/mod.rs` for the trees they live in). One place for each: the sled
+//! store, the cluster store and the drive bookkeeping all read them here.
+
+use nalgebra::{Quaternion, Translation3, UnitQuaternion};
+use objloc_core::geo::TileKey;
+use objloc_core::hash::fnv1a64;
+use objloc_core::Pose;
+
+use super::{StoreError, StoredKeyframe, SCHEMA_VERSION};
+
+const RECORD_HEADER: usize = 1 + 8 * 9;
+
+/// Longest drive name, bytes.
+pub const MAX_DRIVE_NAME: usize = 64;
+
+/// The key of a keyframe's identity, (drive, id): the id alone (8 B BE) for
+/// the unnamed drive — the layout of stores from before drives, read as
+/// they are — else `name length u8 · name · id BE` (≥ 10 B, so the two
+/// never collide).
+pub fn identity(drive: &str, id: u64) -> Vec<u8> {
+    let mut k = Vec::with_capacity(1 + drive.len() + 8);
+    if !drive.is_empty() {
+        k.push(drive.len() as u8);
+        k.extend_from_slice(drive.as_bytes());
+    }
+    k.extend_from_slice(&id.to_be_bytes());
+    k
+}
+
+/// The (drive, id) of an [`identity`] key.
+pub fn parse_identity(key: &[u8]) -> Option<(String, u64)> {
+    let id = u64::from_be_bytes(key.get(key.len().checked_sub(8)?..)?.try_into().ok()?);
+    if key.len() == 8 {
+        return Some((String::new(), id));
+    }
+    let (&n, rest) = key.split_first()?;
+    let name = rest.get(..usize::from(n)).filter(|_| rest.len() == usize::from(n) + 8)?;
+    Some((String::from_utf8(name.to_vec()).ok()?, id))
+}
+
+/// The key prefix of every identity of `drive` (a named one).
+pub fn drive_prefix(drive: &str) -> Vec<u8> {
+    let mut k = vec![drive.len() as u8];
+    k.extend_from_slice(drive.as_bytes());
+    k
+}
+
+/// A keyframe record's key: `tile (9 B) · identity`.
+pub fn record_key(tile: TileKey, drive: &str, id: u64) -> Vec<u8> {
+    let mut k = tile.to_bytes().to_vec();
+    k.extend_from_slice(&identity(drive, id));
+    k
+}
+
+/// The record bytes of a keyframe: `version u8 · lat f64 · lon f64 · pose
+/// 7×f64 (t_tile_from_keyframe: tx ty tz qw qx qy qz) · encoded object set`
+/// (the drive and id are the key's).
+pub fn encode_record(k: &StoredKeyframe) -> Vec<u8> {
+    let mut v = Vec::with_capacity(RECORD_HEADER + k.objects.len());
+    v.push(SCHEMA_VERSION);
+    let t = k.t_tile_from_keyframe.translation.vector;
+    let q = k.t_tile_from_keyframe.rotation.quaternion();
+    for f in [k.lat, k.lon, t.x, t.y, t.z, q.w, q.i, q.j, q.k] {
+        v.extend_from_slice(&f.to_le_bytes());
+    }
+    v.extend_from_slice(&k.objects);
+    v
+}
+
+/// What a keyframe's content is known by once only its fused record is
+/// left: a hash of its record bytes.
+pub fn content_hash(record: &[u8]) -> u64 {
+    fnv1a64(record)
+}
+
+/// A keyframe from its record (`identity`: the key's identity part).
+///
+/// # Errors
+/// A record too short or of another schema, or a bad identity.
+pub fn decode_record(identity: &[u8], v: &[u8]) -> Result<StoredKeyframe, StoreError> {
+    let corrupt = |detail: &str| StoreError::Corrupt { key: hex(identity), detail: detail.into() };
+    let (drive, id) = parse_identity(identity).ok_or_else(|| corrupt("not a (drive, id) key"))?;
+    if v.len() < RECORD_HEADER || v[0] != SCHEMA_VERSION {
+        return Err(corrupt("short record or unknown schema version"));
+    }
+    let f = |i: usize| f64::from_le_bytes(v[1 + 8 * i..9 + 8 * i].try_into().expect("8 bytes"));
+    let q = UnitQuaternion::from_quaternion(Quaternion::new(f(5), f(6), f(7), f(8)));
+    Ok(StoredKeyframe {
+        drive,
+        id,
+        lat: f(0),
+        lon: f(1),
+        t_tile_from_keyframe: Pose::from_parts(Translation3::new(f(2), f(3), f(4)), q),
+        objects: v[RECORD_HEADER..].to_vec(),
+    })
+}
+
+/// A keyframe record by its full key (`tile · identity`).
+///
+/// # Errors
+/// As [`decode_record`]; a key shorter than a tile.
+pub fn decode_keyed_record(key: &[u8], v: &[u8]) -> Result<StoredKeyframe, StoreError> {
+    let identity =
+        key.get(9..).ok_or_else(|| StoreError::Corrupt { key: hex(key), detail: "key shorter than a tile".into() })?;
+    decode_record(identity, v)
+}
+
+/// A fused keyframe's record (tree `fused`, key its identity).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FusedRecord {
+    /// The fusion pass that fused it.
+    pub pass: u32,
+    /// Where it was.
+    pub lat: f64,
+    /// Where it was.
+    pub lon: f64,
+    /// [`content_hash`] of its record; `None` in stores from before drives.
+    pub hash: Option<u64>,
+}
+
+impl FusedRecord {
+    /// `pass u32 · lat f64 · lon f64 · hash u64`, little-endian (20 B
+    /// without the hash in older stores).
+    pub fn encode(&self) -> Vec<u8> {
+        let mut v = self.pass.to_le_bytes().to_vec();
+        v.extend_from_slice(&self.lat.to_le_bytes());
+        v.extend_from_slice(&self.lon.to_le_bytes());
+        if let Some(h) = self.hash {
+            v.extend_from_slice(&h.to_le_bytes());
+        }
+        v
+    }
+
+    /// The record, or `None` when it does not parse.
+    pub fn decode(v: &[u8]) -> Option<FusedRecord> {
+        let f = |at: usize| v.get(at..at + 8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")));
+        Some(FusedRecord {
+            pass: u32::from_le_bytes(v.get(..4)?.try_into().ok()?),
+            lat: f(4)?,
+            lon: f(12)?,
+            hash: match v.len() {
+                20 => None,
+                28 => Some(u64::from_le_bytes(v[20..28].try_into().ok()?)),
+                _ => return None,
+            },
+        })
+    }
+}
+
+/// Hex of bytes (error messages).
+pub fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn identities_of_the_unnamed_and_named_drives_never_collide() {
+        assert_eq!(identity("", 7), 7u64.to_be_bytes().to_vec());
+        for (drive, id) in [("", 0), ("", u64::MAX), ("a", 7), ("kitti00-628-1424-1f2e", 1 << 40)] {
+            assert_eq!(parse_identity(&identity(drive, id)), Some((drive.to_string(), id)));
+        }
+        assert!(identity("a", 7).starts_with(&drive_prefix("a")));
+        assert!(!identity("ab", 7).starts_with(&drive_prefix("a")), "a prefix names one drive, not its extensions");
+        assert_eq!(parse_identity(&[3, b'a', 0, 0, 0, 0, 0, 0, 0, 0]), None, "length byte disagrees");
+        let r = FusedRecord { pass: 3, lat: 49.0, lon: 8.4, hash: Some(9) };
+        assert_eq!(FusedRecord::decode(&r.encode()), Some(r));
+        let legacy = FusedRecord { hash: None, ..r };
+        assert_eq!(FusedRecord::decode(&legacy.encode()), Some(legacy));
+    }
+}
