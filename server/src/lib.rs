@@ -84,15 +84,6 @@ fn admitted(
     })
 }
 
-/// A task that ends with the scope that spawned it.
-struct AbortOnDrop(tokio::task::JoinHandle<()>);
-
-impl Drop for AbortOnDrop {
-    fn drop(&mut self) {
-        self.0.abort();
-    }
-}
-
 /// Serves gRPC on `grpc` and HTTP on `http` until `shutdown` resolves, then
 /// stops accepting and lets in-flight requests finish, for at most
 /// `shutdown_grace_ms`.
@@ -166,21 +157,23 @@ pub async fn run(
     });
     // A landmark map fuses a drive when it ends; one that goes quiet ends by
     // itself (service/drives.rs).
-    let _sweeper = AbortOnDrop(tokio::spawn(sweep_service.end_quiet_drives()));
+    let sweeper = tokio::spawn(sweep_service.end_quiet_drives());
     let grace = std::time::Duration::from_millis(settings.shutdown_grace_ms);
     let mut stopping = grace_rx;
-    tokio::select! {
-        (g, h) = async { tokio::join!(grpc_server, http_server) } => {
-            g?;
-            h?;
-        }
+    let served = tokio::select! {
+        (g, h) = async { tokio::join!(grpc_server, http_server) } => g.map_err(anyhow::Error::from).and(h),
         () = async {
             let _ = stopping.wait_for(|s| *s).await;
             tokio::time::sleep(grace).await;
         } => {
             // Dropping the servers closes what is still open.
             tracing::warn!(grace_ms = settings.shutdown_grace_ms, "shutdown grace over: closing open connections");
+            Ok(())
         }
-    }
-    Ok(())
+    };
+    // The sweeper holds the service (and its store): gone before this returns,
+    // so the store can be opened again at once.
+    sweeper.abort();
+    let _ = sweeper.await;
+    served
 }

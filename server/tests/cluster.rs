@@ -278,3 +278,74 @@ fn two_nodes_fusing_into_the_same_tiles_at_once_end_in_one_state_with_both_write
         assert_eq!(again["unchanged"], base.len(), "{again}");
     });
 }
+
+#[test]
+fn a_drive_split_between_two_nodes_and_another_ended_at_once_are_fused_into_one_map() {
+    // Issue 24: drives, not requests, are fused; a drive's keyframes may
+    // arrive on any node, and two drives may end on two nodes at once.
+    let dir = tempfile::tempdir().unwrap();
+    let _nats = Nats::start(&nats_bin(), &dir.path().join("nats")).unwrap();
+    let url = _nats.url();
+    let args = ["--token", TOKEN, "--map-kind", "landmarks"];
+    let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &args).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let as_drive = |name: &str, north_deg: f64| -> Vec<Value> {
+        Demo::load()
+            .keyframes()
+            .into_iter()
+            .map(|mut k| {
+                k.drive = name.to_string();
+                k.lat += north_deg;
+                objloc_core::io::http_json::keyframe(&k).unwrap()
+            })
+            .collect()
+    };
+    let (x, y) = (as_drive("x", 0.0), as_drive("y", 0.02));
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        wait_ready(&http, &mut a).await;
+        let mut b = Node::start(bin(), &dir.path().join("b"), &url, "b", &args).unwrap();
+        wait_ready(&http, &mut b).await;
+        let post = |node: &Node, keyframes: Vec<Value>, close: Vec<&str>| {
+            http.post(format!("{}/v1/keyframes", node.url()))
+                .bearer_auth(TOKEN)
+                .json(&json!({"keyframes": keyframes, "close_drives": close}))
+                .timeout(Duration::from_secs(60))
+                .send()
+        };
+        // Drive x: every other keyframe on each node, staged on both at once.
+        let half =
+            |parity: usize| x.iter().enumerate().filter(|(i, _)| i % 2 == parity).map(|(_, k)| k.clone()).collect();
+        let (ra, rb) = tokio::join!(post(&a, half(0), vec![]), post(&b, half(1), vec![]));
+        let (oa, ob): (Value, Value) = (ra.unwrap().json().await.unwrap(), rb.unwrap().json().await.unwrap());
+        assert_eq!(oa["stored"].as_u64().unwrap() + ob["stored"].as_u64().unwrap(), x.len() as u64, "{oa} {ob}");
+        assert_eq!(oa["fused"], 0, "staged until the drive ends: {oa}");
+        wait_converged(&http, &a, &[&b]).await;
+        // Drive x ends on node b while drive y arrives whole on node a and ends there.
+        let (rx, ry) = tokio::join!(post(&b, vec![], vec!["x"]), post(&a, y.clone(), vec!["y"]));
+        let (ox, oy): (Value, Value) = (rx.unwrap().json().await.unwrap(), ry.unwrap().json().await.unwrap());
+        assert_eq!(
+            (ox["fused"].as_u64(), oy["fused"].as_u64()),
+            (Some(x.len() as u64), Some(y.len() as u64)),
+            "{ox} {oy}"
+        );
+        wait_converged(&http, &a, &[&b]).await;
+        wait_converged(&http, &b, &[&a]).await;
+        let (map_a, map_b) = (map_of(&http, &a).await, map_of(&http, &b).await);
+        assert_eq!(map_a, map_b, "one map on both nodes");
+        // Both drives are in it: landmarks in x's tiles and in y's, 2 km north.
+        let lats: Vec<f64> = map_a.0["tiles"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|t| t["landmarks"].as_u64().unwrap_or(0) > 0)
+            .map(|t| t["lat"].as_f64().unwrap())
+            .collect();
+        let x_lat = x[0]["lat"].as_f64().unwrap();
+        assert!(lats.iter().any(|l| (l - x_lat).abs() < 0.01), "x's landmarks: {lats:?}");
+        assert!(lats.iter().any(|l| (l - x_lat - 0.02).abs() < 0.01), "y's landmarks: {lats:?}");
+        // Either drive again, on the other node: nothing changes.
+        let again: Value = post(&b, y.clone(), vec!["y"]).await.unwrap().json().await.unwrap();
+        assert_eq!((again["stored"].as_u64(), again["fused"].as_u64()), (Some(0), Some(0)), "{again}");
+    });
+}

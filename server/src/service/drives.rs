@@ -22,7 +22,9 @@ use objloc_core::landmark::FusionReport;
 use super::upload::Written;
 use super::{unix_ms, Service};
 use crate::error::ServiceError;
-use crate::store::{self, conflict, encode_record, identify, identity, DriveRecord, Identified, StoredKeyframe};
+use crate::store::{
+    self, conflict, content_hash, encode_record, identify, identity, DriveRecord, Identified, StoredKeyframe,
+};
 
 /// A drive fused at its end.
 #[derive(Debug, Clone, Copy)]
@@ -69,7 +71,7 @@ impl Service {
             match identify(store, &k, &value)? {
                 Identified::Unchanged => w.unchanged += 1,
                 Identified::Conflict(held) => conflicts.push((k, held)),
-                Identified::New if k.drive.is_empty() => unnamed.push((tile, k)),
+                Identified::New if k.drive.is_empty() => unnamed.push((tile, k, content_hash(&value))),
                 Identified::New => by_drive.entry(k.drive.clone()).or_default().push((k, value)),
             }
         }

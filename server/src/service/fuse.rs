@@ -12,10 +12,7 @@ use objloc_core::landmark::{decode_tile, encode_tile, fuse_pass, served_mask, Fu
 
 use super::Service;
 use crate::error::ServiceError;
-use crate::store::{
-    content_hash, encode_record, identity, DriveRecord, FusedRecord, LandmarkWrite, StoreError, StoredKeyframe,
-    FUSION_PASS_KEY,
-};
+use crate::store::{identity, DriveRecord, Fresh, FusedRecord, LandmarkWrite, StoreError, FUSION_PASS_KEY};
 
 impl Service {
     /// Fuses keyframes new to the map as one pass (blocking, inside a write
@@ -25,7 +22,7 @@ impl Service {
     /// Store failure or a corrupt record; then nothing was written.
     pub(super) fn fuse_blocking(
         &self,
-        mut fresh: Vec<(TileKey, StoredKeyframe)>,
+        mut fresh: Vec<Fresh>,
         drive: Option<(String, DriveRecord)>,
     ) -> Result<FusionReport, ServiceError> {
         if fresh.is_empty() {
@@ -38,14 +35,14 @@ impl Service {
         let work = fresh[0].0.enu();
         let sets = fresh
             .iter()
-            .map(|(tile, k)| {
+            .map(|(tile, k, _)| {
                 objloc_core::codec::decode(&k.objects).map_err(|e| corrupt(&format!("{tile}/{}", k.id), &e.to_string()))
             })
             .collect::<Result<Vec<_>, _>>()?;
         let frames: Vec<PosedFrame> = fresh
             .iter()
             .zip(&sets)
-            .map(|((tile, k), objects)| PosedFrame {
+            .map(|((tile, k, _), objects)| PosedFrame {
                 t_map_from_frame: tile.enu().moved_pose(&k.t_tile_from_keyframe, &work),
                 objects,
             })
@@ -55,7 +52,7 @@ impl Service {
         let reach =
             self.settings.fusion.max_range_m.max(self.settings.fusion.view_range_m) + self.settings.fusion.max_radius_m;
         let mut tiles: BTreeSet<TileKey> = BTreeSet::new();
-        for (_, k) in &fresh {
+        for (_, k, _) in &fresh {
             tiles.extend(TileKey::within(k.lat, k.lon, reach));
         }
         let mut landmarks = Vec::new();
@@ -93,9 +90,8 @@ impl Service {
                 .collect(),
             fused: fresh
                 .iter()
-                .map(|(_, k)| {
-                    let hash = Some(content_hash(&encode_record(k)));
-                    (identity(&k.drive, k.id), FusedRecord { pass, lat: k.lat, lon: k.lon, hash })
+                .map(|(_, k, hash)| {
+                    (identity(&k.drive, k.id), FusedRecord { pass, lat: k.lat, lon: k.lon, hash: Some(*hash) })
                 })
                 .collect(),
             pass,
@@ -103,7 +99,7 @@ impl Service {
         };
         self.store.put_landmarks(&write)?;
         let written: Vec<TileKey> = by_tile.keys().copied().collect();
-        let batch: Vec<(u64, f64, f64)> = fresh.iter().map(|(_, k)| (k.id, k.lat, k.lon)).collect();
+        let batch: Vec<(u64, f64, f64)> = fresh.iter().map(|(_, k, _)| (k.id, k.lat, k.lon)).collect();
         self.served_changed(&before, &batch, &written)?;
         Ok(report)
     }

@@ -90,18 +90,24 @@ pub fn drives(store: &dyn MapStore) -> Result<Vec<(String, DriveRecord)>, StoreE
         .collect()
 }
 
-/// A named drive's staged keyframes, with their tiles, by id.
+/// A keyframe new to the map, to fuse: its tile, the keyframe, and the
+/// [`content_hash`] of its record as uploaded (what its identity is known by
+/// once fused; a decoded record re-encodes with its rotation renormalised,
+/// so the hash is taken of the bytes, not recomputed).
+pub type Fresh = (TileKey, StoredKeyframe, u64);
+
+/// A named drive's staged keyframes, by id.
 ///
 /// # Errors
 /// Engine failure or a corrupt record.
-pub fn staged(store: &dyn MapStore, drive: &str) -> Result<Vec<(TileKey, StoredKeyframe)>, StoreError> {
+pub fn staged(store: &dyn MapStore, drive: &str) -> Result<Vec<Fresh>, StoreError> {
     let mut out = Vec::new();
     for (k, v) in store.scan(Tree::Staged, &keys::drive_prefix(drive))? {
         // The prefix `len · name` names one drive exactly; the check
         // guards a corrupt key.
         let r = decode_record(&k, &v)?;
         if r.drive == drive {
-            out.push((TileKey::of(r.lat, r.lon), r));
+            out.push((TileKey::of(r.lat, r.lon), r, content_hash(&v)));
         }
     }
     Ok(out)
