@@ -49,7 +49,7 @@ fn wire_sizes(frames: &std::collections::BTreeMap<u32, objloc_core::ObjectSet>) 
         )?;
         gc += compact.encoded_len() + 5;
         octet += compact.objects.map_or(0, |o| o.payload.len());
-        let objects = crate::round_trip::json_objects(set);
+        let objects = objloc_core::io::http_json::objects(set);
         json_body += serde_json::to_vec(
             &json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 10, "request_id": id, "objects": objects}),
         )?

@@ -32,6 +32,9 @@ use objloc_server::store::{MapStore, SledStore};
 use rand::SeedableRng;
 use serde_json::json;
 
+/// A frame of the dataset with its pose.
+type PosedFrame<'a> = (u32, Pose, &'a ObjectSet);
+
 /// WGS84 of the dataset world frame's origin (any point works: the frame is
 /// a local tangent plane; this one is in Karlsruhe, where KITTI drove).
 pub const WORLD_ORIGIN: (f64, f64) = (49.011, 8.4237);
@@ -228,7 +231,7 @@ async fn run_async(args: Args) -> Result<()> {
 
     // The map's keyframes, drive by drive: a keyframe every S m, or every
     // frame for fusion.
-    let drives: Vec<(String, Vec<(u32, Pose, &ObjectSet)>)> = if args.drive_per_range {
+    let drives: Vec<(String, Vec<PosedFrame>)> = if args.drive_per_range {
         map_ranges.iter().map(|&r| (format!("eval-map-{}-{}", r.0, r.1), posed(&[r]))).collect()
     } else {
         vec![(format!("eval-map-{}", args.map_frames.replace(',', "_")), map_frames.clone())]

@@ -89,14 +89,6 @@ async fn settled(counter: &AtomicU64) -> u64 {
     }
 }
 
-/// The objects of a set as `POST /v1/localize`'s JSON body lists them.
-pub fn json_objects(set: &objloc_core::ObjectSet) -> serde_json::Value {
-    set.objects
-        .iter()
-        .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-        .collect()
-}
-
 struct Query {
     set: objloc_core::ObjectSet,
     lat: f64,
@@ -192,9 +184,7 @@ async fn http_round_trip(http: std::net::SocketAddr, queries: &[Query], json: bo
     let (mut req_bytes, mut resp_bytes, mut localised, mut wire_after_first) = (0usize, 0usize, 0usize, 0u64);
     for (i, q) in queries.iter().enumerate() {
         let (body, wire) = if json {
-            let body = serde_json::to_vec(
-                &serde_json::json!({"lat": q.lat, "lon": q.lon, "accuracy_m": 10, "objects": json_objects(&q.set)}),
-            )?;
+            let body = serde_json::to_vec(&objloc_core::io::http_json::localize_body(&q.set, q.lat, q.lon, 10.0))?;
             req_bytes += body.len();
             let (answer, wire) =
                 http_exchange(&mut stream, "/v1/localize", "application/json", "application/json", &body).await?;

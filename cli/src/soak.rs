@@ -78,13 +78,6 @@ fn rss_mib(pid: u32) -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
-fn objects_json(set: &objloc_core::ObjectSet) -> Vec<Value> {
-    set.objects
-        .iter()
-        .map(|o| json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-        .collect()
-}
-
 /// Status as an error kind unless it is one of `expected`.
 fn expect(status: reqwest::StatusCode, expected: &[u16]) -> Result<(), String> {
     if expected.contains(&status.as_u16()) {
@@ -169,7 +162,7 @@ async fn soak(args: &Args, server: &std::path::Path, dir: &std::path::Path) -> R
             let mut i = w;
             while Instant::now() < stop_at {
                 let q = &demo.queries[i % demo.queries.len()];
-                let body = json!({"lat": q.lat, "lon": q.lon, "accuracy_m": 5.0, "objects": objects_json(&q.objects)});
+                let body = objloc_core::io::http_json::localize_body(&q.objects, q.lat, q.lon, 5.0);
                 let t = Instant::now();
                 let r = match http.post(format!("{url}/v1/localize")).json(&body).send().await {
                     Ok(r) => expect(r.status(), &[200]),

@@ -269,24 +269,7 @@ fn bench_load_sends_the_frames_of_a_dataset_with_fixes_from_its_poses() {
     // A real server on loopback (port 0) with the demo map, in this process.
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let (grpc_url, stop) = rt.block_on(async {
-        let settings = objloc_server::settings::Settings { data_dir: dir.path().to_path_buf(), ..Default::default() };
-        let store = objloc_server::store::SledStore::open(&dir.path().join("store")).unwrap();
-        let service =
-            std::sync::Arc::new(objloc_server::service::Service::new(std::sync::Arc::new(store), settings).unwrap());
-        let keyframes: Vec<objloc_server::service::KeyframeRequest> =
-            objloc_demo::Demo::load().keyframes().into_iter().map(Into::into).collect();
-        let drives = objloc_server::service::drives_of(&keyframes);
-        service.upload_as(&objloc_server::service::Actor::system("test"), keyframes, drives).await.unwrap();
-        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let url = format!("http://{}", grpc.local_addr().unwrap());
-        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-        tokio::spawn(objloc_server::run(grpc, http, service, async move {
-            let _ = rx.await;
-        }));
-        (url, tx)
-    });
+    let (grpc_url, stop) = serve(&rt, dir.path(), objloc_server::settings::MapKind::Keyframes, true);
     let out_dir = tempfile::tempdir().unwrap();
     let j = out_dir.path().join("load.json");
     let ds = fixtures().join("objects/kitti00");
@@ -311,4 +294,96 @@ fn bench_load_sends_the_frames_of_a_dataset_with_fixes_from_its_poses() {
     assert_eq!(v["requests"], 300);
     assert_eq!(v["errors"], 0, "{v}");
     assert!(v["rps"].as_f64().unwrap() > 0.0);
+}
+
+/// A server of `kind` on loopback in this process, on a store in `dir`
+/// (with the demo map when `demo`): its gRPC URL and its stop signal.
+fn serve(
+    rt: &tokio::runtime::Runtime,
+    dir: &Path,
+    kind: objloc_server::settings::MapKind,
+    demo: bool,
+) -> (String, tokio::sync::oneshot::Sender<()>) {
+    rt.block_on(async {
+        let settings = objloc_server::settings::Settings {
+            data_dir: dir.to_path_buf(),
+            tokens: vec![UPLOAD_TOKEN.into()],
+            map_kind: Some(kind),
+            ..Default::default()
+        };
+        let store = objloc_server::store::SledStore::open(dir).unwrap();
+        let service =
+            std::sync::Arc::new(objloc_server::service::Service::new(std::sync::Arc::new(store), settings).unwrap());
+        if demo {
+            let keyframes: Vec<objloc_server::service::KeyframeRequest> =
+                objloc_demo::Demo::load().keyframes().into_iter().map(Into::into).collect();
+            let drives = objloc_server::service::drives_of(&keyframes);
+            service.upload_as(&objloc_server::service::Actor::system("test"), keyframes, drives).await.unwrap();
+        }
+        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let url = format!("http://{}", grpc.local_addr().unwrap());
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        tokio::spawn(objloc_server::run(grpc, http, service, async move {
+            let _ = rx.await;
+        }));
+        (url, tx)
+    })
+}
+
+const UPLOAD_TOKEN: &str = "cli-test-upload-token";
+
+#[test]
+fn map_build_names_a_drive_and_upload_resumes_per_server_and_refuses_conflicts() {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let (dir_a, dir_b, work) =
+        (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let landmarks = objloc_server::settings::MapKind::Landmarks;
+    let (a, stop_a) = serve(&rt, dir_a.path(), landmarks, false);
+    let (b, stop_b) = serve(&rt, dir_b.path(), landmarks, false);
+    let map = work.path().join("map.jsonl");
+    let ds = fixtures().join("objects/kitti00");
+    let built = objloc(&[
+        "map",
+        "build",
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--origin",
+        "49.011,8.4237",
+        "--min-spacing-m",
+        "0",
+        "-o",
+        map.to_str().unwrap(),
+    ]);
+    assert!(built.status.success(), "{}", String::from_utf8_lossy(&built.stderr));
+    let text = std::fs::read_to_string(&map).unwrap();
+    let first: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    let drive = first["drive"].as_str().unwrap().to_string();
+    assert!(drive.starts_with("kitti00-"), "{drive}");
+    let n = text.lines().count();
+    let upload = |server: &str| objloc(&["upload", "--server", server, "--token", UPLOAD_TOKEN, map.to_str().unwrap()]);
+
+    let out = upload(&a);
+    let said = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{said}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(said.contains(&format!("uploaded {n} keyframes")) && said.contains("drives ended"), "{said}");
+    assert!(said.contains(&format!("{n} fused")), "{said}");
+    // The same server again: nothing is sent. Another server: everything is.
+    let again = String::from_utf8_lossy(&upload(&a).stdout).into_owned();
+    assert!(again.contains("uploaded 0 keyframes") && again.contains(&format!("({n} acknowledged")), "{again}");
+    let other = String::from_utf8_lossy(&upload(&b).stdout).into_owned();
+    assert!(other.contains(&format!("uploaded {n} keyframes")) && other.contains("(0 acknowledged"), "{other}");
+
+    // One keyframe changed under its (drive, id), its acknowledgement lost:
+    // a conflict, printed, and a failing exit.
+    let mut lines: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    lines[5]["height_m"] = serde_json::json!(lines[5]["height_m"].as_f64().unwrap() + 2.0);
+    let body: String = lines.iter().map(|l| l.to_string() + "\n").collect();
+    std::fs::write(&map, body).unwrap();
+    std::fs::remove_file(work.path().join("map.jsonl.acked")).unwrap();
+    let out = upload(&a);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "a conflict fails the upload");
+    assert!(err.contains("conflict:") && err.contains(&format!("(drive {drive:?}, id {})", lines[5]["id"])), "{err}");
+    let _ = (stop_a.send(()), stop_b.send(()));
 }

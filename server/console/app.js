@@ -373,16 +373,24 @@ function setToken(token) {
 }
 
 /** The upload body of a file: an upload body (`{"keyframes": […]}`), a JSON
- *  array of keyframes, or a `map build` .jsonl (one keyframe per line). */
+ *  array of keyframes, or a `map build` .jsonl (one keyframe per line). A
+ *  file is whole drives: the upload ends every drive it names (a landmark
+ *  map fuses each then), unless the body says which it ends. */
 function uploadBody(name, text) {
   let whole = null;
   try { whole = JSON.parse(text); } catch (_) { /* JSON lines, or broken */ }
-  if (Array.isArray(whole)) return JSON.stringify({ keyframes: whole });
-  if (whole && Array.isArray(whole.keyframes)) return text;
-  const keyframes = text.split("\n").filter((l) => l.trim()).map((l, i) => {
-    try { return JSON.parse(l); } catch (e) { throw new Error(`${name} line ${i + 1}: ${e.message}`); }
-  });
-  return JSON.stringify({ keyframes });
+  let keyframes;
+  if (Array.isArray(whole)) keyframes = whole;
+  else if (whole && Array.isArray(whole.keyframes)) {
+    if (whole.close_drives) return text;
+    keyframes = whole.keyframes;
+  } else {
+    keyframes = text.split("\n").filter((l) => l.trim()).map((l, i) => {
+      try { return JSON.parse(l); } catch (e) { throw new Error(`${name} line ${i + 1}: ${e.message}`); }
+    });
+  }
+  const drives = [...new Set(keyframes.map((k) => k.drive).filter((d) => d))];
+  return JSON.stringify({ keyframes, close_drives: drives });
 }
 
 function upload(file) {
@@ -407,7 +415,7 @@ function upload(file) {
       try { answer = JSON.parse(xhr.responseText); } catch (_) { /* not JSON */ }
       if (xhr.status === 200) {
         bar.value = 1;
-        status.textContent = `stored ${answer.stored}, unchanged ${answer.unchanged}`;
+        status.textContent = `stored ${answer.stored}, unchanged ${answer.unchanged}, fused ${answer.fused}`;
         await loadTiles();
         await refreshHealth();
       } else {

@@ -21,17 +21,11 @@ fn nats_bin() -> std::path::PathBuf {
     nats_server_binary().expect("a nats-server for the cluster tests (scripts/setup-nats.sh)")
 }
 
-/// The HTTP upload form of demo keyframe `k`, under `id`.
+/// The HTTP upload form of demo keyframe `k`, under `id`, in the unnamed
+/// drive (a landmark map fuses each upload of it as it comes).
 fn keyframe_json(id: u64, k: &objloc_core::keyframe::KeyframeUpload) -> Value {
-    let set = objloc_core::codec::decode(&k.objects).unwrap();
-    json!({"id": id, "lat": k.lat, "lon": k.lon, "height_m": k.height_m, "q_wxyz": k.q_wxyz, "objects": objects(&set)})
-}
-
-fn objects(set: &objloc_core::ObjectSet) -> Vec<Value> {
-    set.objects
-        .iter()
-        .map(|o| json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-        .collect()
+    let k = objloc_core::keyframe::KeyframeUpload { id, drive: String::new(), ..k.clone() };
+    objloc_core::io::http_json::keyframe(&k).unwrap()
 }
 
 async fn readyz(http: &reqwest::Client, node: &Node) -> Option<Value> {
@@ -199,7 +193,7 @@ fn without_nats_localisation_goes_on_uploads_fail_fast_and_after_it_returns_all_
         // Localisation from the local copy, on both nodes.
         for node in [&a, &b] {
             let q = &demo.queries[0];
-            let body = json!({"lat": q.lat, "lon": q.lon, "accuracy_m": 5.0, "objects": objects(&q.objects)});
+            let body = objloc_core::io::http_json::localize_body(&q.objects, q.lat, q.lon, 5.0);
             let r: Value = http
                 .post(format!("{}/v1/localize", node.url()))
                 .json(&body)

@@ -9,15 +9,9 @@ use objloc_demo::Demo;
 use objloc_server::cluster::local::free_port;
 use objloc_server::store::{MapStore, SledStore};
 
-/// The HTTP upload body's form of demo keyframe `k`, under `id`.
+/// The HTTP upload body's form of demo keyframe `k`, under `id` (its drive's).
 fn keyframe_json(id: u64, k: &objloc_core::keyframe::KeyframeUpload) -> serde_json::Value {
-    let set = objloc_core::codec::decode(&k.objects).unwrap();
-    let objects: Vec<serde_json::Value> = set
-        .objects
-        .iter()
-        .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-        .collect();
-    serde_json::json!({"id": id, "lat": k.lat, "lon": k.lon, "height_m": k.height_m, "q_wxyz": k.q_wxyz, "objects": objects})
+    objloc_core::io::http_json::keyframe(&objloc_core::keyframe::KeyframeUpload { id, ..k.clone() }).unwrap()
 }
 
 /// Waits (at most 20 s) until the server at `url` answers.

@@ -17,12 +17,7 @@ use serde_json::{json, Value};
 
 const TOKEN: &str = "full-disk-token";
 
-fn objects_json(set: &objloc_core::object::ObjectSet) -> Vec<Value> {
-    set.objects
-        .iter()
-        .map(|o| json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-        .collect()
-}
+use objloc_core::io::http_json::objects as objects_json;
 
 /// Whether this machine lets an unprivileged process mount a tmpfs of its own.
 fn can_mount() -> bool {

@@ -84,12 +84,7 @@ async fn upload_then_localise_real_queries_over_grpc_and_http() {
     let http = reqwest::Client::new();
     for (i, q) in demo.queries.iter().enumerate().step_by(10) {
         let fix = fix_of(q, i);
-        let objects: Vec<_> = q
-            .objects
-            .objects
-            .iter()
-            .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-            .collect();
+        let objects = objloc_core::io::http_json::objects(&q.objects);
         let body = serde_json::json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 10, "heading_deg": null, "request_id": "h", "objects": objects});
         let v: serde_json::Value =
             http.post(s.url("/v1/localize")).json(&body).send().await.unwrap().json().await.unwrap();

@@ -64,13 +64,8 @@ async fn write_the_seed_corpus() {
         ..Default::default()
     };
     put("upload_request", "demo-keyframes", &upload.encode_to_vec());
-    let objects: Vec<serde_json::Value> = q
-        .objects
-        .objects
-        .iter()
-        .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-        .collect();
-    let body = serde_json::json!({"lat": q.lat, "lon": q.lon, "accuracy_m": 10.0, "objects": objects});
+    let objects = objloc_core::io::http_json::objects(&q.objects);
+    let body = objloc_core::io::http_json::localize_body(&q.objects, q.lat, q.lon, 10.0);
     put("json_bodies", "localize", body.to_string().as_bytes());
     let k = serde_json::json!({"id": 1, "lat": q.lat, "lon": q.lon, "height_m": 110.0, "q_wxyz": [1.0, 0.0, 0.0, 0.0], "objects": objects});
     put("json_bodies", "upload", serde_json::json!({"keyframes": [k]}).to_string().as_bytes());

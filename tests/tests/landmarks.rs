@@ -99,12 +99,7 @@ impl Fixture {
 
     /// The HTTP JSON localisation body of frame `f` with fix `fix` (σ 3 m).
     fn json_query(&self, f: u32, fix: &pb::GpsFix) -> serde_json::Value {
-        let objects: Vec<serde_json::Value> = self.frames[&f]
-            .objects
-            .iter()
-            .map(|o| serde_json::json!({"x": o.position_m[0], "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}))
-            .collect();
-        serde_json::json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 3.0, "objects": objects})
+        objloc_core::io::http_json::localize_body(&self.frames[&f], fix.lat, fix.lon, 3.0)
     }
 
     /// The vehicle's fix: its true position moved by (de, dn) metres.
@@ -160,7 +155,8 @@ async fn mapped_server(fx: &Fixture) -> (tempfile::TempDir, Server) {
 async fn post_localize(s: &Server, body: &serde_json::Value) -> (serde_json::Value, Vec<f64>) {
     let r: serde_json::Value =
         reqwest::Client::new().post(s.url("/v1/localize")).json(body).send().await.unwrap().json().await.unwrap();
-    let t = r["t_tile_from_vehicle"].as_array().map_or(Vec::new(), |a| a.iter().map(|v| v.as_f64().unwrap()).collect());
+    let t = objloc_core::io::http_json::answer_pose(&r)
+        .map_or(Vec::new(), |p| objloc_core::io::pose_to_row_major(&p).to_vec());
     (r, t)
 }
 

@@ -20,8 +20,8 @@ use super::keys::{self, JOURNAL};
 use super::{lease, OnApplied, Progress};
 use crate::settings::Settings;
 use crate::store::{
-    LandmarkWrite, MapBytes, MapStore, PutOutcome, Replication, SledStore, StoreError, StoredKeyframe, TileStats, Tree,
-    Write,
+    LandmarkWrite, MapBytes, MapStore, PutOutcome, Record, Replication, SledStore, StoreError, StoredKeyframe,
+    TileStats, Tree, Write,
 };
 
 /// A node's view of the shared map.
@@ -250,7 +250,7 @@ impl MapStore for ClusterStore {
         self.local.get(tree, key)
     }
 
-    fn scan(&self, tree: Tree, prefix: &[u8]) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError> {
+    fn scan(&self, tree: Tree, prefix: &[u8]) -> Result<Vec<Record>, StoreError> {
         self.local.scan(tree, prefix)
     }
 

@@ -107,6 +107,9 @@ impl From<sled::Error> for StoreError {
     }
 }
 
+/// A record's key and value.
+pub type Record = (Vec<u8>, Vec<u8>);
+
 /// Per-tile totals.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TileStats {
@@ -206,7 +209,7 @@ pub trait MapStore: Send + Sync {
     ///
     /// # Errors
     /// Engine failure.
-    fn scan(&self, tree: Tree, prefix: &[u8]) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError>;
+    fn scan(&self, tree: Tree, prefix: &[u8]) -> Result<Vec<Record>, StoreError>;
     /// Writes records atomically and durably (inside a section: with it).
     ///
     /// # Errors

@@ -9,7 +9,7 @@ use objloc_core::hash::fnv1a64;
 
 use super::keys::{decode_keyed_record, hex};
 use super::{
-    LandmarkWrite, MapBytes, MapStore, PutOutcome, Section, StoreError, StoredKeyframe, TileStats, Tree, Write,
+    LandmarkWrite, MapBytes, MapStore, PutOutcome, Record, Section, StoreError, StoredKeyframe, TileStats, Tree, Write,
     APPLIED_SEQUENCE_KEY, SCHEMA_VERSION,
 };
 
@@ -364,7 +364,7 @@ impl MapStore for SledStore {
         Ok(self.tree(tree).get(key)?.map(|v| v.to_vec()))
     }
 
-    fn scan(&self, tree: Tree, prefix: &[u8]) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError> {
+    fn scan(&self, tree: Tree, prefix: &[u8]) -> Result<Vec<Record>, StoreError> {
         self.tree(tree)
             .scan_prefix(prefix)
             .map(|kv| {
