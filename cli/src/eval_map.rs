@@ -441,6 +441,10 @@ async fn run_async(args: Args) -> Result<()> {
         ("upload_requests", json!(up.requests)),
         ("upload_keyframes_per_s", json!(uploaded as f64 / build_s.max(1e-9))),
         ("drives", json!(up.drives)),
+        // The server's road length (each stretch once: drives of the same
+        // streets count it once), and the map's bytes per km of it.
+        ("served_mapped_km", json!(service.mapped_m()? / 1000.0)),
+        ("map_bytes_per_mapped_km", json!(map_bytes as f64 * 1000.0 / service.mapped_m()?.max(1e-9))),
         ("map_digest", json!(format!("{:016x}", objloc_server::store::served_digest(store.as_ref())?))),
     ] {
         report[k] = v;

@@ -94,8 +94,10 @@ enum Command {
     /// Build map files.
     #[command(subcommand)]
     Map(MapCommand),
-    /// Upload a map file to a server (resumable).
+    /// Upload a map file to a server (resumable per server; each drive ended after its last batch).
     Upload(map::UploadArgs),
+    /// A server's map totals as JSON: size, landmarks, drives open, map id and digest.
+    Stats(map::StatsArgs),
 }
 
 #[derive(Subcommand)]
@@ -140,6 +142,7 @@ fn main() -> ExitCode {
         Command::Map(MapCommand::Build(a)) => map::build(a),
         Command::Map(MapCommand::Demo(a)) => map::demo(a),
         Command::Upload(a) => map::upload(a),
+        Command::Stats(a) => map::stats(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

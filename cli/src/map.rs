@@ -489,3 +489,35 @@ fn keyframe_message(k: &MapKeyframe) -> Result<pb::Keyframe> {
             .map_err(|e| anyhow::anyhow!("keyframe {}: {e}", k.id))?,
     })
 }
+
+/// Arguments of `objloc stats`.
+#[derive(clap::Args)]
+pub struct StatsArgs {
+    /// gRPC endpoint.
+    #[arg(long)]
+    server: String,
+    /// Read token (servers that require one for reads).
+    #[arg(long, env = "OBJLOC_TOKEN")]
+    token: Option<String>,
+}
+
+/// Runs `objloc stats`: the server's `Stats`, as JSON on stdout.
+pub fn stats(args: StatsArgs) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let s = rt.block_on(async {
+        let mut client = ObjlocClient::connect(&args.server, Duration::from_secs(30)).await?;
+        if let Some(t) = &args.token {
+            client = client.with_token(t.clone());
+        }
+        anyhow::Ok(client.stats().await?)
+    })?;
+    let v = serde_json::json!({
+        "map_kind": s.map_kind, "map_id": s.map_id, "map_digest": s.map_digest, "tiles": s.tiles,
+        "keyframes": s.keyframes, "landmarks": s.landmarks, "mapped_km": s.mapped_km, "map_bytes": s.map_bytes,
+        "map_bytes_per_km": s.map_bytes_per_km, "bookkeeping_bytes": s.bookkeeping_bytes, "drives": s.drives,
+        "open_drives": s.open_drives, "staged_keyframes": s.staged_keyframes,
+        "label_set_version": s.label_set_version, "extraction_fingerprint": s.extraction_fingerprint,
+    });
+    println!("{}", serde_json::to_string_pretty(&v)?);
+    Ok(())
+}
