@@ -28,10 +28,11 @@ impl Service {
         if fresh.is_empty() {
             return Ok(FusionReport::default());
         }
-        let before = self.store.mapped_positions()?;
         // Ids are drive order (a mapping car numbers its frames): the pass
         // is the same however the drive's keyframes were batched.
         fresh.sort_by_key(|r| r.1.id);
+        let batch: Vec<(u64, f64, f64)> = fresh.iter().map(|(_, k, _)| (k.id, k.lat, k.lon)).collect();
+        let before = self.positions_before(&batch)?;
         let work = fresh[0].0.enu();
         let sets = fresh
             .iter()
@@ -99,7 +100,6 @@ impl Service {
         };
         self.store.put_landmarks(&write)?;
         let written: Vec<TileKey> = by_tile.keys().copied().collect();
-        let batch: Vec<(u64, f64, f64)> = fresh.iter().map(|(_, k, _)| (k.id, k.lat, k.lon)).collect();
         self.served_changed(&before, &batch, &written)?;
         Ok(report)
     }

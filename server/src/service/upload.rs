@@ -98,9 +98,9 @@ impl Service {
                 }
                 match this.map_kind {
                     MapKind::Keyframes => {
-                        let before = this.store.mapped_positions()?;
-                        let written: Vec<TileKey> = records.iter().map(|r| r.0).collect();
                         let batch: Vec<(u64, f64, f64)> = records.iter().map(|(_, k)| (k.id, k.lat, k.lon)).collect();
+                        let before = this.positions_before(&batch)?;
+                        let written: Vec<TileKey> = records.iter().map(|r| r.0).collect();
                         let outcome = this.store.put(&records)?;
                         if outcome.stored > 0 {
                             this.served_changed(&before, &batch, &written)?;
@@ -176,6 +176,15 @@ impl Service {
     /// Store failure.
     pub fn map_id(&self) -> Result<String, ServiceError> {
         Ok(self.store.meta(MAP_ID_KEY)?.map(|v| String::from_utf8_lossy(&v).into_owned()).unwrap_or_default())
+    }
+
+    /// The positions mapped before near a batch (lat, lon of its keyframes):
+    /// those within `SAME_ROAD_M` of it are all the mapped length needs, read
+    /// from the tiles there (an upload costs what it touches, not the map).
+    pub(super) fn positions_before(&self, batch: &[(u64, f64, f64)]) -> Result<Vec<(f64, f64)>, ServiceError> {
+        let tiles: std::collections::BTreeSet<TileKey> =
+            batch.iter().flat_map(|&(_, lat, lon)| TileKey::within(lat, lon, coverage::SAME_ROAD_M)).collect();
+        Ok(crate::store::positions_near(self.store.as_ref(), &tiles)?)
     }
 
     /// After a write that changed what is served: the mapped length, the

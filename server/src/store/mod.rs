@@ -19,7 +19,10 @@
 //! - tree `staged`: key identity, value the keyframe record — a named
 //!   drive's keyframes uploaded but not yet fused (fusion waits for the
 //!   drive's end: `service/drives.rs`); tree `drives`: key the drive's name,
-//!   value `drives::DriveRecord`.
+//!   value `drives::DriveRecord`; tree `positions`: key `tile · identity`,
+//!   value lat, lon (f64 LE) of each fused keyframe — the `fused` positions
+//!   by tile, so that what a fusion reads is bounded by the tiles it
+//!   touches ([`positions_near`]), not the map.
 //!
 //! A write is one sled transaction (all or nothing) flushed before it is
 //! acknowledged; an identical re-upload writes nothing; a fusion writes
@@ -284,12 +287,23 @@ pub enum Tree {
     Staged,
     /// `drives`.
     Drives,
+    /// `positions`.
+    Positions,
 }
 
 impl Tree {
     /// Every tree, in tag order.
-    pub const ALL: [Tree; 8] =
-        [Tree::Meta, Tree::Keyframes, Tree::Landmarks, Tree::Book, Tree::Fused, Tree::Ids, Tree::Staged, Tree::Drives];
+    pub const ALL: [Tree; 9] = [
+        Tree::Meta,
+        Tree::Keyframes,
+        Tree::Landmarks,
+        Tree::Book,
+        Tree::Fused,
+        Tree::Ids,
+        Tree::Staged,
+        Tree::Drives,
+        Tree::Positions,
+    ];
 
     /// The tag.
     pub fn tag(self) -> u8 {
@@ -340,6 +354,47 @@ pub fn served_digest(store: &dyn MapStore) -> Result<u64, StoreError> {
         }
     }
     Ok(h)
+}
+
+/// WGS84 (lat, lon) of every keyframe stored or fused in `tiles`: what
+/// the mapped length of an upload there is measured against
+/// (`objloc_core::coverage`), read from those tiles only.
+///
+/// # Errors
+/// Engine failure or a corrupt record.
+pub fn positions_near(
+    store: &dyn MapStore,
+    tiles: &std::collections::BTreeSet<TileKey>,
+) -> Result<Vec<(f64, f64)>, StoreError> {
+    let f64_at = |v: &[u8], at: usize| v.get(at..at + 8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")));
+    let mut out = Vec::new();
+    for tile in tiles {
+        // A keyframe record starts `version u8 · lat f64 · lon f64`; a
+        // position record is `lat f64 · lon f64`.
+        for (tree, at) in [(Tree::Keyframes, 1), (Tree::Positions, 0)] {
+            for (k, v) in store.scan(tree, &tile.to_bytes())? {
+                match (f64_at(&v, at), f64_at(&v, at + 8)) {
+                    (Some(lat), Some(lon)) => out.push((lat, lon)),
+                    _ => {
+                        return Err(StoreError::Corrupt {
+                            key: keys::hex(&k),
+                            detail: "record too short for its position".into(),
+                        })
+                    }
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A fused keyframe's position record: key `tile · identity`, value lat, lon.
+pub fn position_record(identity: &[u8], lat: f64, lon: f64) -> (Vec<u8>, Vec<u8>) {
+    let mut key = TileKey::of(lat, lon).to_bytes().to_vec();
+    key.extend_from_slice(identity);
+    let mut value = lat.to_le_bytes().to_vec();
+    value.extend_from_slice(&lon.to_le_bytes());
+    (key, value)
 }
 
 /// Local meta (never replicated): the last cluster stream sequence applied.

@@ -80,6 +80,10 @@ impl SledStore {
         if super::MapStore::get(self, Tree::Book, &key.to_bytes())?.is_some() {
             writes.push(Write::remove(Tree::Book, &key.to_bytes()));
         }
+        // The tile's road is unmapped again: its fused positions go with it.
+        for (k, _) in super::MapStore::scan(self, Tree::Positions, &key.to_bytes())? {
+            writes.push(Write::remove(Tree::Positions, &k));
+        }
         Ok((writes, n))
     }
 
@@ -99,6 +103,8 @@ impl SledStore {
         for (id, record) in &write.fused {
             writes.push(Write::put(Tree::Fused, id, &record.encode()));
             writes.push(Write::remove(Tree::Staged, id));
+            let (key, value) = super::position_record(id, record.lat, record.lon);
+            writes.push(Write::put(Tree::Positions, &key, &value));
         }
         if let Some((name, record)) = &write.drive {
             writes.push(Write::put(Tree::Drives, name.as_bytes(), &record.encode()));

@@ -24,6 +24,7 @@ pub struct SledStore {
     ids: sled::Tree,
     staged: sled::Tree,
     drives: sled::Tree,
+    positions: sled::Tree,
     // The write section: held from begin to commit/abort; writes outside a
     // section take it for themselves.
     section: Section,
@@ -50,6 +51,7 @@ impl SledStore {
         let ids = db.open_tree("keyframe_ids")?;
         let staged = db.open_tree("staged")?;
         let drives = db.open_tree("drives")?;
+        let positions = db.open_tree("positions")?;
         let store = SledStore {
             db,
             keyframes,
@@ -60,6 +62,7 @@ impl SledStore {
             ids,
             staged,
             drives,
+            positions,
             section: Section::default(),
             dir: dir.to_path_buf(),
             // Off until the server sets it (tools writing a store offline
@@ -67,6 +70,7 @@ impl SledStore {
             min_free_bytes: std::sync::atomic::AtomicU64::new(0),
         };
         store.index_ids()?;
+        store.index_positions()?;
         match store.meta("schema_version")? {
             None => store.set_meta("schema_version", &[SCHEMA_VERSION])?,
             Some(v) if v == [SCHEMA_VERSION] => {}
@@ -125,7 +129,7 @@ impl SledStore {
         }
         let count = u64::from_le_bytes(body[body.len() - 8..].try_into().expect("8 bytes"));
         let records = &body[7..body.len() - 8];
-        let mut batches: [sled::Batch; 7] = Default::default();
+        let mut batches: [sled::Batch; 8] = Default::default();
         let (mut pos, mut n) = (0usize, 0u64);
         let take = |pos: &mut usize, len: usize| -> Result<&[u8], StoreError> {
             let s = records.get(*pos..*pos + len).ok_or_else(|| bad("record runs past the end"))?;
@@ -144,7 +148,7 @@ impl SledStore {
                     1
                 }
                 Some(Tree::Ids) | None => return Err(bad("unknown tree tag")),
-                Some(t @ (Tree::Staged | Tree::Drives)) => usize::from(t.tag()) - 1,
+                Some(t @ (Tree::Staged | Tree::Drives | Tree::Positions)) => usize::from(t.tag()) - 1,
                 Some(t) => usize::from(t.tag()),
             };
             batches[slot].insert(k, v);
@@ -179,8 +183,27 @@ impl SledStore {
         Ok(())
     }
 
+    /// Builds the fused positions by tile when they are missing (a landmark
+    /// store from before them): once, at open.
+    fn index_positions(&self) -> Result<(), StoreError> {
+        if !self.positions.is_empty() || self.fused.is_empty() {
+            return Ok(());
+        }
+        let mut batch = sled::Batch::default();
+        for kv in self.fused.iter() {
+            let (id, v) = kv?;
+            if let Some(f) = super::FusedRecord::decode(&v) {
+                let (key, value) = super::position_record(&id, f.lat, f.lon);
+                batch.insert(key, value);
+            }
+        }
+        self.positions.apply_batch(batch)?;
+        self.positions.flush()?;
+        Ok(())
+    }
+
     /// The exported trees with their tags (the id index is derived, not exported).
-    fn trees(&self) -> [(u8, &sled::Tree); 7] {
+    fn trees(&self) -> [(u8, &sled::Tree); 8] {
         [
             (Tree::Meta.tag(), &self.meta),
             (Tree::Keyframes.tag(), &self.keyframes),
@@ -189,6 +212,7 @@ impl SledStore {
             (Tree::Fused.tag(), &self.fused),
             (Tree::Staged.tag(), &self.staged),
             (Tree::Drives.tag(), &self.drives),
+            (Tree::Positions.tag(), &self.positions),
         ]
     }
 
@@ -203,6 +227,7 @@ impl SledStore {
             Tree::Ids => &self.ids,
             Tree::Staged => &self.staged,
             Tree::Drives => &self.drives,
+            Tree::Positions => &self.positions,
         }
     }
 
@@ -257,8 +282,18 @@ impl SledStore {
         if writes.is_empty() && applied.is_none() {
             return Ok(());
         }
-        (&self.meta, &self.keyframes, &self.landmarks, &self.book, &self.fused, &self.ids, &self.staged, &self.drives)
-            .transaction(|(meta, keyframes, landmarks, book, fused, ids, staged, drives)| {
+        (
+            &self.meta,
+            &self.keyframes,
+            &self.landmarks,
+            &self.book,
+            &self.fused,
+            &self.ids,
+            &self.staged,
+            &self.drives,
+            &self.positions,
+        )
+            .transaction(|(meta, keyframes, landmarks, book, fused, ids, staged, drives, positions)| {
                 for w in writes {
                     let tree = match w.tree {
                         Tree::Meta => meta,
@@ -269,6 +304,7 @@ impl SledStore {
                         Tree::Ids => ids,
                         Tree::Staged => staged,
                         Tree::Drives => drives,
+                        Tree::Positions => positions,
                     };
                     match &w.value {
                         Some(v) => tree.insert(w.key.as_slice(), v.as_slice())?,
@@ -409,7 +445,11 @@ impl MapStore for SledStore {
         Ok(MapBytes {
             keyframes: bytes(&self.keyframes)?,
             landmarks: bytes(&self.landmarks)?,
-            bookkeeping: bytes(&self.book)? + bytes(&self.fused)? + bytes(&self.staged)? + bytes(&self.drives)?,
+            bookkeeping: bytes(&self.book)?
+                + bytes(&self.fused)?
+                + bytes(&self.staged)?
+                + bytes(&self.drives)?
+                + bytes(&self.positions)?,
         })
     }
 
