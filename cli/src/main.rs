@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand, ValueEnum};
 
 mod bandwidth;
+mod bench_city;
 mod bench_load;
 mod centroid_noise;
 mod cluster_demo;
@@ -96,6 +97,8 @@ enum Command {
     Map(MapCommand),
     /// Upload a map file to a server (resumable per server; each drive ended after its last batch).
     Upload(map::UploadArgs),
+    /// A city of N km of real drives uploaded by a fleet, then queried: cost, latency, memory, start-up as it grows.
+    BenchCity(bench_city::Args),
     /// A server's map totals as JSON: size, landmarks, drives open, map id and digest.
     Stats(map::StatsArgs),
 }
@@ -143,6 +146,7 @@ fn main() -> ExitCode {
         Command::Map(MapCommand::Demo(a)) => map::demo(a),
         Command::Upload(a) => map::upload(a),
         Command::Stats(a) => map::stats(a),
+        Command::BenchCity(a) => bench_city::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -132,3 +132,34 @@ pub fn demo_map(
     root.present().map_err(|e| anyhow!("{e}"))?;
     Ok(())
 }
+
+/// Small multiples: each `(label, points)` a panel of that figure against
+/// map size (km, log scale), points marked and joined.
+///
+/// # Errors
+/// When the PNG cannot be drawn or written.
+pub fn against_map_size(path: &Path, title: &str, panels: &[(&str, Vec<(f64, f64)>)]) -> Result<()> {
+    register_font();
+    let root = BitMapBackend::new(path, (1500, 800)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let root = root.titled(title, ("sans-serif", 22)).map_err(|e| anyhow!("{e}"))?;
+    let cells = root.split_evenly((2, panels.len().div_ceil(2)));
+    for (cell, (label, points)) in cells.iter().zip(panels) {
+        let xmax = points.iter().map(|p| p.0).fold(1.0, f64::max) * 1.3;
+        let xmin = points.iter().map(|p| p.0).fold(xmax, f64::min).max(1e-3) / 1.3;
+        let ymax = points.iter().map(|p| p.1).fold(0.0, f64::max).max(1e-9) * 1.2;
+        let mut chart = ChartBuilder::on(cell)
+            .margin(15)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d((xmin..xmax).log_scale(), 0.0..ymax)
+            .map_err(|e| anyhow!("{e}"))?;
+        chart.configure_mesh().x_desc("map (km)").y_desc(*label).draw().map_err(|e| anyhow!("{e}"))?;
+        chart.draw_series(LineSeries::new(points.iter().copied(), BLUE.stroke_width(2))).map_err(|e| anyhow!("{e}"))?;
+        chart
+            .draw_series(points.iter().map(|&p| Circle::new(p, 4, BLUE.filled())))
+            .map_err(|e| anyhow!("{e}"))?;
+    }
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
