@@ -261,7 +261,8 @@ pub fn run(args: Args) -> Result<()> {
         });
     }
     bar.finish_and_clear();
-    let stats = rt.block_on(async { ObjlocClient::connect(&server.url(), Duration::from_secs(60)).await?.stats().await })?;
+    let stats =
+        rt.block_on(async { ObjlocClient::connect(&server.url(), Duration::from_secs(60)).await?.stats().await })?;
     let (_, rss_peak) = server.rss_mib();
     server.stop();
     let restart_ready_s = server.restart()?;

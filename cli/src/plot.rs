@@ -147,7 +147,9 @@ pub fn against_map_size(path: &Path, title: &str, panels: &[(&str, Vec<(f64, f64
     for (cell, (label, points)) in cells.iter().zip(panels) {
         let xmax = points.iter().map(|p| p.0).fold(1.0, f64::max) * 1.3;
         let xmin = points.iter().map(|p| p.0).fold(xmax, f64::min).max(1e-3) / 1.3;
-        let ymax = points.iter().map(|p| p.1).fold(0.0, f64::max).max(1e-9) * 1.2;
+        let top = points.iter().map(|p| p.1).fold(0.0, f64::max);
+        // An all-zero figure (wrong answers) gets a 0–1 axis.
+        let ymax = if top > 0.0 { top * 1.2 } else { 1.0 };
         let mut chart = ChartBuilder::on(cell)
             .margin(15)
             .x_label_area_size(40)
@@ -156,9 +158,7 @@ pub fn against_map_size(path: &Path, title: &str, panels: &[(&str, Vec<(f64, f64
             .map_err(|e| anyhow!("{e}"))?;
         chart.configure_mesh().x_desc("map (km)").y_desc(*label).draw().map_err(|e| anyhow!("{e}"))?;
         chart.draw_series(LineSeries::new(points.iter().copied(), BLUE.stroke_width(2))).map_err(|e| anyhow!("{e}"))?;
-        chart
-            .draw_series(points.iter().map(|&p| Circle::new(p, 4, BLUE.filled())))
-            .map_err(|e| anyhow!("{e}"))?;
+        chart.draw_series(points.iter().map(|&p| Circle::new(p, 4, BLUE.filled()))).map_err(|e| anyhow!("{e}"))?;
     }
     root.present().map_err(|e| anyhow!("{e}"))?;
     Ok(())

@@ -26,6 +26,9 @@ use crate::store::{
     self, conflict, content_hash, encode_record, identify, identity, DriveRecord, Identified, StoredKeyframe,
 };
 
+/// Meta key of the open-drive count (u32 LE).
+const OPEN_DRIVES_KEY: &str = "open_drives";
+
 /// A drive fused at its end.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Closed {
@@ -79,7 +82,8 @@ impl Service {
             let named: Vec<(&StoredKeyframe, String)> = conflicts.iter().map(|(k, h)| (k, h.clone())).collect();
             return Err(conflict(&named).into());
         }
-        let mut open = self.drive_totals()?.open as usize;
+        let mut open = self.open_drives()? as usize;
+        let opened_before = open;
         let now = unix_ms();
         let mut writes = Vec::new();
         for (name, ks) in &by_drive {
@@ -109,6 +113,9 @@ impl Service {
             rec.last_write_ms = now;
             writes.push(store::Write::put(store::Tree::Drives, name.as_bytes(), &rec.encode()));
             w.stored += ks.len() as u32;
+        }
+        if open != opened_before {
+            self.store.set_meta(OPEN_DRIVES_KEY, &(open as u32).to_le_bytes())?;
         }
         store.put_records(writes)?;
         let mut report = None;
@@ -143,6 +150,8 @@ impl Service {
             }
             let staged = store::staged(store, name)?;
             let keyframes = staged.len() as u32;
+            let open = self.open_drives()?.saturating_sub(1);
+            self.store.set_meta(OPEN_DRIVES_KEY, &open.to_le_bytes())?;
             rec.fused = rec.fused.saturating_add(keyframes);
             rec.passes = rec.passes.saturating_add(1);
             rec.staged = 0;
@@ -183,6 +192,12 @@ impl Service {
                 _ => {}
             }
         }
+    }
+
+    /// Named drives open now: a count kept with the drive records (each
+    /// upload reads it instead of every drive the map ever had).
+    fn open_drives(&self) -> Result<u32, ServiceError> {
+        Ok(self.store.meta(OPEN_DRIVES_KEY)?.and_then(|v| v.try_into().ok()).map_or(0, u32::from_le_bytes))
     }
 
     /// Keyframes still staged in `drives` (the drives an upload touched).
