@@ -61,6 +61,11 @@ pub struct Args {
     /// Each figure against map size (PNG).
     #[arg(long)]
     plot: Option<PathBuf>,
+    /// NATS of a cluster (nats://HOST:PORT): the server under test is a
+    /// cluster node (on a bucket of this run's own), and at the end a fresh
+    /// node with an empty copy is timed until it has caught up.
+    #[arg(long)]
+    cluster: Option<String>,
 }
 
 const TOKEN: &str = "bench-city-token";
@@ -71,18 +76,20 @@ const BLOCK_M: f64 = 2_000.0;
 struct Server {
     bin: PathBuf,
     data: PathBuf,
+    extra: Vec<String>,
     grpc: u16,
     http: u16,
     child: Option<Child>,
 }
 
 impl Server {
-    fn start(bin: &Path, data: &Path) -> Result<(Server, f64)> {
+    /// Starts one on `data` with `extra` flags (a cluster node's).
+    fn start(bin: &Path, data: &Path, extra: Vec<String>) -> Result<Server> {
         let grpc = objloc_server::cluster::local::free_port();
         let http = objloc_server::cluster::local::free_port();
-        let mut s = Server { bin: bin.into(), data: data.into(), grpc, http, child: None };
-        let ready = s.restart()?;
-        Ok((s, ready))
+        let mut s = Server { bin: bin.into(), data: data.into(), extra, grpc, http, child: None };
+        s.restart()?;
+        Ok(s)
     }
 
     /// (Re)starts it; seconds until `/readyz` answers ready.
@@ -91,13 +98,14 @@ impl Server {
         let child = Command::new(&self.bin)
             .args(["--data", &self.data.display().to_string(), "--map-kind", "landmarks", "--token", TOKEN])
             .args(["--grpc", &format!("127.0.0.1:{}", self.grpc), "--http", &format!("127.0.0.1:{}", self.http)])
+            .args(&self.extra)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
             .with_context(|| format!("starting {}", self.bin.display()))?;
         self.child = Some(child);
         loop {
-            if ready(self.http) {
+            if readyz(self.http).is_some_and(|r| r["ready"] == true) {
                 return Ok(t.elapsed().as_secs_f64());
             }
             if let Some(status) = self.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
@@ -144,16 +152,15 @@ impl Drop for Server {
     }
 }
 
-/// Whether `GET /readyz` on 127.0.0.1:`port` answers 200.
-fn ready(port: u16) -> bool {
+/// `GET /readyz` on 127.0.0.1:`port`, its JSON body (plain HTTP/1.1).
+fn readyz(port: u16) -> Option<serde_json::Value> {
     use std::io::{Read, Write};
-    let Ok(mut s) = std::net::TcpStream::connect(("127.0.0.1", port)) else { return false };
-    let _ = s.set_read_timeout(Some(Duration::from_secs(2)));
-    if s.write_all(b"GET /readyz HTTP/1.1\r\nHost: bench\r\nConnection: close\r\n\r\n").is_err() {
-        return false;
-    }
-    let mut head = [0u8; 12];
-    s.read_exact(&mut head).is_ok() && head.starts_with(b"HTTP/1.1 200")
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    s.write_all(b"GET /readyz HTTP/1.1\r\nHost: bench\r\nConnection: close\r\n\r\n").ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    serde_json::from_str(text.split_once("\r\n\r\n")?.1).ok()
 }
 
 /// Where copy `i` of the drive lies: its own local frame, on the grid.
@@ -218,7 +225,15 @@ pub fn run(args: Args) -> Result<()> {
     let side = (copies as f64).sqrt().ceil() as usize;
     let mut steps: Vec<f64> = args.steps.iter().copied().filter(|s| *s < args.km).collect();
     steps.push(args.km);
-    let (mut server, _) = Server::start(&bin, &data)?;
+    // A cluster node writes to a bucket of this run's own (a real cluster's
+    // map is not touched), named in a settings file both nodes read.
+    let cluster_args = |node: &str| -> Result<Vec<String>> {
+        let Some(url) = &args.cluster else { return Ok(Vec::new()) };
+        let config = tmp.path().join("cluster.toml");
+        std::fs::write(&config, format!("cluster_bucket = \"bench_city_{}\"\n", std::process::id()))?;
+        Ok(["--cluster", url, "--node", node, "--config", &config.display().to_string()].map(String::from).to_vec())
+    };
+    let mut server = Server::start(&bin, &data, cluster_args("city-1")?)?;
     eprintln!(
         "bench-city: {copies} copies of a {drive_km:.2} km drive ({} keyframes each) on a {side}×{side} grid of {} km \
          blocks; {} uploaders; server {}",
@@ -267,6 +282,23 @@ pub fn run(args: Args) -> Result<()> {
     server.stop();
     let restart_ready_s = server.restart()?;
     let (rss_after_restart, _) = server.rss_mib();
+    // A fresh node: an empty copy, caught up when it has applied the whole stream.
+    let (catch_up_s, stream_records) = match &args.cluster {
+        None => (None, None),
+        Some(_) => {
+            let t = Instant::now();
+            let mut fresh = Server::start(&bin, &tmp.path().join("fresh"), cluster_args("city-fresh")?)?;
+            let r = loop {
+                match readyz(fresh.http) {
+                    Some(r) if r["ready"] == true && r["cluster"]["lag_records"] == 0 => break r,
+                    _ if t.elapsed() > Duration::from_secs(600) => bail!("the fresh node did not catch up in 600 s"),
+                    _ => std::thread::sleep(Duration::from_millis(20)),
+                }
+            };
+            fresh.stop();
+            (Some(t.elapsed().as_secs_f64()), r["cluster"]["stream_records"].as_u64())
+        }
+    };
     server.stop();
     for s in &results {
         eprintln!(
@@ -304,7 +336,8 @@ pub fn run(args: Args) -> Result<()> {
         "rss_mb_after_restart": rss_after_restart,
         "store_bytes": results.last().map_or(0, |s| s.store_bytes),
         "restart_ready_s": restart_ready_s,
-        "catch_up_s": serde_json::Value::Null,
+        "catch_up_s": catch_up_s,
+        "stream_records": stream_records,
         "machine": format!("{} cores", std::thread::available_parallelism().map_or(0, usize::from)),
     });
     println!("{}", serde_json::to_string_pretty(&report)?);
