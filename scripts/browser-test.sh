@@ -31,3 +31,15 @@ start_demo_server "$work" "$token"
 BASE_URL="http://127.0.0.1:$http_port" TOKEN="$token" CHROMIUM="$chromium_bin" \
   MAP_FILE="$work/demo-map.jsonl" QUERIES_FILE="$work/demo-queries.jsonl" SCREENSHOT="$PWD/out/browser/console.png" \
   node tests/browser/console.test.mjs || { echo "--- server log" >&2; tail -50 "$work/server.log" >&2; exit 1; }
+# A city-sized map (issue 25): the store objloc bench-city fills (~5 300 tiles
+# of landmarks), served by a second objloc-server; the console loads only what
+# is in view as the test zooms and pans.
+target/release/objloc bench-city --km 800 --steps 800 --queries 10 --data "$work/city" > /dev/null
+city_http=$(free_port); city_grpc=$(free_port)
+target/release/objloc-server --data "$work/city" --grpc "127.0.0.1:$city_grpc" --http "127.0.0.1:$city_http" \
+  > "$work/city.log" 2>&1 &
+city_pid=$!
+trap 'kill "$city_pid" 2>/dev/null; stop_demo_server; rm -rf "$work"' EXIT
+for _ in $(seq 300); do curl -sf "http://127.0.0.1:$city_http/readyz" > /dev/null 2>&1 && break; sleep 0.1; done
+BASE_URL="http://127.0.0.1:$city_http" CHROMIUM="$chromium_bin" SCREENSHOT="$PWD/out/browser/city.png" \
+  node tests/browser/viewport.test.mjs || { echo "--- city server log" >&2; tail -50 "$work/city.log" >&2; exit 1; }

@@ -10,6 +10,8 @@
 const EARTH_RADIUS_M = 6378137;
 const POLL_RECENT_MS = 1000;
 const POLL_HEALTH_MS = 3000;
+// Tiles whose content (landmarks, keyframes) is loaded and drawn at once: those
+// in view nearest its centre; the rest of the map is outlines from the list.
 const MAX_TILES_DRAWN = 600;
 const SHOWN_LOCALISATIONS = 50;
 const MAX_TRAJECTORY_STEP_M = 15;
@@ -88,7 +90,14 @@ function applyView() {
   const metres = 100 / v.scale;
   const nice = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000].find((m) => m >= metres) || metres;
   $("scale").textContent = `100 px ≈ ${nice >= 1000 ? nice / 1000 + " km" : nice + " m"}`;
-  // Glyphs keep their size on screen.
+  sizeGlyphs();
+  // What is drawn follows the view.
+  scheduleVisible();
+}
+
+/** Glyphs and labels keep their size on screen. */
+function sizeGlyphs() {
+  const v = state.view;
   document.querySelectorAll("#viewport .glyph").forEach((g) => g.setAttribute("r", 2.2 / v.scale));
   document.querySelectorAll("#viewport .loc").forEach((g) => {
     const [x, y, h] = g.dataset.at.split(",").map(Number);
@@ -101,14 +110,14 @@ function applyView() {
 
 function fit() {
   const box = $("map").getBoundingClientRect();
-  const pts = [];
+  let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
   for (const { info } of state.tiles.values()) {
     const c = tileCorners(info.key);
-    pts.push(local(c.north, c.west), local(c.south, c.east));
+    for (const [x, y] of [local(c.north, c.west), local(c.south, c.east)]) {
+      [x0, x1, y0, y1] = [Math.min(x0, x), Math.max(x1, x), Math.min(y0, y), Math.max(y1, y)];
+    }
   }
-  if (!pts.length || !box.width) return;
-  const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
-  const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  if (!state.tiles.size || !box.width) return;
   const scale = 0.92 * Math.min(box.width / (x1 - x0 || 1), box.height / (y1 - y0 || 1));
   state.view = { scale, x: (x0 + x1) / 2 - box.width / 2 / scale, y: (y0 + y1) / 2 + box.height / 2 / scale };
   applyView();
@@ -165,15 +174,16 @@ function drawTile(key) {
   const t = state.tiles.get(key);
   const layer = $("layer-tiles");
   layer.querySelector(`[data-tile="${CSS.escape(key)}"]`)?.remove();
-  const g = el("g", { class: "tile", "data-tile": key }, layer);
+  const g = el("g", { class: t.view ? "tile loaded" : "tile", "data-tile": key }, layer);
   if (state.selected === key) g.classList.add("selected");
   const c = tileCorners(key);
   const [x0, y1] = local(c.north, c.west), [x1, y0] = local(c.south, c.east);
   el("rect", { x: x0, y: y0, width: x1 - x0, height: y1 - y0 }, g);
+  // An outline only until its content is loaded (it is in view).
+  if (!t.view) return;
   const label = el("text", { "data-x": x0 + 3 / state.view.scale, "data-y": y1 }, g);
   label.textContent = key;
   label.setAttribute("dy", "1em");
-  if (!t.view) return;
   const [cx, cy] = local(t.info.lat, t.info.lon);
   for (const k of t.view.keyframes) el("circle", { class: "glyph keyframe", cx: cx + k[0], cy: cy + k[1], r: 1 }, g);
   for (const o of t.view.glyphs) {
@@ -195,13 +205,12 @@ function drawLegend() {
   }
 }
 
+/** The tile list (every tile's key and totals: outlines), then the content
+ *  of the tiles in the viewport (loadVisible). */
 async function loadTiles() {
   const list = await getJson("/v1/tiles");
-  const tiles = list.tiles.slice(0, MAX_TILES_DRAWN);
-  $("map-note").textContent = list.tiles.length > MAX_TILES_DRAWN
-    ? `${MAX_TILES_DRAWN} of ${list.tiles.length} tiles drawn` : `${list.tiles.length} tiles`;
-  if (!state.origin && tiles.length) state.origin = { lat: tiles[0].lat, lon: tiles[0].lon };
-  const keep = new Set(tiles.map((t) => t.key));
+  if (!state.origin && list.tiles.length) state.origin = { lat: list.tiles[0].lat, lon: list.tiles[0].lon };
+  const keep = new Set(list.tiles.map((t) => t.key));
   for (const key of [...state.tiles.keys()]) {
     if (!keep.has(key)) {
       state.tiles.delete(key);
@@ -209,17 +218,74 @@ async function loadTiles() {
     }
   }
   const first = state.tiles.size === 0;
-  await Promise.all(tiles.map(async (info) => {
-    let view = null;
-    try { view = await getJson(`/v1/tiles/${info.key}/view`); } catch (e) { showError(e); }
-    state.tiles.set(info.key, { info, view });
+  // The map changed (or first load): every tile's content is read again.
+  for (const info of list.tiles) {
+    state.tiles.set(info.key, { info, view: null });
     drawTile(info.key);
-  }));
-  drawLegend();
+  }
   if (state.selected && !state.tiles.has(state.selected)) selectTile(null);
-  else if (state.selected) selectTile(state.selected);
   await loadTrajectory();
   if (first) fit(); else applyView();
+  await loadVisible();
+}
+
+/** The tiles whose square meets the viewport (world coordinates). */
+function visibleTiles() {
+  const box = $("map").getBoundingClientRect();
+  const v = state.view;
+  const [x0, x1, y0, y1] = [v.x, v.x + box.width / v.scale, v.y - box.height / v.scale, v.y];
+  const out = [];
+  for (const [key] of state.tiles) {
+    const c = tileCorners(key);
+    const [tx0, ty1] = local(c.north, c.west), [tx1, ty0] = local(c.south, c.east);
+    if (tx1 >= x0 && tx0 <= x1 && ty1 >= y0 && ty0 <= y1) out.push(key);
+  }
+  return out;
+}
+
+/** Loads the content of the tiles in view — at most MAX_TILES_DRAWN, the
+ *  nearest the centre first — and drops the content of tiles out of view,
+ *  so what the page holds follows the viewport, not the map's size. */
+async function loadVisible() {
+  if (!state.origin) return;
+  const box = $("map").getBoundingClientRect();
+  const v = state.view;
+  const [cx, cy] = [v.x + box.width / 2 / v.scale, v.y - box.height / 2 / v.scale];
+  const centre = (key) => {
+    const t = state.tiles.get(key).info;
+    const [x, y] = local(t.lat, t.lon);
+    return Math.hypot(x - cx, y - cy);
+  };
+  const inView = visibleTiles().sort((a, b) => centre(a) - centre(b));
+  const wanted = new Set(inView.slice(0, MAX_TILES_DRAWN));
+  for (const [key, t] of state.tiles) {
+    if (t.view && !wanted.has(key)) {
+      t.view = null;
+      drawTile(key);
+    }
+  }
+  await Promise.all([...wanted].filter((k) => !state.tiles.get(k).view).map(async (key) => {
+    let view = null;
+    try { view = await getJson(`/v1/tiles/${key}/view`); } catch (e) { showError(e); }
+    const t = state.tiles.get(key);
+    if (!t || !wanted.has(key)) return;
+    t.view = view;
+    drawTile(key);
+  }));
+  const total = state.tiles.size;
+  $("map-note").textContent = inView.length > MAX_TILES_DRAWN
+    ? `${total} tiles; ${inView.length} in view, the ${MAX_TILES_DRAWN} nearest the centre drawn: zoom in for the rest`
+    : `${total} tiles; ${inView.length} in view, drawn`;
+  drawLegend();
+  if (state.selected) selectTile(state.selected);
+  sizeGlyphs();
+}
+
+let visibleTimer = null;
+/** loadVisible once the view has been still for a moment (pan, zoom). */
+function scheduleVisible() {
+  clearTimeout(visibleTimer);
+  visibleTimer = setTimeout(() => loadVisible().catch(showError), 150);
 }
 
 async function loadTrajectory() {

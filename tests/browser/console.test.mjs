@@ -38,7 +38,8 @@ try {
   await page.goto(BASE_URL + "/");
   const tiles = (await api("/v1/tiles")).body.tiles;
   check(tiles.length > 0, `the demo map has tiles (${tiles.length})`);
-  await page.waitForFunction((n) => document.querySelectorAll("[data-tile]").length === n, tiles.length);
+  // Every tile is in view once the map is fitted: all their content is loaded.
+  await page.waitForFunction((n) => document.querySelectorAll("[data-tile].loaded").length === n, tiles.length);
   for (const t of tiles) {
     const glyphs = await page.locator(`[data-tile="${t.key}"] circle`).count();
     check(glyphs > t.keyframes, `tile ${t.key} is drawn with its keyframes and objects (${glyphs} glyphs)`);
@@ -84,14 +85,14 @@ try {
   // Upload the demo drive through the page: the tile comes back.
   await page.setInputFiles("#upload-file", MAP_FILE);
   await page.waitForFunction(() => /^stored \d+/.test(document.getElementById("upload-state").textContent));
-  const state = await page.textContent("#upload-state");
+  const state = (await page.textContent("#upload-state")).replace(/, fused \d+$/, "");
   // Exactly the deleted ones are new: the others, uploaded over gRPC by --demo and now as JSON, are the same
   // records (JSON floats parse exactly: serde_json's float_roundtrip).
   const total = tiles.reduce((n, t) => n + t.keyframes, 0);
   check(state === `stored ${tiles[0].keyframes}, unchanged ${total - tiles[0].keyframes}`,
     `the upload stored the deleted keyframes and only those (${state})`);
   check(await page.locator("#upload-progress").evaluate((p) => p.value) === 1, "the progress bar is full");
-  await page.waitForFunction((k) => !!document.querySelector(`[data-tile="${k}"]`), victim);
+  await page.waitForFunction((k) => !!document.querySelector(`[data-tile="${k}"].loaded`), victim);
   check(true, `tile ${victim} is drawn again`);
   const view = (await api(`/v1/tiles/${victim}/view`)).body;
   check(view.updated && view.updated.map_version >= 3, `its last update carries the map version (${view.updated?.map_version})`);
