@@ -22,9 +22,7 @@ use objloc_core::landmark::FusionReport;
 use super::upload::Written;
 use super::{unix_ms, Service};
 use crate::error::ServiceError;
-use crate::store::{
-    self, conflict, content_hash, encode_record, identify, identity, DriveRecord, Identified, StoredKeyframe,
-};
+use crate::store::{self, conflict, content_hash, encode_record, identify, identity, Identified, StoredKeyframe};
 
 /// Meta key of the open-drive count (u32 LE).
 const OPEN_DRIVES_KEY: &str = "open_drives";
@@ -223,13 +221,5 @@ impl Service {
             }
         }
         Ok(t)
-    }
-
-    /// Every named drive and its record, by name.
-    ///
-    /// # Errors
-    /// Store failure.
-    pub fn drives(&self) -> Result<Vec<(String, DriveRecord)>, ServiceError> {
-        Ok(store::drives(self.store.as_ref())?)
     }
 }

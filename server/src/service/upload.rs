@@ -233,7 +233,7 @@ pub(super) struct Written {
     pub unchanged: u32,
     pub fused: u32,
     pub staged: u32,
-    /// The named drives the upload staged keyframes in.
+    /// The named drives the upload's keyframes belong to (new or unchanged).
     pub drives: Vec<String>,
 }
 
