@@ -129,16 +129,7 @@ impl Server {
     /// (RSS, peak RSS) of the process, MiB.
     fn rss_mib(&self) -> (f64, f64) {
         let Some(c) = &self.child else { return (0.0, 0.0) };
-        let status = std::fs::read_to_string(format!("/proc/{}/status", c.id())).unwrap_or_default();
-        let field = |name: &str| {
-            status
-                .lines()
-                .find(|l| l.starts_with(name))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|kb| kb.parse::<f64>().ok())
-                .map_or(0.0, |kb| kb / 1024.0)
-        };
-        (field("VmRSS:"), field("VmHWM:"))
+        (crate::process::status_mib(c.id(), "VmRSS:"), crate::process::status_mib(c.id(), "VmHWM:"))
     }
 
     fn url(&self) -> String {

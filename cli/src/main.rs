@@ -18,6 +18,7 @@ mod extract;
 mod localize;
 mod map;
 mod plot;
+mod process;
 mod register_scans;
 mod round_trip;
 mod soak;

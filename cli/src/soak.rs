@@ -69,13 +69,7 @@ fn record(t: &Shared, op: &'static str, start: Instant, outcome: Result<(), Stri
 }
 
 fn rss_mib(pid: u32) -> f64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmRSS:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|kb| kb.parse::<f64>().ok())
-        .map_or(0.0, |kb| kb / 1024.0)
+    crate::process::status_mib(pid, "VmRSS:")
 }
 
 /// Status as an error kind unless it is one of `expected`.
