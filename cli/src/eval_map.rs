@@ -16,7 +16,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use nalgebra::{Point3, UnitQuaternion};
+use nalgebra::Point3;
 use objloc_client::upload::{upload_drives, AckLog};
 use objloc_client::{keyframe_message, ObjlocClient};
 use objloc_core::codec::{encode, Codec, CompactParams};
@@ -614,20 +614,9 @@ fn keyframe(
     set: &ObjectSet,
     world: &Enu,
 ) -> Result<KeyframeUpload> {
-    let t = t_world_from_lidar.translation.vector;
-    let (lat, lon) = world.to_geodetic(t.x, t.y);
-    let q: UnitQuaternion<f64> = t_world_from_lidar.rotation;
-    Ok(KeyframeUpload {
-        drive: drive.to_string(),
-        id: u64::from(frame),
-        objects: encode(set, Codec::Compact(CompactParams::default()))
-            .with_context(|| format!("frame {frame}: encoding its objects"))?,
-        lat,
-        lon,
-        height_m: t.z,
-        q_wxyz: [q.w, q.i, q.j, q.k],
-        extraction_fingerprint: None,
-    })
+    let objects = encode(set, Codec::Compact(CompactParams::default()))
+        .with_context(|| format!("frame {frame}: encoding its objects"))?;
+    Ok(KeyframeUpload::at_pose(drive, u64::from(frame), objects, t_world_from_lidar, world))
 }
 
 #[cfg(test)]

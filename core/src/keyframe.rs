@@ -22,3 +22,30 @@ pub struct KeyframeUpload {
     /// Fingerprint of the extraction parameters, when the uploader says.
     pub extraction_fingerprint: Option<u64>,
 }
+
+impl KeyframeUpload {
+    /// Keyframe `id` of `drive` whose LiDAR sits at `t_enu_from_lidar` in
+    /// the local ENU frame `origin`: its WGS84 position, height and rotation,
+    /// its encoded `objects`, no extraction fingerprint.
+    pub fn at_pose(
+        drive: &str,
+        id: u64,
+        objects: Vec<u8>,
+        t_enu_from_lidar: &crate::Pose,
+        origin: &crate::geo::Enu,
+    ) -> KeyframeUpload {
+        let p = t_enu_from_lidar.translation.vector;
+        let (lat, lon) = origin.to_geodetic(p.x, p.y);
+        let q = t_enu_from_lidar.rotation.quaternion();
+        KeyframeUpload {
+            drive: drive.to_string(),
+            id,
+            objects,
+            lat,
+            lon,
+            height_m: p.z,
+            q_wxyz: [q.w, q.i, q.j, q.k],
+            extraction_fingerprint: None,
+        }
+    }
+}

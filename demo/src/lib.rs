@@ -129,22 +129,10 @@ impl Demo {
         self.map
             .iter()
             .map(|(frame, set)| {
-                let t = self.poses[frame];
-                let p = t.translation.vector;
-                let (lat, lon) = origin.to_geodetic(p.x, p.y);
-                let q = t.rotation.quaternion();
-                KeyframeUpload {
-                    drive: DEMO_DRIVE.to_string(),
-                    id: u64::from(*frame),
-                    objects: encode(set, Codec::Wire13).expect("bundled demo data encodes"),
-                    lat,
-                    lon,
-                    height_m: p.z,
-                    q_wxyz: [q.w, q.i, q.j, q.k],
-                    // The demo's objects come from the shared data (GOSMatch's
-                    // clustering), not from `objloc extract`: no fingerprint.
-                    extraction_fingerprint: None,
-                }
+                // The demo's objects come from the shared data (GOSMatch's
+                // clustering), not from `objloc extract`: no fingerprint.
+                let objects = encode(set, Codec::Wire13).expect("bundled demo data encodes");
+                KeyframeUpload::at_pose(DEMO_DRIVE, u64::from(*frame), objects, &self.poses[frame], &origin)
             })
             .collect()
     }

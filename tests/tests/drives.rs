@@ -34,19 +34,9 @@ fn drive(name: &str, east_m: f64) -> Vec<KeyframeUpload> {
         .filter(|(f, _)| (628..=1424).contains(*f))
         .filter_map(|(f, set)| poses.get(f).map(|p| (*f, p, set)))
         .map(|(f, t, set)| {
-            let p = t.translation.vector;
-            let (lat, lon) = ORIGIN.to_geodetic(p.x + east_m, p.y);
-            let q = t.rotation;
-            KeyframeUpload {
-                drive: name.to_string(),
-                id: u64::from(f),
-                objects: encode(set, Codec::Compact(CompactParams::default())).unwrap(),
-                lat,
-                lon,
-                height_m: p.z,
-                q_wxyz: [q.w, q.i, q.j, q.k],
-                extraction_fingerprint: None,
-            }
+            let objects = encode(set, Codec::Compact(CompactParams::default())).unwrap();
+            let moved = nalgebra::Translation3::new(east_m, 0.0, 0.0) * t;
+            KeyframeUpload::at_pose(name, u64::from(f), objects, &moved, &ORIGIN)
         })
         .collect()
 }

@@ -74,22 +74,10 @@ impl Fixture {
     /// (id = frame + `id_offset`, so one drive can be uploaded as another),
     /// with `extra` objects added.
     fn keyframe(&self, f: u32, id_offset: u64, extra: &[Object]) -> KeyframeUpload {
-        let t = self.poses[&f];
-        let p = t.translation.vector;
-        let (lat, lon) = ORIGIN.to_geodetic(p.x, p.y);
-        let q = t.rotation;
         let mut set = self.frames[&f].clone();
         set.objects.extend_from_slice(extra);
-        KeyframeUpload {
-            drive: drive_name(id_offset),
-            id: u64::from(f) + id_offset,
-            objects: encode(&set, Codec::Wire13).unwrap(),
-            lat,
-            lon,
-            height_m: p.z,
-            q_wxyz: [q.w, q.i, q.j, q.k],
-            extraction_fingerprint: None,
-        }
+        let objects = encode(&set, Codec::Wire13).unwrap();
+        KeyframeUpload::at_pose(&drive_name(id_offset), u64::from(f) + id_offset, objects, &self.poses[&f], &ORIGIN)
     }
 
     /// The mapping drive (every map frame) as an upload.
