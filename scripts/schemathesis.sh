@@ -25,6 +25,9 @@ trap 'stop_demo_server; rm -rf "$data"' EXIT
 # own in server/src/service/auth.rs) would turn them into 429s, so it is off here.
 echo "auth_failures_per_s = 0.0" > "$data/settings.toml"
 start_demo_server "$data" "$token" --config "$data/settings.toml"
+# One worker: with two, hypothesis' threads parse source at once and CPython
+# 3.11's AST builder shares its depth counter between them (cpython#106905):
+# a rare "SystemError: AST constructor recursion depth mismatch" failed a CI run.
 "$venv/bin/st" --config-file scripts/schemathesis.toml run "http://127.0.0.1:$http_port/openapi.json" \
-  --checks all --max-examples "$examples" --workers 2 --seed "${SCHEMATHESIS_SEED:-1}" \
+  --checks all --max-examples "$examples" --workers 1 --seed "${SCHEMATHESIS_SEED:-1}" \
   -H "Authorization: Bearer $token" --no-color
