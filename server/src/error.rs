@@ -59,6 +59,9 @@ pub enum ServiceError {
     /// A drive bound (open drives, keyframes per drive) would be passed.
     #[error("drive limit: {0}")]
     DriveLimit(String),
+    /// The search area leaves a regional node's region (`cluster/region.rs`).
+    #[error("outside this node's region: {0}")]
+    OutsideRegion(String),
     /// The store failed.
     #[error("{0}")]
     Store(#[from] StoreError),
@@ -81,6 +84,8 @@ impl ServiceError {
             ServiceError::Store(StoreError::Unavailable(_)) => tonic::Code::Unavailable,
             ServiceError::Store(StoreError::Full(_)) | ServiceError::DriveLimit(_) => tonic::Code::ResourceExhausted,
             ServiceError::Store(StoreError::Conflict(_)) => tonic::Code::AlreadyExists,
+            ServiceError::OutsideRegion(_) => tonic::Code::OutOfRange,
+            ServiceError::Store(StoreError::Regional(_)) => tonic::Code::FailedPrecondition,
             ServiceError::Store(_) | ServiceError::Internal(_) => tonic::Code::Internal,
         }
     }
@@ -101,6 +106,11 @@ impl ServiceError {
             ServiceError::Store(StoreError::Full(_)) => StatusCode::INSUFFICIENT_STORAGE,
             ServiceError::Store(StoreError::Conflict(_)) => StatusCode::CONFLICT,
             ServiceError::DriveLimit(_) => StatusCode::TOO_MANY_REQUESTS,
+            // Misdirected: another node (one that follows the area, or the
+            // whole map) answers it.
+            ServiceError::OutsideRegion(_) | ServiceError::Store(StoreError::Regional(_)) => {
+                StatusCode::MISDIRECTED_REQUEST
+            }
             ServiceError::Store(_) | ServiceError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -122,6 +132,8 @@ impl ServiceError {
             ServiceError::Store(StoreError::Full(_)) => "store_full",
             ServiceError::Store(StoreError::Conflict(_)) => "keyframe_conflict",
             ServiceError::DriveLimit(_) => "drive_limit",
+            ServiceError::OutsideRegion(_) => "outside_region",
+            ServiceError::Store(StoreError::Regional(_)) => "regional_read_only",
             ServiceError::Store(_) | ServiceError::Internal(_) => "internal",
         }
     }
@@ -159,5 +171,16 @@ mod tests {
         assert_eq!(e.grpc_code(), tonic::Code::Internal);
         assert_eq!(e.http_status(), StatusCode::INTERNAL_SERVER_ERROR);
         assert_eq!(tonic::Status::from(ServiceError::InvalidArgument("x".into())).code(), tonic::Code::InvalidArgument);
+        // A regional node's refusals: another node answers them.
+        let outside = ServiceError::OutsideRegion("x".into());
+        let write = ServiceError::Store(StoreError::Regional("x".into()));
+        assert_eq!(
+            (outside.grpc_code(), write.grpc_code()),
+            (tonic::Code::OutOfRange, tonic::Code::FailedPrecondition)
+        );
+        assert_eq!(
+            (outside.http_status(), write.http_status()),
+            (StatusCode::MISDIRECTED_REQUEST, StatusCode::MISDIRECTED_REQUEST)
+        );
     }
 }

@@ -56,6 +56,10 @@ struct Args {
     /// This node's name in the cluster [default: host name and HTTP address].
     #[arg(long, env = "OBJLOC_NODE")]
     node: Option<String>,
+    /// Follow only these cells of the cluster's map, comma-separated slippy-map
+    /// tiles z/x/y (zoom 0–17): a regional node, read-only, answering inside them.
+    #[arg(long, env = "OBJLOC_REGION", value_delimiter = ',', requires = "cluster")]
+    region: Vec<String>,
     /// Load the bundled demo map (real KITTI 00 keyframes) into the store at start.
     #[arg(long)]
     demo: bool,
@@ -117,6 +121,9 @@ async fn serve(args: Args) -> anyhow::Result<()> {
     }
     if args.node.is_some() {
         settings.cluster_node = args.node;
+    }
+    if !args.region.is_empty() {
+        settings.cluster_region = args.region;
     }
     settings.tokens.extend(args.tokens);
     if let Ok(env_tokens) = std::env::var("OBJLOC_TOKENS") {

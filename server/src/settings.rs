@@ -172,6 +172,10 @@ pub struct Settings {
     pub cluster_write_timeout_ms: u64,
     /// A write lease whose holder died is taken over after this, ms.
     pub cluster_lease_ms: u64,
+    /// A regional node's cells (`z/x/y`, slippy-map tiles of zoom 0–17):
+    /// it follows, serves and stores only the map inside them and takes no
+    /// writes (`cluster/region.rs`). Empty: the whole map.
+    pub cluster_region: Vec<String>,
 }
 
 /// What a map holds.
@@ -272,6 +276,7 @@ impl Default for Settings {
             cluster_max_lag_records: 1000,
             cluster_write_timeout_ms: 5000,
             cluster_lease_ms: 10_000,
+            cluster_region: Vec::new(),
             tls_cert: None,
             tls_key: None,
         }
@@ -310,6 +315,14 @@ impl Settings {
                     "cluster_lease_ms must exceed cluster_write_timeout_ms (a write finishes inside its lease)".into(),
                 );
             }
+        }
+        if !self.cluster_region.is_empty() {
+            if self.cluster.is_empty() {
+                return Err(
+                    "cluster_region (--region) needs cluster (--cluster): a region is a part of a shared map".into()
+                );
+            }
+            crate::cluster::region::Region::parse(&self.cluster_region)?;
         }
         if self.max_in_flight_per_client == Some(0) {
             return Err("max_in_flight_per_client must be ≥ 1".into());

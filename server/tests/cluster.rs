@@ -343,3 +343,118 @@ fn a_drive_split_between_two_nodes_and_another_ended_at_once_are_fused_into_one_
         assert_eq!((again["stored"].as_u64(), again["fused"].as_u64()), (Some(0), Some(0)), "{again}");
     });
 }
+
+/// The tiles a node serves, by key, with their keyframe counts.
+async fn tiles_of(http: &reqwest::Client, node: &Node) -> Vec<(String, u64)> {
+    let tiles: Value = http.get(format!("{}/v1/tiles", node.url())).send().await.unwrap().json().await.unwrap();
+    let mut out: Vec<(String, u64)> = tiles["tiles"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| (t["key"].as_str().unwrap().to_string(), t["keyframes"].as_u64().unwrap_or(0)))
+        .collect();
+    out.sort();
+    out
+}
+
+/// The zoom-12 cell of a tile key `17-x-y`.
+fn cell_of(key: &str) -> String {
+    let t = objloc_core::geo::TileKey::parse(key).unwrap();
+    format!("12/{}/{}", t.x >> 5, t.y >> 5)
+}
+
+#[test]
+fn a_regional_node_follows_serves_and_stores_its_cells_only_and_refuses_the_rest() {
+    // Issue 25: a node may follow a region of the map (JetStream subject
+    // filters on the tile's cells); it refuses queries and writes outside it.
+    let dir = tempfile::tempdir().unwrap();
+    let _nats = Nats::start(&nats_bin(), &dir.path().join("nats")).unwrap();
+    let url = _nats.url();
+    let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &["--token", TOKEN, "--demo"]).unwrap();
+    let demo = Demo::load();
+    // The same drive again 0.2° (22 km) north: another district of the city.
+    let north = |id0: u64, take: usize| -> Vec<Value> {
+        demo.keyframes()
+            .iter()
+            .take(take)
+            .enumerate()
+            .map(|(i, k)| {
+                let mut k = k.clone();
+                k.lat += 0.2;
+                keyframe_json(id0 + i as u64, &k)
+            })
+            .collect()
+    };
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        wait_ready(&http, &mut a).await;
+        assert!(upload(&http, &a, north(100_000, usize::MAX)).await.status().is_success());
+        let all = tiles_of(&http, &a).await;
+        // The region: the zoom-12 cells of the demo's tiles (the copy lies in none).
+        let demo_cells: BTreeSet<String> = demo
+            .keyframes()
+            .iter()
+            .map(|k| cell_of(&objloc_core::geo::TileKey::of(k.lat, k.lon).to_string()))
+            .collect();
+        let region = demo_cells.iter().cloned().collect::<Vec<_>>().join(",");
+        let inside = |key: &str| demo_cells.contains(&cell_of(key));
+        let want: Vec<(String, u64)> = all.iter().filter(|(k, _)| inside(k)).cloned().collect();
+        assert!(!want.is_empty() && want.len() < all.len(), "tiles in and out of the region: {all:?}");
+        let mut b =
+            Node::start(bin(), &dir.path().join("b"), &url, "b", &["--token", TOKEN, "--region", &region]).unwrap();
+        let ready = wait_ready(&http, &mut b).await;
+        assert_eq!(ready["cluster"]["lag_records"], 0, "caught up with its region: {ready}");
+        assert_eq!(tiles_of(&http, &b).await, want, "the region's tiles, none other");
+        // Queries: inside, as the whole map answers; outside, refused.
+        let q = &demo.queries[0];
+        let ask = |node: &Node, lat: f64| {
+            http.post(format!("{}/v1/localize", node.url()))
+                .json(&objloc_core::io::http_json::localize_body(&q.objects, lat, q.lon, 5.0))
+                .send()
+        };
+        let (ra, rb) = (ask(&a, q.lat).await.unwrap(), ask(&b, q.lat).await.unwrap());
+        let (ra, rb): (Value, Value) = (ra.json().await.unwrap(), rb.json().await.unwrap());
+        assert_eq!(rb["status"], "localised", "{rb}");
+        assert_eq!(rb["pose"], ra["pose"], "the same answer as the whole map's");
+        let out = ask(&b, q.lat + 0.2).await.unwrap();
+        assert_eq!(out.status(), reqwest::StatusCode::MISDIRECTED_REQUEST);
+        let body: Value = out.json().await.unwrap();
+        assert_eq!(body["error"], "outside_region", "{body}");
+        assert!(body["message"].as_str().unwrap().contains("does not follow"), "{body}");
+        let there: Value = ask(&a, q.lat + 0.2).await.unwrap().json().await.unwrap();
+        assert_eq!(there["status"], "localised", "the full node answers there: {there}");
+        // Writes: refused, nothing written anywhere.
+        let r = upload(&http, &b, north(900_000, 3)).await;
+        assert_eq!(r.status(), reqwest::StatusCode::MISDIRECTED_REQUEST);
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["error"], "regional_read_only", "{body}");
+        assert_eq!(tiles_of(&http, &a).await, all, "nothing written");
+        // Live: new keyframes in both districts; b gets its own only.
+        let mut home_kf = demo.keyframes()[5].clone();
+        home_kf.lon += 0.000_05;
+        let r = upload(&http, &a, vec![keyframe_json(500_000, &home_kf), north(600_000, 1).remove(0)]).await;
+        assert!(r.status().is_success());
+        let all = tiles_of(&http, &a).await;
+        let want: Vec<(String, u64)> = all.iter().filter(|(k, _)| inside(k)).cloned().collect();
+        let start = Instant::now();
+        while tiles_of(&http, &b).await != want {
+            assert!(start.elapsed() < Duration::from_secs(30), "the regional node did not follow:\n{}", b.log_tail());
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let ids = ids_of(&http, &b).await;
+        assert!(ids.contains(&500_000) && ids.iter().all(|&i| i < 100_000 || i == 500_000), "{ids:?}");
+        // Its copy is of its region: started as a whole-map node, or for
+        // other cells, on the same --data, it refuses to start.
+        b.kill9();
+        for args in [vec!["--token", TOKEN], vec!["--token", TOKEN, "--region", "12/0/0"]] {
+            let mut c = Node::start(bin(), &dir.path().join("b"), &url, "b", &args).unwrap();
+            let start = Instant::now();
+            while c.exited().is_none() {
+                assert!(start.elapsed() < Duration::from_secs(20), "it started: {}", c.log_tail());
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            assert!(c.log_tail().contains("is a copy of region"), "{}", c.log_tail());
+        }
+    });
+}

@@ -2,14 +2,17 @@
 //! order, a batch per sled transaction with the last applied sequence in
 //! it, so a restart resumes exactly after the last applied entry (nothing
 //! applied twice, nothing skipped). A broken watch is opened again from the
-//! last applied sequence.
+//! last applied sequence. A regional node's consumer delivers only its
+//! region's subjects (`region.rs`), and the writes of journals outside it are
+//! dropped here.
 
+use std::pin::Pin;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 
-use async_nats::jetstream::kv;
-use futures::{FutureExt, StreamExt};
+use async_nats::jetstream::{consumer, kv};
+use futures::{FutureExt, Stream, StreamExt};
 
 use super::keys::{self, Key};
 use super::ClusterStore;
@@ -22,7 +25,7 @@ const BATCH: usize = 512;
 pub async fn follow(store: Arc<ClusterStore>) {
     loop {
         let from = store.progress.applied() + 1;
-        match store.bucket.watch_all_from_revision(from).await {
+        match watch(&store, from).await {
             Ok(mut watch) => loop {
                 let first = match watch.next().await {
                     Some(Ok(e)) => e,
@@ -58,6 +61,52 @@ pub async fn follow(store: Arc<ClusterStore>) {
     }
 }
 
+/// The bucket's entries from sequence `from` on: all of them, or a regional
+/// node's (its cells' subjects, `meta` and the journal).
+type Entries = Pin<Box<dyn Stream<Item = Result<kv::Entry, String>> + Send>>;
+
+async fn watch(store: &ClusterStore, from: u64) -> Result<Entries, String> {
+    let Some(region) = &store.region else {
+        let w = store.bucket.watch_all_from_revision(from).await.map_err(|e| e.to_string())?;
+        return Ok(Box::pin(w.map(|e| e.map_err(|e| e.to_string()))));
+    };
+    let prefix = store.bucket.prefix.clone();
+    let config = consumer::push::OrderedConfig {
+        deliver_subject: store.client.new_inbox(),
+        description: Some(format!("objloc regional node {region}")),
+        filter_subjects: region.filters().iter().map(|f| format!("{prefix}{f}")).collect(),
+        replay_policy: consumer::ReplayPolicy::Instant,
+        deliver_policy: consumer::DeliverPolicy::ByStartSequence { start_sequence: from },
+        ..Default::default()
+    };
+    let c = store.bucket.stream.create_consumer(config).await.map_err(|e| e.to_string())?;
+    if c.cached_info().num_pending == 0 {
+        store.progress.set_current();
+    }
+    let messages = c.messages().await.map_err(|e| e.to_string())?;
+    let bucket = store.bucket.name.clone();
+    Ok(Box::pin(messages.map(move |m| {
+        let m = m.map_err(|e| e.to_string())?;
+        let info = m.info().map_err(|e| e.to_string())?;
+        // What the kv watch makes of a message: its KV-Operation header.
+        let operation = match m.headers.as_ref().and_then(|h| h.get("KV-Operation")).map(|v| v.as_str()) {
+            Some("DEL") => kv::Operation::Delete,
+            Some("PURGE") => kv::Operation::Purge,
+            _ => kv::Operation::Put,
+        };
+        Ok(kv::Entry {
+            bucket: bucket.clone(),
+            key: m.subject.strip_prefix(prefix.as_str()).unwrap_or(&m.subject).to_string(),
+            value: m.payload.clone(),
+            revision: info.stream_sequence,
+            delta: info.pending,
+            created: info.published,
+            operation,
+            seen_current: info.pending == 0,
+        })
+    })))
+}
+
 /// Applies a batch of entries (those at or below the applied sequence are
 /// skipped: a watch opened again may repeat some).
 async fn apply(store: &Arc<ClusterStore>, batch: Vec<kv::Entry>) -> Result<(), StoreError> {
@@ -71,9 +120,12 @@ async fn apply(store: &Arc<ClusterStore>, batch: Vec<kv::Entry>) -> Result<(), S
         match keys::parse(&e.key) {
             Some(Key::Record(tree, key)) => writes.push(Write { tree, key, value: put.then(|| e.value.to_vec()) }),
             Some(Key::Journal) if put => writes.extend(keys::decode_journal(&e.value)?),
-            Some(Key::Journal | Key::Lease) => {}
+            Some(Key::Journal | Key::Lease | Key::Layout) => {}
             None => tracing::warn!(key = %e.key, "cluster: a key this build does not know; skipped"),
         }
+    }
+    if let Some(region) = &store.region {
+        writes.retain(|w| region.keeps(w.tree, &w.key));
     }
     let tiles: Vec<_> = writes.iter().filter_map(ClusterStore::tile_of).collect();
     let local = Arc::clone(&store.local);
@@ -87,12 +139,16 @@ async fn apply(store: &Arc<ClusterStore>, batch: Vec<kv::Entry>) -> Result<(), S
     metrics::counter!("objloc_replication_records_total").increment(batch.len() as u64);
     let p = &store.progress;
     p.applied.store(last_revision, Ordering::Release);
+    p.pending.store(pending, Ordering::Release);
     p.behind_since_ms.store(if pending > 0 { published_ms } else { 0 }, Ordering::Release);
     if pending == 0 {
         p.stream_last.fetch_max(last_revision, Ordering::AcqRel);
     }
     if let Some(tx) = p.applied_tx.get() {
         tx.send_replace(last_revision);
+    }
+    if pending == 0 {
+        p.set_current();
     }
     if let Some(f) = store.on_applied.get() {
         f(&tiles);

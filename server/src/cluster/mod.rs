@@ -12,12 +12,14 @@
 //! point, applied atomically by every node) and then as records, and is
 //! acknowledged when JetStream has acknowledged them all and this node has
 //! applied the journal. Without NATS, localisation goes on from the local
-//! copy and writes fail at once with "map store unavailable".
+//! copy and writes fail at once with "map store unavailable". A regional
+//! node (`region.rs`) follows, serves and stores a part of the map only.
 
 mod follow;
 pub mod keys;
 mod lease;
 pub mod local;
+pub mod region;
 mod store;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -32,6 +34,7 @@ pub use store::ClusterStore;
 
 use crate::settings::Settings;
 use crate::store::{MapStore, Replication, SledStore, APPLIED_SEQUENCE_KEY};
+use region::Region;
 
 /// Called with the tiles each applied batch changed (the service drops
 /// them from its caches).
@@ -48,6 +51,11 @@ struct Progress {
     behind_since_ms: AtomicU64,
     connected: AtomicBool,
     applied_tx: OnceLock<tokio::sync::watch::Sender<u64>>,
+    // A regional node's lag is what its consumer has still to deliver (the
+    // stream's other records never come to it).
+    regional: AtomicBool,
+    pending: AtomicU64,
+    current_tx: OnceLock<tokio::sync::watch::Sender<bool>>,
 }
 
 impl Progress {
@@ -55,11 +63,20 @@ impl Progress {
         self.applied.load(Ordering::Acquire)
     }
 
+    /// The follower has delivered everything its consumer had when it opened.
+    fn set_current(&self) {
+        if let Some(tx) = self.current_tx.get() {
+            tx.send_replace(true);
+        }
+    }
+
     fn replication(&self) -> Replication {
         let applied = self.applied();
         let stream = self.stream_last.load(Ordering::Acquire).max(applied);
         let since = self.behind_since_ms.load(Ordering::Acquire);
-        let lag_seconds = if stream > applied && since > 0 {
+        let lag_records =
+            if self.regional.load(Ordering::Acquire) { self.pending.load(Ordering::Acquire) } else { stream - applied };
+        let lag_seconds = if lag_records > 0 && since > 0 {
             crate::service::unix_ms().saturating_sub(since) as f64 / 1e3
         } else {
             0.0
@@ -69,7 +86,7 @@ impl Progress {
             applied_sequence: applied,
             stream_sequence: stream,
             stream_records: self.stream_records.load(Ordering::Acquire),
-            lag_records: stream - applied,
+            lag_records,
             lag_seconds,
         }
     }
@@ -125,13 +142,27 @@ pub async fn open(settings: &Settings, local: Arc<SledStore>) -> anyhow::Result<
             Err(e) => return Err(e),
         }
     };
+    let region = if settings.cluster_region.is_empty() {
+        None
+    } else {
+        Some(Region::parse(&settings.cluster_region).map_err(anyhow::Error::msg)?)
+    };
+    check_copy_region(&local, region.as_ref())?;
+    check_layout(&bucket, region.as_ref(), &settings.cluster_bucket).await?;
     let applied = local.meta(APPLIED_SEQUENCE_KEY)?.and_then(|v| v.try_into().ok()).map_or(0, u64::from_le_bytes);
     let progress = Arc::new(Progress::default());
     progress.applied.store(applied, Ordering::Release);
     progress.connected.store(true, Ordering::Release);
+    progress.regional.store(region.is_some(), Ordering::Release);
     let (tx, _) = tokio::sync::watch::channel(applied);
     let _ = progress.applied_tx.set(tx);
-    let store = Arc::new(ClusterStore::new(local, client, js, bucket, Arc::clone(&progress), settings));
+    let (tx, _) = tokio::sync::watch::channel(false);
+    let _ = progress.current_tx.set(tx);
+    let regional = region.is_some();
+    if let Some(r) = &region {
+        tracing::info!(region = %r, cells = r.cells().len(), "cluster: a regional node: following, serving and storing these cells only; no writes");
+    }
+    let store = Arc::new(ClusterStore::new(local, client, js, bucket, Arc::clone(&progress), region, settings));
     let last = loop {
         match store.stream_last().await {
             Ok(last) => break last,
@@ -145,7 +176,68 @@ pub async fn open(settings: &Settings, local: Arc<SledStore>) -> anyhow::Result<
     tracing::info!(applied, stream = last, bucket = %settings.cluster_bucket, "cluster: catching up with the shared map");
     tokio::spawn(follow::follow(Arc::clone(&store)));
     tokio::spawn(follow::watch_stream(Arc::clone(&store)));
-    store.wait_applied(last, Duration::from_secs(600)).await.context("catching up with the shared map")?;
+    let catch_up = Duration::from_secs(600);
+    if regional {
+        // The stream's last records may lie outside the region: caught up is
+        // when the filtered consumer has nothing left to deliver.
+        store.wait_current(catch_up).await.context("catching up with the region of the shared map")?;
+    } else {
+        store.wait_applied(last, catch_up).await.context("catching up with the shared map")?;
+    }
     tracing::info!(applied = progress.applied(), "cluster: local copy caught up");
     Ok(store)
+}
+
+/// The local meta key naming the region a copy holds (absent: the whole map).
+const COPY_REGION_KEY: &str = "cluster_region";
+
+/// Refuses a copy made for another part of the map: records of cells it
+/// did not follow were skipped at sequences it has passed, so it cannot
+/// grow into them (and a whole copy must not be served as a part). An
+/// empty copy takes the region it is started with.
+fn check_copy_region(local: &SledStore, region: Option<&Region>) -> anyhow::Result<()> {
+    let name = |r: Option<&Region>| {
+        r.map_or_else(String::new, |r| r.cells().iter().map(ToString::to_string).collect::<Vec<_>>().join(","))
+    };
+    let wanted = name(region);
+    let held = local.meta(COPY_REGION_KEY)?.map(|v| String::from_utf8_lossy(&v).into_owned());
+    let empty = local.meta(APPLIED_SEQUENCE_KEY)?.is_none();
+    match held {
+        Some(h) if h == wanted => Ok(()),
+        None if wanted.is_empty() && !empty => Ok(()),
+        _ if empty => Ok(local.set_meta(COPY_REGION_KEY, wanted.as_bytes())?),
+        held => {
+            let said = |s: &str| if s.is_empty() { "the whole map".to_string() } else { format!("region {s}") };
+            anyhow::bail!(
+                "this --data is a copy of {}, not of {}: start the node on an empty --data (it copies its part \
+                 from the cluster) or with the region it was made for",
+                said(held.as_deref().unwrap_or("")),
+                said(&wanted)
+            )
+        }
+    }
+}
+
+/// A new bucket is named in this layout from its first record on; a
+/// regional node needs it (older buckets name tiled records without cells,
+/// which no region filter selects).
+async fn check_layout(bucket: &kv::Store, region: Option<&Region>, name: &str) -> anyhow::Result<()> {
+    let layout = bucket.entry(keys::LAYOUT).await.context("reading the bucket's layout")?;
+    let layout = layout.filter(|e| e.operation == kv::Operation::Put).map(|e| e.value);
+    if layout.as_deref() == Some(keys::LAYOUT_VERSION.as_bytes()) {
+        return Ok(());
+    }
+    let info = bucket.stream.get_info().await.context("reading the map stream's state")?;
+    if info.state.messages == 0 {
+        bucket.put(keys::LAYOUT, keys::LAYOUT_VERSION.into()).await.context("writing the bucket's layout")?;
+        return Ok(());
+    }
+    if region.is_some() {
+        anyhow::bail!(
+            "the bucket {name} was written before regional nodes (its tile records carry no cells to filter on): \
+             a regional node cannot follow it; follow the whole map, or build the map into a new bucket"
+        );
+    }
+    tracing::warn!(bucket = name, "cluster: a bucket from before regions; regional nodes cannot follow it");
+    Ok(())
 }

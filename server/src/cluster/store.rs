@@ -17,6 +17,7 @@ use async_nats::jetstream::{self, kv};
 use objloc_core::geo::TileKey;
 
 use super::keys::{self, JOURNAL};
+use super::region::Region;
 use super::{lease, OnApplied, Progress};
 use crate::settings::Settings;
 use crate::store::{
@@ -27,7 +28,7 @@ use crate::store::{
 /// A node's view of the shared map.
 pub struct ClusterStore {
     pub(super) local: Arc<SledStore>,
-    client: async_nats::Client,
+    pub(super) client: async_nats::Client,
     js: jetstream::Context,
     pub(super) bucket: kv::Store,
     pub(super) progress: Arc<Progress>,
@@ -38,6 +39,8 @@ pub struct ClusterStore {
     // The lease this node holds (its revision), inside a section.
     lease: Mutex<Option<u64>>,
     pub(super) on_applied: OnceLock<OnApplied>,
+    // The part of the map this node follows (`None`: all of it).
+    pub(super) region: Option<Region>,
 }
 
 fn unavailable(what: &str, e: impl std::fmt::Display) -> StoreError {
@@ -51,6 +54,7 @@ impl ClusterStore {
         js: jetstream::Context,
         bucket: kv::Store,
         progress: Arc<Progress>,
+        region: Option<Region>,
         settings: &Settings,
     ) -> ClusterStore {
         ClusterStore {
@@ -65,6 +69,7 @@ impl ClusterStore {
             write_timeout: Duration::from_millis(settings.cluster_write_timeout_ms),
             lease: Mutex::new(None),
             on_applied: OnceLock::new(),
+            region,
         }
     }
 
@@ -99,6 +104,23 @@ impl ClusterStore {
         }
         Err(StoreError::Unavailable(format!(
             "map store unavailable: this node's copy did not reach sequence {sequence} within {} ms (it is at {})",
+            timeout.as_millis(),
+            self.progress.applied()
+        )))
+    }
+
+    /// Waits until the follower has delivered everything its consumer had
+    /// (a regional node's catch-up).
+    ///
+    /// # Errors
+    /// Not within `timeout`.
+    pub async fn wait_current(&self, timeout: Duration) -> Result<(), StoreError> {
+        let mut rx = self.progress.current_tx.get().expect("set at open").subscribe();
+        if tokio::time::timeout(timeout, rx.wait_for(|&c| c)).await.is_ok_and(|r| r.is_ok()) {
+            return Ok(());
+        }
+        Err(StoreError::Unavailable(format!(
+            "map store unavailable: this node's copy of its region did not catch up within {} ms (at sequence {})",
             timeout.as_millis(),
             self.progress.applied()
         )))
@@ -267,6 +289,13 @@ impl MapStore for ClusterStore {
     }
 
     fn begin(&self) -> Result<(), StoreError> {
+        // Every write begins a section: the one place a regional node refuses them.
+        if let Some(region) = &self.region {
+            return Err(StoreError::Regional(format!(
+                "this node follows only region {region} of the map and takes no writes (fusion and conflict checks \
+                 read the whole map): upload to a node that follows the whole map"
+            )));
+        }
         // Waiting for this process's section blocks too: on a runtime worker
         // it must not hold the worker (the section's holder needs the runtime
         // to reach NATS).
@@ -304,5 +333,9 @@ impl MapStore for ClusterStore {
 
     fn replication(&self) -> Option<Replication> {
         Some(self.progress.replication())
+    }
+
+    fn region(&self) -> Option<&Region> {
+        self.region.as_ref()
     }
 }

@@ -309,7 +309,8 @@ impl Service {
     /// would otherwise make one request read thousands of tiles.
     ///
     /// # Errors
-    /// [`ServiceError::InvalidArgument`], naming the area and the bound.
+    /// [`ServiceError::InvalidArgument`], naming the area and the bound;
+    /// [`ServiceError::OutsideRegion`] on a regional node.
     fn search_tiles(&self, lat: f64, lon: f64, radius_m: f64) -> Result<Vec<TileKey>, ServiceError> {
         let n = TileKey::count_within(lat, lon, radius_m);
         let limit = self.settings.max_search_tiles;
@@ -319,7 +320,18 @@ impl Service {
                  max_search_tiles = {limit}: send a fix with a smaller accuracy_m"
             )));
         }
-        Ok(TileKey::within(lat, lon, radius_m))
+        let tiles = TileKey::within(lat, lon, radius_m);
+        if let Some(region) = self.store.region() {
+            // Part of an area would be matched against part of the map: a
+            // regional node refuses it rather than risk a wrong answer.
+            if let Some(out) = tiles.iter().find(|t| !region.contains(**t)) {
+                return Err(ServiceError::OutsideRegion(format!(
+                    "the search area ({radius_m:.0} m around {lat:.5}, {lon:.5}) reaches tile {out}, which this \
+                     node does not follow (its region: {region}); ask a node that follows this area or the whole map"
+                )));
+            }
+        }
+        Ok(tiles)
     }
 
     /// Refuses objects extracted with other parameters than the map's (both known).

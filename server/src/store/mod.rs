@@ -96,6 +96,9 @@ pub enum StoreError {
     /// (nothing was written).
     #[error("{0}")]
     Conflict(String),
+    /// A regional node takes no writes (`cluster/region.rs`).
+    #[error("{0}")]
+    Regional(String),
 }
 
 impl From<sled::Error> for StoreError {
@@ -248,6 +251,10 @@ pub trait MapStore: Send + Sync {
     fn replication(&self) -> Option<Replication> {
         None
     }
+    /// The part of the map this store holds, for a regional copy.
+    fn region(&self) -> Option<&crate::cluster::region::Region> {
+        None
+    }
 }
 
 /// Where a node's copy of a shared (cluster) map stands.
@@ -313,6 +320,22 @@ impl Tree {
     /// The tree of a tag.
     pub fn of_tag(tag: u8) -> Option<Tree> {
         Tree::ALL.get(usize::from(tag)).copied()
+    }
+
+    /// Whether its keys begin with their tile (9 bytes): the trees a
+    /// localisation reads, which a regional node holds for its region.
+    pub fn is_tiled(self) -> bool {
+        matches!(self, Tree::Keyframes | Tree::Landmarks | Tree::Book | Tree::Positions)
+    }
+
+    /// The tile a record of this tree belongs to (`None` for the trees
+    /// that are not [`Tree::is_tiled`]).
+    pub fn tile_of(self, key: &[u8]) -> Option<TileKey> {
+        if self.is_tiled() {
+            TileKey::from_bytes(key.get(..9)?)
+        } else {
+            None
+        }
     }
 }
 
