@@ -11,7 +11,11 @@
 //! step the real second-drive frames of the demo, placed with a copy drawn
 //! at random, are localised with a fix N(0, 3 m) off (ground truth known:
 //! wrong answers are counted), and the server's RSS and store bytes read.
-//! At the end the server is restarted and timed to ready.
+//! At the end the server is restarted and timed to ready. With `--cluster`,
+//! a fresh node with an empty copy is timed until it has caught up, and a
+//! regional node (`--region`) following the zoom-14 cells of the first
+//! `--region-fraction` of the copies is measured: its catch-up, store bytes
+//! against the full node's, its answers inside and its refusals outside.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -66,6 +70,9 @@ pub struct Args {
     /// node with an empty copy is timed until it has caught up.
     #[arg(long)]
     cluster: Option<String>,
+    /// With --cluster: the share of the city's copies a regional node follows.
+    #[arg(long, default_value_t = 0.1)]
+    region_fraction: f64,
 }
 
 const TOKEN: &str = "bench-city-token";
@@ -217,14 +224,20 @@ pub fn run(args: Args) -> Result<()> {
     let mut steps: Vec<f64> = args.steps.iter().copied().filter(|s| *s < args.km).collect();
     steps.push(args.km);
     // A cluster node writes to a bucket of this run's own (a real cluster's
-    // map is not touched), named in a settings file both nodes read.
-    let cluster_args = |node: &str| -> Result<Vec<String>> {
+    // map is not touched), named in a settings file every node reads (a
+    // regional node's with its cells).
+    let cluster_args = |node: &str, region: &[String]| -> Result<Vec<String>> {
         let Some(url) = &args.cluster else { return Ok(Vec::new()) };
-        let config = tmp.path().join("cluster.toml");
-        std::fs::write(&config, format!("cluster_bucket = \"bench_city_{}\"\n", std::process::id()))?;
+        let config = tmp.path().join(format!("{node}.toml"));
+        let settings = format!(
+            "cluster_bucket = \"bench_city_{}\"\ncluster_region = {}\n",
+            std::process::id(),
+            serde_json::to_string(region)?
+        );
+        std::fs::write(&config, settings)?;
         Ok(["--cluster", url, "--node", node, "--config", &config.display().to_string()].map(String::from).to_vec())
     };
-    let mut server = Server::start(&bin, &data, cluster_args("city-1")?)?;
+    let mut server = Server::start(&bin, &data, cluster_args("city-1", &[])?)?;
     eprintln!(
         "bench-city: {copies} copies of a {drive_km:.2} km drive ({} keyframes each) on a {side}×{side} grid of {} km \
          blocks; {} uploaders; server {}",
@@ -250,8 +263,9 @@ pub fn run(args: Args) -> Result<()> {
         let keyframes = todo.len() * base.len();
         done = target;
         bar.set_message(format!("{:.0} km,", done as f64 * drive_km));
-        let (p50, p99, localised, wrong, n) =
-            rt.block_on(query(&server.url(), &demo, done, side, args.queries, &mut rng))?;
+        let all: Vec<usize> = (0..done).collect();
+        let q = rt.block_on(query(&server.url(), &demo, &all, side, args.queries, &mut rng))?;
+        let (p50, p99, localised, wrong, n) = (q.p50_ms, q.p99_ms, q.localised, q.wrong, q.answered);
         let (rss, _) = server.rss_mib();
         results.push(Step {
             map_km: done as f64 * drive_km,
@@ -274,20 +288,25 @@ pub fn run(args: Args) -> Result<()> {
     let restart_ready_s = server.restart()?;
     let (rss_after_restart, _) = server.rss_mib();
     // A fresh node: an empty copy, caught up when it has applied the whole stream.
-    let (catch_up_s, stream_records) = match &args.cluster {
-        None => (None, None),
+    let (catch_up_s, stream_records, regional) = match &args.cluster {
+        None => (None, None, None),
         Some(_) => {
-            let t = Instant::now();
-            let mut fresh = Server::start(&bin, &tmp.path().join("fresh"), cluster_args("city-fresh")?)?;
-            let r = loop {
-                match readyz(fresh.http) {
-                    Some(r) if r["ready"] == true && r["cluster"]["lag_records"] == 0 => break r,
-                    _ if t.elapsed() > Duration::from_secs(600) => bail!("the fresh node did not catch up in 600 s"),
-                    _ => std::thread::sleep(Duration::from_millis(20)),
-                }
-            };
-            fresh.stop();
-            (Some(t.elapsed().as_secs_f64()), r["cluster"]["stream_records"].as_u64())
+            let (s, r, fresh_bytes) = catch_up(&bin, &tmp.path().join("fresh"), cluster_args("city-fresh", &[])?)?;
+            let regional = regional_node(&RegionalRun {
+                bin: &bin,
+                data: &tmp.path().join("regional"),
+                base: &base,
+                demo: &demo,
+                copies,
+                side,
+                fraction: args.region_fraction,
+                queries: args.queries,
+                full_bytes: fresh_bytes,
+                full_tiles: stats.tiles,
+                rt: &rt,
+                args: &|region: &[String]| cluster_args("city-regional", region),
+            })?;
+            (Some(s), r, Some(regional))
         }
     };
     server.stop();
@@ -329,6 +348,7 @@ pub fn run(args: Args) -> Result<()> {
         "restart_ready_s": restart_ready_s,
         "catch_up_s": catch_up_s,
         "stream_records": stream_records,
+        "regional": regional,
         "machine": format!("{} cores", std::thread::available_parallelism().map_or(0, usize::from)),
     });
     println!("{}", serde_json::to_string_pretty(&report)?);
@@ -395,30 +415,141 @@ async fn upload_copies(
     Ok(total)
 }
 
-/// Localises `n` demo queries, each placed with a random copy of the first
-/// `copies`, fix N(0, 3 m) per axis stating 3 m: (p50, p99 ms, localised,
-/// wrong, queries).
+/// Waits for a fresh node on an empty `data` to catch up: (seconds, the
+/// stream's records, its store bytes then).
+fn catch_up(bin: &Path, data: &Path, extra: Vec<String>) -> Result<(f64, Option<u64>, u64)> {
+    let t = Instant::now();
+    let mut node = Server::start(bin, data, extra)?;
+    let r = loop {
+        match readyz(node.http) {
+            Some(r) if r["ready"] == true && r["cluster"]["lag_records"] == 0 => break r,
+            _ if t.elapsed() > Duration::from_secs(600) => bail!("the fresh node did not catch up in 600 s"),
+            _ => std::thread::sleep(Duration::from_millis(20)),
+        }
+    };
+    let s = t.elapsed().as_secs_f64();
+    node.stop();
+    Ok((s, r["cluster"]["stream_records"].as_u64(), dir_bytes(data)))
+}
+
+/// What the regional node's measurement needs.
+struct RegionalRun<'a> {
+    bin: &'a Path,
+    data: &'a Path,
+    base: &'a [objloc_core::keyframe::KeyframeUpload],
+    demo: &'a Demo,
+    copies: usize,
+    side: usize,
+    fraction: f64,
+    queries: usize,
+    full_bytes: u64,
+    full_tiles: u64,
+    rt: &'a tokio::runtime::Runtime,
+    args: &'a dyn Fn(&[String]) -> Result<Vec<String>>,
+}
+
+/// A regional node following the zoom-14 cells of the first `fraction` of
+/// the copies: caught up from empty, its store against a full copy's, its
+/// answers inside and refusals outside (the report's `regional`).
+fn regional_node(run: &RegionalRun<'_>) -> Result<serde_json::Value> {
+    let inside = ((run.copies as f64 * run.fraction).round() as usize).clamp(1, run.copies);
+    let mut cells: Vec<String> = (0..inside)
+        .flat_map(|i| copy_keyframes(run.base, i, run.side))
+        .map(|k| {
+            let t = TileKey::of(k.lat, k.lon);
+            format!("14/{}/{}", t.x >> 3, t.y >> 3)
+        })
+        .collect();
+    cells.sort();
+    cells.dedup();
+    let t = Instant::now();
+    let (catch_up_s, _, store_bytes) = catch_up(run.bin, run.data, (run.args)(&cells)?)?;
+    let mut node = Server::start(run.bin, run.data, (run.args)(&cells)?)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let ins: Vec<usize> = (0..inside).collect();
+    let outs: Vec<usize> = (inside..run.copies).collect();
+    let a = run.rt.block_on(query(&node.url(), run.demo, &ins, run.side, run.queries, &mut rng))?;
+    let b = run.rt.block_on(query(&node.url(), run.demo, &outs, run.side, run.queries.min(50), &mut rng))?;
+    let tiles = run
+        .rt
+        .block_on(async { ObjlocClient::connect(&node.url(), Duration::from_secs(60)).await?.stats().await })?
+        .tiles;
+    node.stop();
+    let report = json!({
+        "copies": inside,
+        "copies_fraction": inside as f64 / run.copies as f64,
+        "cells": cells.len(),
+        "tiles": tiles,
+        "tiles_fraction": tiles as f64 / run.full_tiles.max(1) as f64,
+        "store_bytes": store_bytes,
+        "full_store_bytes": run.full_bytes,
+        "store_fraction": store_bytes as f64 / run.full_bytes.max(1) as f64,
+        "catch_up_s": catch_up_s,
+        "inside": {"queries": a.answered, "localised": a.localised, "wrong": a.wrong, "refused": a.refused,
+            "p50_ms": a.p50_ms, "p99_ms": a.p99_ms},
+        "outside": {"queries": b.answered + b.refused, "refused": b.refused, "localised": b.localised},
+        "wall_s": t.elapsed().as_secs_f64(),
+    });
+    eprintln!(
+        "regional node: {} cells ({} of {} copies), {} tiles; store {:.1} MB = {:.1} % of a full copy's; caught up in \
+         {catch_up_s:.1} s; inside {}/{} localised, {} wrong; outside {}/{} refused",
+        cells.len(),
+        inside,
+        run.copies,
+        tiles,
+        store_bytes as f64 / 1e6,
+        100.0 * store_bytes as f64 / run.full_bytes.max(1) as f64,
+        a.localised,
+        a.answered,
+        a.wrong,
+        b.refused,
+        b.answered + b.refused
+    );
+    Ok(report)
+}
+
+/// What [`query`] measured.
+struct Queried {
+    p50_ms: f64,
+    p99_ms: f64,
+    localised: usize,
+    wrong: usize,
+    /// Answered (localised or not).
+    answered: usize,
+    /// Refused as outside a regional node's region.
+    refused: usize,
+}
+
+/// Localises `n` demo queries, each placed with a random copy of `copies`,
+/// fix N(0, 3 m) per axis stating 3 m.
 async fn query(
     url: &str,
     demo: &Demo,
-    copies: usize,
+    copies: &[usize],
     side: usize,
     n: usize,
     rng: &mut rand_chacha::ChaCha8Rng,
-) -> Result<(f64, f64, usize, usize, usize)> {
+) -> Result<Queried> {
     let mut client = ObjlocClient::connect(url, Duration::from_secs(30)).await?;
     let codec = Codec::Compact(CompactParams::query());
-    let (mut ms, mut localised, mut wrong) = (Vec::new(), 0, 0);
+    let (mut ms, mut localised, mut wrong, mut refused) = (Vec::new(), 0, 0, 0);
     for k in 0..n {
         let q = &demo.queries[k % demo.queries.len()];
         let Some(truth) = demo.t_enu_from_query(q) else { continue };
-        let here = copy_frame(rng.random_range(0..copies), side);
+        let Some(&copy) = copies.get(rng.random_range(0..copies.len().max(1))) else { break };
+        let here = copy_frame(copy, side);
         let t = truth.translation.vector;
         let (lat, lon) = here.to_geodetic(t.x + 3.0 * gaussian(rng), t.y + 3.0 * gaussian(rng));
         let fix = pb::GpsFix { lat, lon, accuracy_m: Some(3.0), heading_deg: None };
         let req = ObjlocClient::localize_request(&q.objects, codec, fix, format!("city-{k}"))?;
         let started = Instant::now();
-        let a = client.localize(req).await?;
+        let a = match client.localize(req).await {
+            Err(objloc_client::ClientError::Server { code: tonic::Code::OutOfRange, .. }) => {
+                refused += 1;
+                continue;
+            }
+            a => a?,
+        };
         ms.push(started.elapsed().as_secs_f64() * 1e3);
         let r = &a.response;
         if r.status != pb::localize_response::Status::Localised as i32 {
@@ -432,7 +563,8 @@ async fn query(
             wrong += 1;
         }
     }
-    Ok((median(&ms), percentile(&ms, 99.0), localised, wrong, ms.len()))
+    let (p50_ms, p99_ms) = if ms.is_empty() { (0.0, 0.0) } else { (median(&ms), percentile(&ms, 99.0)) };
+    Ok(Queried { p50_ms, p99_ms, localised, wrong, answered: ms.len(), refused })
 }
 
 /// Bytes of the files under `dir`.

@@ -228,6 +228,7 @@ fn json_request(b: LocalizeBody) -> Result<LocalizeRequest, ServiceError> {
         (status = 408, description = "the body did not arrive within http_body_read_timeout_ms", body = crate::error::ErrorBody),
         (status = 413, description = "body too large", body = crate::error::ErrorBody),
         (status = 429, description = "over the client's rate limit, or too many failed authentications from this address", body = crate::error::ErrorBody),
+        (status = 421, description = "a regional node whose region the search area leaves (`outside_region`): ask a node that follows it", body = crate::error::ErrorBody),
         (status = 503, description = "too many localisations in flight", body = crate::error::ErrorBody),
         (status = 504, description = "past the deadline", body = crate::error::ErrorBody),
     ))]
@@ -273,6 +274,7 @@ async fn localize(
         (status = 408, description = "the body did not arrive within http_body_read_timeout_ms", body = crate::error::ErrorBody),
         (status = 413, description = "body too large", body = crate::error::ErrorBody),
         (status = 429, description = "too many failed authentications from this address, or a drive bound (max_open_drives, max_keyframes_per_drive; nothing stored)", body = crate::error::ErrorBody),
+        (status = 421, description = "a regional node, which takes no writes (`regional_read_only`, nothing stored): upload to a node that follows the whole map", body = crate::error::ErrorBody),
         (status = 503, description = "the cluster's map store (NATS) cannot take writes now (nothing stored)", body = crate::error::ErrorBody),
         (status = 507, description = "the store's disk is below min_free_bytes (nothing stored)", body = crate::error::ErrorBody),
     ))]
@@ -358,6 +360,7 @@ async fn get_tile(
         (status = 400, description = "malformed key", body = crate::error::ErrorBody),
         (status = 401, description = "missing or wrong token", body = crate::error::ErrorBody),
         (status = 404, description = "no such tile", body = crate::error::ErrorBody),
+        (status = 421, description = "a regional node, which takes no writes (`regional_read_only`, nothing deleted)", body = crate::error::ErrorBody),
         (status = 429, description = "too many failed authentications from this address", body = crate::error::ErrorBody),
     ))]
 async fn delete_tile(
