@@ -47,8 +47,9 @@ pub struct Args {
     /// Concurrent uploaders (a fleet's vehicles).
     #[arg(long, default_value_t = 2)]
     uploaders: usize,
-    /// Queries localised at each step.
-    #[arg(long, default_value_t = 200)]
+    /// Queries localised at each step (the p99 of 1 000 is their 10th
+    /// slowest; of 200, the 2nd, which one scheduling hiccup moves).
+    #[arg(long, default_value_t = 1000)]
     queries: usize,
     /// Seed of the copies queried and the fix noise.
     #[arg(long, default_value_t = 0)]
@@ -70,7 +71,8 @@ pub struct Args {
     /// node with an empty copy is timed until it has caught up.
     #[arg(long)]
     cluster: Option<String>,
-    /// With --cluster: the share of the city's copies a regional node follows.
+    /// With --cluster: the share of the city's copies a regional node
+    /// follows (0: no regional node).
     #[arg(long, default_value_t = 0.1)]
     region_fraction: f64,
 }
@@ -229,11 +231,10 @@ pub fn run(args: Args) -> Result<()> {
     let cluster_args = |node: &str, region: &[String]| -> Result<Vec<String>> {
         let Some(url) = &args.cluster else { return Ok(Vec::new()) };
         let config = tmp.path().join(format!("{node}.toml"));
-        let settings = format!(
-            "cluster_bucket = \"bench_city_{}\"\ncluster_region = {}\n",
-            std::process::id(),
-            serde_json::to_string(region)?
-        );
+        let mut settings = format!("cluster_bucket = \"bench_city_{}\"\n", std::process::id());
+        if !region.is_empty() {
+            settings.push_str(&format!("cluster_region = {}\n", serde_json::to_string(region)?));
+        }
         std::fs::write(&config, settings)?;
         Ok(["--cluster", url, "--node", node, "--config", &config.display().to_string()].map(String::from).to_vec())
     };
@@ -292,21 +293,25 @@ pub fn run(args: Args) -> Result<()> {
         None => (None, None, None),
         Some(_) => {
             let (s, r, fresh_bytes) = catch_up(&bin, &tmp.path().join("fresh"), cluster_args("city-fresh", &[])?)?;
-            let regional = regional_node(&RegionalRun {
-                bin: &bin,
-                data: &tmp.path().join("regional"),
-                base: &base,
-                demo: &demo,
-                copies,
-                side,
-                fraction: args.region_fraction,
-                queries: args.queries,
-                full_bytes: fresh_bytes,
-                full_tiles: stats.tiles,
-                rt: &rt,
-                args: &|region: &[String]| cluster_args("city-regional", region),
-            })?;
-            (Some(s), r, Some(regional))
+            if args.region_fraction <= 0.0 {
+                (Some(s), r, None)
+            } else {
+                let regional = regional_node(&RegionalRun {
+                    bin: &bin,
+                    data: &tmp.path().join("regional"),
+                    base: &base,
+                    demo: &demo,
+                    copies,
+                    side,
+                    fraction: args.region_fraction,
+                    queries: args.queries,
+                    full_bytes: fresh_bytes,
+                    full_tiles: stats.tiles,
+                    rt: &rt,
+                    args: &|region: &[String]| cluster_args("city-regional", region),
+                })?;
+                (Some(s), r, Some(regional))
+            }
         }
     };
     server.stop();

@@ -151,11 +151,15 @@ impl Node {
         format!("http://127.0.0.1:{}", self.http)
     }
 
-    /// (Re)starts it with the same folder, ports and arguments.
+    /// (Re)starts it with the same folder, ports and arguments (killing it
+    /// first if it runs).
     ///
     /// # Errors
     /// It cannot be spawned.
     pub fn restart(&mut self) -> io::Result<()> {
+        // A running one first goes (else it would be left behind, holding
+        // the store, and answer in the new one's place).
+        self.kill9();
         let log = std::fs::OpenOptions::new().create(true).append(true).open(&self.log)?;
         let child = Command::new(&self.bin)
             .args(&self.args)
