@@ -1,12 +1,15 @@
 //! Cluster faults, for real: a `nats-server -js` (scripts/setup-nats.sh
 //! installs it) and `objloc-server` nodes as child processes on loopback.
 //! Each test checks one fault of issue 13: a node killed with -9 while it
-//! replicates, NATS down and back, two nodes writing the same tiles at once.
+//! replicates, NATS down and back, two nodes writing the same tiles at once;
+//! then issue 24's drives over two nodes and issue 25's regional nodes (and
+//! the renaming of a bucket from before them).
 
 use std::collections::BTreeSet;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use futures::StreamExt as _;
 use objloc_demo::Demo;
 use objloc_server::cluster::local::{nats_server_binary, Nats, Node};
 use serde_json::{json, Value};
@@ -363,6 +366,26 @@ fn cell_of(key: &str) -> String {
     format!("12/{}/{}", t.x >> 5, t.y >> 5)
 }
 
+/// The zoom-12 cells of the demo map's tiles.
+fn cells_of_the_demo(demo: &Demo) -> BTreeSet<String> {
+    demo.keyframes().iter().map(|k| cell_of(&objloc_core::geo::TileKey::of(k.lat, k.lon).to_string())).collect()
+}
+
+/// The first `take` demo keyframes 0.2° (22 km) north, ids from `id0`:
+/// another district of the city.
+fn north_of_the_demo(demo: &Demo, id0: u64, take: usize) -> Vec<Value> {
+    demo.keyframes()
+        .iter()
+        .take(take)
+        .enumerate()
+        .map(|(i, k)| {
+            let mut k = k.clone();
+            k.lat += 0.2;
+            keyframe_json(id0 + i as u64, &k)
+        })
+        .collect()
+}
+
 #[test]
 fn a_regional_node_follows_serves_and_stores_its_cells_only_and_refuses_the_rest() {
     // Issue 25: a node may follow a region of the map (JetStream subject
@@ -372,19 +395,7 @@ fn a_regional_node_follows_serves_and_stores_its_cells_only_and_refuses_the_rest
     let url = _nats.url();
     let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &["--token", TOKEN, "--demo"]).unwrap();
     let demo = Demo::load();
-    // The same drive again 0.2° (22 km) north: another district of the city.
-    let north = |id0: u64, take: usize| -> Vec<Value> {
-        demo.keyframes()
-            .iter()
-            .take(take)
-            .enumerate()
-            .map(|(i, k)| {
-                let mut k = k.clone();
-                k.lat += 0.2;
-                keyframe_json(id0 + i as u64, &k)
-            })
-            .collect()
-    };
+    let north = |id0, take| north_of_the_demo(&demo, id0, take);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
         let http = reqwest::Client::new();
@@ -392,11 +403,7 @@ fn a_regional_node_follows_serves_and_stores_its_cells_only_and_refuses_the_rest
         assert!(upload(&http, &a, north(100_000, usize::MAX)).await.status().is_success());
         let all = tiles_of(&http, &a).await;
         // The region: the zoom-12 cells of the demo's tiles (the copy lies in none).
-        let demo_cells: BTreeSet<String> = demo
-            .keyframes()
-            .iter()
-            .map(|k| cell_of(&objloc_core::geo::TileKey::of(k.lat, k.lon).to_string()))
-            .collect();
+        let demo_cells = cells_of_the_demo(&demo);
         let region = demo_cells.iter().cloned().collect::<Vec<_>>().join(",");
         let inside = |key: &str| demo_cells.contains(&cell_of(key));
         let want: Vec<(String, u64)> = all.iter().filter(|(k, _)| inside(k)).cloned().collect();
@@ -456,5 +463,95 @@ fn a_regional_node_follows_serves_and_stores_its_cells_only_and_refuses_the_rest
             }
             assert!(c.log_tail().contains("is a copy of region"), "{}", c.log_tail());
         }
+    });
+}
+
+/// Makes the bucket what a build before regions wrote: every tile record
+/// under its old name (`r{tree}.{hex}`), no `layout`. Each new name is
+/// purged before its old one is put, so a copy replaying the stream ends
+/// with the record.
+async fn rename_to_the_layout_before_regions(nats: &str) {
+    let js = async_nats::jetstream::new(async_nats::connect(nats).await.unwrap());
+    let kv = js.get_key_value("objloc_map").await.unwrap();
+    let names: Vec<String> = kv.keys().await.unwrap().map(Result::unwrap).collect().await;
+    let mut renamed = 0;
+    for name in names.iter().filter(|n| n.starts_with("t.")) {
+        let value = kv.get(name).await.unwrap().expect("a listed key has a value");
+        let old = name.splitn(5, '.').last().unwrap().to_string();
+        kv.purge(name).await.unwrap();
+        kv.put(&old, value).await.unwrap();
+        renamed += 1;
+    }
+    assert!(renamed > 100, "tile records renamed ({renamed})");
+    kv.purge("layout").await.unwrap();
+}
+
+/// The bucket's names that hold a value, and its layout.
+async fn bucket_names(nats: &str) -> (Vec<String>, Option<String>) {
+    let js = async_nats::jetstream::new(async_nats::connect(nats).await.unwrap());
+    let kv = js.get_key_value("objloc_map").await.unwrap();
+    let names: Vec<String> = kv.keys().await.unwrap().map(Result::unwrap).collect().await;
+    let layout = kv.get("layout").await.unwrap().map(|v| String::from_utf8_lossy(&v).into_owned());
+    (names, layout)
+}
+
+#[test]
+fn a_bucket_from_before_regions_is_renamed_by_a_full_node_and_then_followed_by_a_regional_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let _nats = Nats::start(&nats_bin(), &dir.path().join("nats")).unwrap();
+    let url = _nats.url();
+    let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &["--token", TOKEN, "--demo"]).unwrap();
+    let demo = Demo::load();
+    let north = north_of_the_demo(&demo, 100_000, usize::MAX);
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        wait_ready(&http, &mut a).await;
+        assert!(upload(&http, &a, north).await.status().is_success());
+        let before = map_of(&http, &a).await;
+        a.kill9();
+        rename_to_the_layout_before_regions(&url).await;
+        let cells = cells_of_the_demo(&demo);
+        let region = cells.iter().cloned().collect::<Vec<_>>().join(",");
+        // A regional node cannot follow it yet, and says why.
+        let mut early =
+            Node::start(bin(), &dir.path().join("early"), &url, "early", &["--token", TOKEN, "--region", &region])
+                .unwrap();
+        let start = Instant::now();
+        while early.exited().is_none() {
+            assert!(start.elapsed() < Duration::from_secs(20), "it started: {}", early.log_tail());
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        assert!(early.log_tail().contains("written before regional nodes"), "{}", early.log_tail());
+        // A full node of this build catches up, serves the same map, and renames the bucket.
+        let mut c = Node::start(bin(), &dir.path().join("c"), &url, "c", &["--token", TOKEN]).unwrap();
+        wait_ready(&http, &mut c).await;
+        assert_eq!(map_of(&http, &c).await, before, "the old names read as before");
+        let start = Instant::now();
+        let names = loop {
+            let (names, layout) = bucket_names(&url).await;
+            if layout.as_deref() == Some("2") {
+                break names;
+            }
+            assert!(start.elapsed() < Duration::from_secs(30), "not renamed:\n{}", c.log_tail());
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        };
+        let old = names.iter().filter(|n| objloc_server::cluster::keys::is_old_tiled_name(n)).count();
+        assert_eq!(old, 0, "no old name keeps a value");
+        assert!(names.iter().filter(|n| n.starts_with("t.")).count() > 100, "the records under their cells");
+        assert_eq!(map_of(&http, &c).await, before, "the renaming changes no record on the node that did it");
+        // The node that wrote the old map follows the purges as moves, not deletes.
+        a.restart().unwrap();
+        wait_ready(&http, &mut a).await;
+        wait_converged(&http, &c, &[&a]).await;
+        assert_eq!(map_of(&http, &a).await, before, "nothing lost on a copy that replays the renaming");
+        // And a regional node now follows its part.
+        let mut d =
+            Node::start(bin(), &dir.path().join("d"), &url, "d", &["--token", TOKEN, "--region", &region]).unwrap();
+        wait_ready(&http, &mut d).await;
+        let want: Vec<(String, u64)> =
+            tiles_of(&http, &c).await.into_iter().filter(|(k, _)| cells.contains(&cell_of(k))).collect();
+        assert!(!want.is_empty());
+        assert_eq!(tiles_of(&http, &d).await, want);
     });
 }

@@ -118,6 +118,9 @@ async fn apply(store: &Arc<ClusterStore>, batch: Vec<kv::Entry>) -> Result<(), S
     for e in &batch {
         let put = e.operation == kv::Operation::Put;
         match keys::parse(&e.key) {
+            // A purge of an old tiled name is the record's move to its cells'
+            // name (`migrate.rs`), never a delete (ours are KV deletes).
+            Some(Key::Record(..)) if e.operation == kv::Operation::Purge && keys::is_old_tiled_name(&e.key) => {}
             Some(Key::Record(tree, key)) => writes.push(Write { tree, key, value: put.then(|| e.value.to_vec()) }),
             Some(Key::Journal) if put => writes.extend(keys::decode_journal(&e.value)?),
             Some(Key::Journal | Key::Lease | Key::Layout) => {}

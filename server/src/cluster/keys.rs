@@ -52,7 +52,7 @@ pub fn record(tree: Tree, key: &[u8]) -> String {
 }
 
 /// A record's bucket key without its cells (every record before regions).
-fn untiled_record(tree: Tree, key: &[u8]) -> String {
+pub fn untiled_record(tree: Tree, key: &[u8]) -> String {
     let mut s = format!("r{}.", tree.tag());
     for b in key {
         s.push_str(&format!("{b:02x}"));
@@ -68,6 +68,15 @@ fn cell_tokens(tile: TileKey) -> String {
         s.push_str(&format!(".{}-{}", tile.x >> shift, tile.y >> shift));
     }
     s
+}
+
+/// Whether a bucket key is a tiled record's name from before regions
+/// (without its cells): what a migration purges (`migrate.rs`).
+pub fn is_old_tiled_name(name: &str) -> bool {
+    match parse(name) {
+        Some(Key::Record(tree, key)) => record(tree, &key) != name,
+        _ => false,
+    }
 }
 
 /// The bucket keys of every record in a cell (a wildcard).
@@ -192,6 +201,9 @@ mod tests {
         assert!(named.starts_with("t.2138-1405.8554-5620.68438-44966.r2."), "{named}");
         assert_eq!(parse(&named), Some(Key::Record(Tree::Landmarks, key.clone())));
         assert_eq!(parse(&untiled_record(Tree::Landmarks, &key)), Some(Key::Record(Tree::Landmarks, key.clone())));
+        assert!(is_old_tiled_name(&untiled_record(Tree::Landmarks, &key)));
+        assert!(!is_old_tiled_name(&named) && !is_old_tiled_name(&record(Tree::Drives, &key)));
+        assert!(!is_old_tiled_name("layout") && !is_old_tiled_name("journal"));
         assert!(record(Tree::Drives, &key).starts_with("r7."), "untiled trees keep their name");
         let moved = named.replacen("68438-44966", "68439-44966", 1);
         assert_eq!(parse(&moved), None, "cells that are not the tile's");

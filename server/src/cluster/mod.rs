@@ -19,6 +19,7 @@ mod follow;
 pub mod keys;
 mod lease;
 pub mod local;
+mod migrate;
 pub mod region;
 mod store;
 
@@ -185,6 +186,9 @@ pub async fn open(settings: &Settings, local: Arc<SledStore>) -> anyhow::Result<
         store.wait_applied(last, catch_up).await.context("catching up with the shared map")?;
     }
     tracing::info!(applied = progress.applied(), "cluster: local copy caught up");
+    if !regional {
+        tokio::spawn(migrate::run(Arc::clone(&store)));
+    }
     Ok(store)
 }
 
@@ -220,7 +224,8 @@ fn check_copy_region(local: &SledStore, region: Option<&Region>) -> anyhow::Resu
 
 /// A new bucket is named in this layout from its first record on; a
 /// regional node needs it (older buckets name tiled records without cells,
-/// which no region filter selects).
+/// which no region filter selects, until a full node has renamed them:
+/// `migrate.rs`).
 async fn check_layout(bucket: &kv::Store, region: Option<&Region>, name: &str) -> anyhow::Result<()> {
     let layout = bucket.entry(keys::LAYOUT).await.context("reading the bucket's layout")?;
     let layout = layout.filter(|e| e.operation == kv::Operation::Put).map(|e| e.value);
@@ -235,9 +240,9 @@ async fn check_layout(bucket: &kv::Store, region: Option<&Region>, name: &str) -
     if region.is_some() {
         anyhow::bail!(
             "the bucket {name} was written before regional nodes (its tile records carry no cells to filter on): \
-             a regional node cannot follow it; follow the whole map, or build the map into a new bucket"
+             a regional node cannot follow it until a full node of this build has renamed them (it does after \
+             catching up; see its log)"
         );
     }
-    tracing::warn!(bucket = name, "cluster: a bucket from before regions; regional nodes cannot follow it");
     Ok(())
 }

@@ -161,6 +161,26 @@ impl ClusterStore {
         Ok(())
     }
 
+    /// Purges bucket keys (pipelined): their messages rolled up into one
+    /// purge marker each (`migrate.rs`).
+    ///
+    /// # Errors
+    /// NATS failed.
+    pub(super) async fn purge_names(&self, names: &[String]) -> Result<(), StoreError> {
+        let mut acks = Vec::with_capacity(names.len());
+        for name in names {
+            let mut headers = async_nats::HeaderMap::new();
+            headers.insert("KV-Operation", "PURGE");
+            headers.insert("Nats-Rollup", "sub");
+            let sent = self.js.publish_with_headers(self.subject(name), headers, bytes::Bytes::new()).await;
+            acks.push(sent.map_err(|e| unavailable("purging an old name", e))?);
+        }
+        for ack in acks {
+            ack.await.map_err(|e| unavailable("a purge's acknowledgement", e))?;
+        }
+        Ok(())
+    }
+
     /// Publishes a leftover journal's records (its writer died before it
     /// removed the journal) and removes it.
     async fn finish_journal(&self) -> Result<(), StoreError> {
