@@ -555,3 +555,51 @@ fn a_bucket_from_before_regions_is_renamed_by_a_full_node_and_then_followed_by_a
         assert_eq!(tiles_of(&http, &d).await, want);
     });
 }
+
+#[test]
+fn a_drive_ended_with_more_records_than_jetstream_lets_wait_for_acknowledgement_is_written() {
+    // Ending a drive writes its landmarks, bookkeeping, positions, fused
+    // identities and staged removals in one section: 3 600 keyframes are
+    // over 5 000 records, past what the JetStream context lets await their
+    // acknowledgement at once (a write that big hung until its timeout).
+    let dir = tempfile::tempdir().unwrap();
+    let _nats = Nats::start(&nats_bin(), &dir.path().join("nats")).unwrap();
+    let url = _nats.url();
+    let args = ["--token", TOKEN, "--map-kind", "landmarks"];
+    let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &args).unwrap();
+    let base = Demo::load().keyframes();
+    let drive: Vec<Value> = (0..15)
+        .flat_map(|copy| {
+            base.iter().enumerate().map(move |(i, k)| {
+                let mut k = k.clone();
+                (k.drive, k.id, k.lat) = ("big".into(), (copy * 1000 + i) as u64, k.lat + 0.02 * copy as f64);
+                objloc_core::io::http_json::keyframe(&k).unwrap()
+            })
+        })
+        .collect();
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        wait_ready(&http, &mut a).await;
+        for batch in drive.chunks(200) {
+            let r = upload(&http, &a, batch.to_vec()).await;
+            assert!(r.status().is_success(), "{}", r.text().await.unwrap());
+        }
+        let last = || objloc_server::cluster::local::stream_state(&url, "objloc_map");
+        let staged = last().await.unwrap().1;
+        let r = http
+            .post(format!("{}/v1/keyframes", a.url()))
+            .bearer_auth(TOKEN)
+            .json(&json!({"keyframes": [], "close_drives": ["big"]}))
+            .timeout(Duration::from_secs(60))
+            .send()
+            .await
+            .unwrap();
+        let status = r.status();
+        let body: Value = r.json().await.unwrap();
+        assert!(status.is_success(), "{body}");
+        assert_eq!(body["fused"], drive.len(), "{body}");
+        let written = last().await.unwrap().1 - staged;
+        assert!(written > 5_000, "one section of more than 5 000 records ({written})");
+    });
+}

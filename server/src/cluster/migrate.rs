@@ -29,9 +29,6 @@ use crate::store::{MapStore, StoreError, Tree, Write};
 /// NATS's max_payload, 1 MiB by default).
 const SECTION_BYTES: usize = 256 * 1024;
 
-/// Old names purged per batch of acknowledgements.
-const PURGE_CHUNK: usize = 2000;
-
 /// Migrates the bucket if it needs it (see the module's doc); logs what it did.
 pub async fn run(store: Arc<ClusterStore>) {
     match migrate(&store).await {
@@ -68,9 +65,7 @@ async fn migrate(store: &Arc<ClusterStore>) -> Result<Option<(usize, usize)>, St
             old.push(name);
         }
     }
-    for chunk in old.chunks(PURGE_CHUNK) {
-        store.purge_names(chunk).await?;
-    }
+    store.purge_names(&old).await?;
     store.bucket.put(keys::LAYOUT, keys::LAYOUT_VERSION.into()).await.map_err(|e| failed("writing the layout", &e))?;
     Ok(Some((moved, old.len())))
 }

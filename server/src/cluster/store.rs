@@ -43,6 +43,13 @@ pub struct ClusterStore {
     pub(super) region: Option<Region>,
 }
 
+/// Publications awaiting their acknowledgement at once, at most. The
+/// JetStream context lets 5 000 be in flight and then makes the next publish
+/// wait for one to be acknowledged — which, with every acknowledgement
+/// awaited after the last publish, never comes: a write of more records
+/// than that hung until its timeout.
+const ACK_WINDOW: usize = 1000;
+
 fn unavailable(what: &str, e: impl std::fmt::Display) -> StoreError {
     StoreError::Unavailable(format!("map store unavailable: {what}: {e}"))
 }
@@ -139,24 +146,26 @@ impl ClusterStore {
         format!("{}{key}", self.bucket.put_prefix.as_ref().unwrap_or(&self.bucket.prefix))
     }
 
-    /// Publishes each write under its record key (pipelined: all sent, then
-    /// all acknowledgements awaited).
+    /// Publishes each write under its record key (pipelined: a window sent,
+    /// then its acknowledgements awaited).
     async fn publish_records(&self, writes: &[Write]) -> Result<(), StoreError> {
-        let mut acks = Vec::with_capacity(writes.len());
-        for w in writes {
-            let subject = self.subject(&keys::record(w.tree, &w.key));
-            let sent = match &w.value {
-                Some(v) => self.js.publish(subject, v.clone().into()).await,
-                None => {
-                    let mut headers = async_nats::HeaderMap::new();
-                    headers.insert("KV-Operation", "DEL");
-                    self.js.publish_with_headers(subject, headers, bytes::Bytes::new()).await
-                }
-            };
-            acks.push(sent.map_err(|e| unavailable("publishing a record", e))?);
-        }
-        for ack in acks {
-            ack.await.map_err(|e| unavailable("a record's acknowledgement", e))?;
+        for window in writes.chunks(ACK_WINDOW) {
+            let mut acks = Vec::with_capacity(window.len());
+            for w in window {
+                let subject = self.subject(&keys::record(w.tree, &w.key));
+                let sent = match &w.value {
+                    Some(v) => self.js.publish(subject, v.clone().into()).await,
+                    None => {
+                        let mut headers = async_nats::HeaderMap::new();
+                        headers.insert("KV-Operation", "DEL");
+                        self.js.publish_with_headers(subject, headers, bytes::Bytes::new()).await
+                    }
+                };
+                acks.push(sent.map_err(|e| unavailable("publishing a record", e))?);
+            }
+            for ack in acks {
+                ack.await.map_err(|e| unavailable("a record's acknowledgement", e))?;
+            }
         }
         Ok(())
     }
@@ -167,16 +176,18 @@ impl ClusterStore {
     /// # Errors
     /// NATS failed.
     pub(super) async fn purge_names(&self, names: &[String]) -> Result<(), StoreError> {
-        let mut acks = Vec::with_capacity(names.len());
-        for name in names {
-            let mut headers = async_nats::HeaderMap::new();
-            headers.insert("KV-Operation", "PURGE");
-            headers.insert("Nats-Rollup", "sub");
-            let sent = self.js.publish_with_headers(self.subject(name), headers, bytes::Bytes::new()).await;
-            acks.push(sent.map_err(|e| unavailable("purging an old name", e))?);
-        }
-        for ack in acks {
-            ack.await.map_err(|e| unavailable("a purge's acknowledgement", e))?;
+        for window in names.chunks(ACK_WINDOW) {
+            let mut acks = Vec::with_capacity(window.len());
+            for name in window {
+                let mut headers = async_nats::HeaderMap::new();
+                headers.insert("KV-Operation", "PURGE");
+                headers.insert("Nats-Rollup", "sub");
+                let sent = self.js.publish_with_headers(self.subject(name), headers, bytes::Bytes::new()).await;
+                acks.push(sent.map_err(|e| unavailable("purging an old name", e))?);
+            }
+            for ack in acks {
+                ack.await.map_err(|e| unavailable("a purge's acknowledgement", e))?;
+            }
         }
         Ok(())
     }
