@@ -412,6 +412,10 @@ fn a_regional_node_follows_serves_and_stores_its_cells_only_and_refuses_the_rest
             Node::start(bin(), &dir.path().join("b"), &url, "b", &["--token", TOKEN, "--region", &region]).unwrap();
         let ready = wait_ready(&http, &mut b).await;
         assert_eq!(ready["cluster"]["lag_records"], 0, "caught up with its region: {ready}");
+        // Its totals are its region's: the same bytes per km of road as the whole map's, half its road.
+        let whole = readyz(&http, &a).await.unwrap();
+        let per_km = |r: &Value| r["map_bytes_per_km"].as_f64().unwrap();
+        assert!((per_km(&ready) / per_km(&whole) - 1.0).abs() < 0.2, "{ready} {whole}");
         assert_eq!(tiles_of(&http, &b).await, want, "the region's tiles, none other");
         // Queries: inside, as the whole map answers; outside, refused.
         let q = &demo.queries[0];

@@ -164,7 +164,12 @@ impl Service {
     fn totals(&self, digest: bool) -> Result<Stats, ServiceError> {
         let tiles = self.store.tiles()?;
         let bytes = self.store.map_bytes()?;
-        let mapped_km = self.mapped_m()? / 1000.0;
+        // A regional node holds its tiles' shares of the road, not the whole map's.
+        let mapped_m = match self.store.region() {
+            Some(_) => tiles.iter().map(|t| self.meta_f64(&mapped_tile_key(t.key))).sum::<Result<f64, _>>()?,
+            None => self.mapped_m()?,
+        };
+        let mapped_km = mapped_m / 1000.0;
         let map_bytes = bytes.keyframes + bytes.landmarks;
         let s = Stats {
             tiles: tiles.len() as u64,
