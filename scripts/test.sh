@@ -33,9 +33,11 @@ if [ "$#" -eq 0 ]; then
   # A 100 km city (issue 25; ~5 s here): fails on a wrong answer.
   target/release/objloc bench-city --km 100 --json out/bench-city.json --plot out/bench-city.png > /dev/null
   python3 -c 'import json, sys; d = json.load(open("out/bench-city.json")); q = d["query"]; print("bench-city:", {k: d[k] for k in ("km", "landmarks", "map_bytes_per_km", "rss_mb_peak", "store_bytes", "restart_ready_s")}, "ingest", [round(i["keyframes_per_s"]) for i in d["ingest"]], "p99 ms", [round(x["p99_ms"], 2) for x in q]); sys.exit(1 if any(x["wrong"] for x in q) else 0)'
-  # The same city on a cluster: a fresh node's catch-up, and a regional node
-  # following a tenth of it (~20 s here): fails on a wrong answer, a query
-  # outside the region answered, or a regional store over 15 % of a full one.
-  ./scripts/bench-city-cluster.sh --km 100 --json out/bench-city-cluster.json > /dev/null
+  # A 200 km city on a cluster: a fresh node's catch-up, and a regional node
+  # following a tenth of it (~35 s here; at 100 km sled's own floor makes a
+  # tenth's store 11–13 % of a full one, at 200 km 8 %): fails on a wrong
+  # answer, a query outside the region answered, or a regional store over
+  # 15 % of a full one.
+  ./scripts/bench-city-cluster.sh --km 200 --json out/bench-city-cluster.json > /dev/null
   python3 -c 'import json, sys; d = json.load(open("out/bench-city-cluster.json")); r = d["regional"]; print("bench-city --cluster:", {k: d[k] for k in ("km", "catch_up_s", "stream_records")}, "regional", {k: r[k] for k in ("cells", "copies_fraction", "store_fraction", "catch_up_s", "inside", "outside")}); sys.exit(1 if any(x["wrong"] for x in d["query"]) or r["inside"]["wrong"] or r["outside"]["refused"] != r["outside"]["queries"] or r["store_fraction"] > 0.15 else 0)'
 fi
