@@ -42,11 +42,22 @@ pub async fn run(store: Arc<ClusterStore>) {
     }
 }
 
+/// The bucket's layout version (`keys::LAYOUT`), `None` before regions.
+///
+/// # Errors
+/// NATS failed.
+pub async fn layout(
+    bucket: &async_nats::jetstream::kv::Store,
+) -> Result<Option<bytes::Bytes>, async_nats::jetstream::kv::EntryError> {
+    let entry = bucket.entry(keys::LAYOUT).await?;
+    Ok(entry.filter(|e| e.operation == async_nats::jetstream::kv::Operation::Put).map(|e| e.value))
+}
+
 /// (records republished, old names purged), or `None` when nothing was to do.
 async fn migrate(store: &Arc<ClusterStore>) -> Result<Option<(usize, usize)>, StoreError> {
     let failed = |what: &str, e: &dyn std::fmt::Display| StoreError::Unavailable(format!("{what}: {e}"));
-    let layout = store.bucket.entry(keys::LAYOUT).await.map_err(|e| failed("reading the layout", &e))?;
-    if layout.is_some_and(|e| e.operation == async_nats::jetstream::kv::Operation::Put) {
+    // Any layout named: this build's, or a later one it must not undo.
+    if layout(&store.bucket).await.map_err(|e| failed("reading the layout", &e))?.is_some() {
         return Ok(None);
     }
     tracing::warn!("cluster: the bucket is from before regions; naming its tile records under their cells");

@@ -227,8 +227,7 @@ fn check_copy_region(local: &SledStore, region: Option<&Region>) -> anyhow::Resu
 /// which no region filter selects, until a full node has renamed them:
 /// `migrate.rs`).
 async fn check_layout(bucket: &kv::Store, region: Option<&Region>, name: &str) -> anyhow::Result<()> {
-    let layout = bucket.entry(keys::LAYOUT).await.context("reading the bucket's layout")?;
-    let layout = layout.filter(|e| e.operation == kv::Operation::Put).map(|e| e.value);
+    let layout = migrate::layout(bucket).await.context("reading the bucket's layout")?;
     if layout.as_deref() == Some(keys::LAYOUT_VERSION.as_bytes()) {
         return Ok(());
     }

@@ -50,6 +50,13 @@ pub struct ClusterStore {
 /// than that hung until its timeout.
 const ACK_WINDOW: usize = 1000;
 
+/// The headers of a KV operation other than a put.
+fn kv_operation(op: &'static str) -> async_nats::HeaderMap {
+    let mut headers = async_nats::HeaderMap::new();
+    headers.insert("KV-Operation", op);
+    headers
+}
+
 fn unavailable(what: &str, e: impl std::fmt::Display) -> StoreError {
     StoreError::Unavailable(format!("map store unavailable: {what}: {e}"))
 }
@@ -146,47 +153,51 @@ impl ClusterStore {
         format!("{}{key}", self.bucket.put_prefix.as_ref().unwrap_or(&self.bucket.prefix))
     }
 
-    /// Publishes each write under its record key (pipelined: a window sent,
-    /// then its acknowledgements awaited).
+    /// Publishes each write under its record key.
     async fn publish_records(&self, writes: &[Write]) -> Result<(), StoreError> {
-        for window in writes.chunks(ACK_WINDOW) {
-            let mut acks = Vec::with_capacity(window.len());
-            for w in window {
-                let subject = self.subject(&keys::record(w.tree, &w.key));
-                let sent = match &w.value {
-                    Some(v) => self.js.publish(subject, v.clone().into()).await,
-                    None => {
-                        let mut headers = async_nats::HeaderMap::new();
-                        headers.insert("KV-Operation", "DEL");
-                        self.js.publish_with_headers(subject, headers, bytes::Bytes::new()).await
-                    }
-                };
-                acks.push(sent.map_err(|e| unavailable("publishing a record", e))?);
+        let messages = writes.iter().map(|w| {
+            let key = keys::record(w.tree, &w.key);
+            match &w.value {
+                Some(v) => (key, None, v.clone().into()),
+                None => (key, Some(kv_operation("DEL")), bytes::Bytes::new()),
             }
-            for ack in acks {
-                ack.await.map_err(|e| unavailable("a record's acknowledgement", e))?;
-            }
-        }
-        Ok(())
+        });
+        self.publish_windowed(messages.collect(), "a record").await
     }
 
-    /// Purges bucket keys (pipelined): their messages rolled up into one
-    /// purge marker each (`migrate.rs`).
+    /// Purges bucket keys: their messages rolled up into one purge marker
+    /// each (`migrate.rs`).
     ///
     /// # Errors
     /// NATS failed.
     pub(super) async fn purge_names(&self, names: &[String]) -> Result<(), StoreError> {
-        for window in names.chunks(ACK_WINDOW) {
+        let messages = names.iter().map(|name| {
+            let mut headers = kv_operation("PURGE");
+            headers.insert("Nats-Rollup", "sub");
+            (name.clone(), Some(headers), bytes::Bytes::new())
+        });
+        self.publish_windowed(messages.collect(), "a purge").await
+    }
+
+    /// Publishes (bucket key, headers, payload) messages, pipelined: a window
+    /// of [`ACK_WINDOW`] sent, then its acknowledgements awaited.
+    async fn publish_windowed(
+        &self,
+        messages: Vec<(String, Option<async_nats::HeaderMap>, bytes::Bytes)>,
+        what: &str,
+    ) -> Result<(), StoreError> {
+        for window in messages.chunks(ACK_WINDOW) {
             let mut acks = Vec::with_capacity(window.len());
-            for name in window {
-                let mut headers = async_nats::HeaderMap::new();
-                headers.insert("KV-Operation", "PURGE");
-                headers.insert("Nats-Rollup", "sub");
-                let sent = self.js.publish_with_headers(self.subject(name), headers, bytes::Bytes::new()).await;
-                acks.push(sent.map_err(|e| unavailable("purging an old name", e))?);
+            for (key, headers, payload) in window {
+                let subject = self.subject(key);
+                let sent = match headers {
+                    Some(h) => self.js.publish_with_headers(subject, h.clone(), payload.clone()).await,
+                    None => self.js.publish(subject, payload.clone()).await,
+                };
+                acks.push(sent.map_err(|e| unavailable(&format!("publishing {what}"), e))?);
             }
             for ack in acks {
-                ack.await.map_err(|e| unavailable("a purge's acknowledgement", e))?;
+                ack.await.map_err(|e| unavailable(&format!("{what}'s acknowledgement"), e))?;
             }
         }
         Ok(())
