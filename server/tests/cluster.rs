@@ -490,12 +490,15 @@ async fn rename_to_the_layout_before_regions(nats: &str) {
     kv.purge("layout").await.unwrap();
 }
 
-/// The bucket's names that hold a value, and its layout.
+/// The bucket's layout, and then the names that hold a value. In that
+/// order: the layout is written after the last purge, so names listed after
+/// reading it are the renamed bucket's (listed first, they could predate
+/// purges still under way when the layout was then read).
 async fn bucket_names(nats: &str) -> (Vec<String>, Option<String>) {
     let js = async_nats::jetstream::new(async_nats::connect(nats).await.unwrap());
     let kv = js.get_key_value("objloc_map").await.unwrap();
-    let names: Vec<String> = kv.keys().await.unwrap().map(Result::unwrap).collect().await;
     let layout = kv.get("layout").await.unwrap().map(|v| String::from_utf8_lossy(&v).into_owned());
+    let names: Vec<String> = kv.keys().await.unwrap().map(Result::unwrap).collect().await;
     (names, layout)
 }
 
@@ -560,6 +563,37 @@ fn a_bucket_from_before_regions_is_renamed_by_a_full_node_and_then_followed_by_a
     });
 }
 
+/// Ends drive `name` on `node`; its answer (asserted a success).
+async fn end_drive(http: &reqwest::Client, node: &Node, name: &str) -> Value {
+    let r = http
+        .post(format!("{}/v1/keyframes", node.url()))
+        .bearer_auth(TOKEN)
+        .json(&json!({"keyframes": [], "close_drives": [name]}))
+        .timeout(Duration::from_secs(60))
+        .send()
+        .await
+        .unwrap();
+    let status = r.status();
+    let body: Value = r.json().await.unwrap();
+    assert!(status.is_success(), "{body}");
+    body
+}
+
+/// One drive named `name` of `copies` copies of the demo's keyframes, each
+/// 0.02° (2.2 km) north of the last: a long drive's keyframes, in upload form.
+fn long_drive(demo: &Demo, name: &str, copies: usize) -> Vec<Value> {
+    let base = demo.keyframes();
+    (0..copies)
+        .flat_map(|copy| {
+            base.iter().enumerate().map(move |(i, k)| {
+                let mut k = k.clone();
+                (k.drive, k.id, k.lat) = (name.into(), (copy * 1000 + i) as u64, k.lat + 0.02 * copy as f64);
+                objloc_core::io::http_json::keyframe(&k).unwrap()
+            })
+        })
+        .collect()
+}
+
 #[test]
 fn a_drive_ended_with_more_records_than_jetstream_lets_wait_for_acknowledgement_is_written() {
     // Ending a drive writes its landmarks, bookkeeping, positions, fused
@@ -571,16 +605,7 @@ fn a_drive_ended_with_more_records_than_jetstream_lets_wait_for_acknowledgement_
     let url = _nats.url();
     let args = ["--token", TOKEN, "--map-kind", "landmarks"];
     let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &args).unwrap();
-    let base = Demo::load().keyframes();
-    let drive: Vec<Value> = (0..15)
-        .flat_map(|copy| {
-            base.iter().enumerate().map(move |(i, k)| {
-                let mut k = k.clone();
-                (k.drive, k.id, k.lat) = ("big".into(), (copy * 1000 + i) as u64, k.lat + 0.02 * copy as f64);
-                objloc_core::io::http_json::keyframe(&k).unwrap()
-            })
-        })
-        .collect();
+    let drive = long_drive(&Demo::load(), "big", 15);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
         let http = reqwest::Client::new();
@@ -591,19 +616,100 @@ fn a_drive_ended_with_more_records_than_jetstream_lets_wait_for_acknowledgement_
         }
         let last = || objloc_server::cluster::local::stream_state(&url, "objloc_map");
         let staged = last().await.unwrap().1;
-        let r = http
-            .post(format!("{}/v1/keyframes", a.url()))
-            .bearer_auth(TOKEN)
-            .json(&json!({"keyframes": [], "close_drives": ["big"]}))
-            .timeout(Duration::from_secs(60))
-            .send()
-            .await
-            .unwrap();
-        let status = r.status();
-        let body: Value = r.json().await.unwrap();
-        assert!(status.is_success(), "{body}");
+        let body = end_drive(&http, &a, "big").await;
         assert_eq!(body["fused"], drive.len(), "{body}");
         let written = last().await.unwrap().1 - staged;
         assert!(written > 5_000, "one section of more than 5 000 records ({written})");
+    });
+}
+
+#[test]
+fn a_drive_end_bigger_than_a_nats_message_is_written_in_parts_that_every_node_reads() {
+    // NATS with a small max_payload (64 KiB, the default is 1 MiB): ending a
+    // drive of 960 keyframes writes ~250 bytes of records for each in one
+    // section — several messages' worth, as a long drive is at the default.
+    let dir = tempfile::tempdir().unwrap();
+    let limit = 64 * 1024;
+    let _nats =
+        Nats::start_with_config(&nats_bin(), &dir.path().join("nats"), &format!("max_payload: {limit}\n")).unwrap();
+    let url = _nats.url();
+    let demo = Demo::load();
+    let cells = cells_of_the_demo(&demo);
+    let region = cells.iter().cloned().collect::<Vec<_>>().join(",");
+    // A regional node started before any full node (a cluster started at
+    // once) has no map to follow yet, and says so (its orchestrator restarts it).
+    let mut early = Node::start(bin(), &dir.path().join("early"), &url, "early", &["--region", &region]).unwrap();
+    let start = Instant::now();
+    while early.exited().is_none() {
+        assert!(start.elapsed() < Duration::from_secs(20), "it started: {}", early.log_tail());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(early.log_tail().contains("start one first"), "{}", early.log_tail());
+    let args = ["--token", TOKEN, "--map-kind", "landmarks"];
+    let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &args).unwrap();
+    let mut b = Node::start(bin(), &dir.path().join("b"), &url, "b", &args).unwrap();
+    let drive = long_drive(&demo, "long", 4);
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        for node in [&mut a, &mut b] {
+            wait_ready(&http, node).await;
+        }
+        let mut r =
+            Node::start(bin(), &dir.path().join("r"), &url, "r", &["--token", TOKEN, "--region", &region]).unwrap();
+        wait_ready(&http, &mut r).await;
+        for batch in drive.chunks(100) {
+            let r = upload(&http, &a, batch.to_vec()).await;
+            assert!(r.status().is_success(), "{}", r.text().await.unwrap());
+        }
+        let body = end_drive(&http, &a, "long").await;
+        assert_eq!(body["fused"], drive.len(), "{body}");
+        let js = async_nats::jetstream::new(async_nats::connect(&url).await.unwrap());
+        let kv = js.get_key_value("objloc_map").await.unwrap();
+        let part = kv.entry("journal.2").await.unwrap().expect("the drive's end was written in parts");
+        assert_eq!(part.operation, async_nats::jetstream::kv::Operation::Delete, "its parts removed after it");
+        // Every node reads it: the full one as the writer's map, the regional one its cells of it.
+        wait_converged(&http, &a, &[&b]).await;
+        let map = map_of(&http, &a).await;
+        assert!(map.0["tiles"].as_array().unwrap().len() > 10, "{}", map.0);
+        assert_eq!(map_of(&http, &b).await, map);
+        let want: Vec<(String, u64)> =
+            tiles_of(&http, &a).await.into_iter().filter(|(k, _)| cells.contains(&cell_of(k))).collect();
+        assert!(!want.is_empty());
+        let start = Instant::now();
+        while tiles_of(&http, &r).await != want {
+            assert!(start.elapsed() < Duration::from_secs(30), "the regional node did not follow:\n{}", r.log_tail());
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+
+        // A writer that died after its commit point left a journal in
+        // parts: the next section finishes it. Parts nothing names (a
+        // writer that died before it) are never read.
+        use objloc_server::cluster::{journal, keys};
+        use objloc_server::store::{Tree, Write};
+        let left: Vec<Write> =
+            (0..3).map(|i| Write::put(Tree::Meta, format!("left_{i}").as_bytes(), &vec![i as u8; 30_000])).collect();
+        let parts = journal::split(&left, limit).unwrap();
+        assert!(parts.len() > 1);
+        let mut sequences = Vec::new();
+        for (i, p) in parts.iter().enumerate() {
+            sequences.push(kv.put(journal::part_key(i), p.clone().into()).await.unwrap());
+        }
+        let unnamed = journal::split(&[Write::put(Tree::Meta, b"never_committed", b"1")], limit).unwrap();
+        kv.put(journal::part_key(7), unnamed[0].clone().into()).await.unwrap();
+        kv.put(keys::JOURNAL, journal::parts_message(&sequences).into()).await.unwrap();
+        let mut more = demo.keyframes()[3].clone();
+        (more.id, more.lon) = (90_000, more.lon + 0.000_05);
+        let r_more = upload(&http, &b, vec![keyframe_json(90_000, &more)]).await;
+        assert!(r_more.status().is_success(), "{}", r_more.text().await.unwrap());
+        for w in &left {
+            let got = kv.get(keys::record(Tree::Meta, &w.key)).await.unwrap();
+            assert_eq!(got.as_deref(), w.value.as_deref(), "the left journal's records are published");
+        }
+        assert_eq!(kv.get(keys::record(Tree::Meta, b"never_committed")).await.unwrap(), None);
+        assert_eq!(kv.get(keys::JOURNAL).await.unwrap(), None, "and the journal removed");
+        assert_eq!(kv.get(journal::part_key(0)).await.unwrap(), None, "with its parts");
+        wait_converged(&http, &b, &[&a]).await;
+        assert_eq!(map_of(&http, &a).await, map_of(&http, &b).await);
     });
 }

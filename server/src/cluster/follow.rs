@@ -122,8 +122,12 @@ async fn apply(store: &Arc<ClusterStore>, batch: Vec<kv::Entry>) -> Result<(), S
             // name (`migrate.rs`), never a delete (ours are KV deletes).
             Some(Key::Record(..)) if e.operation == kv::Operation::Purge && keys::is_old_tiled_name(&e.key) => {}
             Some(Key::Record(tree, key)) => writes.push(Write { tree, key, value: put.then(|| e.value.to_vec()) }),
-            Some(Key::Journal) if put => writes.extend(keys::decode_journal(&e.value)?),
-            Some(Key::Journal | Key::Lease | Key::Layout) => {}
+            Some(Key::Journal) if put => match store.journal_writes(&e.value).await? {
+                Some((journal, _)) => writes.extend(journal),
+                // Its section's records follow in the stream.
+                None => tracing::debug!("cluster: a journal's parts are gone; applying its records as they come"),
+            },
+            Some(Key::Journal | Key::JournalPart | Key::Lease | Key::Layout) => {}
             None => tracing::warn!(key = %e.key, "cluster: a key this build does not know; skipped"),
         }
     }

@@ -1,5 +1,4 @@
-//! How the map's records are named in the JetStream key-value bucket, and
-//! the journal that makes one write section one message.
+//! How the map's records are named in the JetStream key-value bucket.
 //!
 //! A record of tree `t` with key `k` is the bucket key `r{tag}.{hex k}`
 //! (`store::Tree::tag`): one key per record, so the bucket (history 1)
@@ -9,15 +8,16 @@
 //! ancestors at zoom 12 and 14, then the tile): a regional node's consumer
 //! follows `t.{cell}.>` for each of its cells (`region.rs`). Buckets written
 //! before regions hold tiled records as `r{tag}.{hex k}`; both are read.
-//! Three more keys: `lease` (the write lease, `lease.rs`), `journal` (a
-//! section's writes, in one message, the commit point: `store.rs`) and
+//! More keys: `lease` (the write lease, `lease.rs`), `journal` (a section's
+//! writes, the commit point, and `journal.{i}` its parts when it is too big
+//! for one message: `journal.rs`) and
 //! `layout` (the version of this naming, written with a bucket's first
 //! record: a regional node follows only a bucket of [`LAYOUT_VERSION`]).
 
 use objloc_core::geo::{TileKey, TILE_ZOOM};
 
 use super::region::{Cell, LEVELS};
-use crate::store::{StoreError, Tree, Write};
+use crate::store::Tree;
 
 /// The write lease's key.
 pub const LEASE: &str = "lease";
@@ -37,6 +37,9 @@ pub enum Key {
     Lease,
     /// The journal.
     Journal,
+    /// A part of a journal too big for one message (read through the
+    /// journal, `journal.rs`).
+    JournalPart,
     /// The layout's version.
     Layout,
 }
@@ -103,6 +106,9 @@ pub fn parse(key: &str) -> Option<Key> {
         LAYOUT => return Some(Key::Layout),
         _ => {}
     }
+    if key.strip_prefix(JOURNAL).and_then(|k| k.strip_prefix('.')).is_some_and(|i| i.parse::<u32>().is_ok()) {
+        return Some(Key::JournalPart);
+    }
     if let Some(rest) = key.strip_prefix("t.") {
         // Three cell tokens, then the record as before: the cells must be
         // the ones its tile is named under.
@@ -123,67 +129,12 @@ pub fn parse(key: &str) -> Option<Key> {
     Some(Key::Record(tree, bytes))
 }
 
-/// A journal: `count u32 LE`, then per write `tag u8 · key len u32 LE · key
-/// · present u8 · value len u32 LE · value`.
-pub fn encode_journal(writes: &[Write]) -> Vec<u8> {
-    let mut out = (writes.len() as u32).to_le_bytes().to_vec();
-    for w in writes {
-        out.push(w.tree.tag());
-        out.extend_from_slice(&(w.key.len() as u32).to_le_bytes());
-        out.extend_from_slice(&w.key);
-        match &w.value {
-            Some(v) => {
-                out.push(1);
-                out.extend_from_slice(&(v.len() as u32).to_le_bytes());
-                out.extend_from_slice(v);
-            }
-            None => out.push(0),
-        }
-    }
-    out
-}
-
-/// Parses [`encode_journal`].
-///
-/// # Errors
-/// A truncated or malformed journal.
-pub fn decode_journal(bytes: &[u8]) -> Result<Vec<Write>, StoreError> {
-    let bad = |d: &str| StoreError::Corrupt { key: JOURNAL.into(), detail: d.into() };
-    let mut pos = 0usize;
-    let mut take = |len: usize| -> Result<&[u8], StoreError> {
-        let s = bytes.get(pos..pos + len).ok_or_else(|| bad("runs past its end"))?;
-        pos += len;
-        Ok(s)
-    };
-    let word = |b: &[u8]| u32::from_le_bytes(b.try_into().expect("4 bytes")) as usize;
-    let n = word(take(4)?);
-    let mut writes = Vec::with_capacity(n.min(1 << 16));
-    for _ in 0..n {
-        let tree = Tree::of_tag(take(1)?[0]).ok_or_else(|| bad("unknown tree"))?;
-        let kl = word(take(4)?);
-        let key = take(kl)?.to_vec();
-        let value = match take(1)?[0] {
-            0 => None,
-            1 => {
-                let vl = word(take(4)?);
-                Some(take(vl)?.to_vec())
-            }
-            _ => return Err(bad("bad presence byte")),
-        };
-        writes.push(Write { tree, key, value });
-    }
-    if pos != bytes.len() {
-        return Err(bad("bytes after its last write"));
-    }
-    Ok(writes)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn keys_and_journals_round_trip_and_bad_ones_are_refused() {
+    fn keys_round_trip_and_bad_ones_are_refused() {
         for tree in Tree::ALL {
             let k = record(tree, &[0, 1, 0xab, 0xff]);
             assert_eq!(parse(&k), Some(Key::Record(tree, vec![0, 1, 0xab, 0xff])), "{k}");
@@ -212,18 +163,8 @@ mod tests {
         assert_eq!(cell_filter(cell(12, 2138, 1405)), "t.2138-1405.>");
         assert_eq!(cell_filter(cell(14, 8554, 5620)), "t.2138-1405.8554-5620.>");
         assert_eq!(cell_filter(cell(17, 68_438, 44_966)), "t.2138-1405.8554-5620.68438-44966.>");
-        let writes = vec![
-            Write { tree: Tree::Keyframes, key: vec![1; 17], value: Some(vec![7; 300]) },
-            Write { tree: Tree::Ids, key: vec![2; 8], value: None },
-            Write { tree: Tree::Meta, key: b"map_version".to_vec(), value: Some(vec![]) },
-        ];
-        let j = encode_journal(&writes);
-        assert_eq!(decode_journal(&j).unwrap(), writes);
-        for cut in 0..j.len() {
-            assert!(decode_journal(&j[..cut]).is_err(), "a journal cut at {cut} is refused");
-        }
-        let mut longer = j.clone();
-        longer.push(0);
-        assert!(decode_journal(&longer).is_err());
+        assert_eq!(parse("journal"), Some(Key::Journal));
+        assert_eq!(parse("journal.12"), Some(Key::JournalPart));
+        assert_eq!(parse("journal.x"), None);
     }
 }

@@ -44,6 +44,8 @@ pub struct Nats {
     /// Its client port.
     pub port: u16,
     child: Option<Child>,
+    // A configuration file it is started with (settings the flags lack).
+    config: Option<PathBuf>,
 }
 
 impl Nats {
@@ -52,7 +54,23 @@ impl Nats {
     /// # Errors
     /// It cannot be spawned.
     pub fn start(bin: &Path, dir: &Path) -> io::Result<Nats> {
-        let mut n = Nats { bin: bin.into(), dir: dir.into(), port: free_port(), child: None };
+        Nats::start_with_config(bin, dir, "")
+    }
+
+    /// Starts one with JetStream storage under `dir` and `config` (lines of
+    /// a nats-server configuration file, e.g. `max_payload: 65536`).
+    ///
+    /// # Errors
+    /// It cannot be spawned, or the file cannot be written.
+    pub fn start_with_config(bin: &Path, dir: &Path, config: &str) -> io::Result<Nats> {
+        let file = if config.is_empty() {
+            None
+        } else {
+            let file = dir.with_extension("conf");
+            std::fs::write(&file, config)?;
+            Some(file)
+        };
+        let mut n = Nats { bin: bin.into(), dir: dir.into(), port: free_port(), child: None, config: file };
         n.restart()?;
         Ok(n)
     }
@@ -67,7 +85,11 @@ impl Nats {
     /// # Errors
     /// It cannot be spawned, or does not listen within 10 s.
     pub fn restart(&mut self) -> io::Result<()> {
-        let child = Command::new(&self.bin)
+        let mut command = Command::new(&self.bin);
+        if let Some(file) = &self.config {
+            command.arg("-c").arg(file);
+        }
+        let child = command
             .args(["-js", "-a", "127.0.0.1", "-p", &self.port.to_string(), "-sd"])
             .arg(&self.dir)
             .stdout(Stdio::null())

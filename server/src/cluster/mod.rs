@@ -9,13 +9,15 @@
 //! record once. Any node takes writes: a write section (`store.rs`) holds
 //! the bucket's write lease (`lease.rs`), catches its copy up, plans its
 //! writes against it, publishes them as one journal message (the commit
-//! point, applied atomically by every node) and then as records, and is
+//! point, applied atomically by every node; a section too big for one
+//! message is written in parts before it, `journal.rs`) and then as records, and is
 //! acknowledged when JetStream has acknowledged them all and this node has
 //! applied the journal. Without NATS, localisation goes on from the local
 //! copy and writes fail at once with "map store unavailable". A regional
 //! node (`region.rs`) follows, serves and stores a part of the map only.
 
 mod follow;
+pub mod journal;
 pub mod keys;
 mod lease;
 pub mod local;

@@ -2,8 +2,9 @@
 //! writes. A write section takes the cluster's write lease, waits until
 //! the copy has applied everything before the lease (so what the section
 //! reads is the map as it is), plans its writes against the copy, and at
-//! commit publishes them: first the whole section as one journal message —
-//! the commit point, which every node applies in one sled transaction —
+//! commit publishes them: first the whole section as one journal message
+//! (in parts before it when it is too big for one: `journal.rs`) — the
+//! commit point, which every node applies in one sled transaction —
 //! then each record under its own key (what the bucket compacts to), then
 //! removes the journal. A writer that dies between leaves the journal; the
 //! next lease holder publishes its records again (they are values, so
@@ -13,9 +14,11 @@ use std::future::Future;
 use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 use std::time::{Duration, Instant};
 
+use async_nats::jetstream::stream::RawMessageErrorKind;
 use async_nats::jetstream::{self, kv};
 use objloc_core::geo::TileKey;
 
+use super::journal::{self, Journal};
 use super::keys::{self, JOURNAL};
 use super::region::Region;
 use super::{lease, OnApplied, Progress};
@@ -212,10 +215,56 @@ impl ClusterStore {
         if entry.operation != kv::Operation::Put {
             return Ok(());
         }
-        let writes = keys::decode_journal(&entry.value)?;
-        tracing::warn!(writes = writes.len(), "cluster: finishing a journal its writer left");
+        // Its parts go after the journal's message: they are there.
+        let Some((writes, parts)) = self.journal_writes(&entry.value).await? else {
+            return Err(StoreError::Corrupt {
+                key: JOURNAL.into(),
+                detail: "a part of the journal its writer left is gone from the stream".into(),
+            });
+        };
+        tracing::warn!(writes = writes.len(), parts, "cluster: finishing a journal its writer left");
         self.publish_records(&writes).await?;
-        self.bucket.delete(JOURNAL).await.map_err(|e| unavailable("removing the journal", e))
+        self.remove_journal(parts).await
+    }
+
+    /// The writes of a `journal` message, and how many parts they were read
+    /// from (`journal.rs`): `None` when a part is gone from the stream —
+    /// parts are removed after their section's records are published, and
+    /// those follow the journal in the stream.
+    ///
+    /// # Errors
+    /// NATS failed, or the journal is malformed.
+    pub(super) async fn journal_writes(&self, message: &[u8]) -> Result<Option<(Vec<Write>, usize)>, StoreError> {
+        let sequences = match journal::decode(message)? {
+            Journal::Writes(writes) => return Ok(Some((writes, 0))),
+            Journal::Parts(sequences) => sequences,
+        };
+        let mut writes = Vec::new();
+        for (i, &sequence) in sequences.iter().enumerate() {
+            let part = match self.bucket.stream.get_raw_message(sequence).await {
+                Ok(part) => part,
+                Err(e) if e.kind() == RawMessageErrorKind::NoMessageFound => return Ok(None),
+                Err(e) => return Err(unavailable("reading a part of the journal", e)),
+            };
+            if part.subject.as_str() != self.subject(&journal::part_key(i)) {
+                return Err(StoreError::Corrupt {
+                    key: JOURNAL.into(),
+                    detail: format!("its part {i} names sequence {sequence}, a message of {}", part.subject),
+                });
+            }
+            writes.extend(journal::decode_writes(&part.payload)?);
+        }
+        Ok(Some((writes, sequences.len())))
+    }
+
+    /// Removes the journal, then its parts (the journal first: parts that
+    /// nothing names are never read).
+    async fn remove_journal(&self, parts: usize) -> Result<(), StoreError> {
+        self.bucket.delete(JOURNAL).await.map_err(|e| unavailable("removing the journal", e))?;
+        for i in 0..parts {
+            self.bucket.delete(journal::part_key(i)).await.map_err(|e| unavailable("removing a journal part", e))?;
+        }
+        Ok(())
     }
 
     async fn begin_async(&self) -> Result<(), StoreError> {
@@ -240,19 +289,21 @@ impl ClusterStore {
         // Every node copies the map: a write this node has no room for
         // would stall its own copy, so it is refused before it is published.
         self.local.check_room(&writes)?;
-        let journal = keys::encode_journal(&writes);
-        let limit = self.client.server_info().max_payload;
-        if journal.len() > limit {
-            return Err(StoreError::Unavailable(format!(
-                "map store unavailable for this write: it is {} bytes, more than NATS's max_payload ({limit}): \
-                 upload fewer keyframes at a time, or raise max_payload",
-                journal.len()
-            )));
-        }
-        let committed =
-            self.bucket.put(JOURNAL, journal.into()).await.map_err(|e| unavailable("writing the journal", e))?;
+        let messages = journal::split(&writes, self.client.server_info().max_payload)?;
+        let committed = if let [whole] = &messages[..] {
+            self.bucket.put(JOURNAL, whole.clone().into()).await.map_err(|e| unavailable("writing the journal", e))?
+        } else {
+            let mut sequences = Vec::with_capacity(messages.len());
+            for (i, part) in messages.iter().enumerate() {
+                let put = self.bucket.put(journal::part_key(i), part.clone().into()).await;
+                sequences.push(put.map_err(|e| unavailable("writing a journal part", e))?);
+            }
+            let message = journal::parts_message(&sequences);
+            self.bucket.put(JOURNAL, message.into()).await.map_err(|e| unavailable("writing the journal", e))?
+        };
         self.publish_records(&writes).await?;
-        self.bucket.delete(JOURNAL).await.map_err(|e| unavailable("removing the journal", e))?;
+        let parts = if messages.len() > 1 { messages.len() } else { 0 };
+        self.remove_journal(parts).await?;
         metrics::counter!("objloc_cluster_writes_total").increment(1);
         self.wait_applied(committed, self.write_timeout).await
     }

@@ -103,6 +103,13 @@ fn resolve_map_kind(store: &dyn MapStore, wanted: Option<MapKind>) -> Result<Map
             let text = String::from_utf8_lossy(&v).into_owned();
             MapKind::parse(&text).ok_or_else(|| StartupError::Settings(format!("the store names map kind {text:?}")))?
         }
+        None if store.region().is_some() => {
+            // It takes no writes, and must not guess the kind a full node records.
+            return Err(StartupError::Settings(
+                "the cluster's map records no kind yet: a regional node follows a map a full node has started;                  start one first"
+                    .into(),
+            ));
+        }
         None if store.tiles().map_err(failed)?.is_empty() => {
             let kind = wanted.unwrap_or_default();
             store.set_meta(MAP_KIND_KEY, kind.as_str().as_bytes()).map_err(failed)?;
@@ -149,6 +156,13 @@ fn resolve_viewpoint(
         // Unrecorded but fused: fused before the model, and it stays so (one
         // meta read, not a scan of the map at every start).
         return Ok(ViewpointModel { gain: 0.0, ..wanted.clone() });
+    }
+    if store.region().is_some() {
+        // A regional node takes no writes; started before any full node has
+        // recorded the model (a cluster started at once), it uses the
+        // settings' — the model a full node with the same settings records.
+        tracing::info!("the map records no viewpoint model yet: the settings' is used (a full node records it)");
+        return Ok(wanted.clone());
     }
     let json = serde_json::to_vec(wanted).map_err(|e| StartupError::Settings(e.to_string()))?;
     store.set_meta(VIEWPOINT_KEY, &json).map_err(failed)?;
