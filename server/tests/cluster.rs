@@ -713,3 +713,105 @@ fn a_drive_end_bigger_than_a_nats_message_is_written_in_parts_that_every_node_re
         assert_eq!(map_of(&http, &a).await, map_of(&http, &b).await);
     });
 }
+
+#[test]
+fn a_write_longer_than_the_lease_keeps_it_while_another_node_tries_to_write() {
+    // A lease of 500 ms (write timeout 400 ms) and a drive end that takes
+    // longer (14 400 keyframes): the writer renews its lease; the other
+    // node, trying to write all the while, never takes it over half-way.
+    let dir = tempfile::tempdir().unwrap();
+    let _nats = Nats::start(&nats_bin(), &dir.path().join("nats")).unwrap();
+    let url = _nats.url();
+    let config = dir.path().join("objloc.toml");
+    std::fs::write(&config, "cluster_lease_ms = 500\ncluster_write_timeout_ms = 400\n").unwrap();
+    let config = config.to_str().unwrap();
+    let args = ["--token", TOKEN, "--map-kind", "landmarks", "--config", config];
+    let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &args).unwrap();
+    let mut b = Node::start(bin(), &dir.path().join("b"), &url, "b", &args).unwrap();
+    let demo = Demo::load();
+    let drive = long_drive(&demo, "long", 60);
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        wait_ready(&http, &mut a).await;
+        wait_ready(&http, &mut b).await;
+        for batch in drive.chunks(400) {
+            // A write timeout this short can lapse on a loaded machine: busy, nothing written; again.
+            let mut r = upload(&http, &a, batch.to_vec()).await;
+            while r.status() == reqwest::StatusCode::SERVICE_UNAVAILABLE {
+                r = upload(&http, &a, batch.to_vec()).await;
+            }
+            assert!(r.status().is_success(), "{}", r.text().await.unwrap());
+        }
+        // Every change of the lease, in order, from now on.
+        let js = async_nats::jetstream::new(async_nats::connect(&url).await.unwrap());
+        let kv = js.get_key_value("objloc_map").await.unwrap();
+        let mut watch = kv.watch("lease").await.unwrap();
+        let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let other = {
+            let (http, b_url, done) = (http.clone(), b.url(), std::sync::Arc::clone(&done));
+            let north = north_of_the_demo(&demo, 100_000, 40);
+            tokio::spawn(async move {
+                let (mut ok, mut busy) = (0, 0);
+                for k in north.iter().cycle() {
+                    if done.load(std::sync::atomic::Ordering::Acquire) {
+                        break;
+                    }
+                    let r = http
+                        .post(format!("{b_url}/v1/keyframes"))
+                        .bearer_auth(TOKEN)
+                        .json(&json!({"keyframes": [k]}))
+                        .send()
+                        .await
+                        .unwrap();
+                    if r.status().is_success() {
+                        ok += 1;
+                    } else {
+                        assert_eq!(r.status(), reqwest::StatusCode::SERVICE_UNAVAILABLE, "{}", r.text().await.unwrap());
+                        busy += 1;
+                    }
+                }
+                (ok, busy)
+            })
+        };
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        // Its end waits for the lease like any write: busy (503, nothing
+        // written) when b held it for the whole write timeout; then again.
+        let (body, took) = loop {
+            let start = Instant::now();
+            let r = http
+                .post(format!("{}/v1/keyframes", a.url()))
+                .bearer_auth(TOKEN)
+                .json(&json!({"keyframes": [], "close_drives": ["long"]}))
+                .timeout(Duration::from_secs(60))
+                .send()
+                .await
+                .unwrap();
+            if r.status() != reqwest::StatusCode::SERVICE_UNAVAILABLE {
+                let status = r.status();
+                let body: Value = r.json().await.unwrap();
+                assert!(status.is_success(), "{body}");
+                break (body, start.elapsed());
+            }
+        };
+        done.store(true, std::sync::atomic::Ordering::Release);
+        let (ok, busy) = other.await.unwrap();
+        assert_eq!(body["fused"], drive.len(), "{body}");
+        assert!(took > Duration::from_millis(600), "the section outlasts the lease ({took:?})");
+        assert!(ok > 0 && busy > 0, "the other node wrote before and after, and waited during ({ok} ok, {busy} busy)");
+        // The lease's history: a holder's lease ends with its delete, never
+        // with another node's put over it; a's was renewed.
+        let (mut last, mut renewals, mut changes) = (None::<String>, 0, 0);
+        while let Ok(Some(Ok(e))) = tokio::time::timeout(Duration::from_millis(500), watch.next()).await {
+            changes += 1;
+            let holder = (e.operation == async_nats::jetstream::kv::Operation::Put)
+                .then(|| serde_json::from_slice::<Value>(&e.value).unwrap()["node"].as_str().unwrap().to_string());
+            if let (Some(before), Some(now)) = (&last, &holder) {
+                assert_eq!(before, now, "node {now} took the lease over from {before} (change {changes})");
+                renewals += usize::from(now == "a");
+            }
+            last = holder;
+        }
+        assert!(renewals >= 2, "a renewed its lease during its section ({renewals} renewals, {changes} changes)");
+    });
+}

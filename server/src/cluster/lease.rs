@@ -2,8 +2,14 @@
 //! it exists) or, once its holder's time is up, taken over with an update
 //! against the revision read (fails if anyone else took it meanwhile).
 //! JetStream orders both, so at most one node holds it. A holder that dies
-//! keeps it for `cluster_lease_ms` at most.
+//! keeps it for `cluster_lease_ms` at most; a live one renews it every
+//! third of that while its section runs ([`Held`]), so a long section (the
+//! end of a long drive) is not taken over half-way — and if it was anyway
+//! (renewals failed for two thirds of the lease), the section is refused at
+//! commit rather than written over another writer's.
 
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use async_nats::jetstream::kv;
@@ -27,8 +33,7 @@ pub async fn take(bucket: &kv::Store, node: &str, hold: Duration, deadline: Inst
     let unavailable = |what: &str, e: &dyn std::fmt::Display| StoreError::Unavailable(format!("{what}: {e}"));
     loop {
         let now = crate::service::unix_ms();
-        let mine = serde_json::to_vec(&Holder { node: node.into(), until_ms: now + hold.as_millis() as u64 })
-            .expect("a holder serialises");
+        let mine = holder(node, hold);
         match bucket.create(LEASE, mine.clone().into()).await {
             Ok(revision) => return Ok(revision),
             Err(e) if e.kind() == kv::CreateErrorKind::AlreadyExists => {}
@@ -57,8 +62,70 @@ pub async fn take(bucket: &kv::Store, node: &str, hold: Duration, deadline: Inst
     }
 }
 
+/// The lease's value for `node`, held for `hold` from now.
+fn holder(node: &str, hold: Duration) -> Vec<u8> {
+    let until_ms = crate::service::unix_ms() + hold.as_millis() as u64;
+    serde_json::to_vec(&Holder { node: node.into(), until_ms }).expect("a holder serialises")
+}
+
+/// A lease taken and kept: a task renews it every third of its hold until
+/// [`Held::give_back`].
+pub struct Held {
+    revision: Arc<AtomicU64>,
+    lost: Arc<AtomicBool>,
+    stop: tokio::sync::oneshot::Sender<()>,
+    renewer: tokio::task::JoinHandle<()>,
+}
+
+impl Held {
+    /// Keeps the lease taken at `revision`.
+    pub fn keep(bucket: &kv::Store, node: &str, hold: Duration, revision: u64) -> Held {
+        let (stop, mut stopped) = tokio::sync::oneshot::channel();
+        let current = Arc::new(AtomicU64::new(revision));
+        let lost = Arc::new(AtomicBool::new(false));
+        let (bucket, node) = (bucket.clone(), node.to_string());
+        let (at, gone) = (Arc::clone(&current), Arc::clone(&lost));
+        let renewer = tokio::spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = &mut stopped => return,
+                    () = tokio::time::sleep(hold / 3) => {}
+                }
+                match bucket.update(LEASE, holder(&node, hold).into(), at.load(Ordering::Acquire)).await {
+                    Ok(revision) => at.store(revision, Ordering::Release),
+                    Err(e) if e.kind() == kv::UpdateErrorKind::WrongLastRevision => {
+                        tracing::error!("cluster: the write lease was taken over during this node's write");
+                        gone.store(true, Ordering::Release);
+                        return;
+                    }
+                    // NATS is away: the next tick tries again (the write fails
+                    // on its own when it cannot publish).
+                    Err(e) => tracing::warn!(error = %e, "cluster: could not renew the write lease"),
+                }
+            }
+        });
+        Held { revision: current, lost, stop, renewer }
+    }
+
+    /// Whether another node took the lease over meanwhile.
+    pub fn lost(&self) -> bool {
+        self.lost.load(Ordering::Acquire)
+    }
+
+    /// Stops renewing (after a renewal under way has landed, so its revision
+    /// is the one given back) and gives the lease back.
+    pub async fn give_back(self, bucket: &kv::Store) {
+        let Held { revision, lost, stop, renewer } = self;
+        let _ = stop.send(());
+        let _ = renewer.await;
+        if !lost.load(Ordering::Acquire) {
+            give_back(bucket, revision.load(Ordering::Acquire)).await;
+        }
+    }
+}
+
 /// Gives the lease back (if it is still the one taken at `revision`).
-pub async fn give_back(bucket: &kv::Store, revision: u64) {
+async fn give_back(bucket: &kv::Store, revision: u64) {
     if let Err(e) = bucket.delete_expect_revision(LEASE, Some(revision)).await {
         // It expires on its own; the next writer takes it over then.
         tracing::warn!(error = %e, "cluster: could not give the write lease back");

@@ -39,8 +39,8 @@ pub struct ClusterStore {
     node: String,
     hold: Duration,
     write_timeout: Duration,
-    // The lease this node holds (its revision), inside a section.
-    lease: Mutex<Option<u64>>,
+    // The lease this node holds, inside a section.
+    lease: Mutex<Option<lease::Held>>,
     pub(super) on_applied: OnceLock<OnApplied>,
     // The part of the map this node follows (`None`: all of it).
     pub(super) region: Option<Region>,
@@ -277,7 +277,8 @@ impl ClusterStore {
         }
         let deadline = Instant::now() + self.write_timeout;
         let revision = lease::take(&self.bucket, &self.node, self.hold, deadline).await?;
-        *self.lease.lock().unwrap_or_else(PoisonError::into_inner) = Some(revision);
+        let held = lease::Held::keep(&self.bucket, &self.node, self.hold, revision);
+        *self.lease.lock().unwrap_or_else(PoisonError::into_inner) = Some(held);
         self.finish_journal().await?;
         self.wait_applied(revision, deadline.saturating_duration_since(Instant::now())).await
     }
@@ -289,6 +290,14 @@ impl ClusterStore {
         // Every node copies the map: a write this node has no room for
         // would stall its own copy, so it is refused before it is published.
         self.local.check_room(&writes)?;
+        let lost = self.lease.lock().unwrap_or_else(PoisonError::into_inner).as_ref().is_some_and(lease::Held::lost);
+        if lost {
+            return Err(StoreError::Unavailable(
+                "map store unavailable for this write: another node took the write lease over while it ran (this \
+                 node could not renew it): nothing was written; try again"
+                    .into(),
+            ));
+        }
         let messages = journal::split(&writes, self.client.server_info().max_payload)?;
         let committed = if let [whole] = &messages[..] {
             self.bucket.put(JOURNAL, whole.clone().into()).await.map_err(|e| unavailable("writing the journal", e))?
@@ -310,8 +319,8 @@ impl ClusterStore {
 
     async fn give_back(&self) {
         let held = self.lease.lock().unwrap_or_else(PoisonError::into_inner).take();
-        if let Some(revision) = held {
-            lease::give_back(&self.bucket, revision).await;
+        if let Some(held) = held {
+            held.give_back(&self.bucket).await;
         }
     }
 
