@@ -714,35 +714,64 @@ fn a_drive_end_bigger_than_a_nats_message_is_written_in_parts_that_every_node_re
     });
 }
 
+/// NATS and two landmark nodes with a 500 ms lease (write timeout 400 ms).
+fn short_lease_cluster(dir: &Path) -> (Nats, Node, Node) {
+    let nats = Nats::start(&nats_bin(), &dir.join("nats")).unwrap();
+    let config = dir.join("objloc.toml");
+    std::fs::write(&config, "cluster_lease_ms = 500\ncluster_write_timeout_ms = 400\n").unwrap();
+    let args = ["--token", TOKEN, "--map-kind", "landmarks", "--config", config.to_str().unwrap()];
+    let a = Node::start(bin(), &dir.join("a"), &nats.url(), "a", &args).unwrap();
+    let b = Node::start(bin(), &dir.join("b"), &nats.url(), "b", &args).unwrap();
+    (nats, a, b)
+}
+
+/// Posts an upload `body` to `node` until it is not busy (503: the lease
+/// held by another node for the whole write timeout, nothing written);
+/// its answer (asserted a success) and how long the last try took.
+async fn until_written(http: &reqwest::Client, node: &Node, body: &Value) -> (Value, Duration) {
+    loop {
+        let start = Instant::now();
+        let r = http
+            .post(format!("{}/v1/keyframes", node.url()))
+            .bearer_auth(TOKEN)
+            .json(body)
+            .timeout(Duration::from_secs(60))
+            .send()
+            .await
+            .unwrap();
+        if r.status() != reqwest::StatusCode::SERVICE_UNAVAILABLE {
+            let status = r.status();
+            let answer: Value = r.json().await.unwrap();
+            assert!(status.is_success(), "{answer}");
+            return (answer, start.elapsed());
+        }
+    }
+}
+
+/// Waits until both nodes are ready, and stages `drive` on the first.
+async fn stage_on_the_first(http: &reqwest::Client, nodes: [&mut Node; 2], drive: &[Value]) {
+    let [a, b] = nodes;
+    wait_ready(http, a).await;
+    wait_ready(http, b).await;
+    for batch in drive.chunks(400) {
+        until_written(http, a, &json!({ "keyframes": batch })).await;
+    }
+}
+
 #[test]
 fn a_write_longer_than_the_lease_keeps_it_while_another_node_tries_to_write() {
     // A lease of 500 ms (write timeout 400 ms) and a drive end that takes
     // longer (14 400 keyframes): the writer renews its lease; the other
     // node, trying to write all the while, never takes it over half-way.
     let dir = tempfile::tempdir().unwrap();
-    let _nats = Nats::start(&nats_bin(), &dir.path().join("nats")).unwrap();
+    let (_nats, mut a, mut b) = short_lease_cluster(dir.path());
     let url = _nats.url();
-    let config = dir.path().join("objloc.toml");
-    std::fs::write(&config, "cluster_lease_ms = 500\ncluster_write_timeout_ms = 400\n").unwrap();
-    let config = config.to_str().unwrap();
-    let args = ["--token", TOKEN, "--map-kind", "landmarks", "--config", config];
-    let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &args).unwrap();
-    let mut b = Node::start(bin(), &dir.path().join("b"), &url, "b", &args).unwrap();
     let demo = Demo::load();
     let drive = long_drive(&demo, "long", 60);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
         let http = reqwest::Client::new();
-        wait_ready(&http, &mut a).await;
-        wait_ready(&http, &mut b).await;
-        for batch in drive.chunks(400) {
-            // A write timeout this short can lapse on a loaded machine: busy, nothing written; again.
-            let mut r = upload(&http, &a, batch.to_vec()).await;
-            while r.status() == reqwest::StatusCode::SERVICE_UNAVAILABLE {
-                r = upload(&http, &a, batch.to_vec()).await;
-            }
-            assert!(r.status().is_success(), "{}", r.text().await.unwrap());
-        }
+        stage_on_the_first(&http, [&mut a, &mut b], &drive).await;
         // Every change of the lease, in order, from now on.
         let js = async_nats::jetstream::new(async_nats::connect(&url).await.unwrap());
         let kv = js.get_key_value("objloc_map").await.unwrap();
@@ -775,25 +804,9 @@ fn a_write_longer_than_the_lease_keeps_it_while_another_node_tries_to_write() {
             })
         };
         tokio::time::sleep(Duration::from_millis(100)).await;
-        // Its end waits for the lease like any write: busy (503, nothing
-        // written) when b held it for the whole write timeout; then again.
-        let (body, took) = loop {
-            let start = Instant::now();
-            let r = http
-                .post(format!("{}/v1/keyframes", a.url()))
-                .bearer_auth(TOKEN)
-                .json(&json!({"keyframes": [], "close_drives": ["long"]}))
-                .timeout(Duration::from_secs(60))
-                .send()
-                .await
-                .unwrap();
-            if r.status() != reqwest::StatusCode::SERVICE_UNAVAILABLE {
-                let status = r.status();
-                let body: Value = r.json().await.unwrap();
-                assert!(status.is_success(), "{body}");
-                break (body, start.elapsed());
-            }
-        };
+        // Its end waits for the lease like any write: busy when b held it
+        // for the whole write timeout; then again.
+        let (body, took) = until_written(&http, &a, &json!({"keyframes": [], "close_drives": ["long"]})).await;
         done.store(true, std::sync::atomic::Ordering::Release);
         let (ok, busy) = other.await.unwrap();
         assert_eq!(body["fused"], drive.len(), "{body}");
@@ -813,5 +826,69 @@ fn a_write_longer_than_the_lease_keeps_it_while_another_node_tries_to_write() {
             last = holder;
         }
         assert!(renewals >= 2, "a renewed its lease during its section ({renewals} renewals, {changes} changes)");
+    });
+}
+
+#[test]
+fn a_writer_paused_past_its_lease_has_its_write_refused_and_loses_nothing() {
+    // The writer of a long section is stopped (SIGSTOP) for three times its
+    // lease while another node takes the lease over and writes; resumed, its
+    // section is refused (nothing of it written), and done again it is whole.
+    let dir = tempfile::tempdir().unwrap();
+    let (_nats, mut a, mut b) = short_lease_cluster(dir.path());
+    let url = _nats.url();
+    let demo = Demo::load();
+    let drive = long_drive(&demo, "long", 60);
+    let signal = |node: &Node, sig: &str| {
+        let pid = node.pid().unwrap().to_string();
+        assert!(std::process::Command::new("kill").args([sig, &pid]).status().unwrap().success());
+    };
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        stage_on_the_first(&http, [&mut a, &mut b], &drive).await;
+        let end = json!({"keyframes": [], "close_drives": ["long"]});
+        let ending = {
+            let r = http.post(format!("{}/v1/keyframes", a.url())).bearer_auth(TOKEN).json(&end).send();
+            tokio::spawn(r)
+        };
+        // Stopped once its section has begun: it holds the lease.
+        let js = async_nats::jetstream::new(async_nats::connect(&url).await.unwrap());
+        let kv = js.get_key_value("objloc_map").await.unwrap();
+        let start = Instant::now();
+        loop {
+            let holder = kv.get("lease").await.unwrap().map(|v| serde_json::from_slice::<Value>(&v).unwrap());
+            if holder.is_some_and(|h| h["node"] == "a") {
+                break;
+            }
+            assert!(start.elapsed() < Duration::from_secs(20), "a never took the lease");
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        // Into its fusion (~1 s of the section's 1.4 s), past its copy's catch-up.
+        tokio::time::sleep(Duration::from_millis(150)).await;
+        signal(&a, "-STOP");
+        let start = Instant::now();
+        let mut written = 0;
+        for k in north_of_the_demo(&demo, 100_000, 40).into_iter().cycle() {
+            if start.elapsed() > Duration::from_millis(1500) {
+                break;
+            }
+            until_written(&http, &b, &json!({ "keyframes": [k] })).await;
+            written += 1;
+        }
+        signal(&a, "-CONT");
+        let refused = ending.await.unwrap().unwrap();
+        assert!(written > 0, "b wrote while a was stopped");
+        assert_eq!(refused.status(), reqwest::StatusCode::SERVICE_UNAVAILABLE);
+        let body: Value = refused.json().await.unwrap();
+        // Refused for the takeover (or, stopped before its copy caught up, for
+        // the write timeout that ran out meanwhile): either way before a write.
+        let message = body["message"].as_str().unwrap();
+        assert!(message.contains("took the write lease over") || message.contains("did not reach sequence"), "{body}");
+        // Nothing of it was written: ended again, the whole drive is fused.
+        let (body, _) = until_written(&http, &a, &end).await;
+        assert_eq!(body["fused"], drive.len(), "{body}");
+        wait_converged(&http, &a, &[&b]).await;
+        assert_eq!(map_of(&http, &a).await, map_of(&http, &b).await);
     });
 }

@@ -4,11 +4,14 @@
 //! JetStream orders both, so at most one node holds it. A holder that dies
 //! keeps it for `cluster_lease_ms` at most; a live one renews it every
 //! third of that while its section runs ([`Held`]), so a long section (the
-//! end of a long drive) is not taken over half-way — and if it was anyway
-//! (renewals failed for two thirds of the lease), the section is refused at
-//! commit rather than written over another writer's.
+//! end of a long drive) is not taken over half-way. And the lease fences
+//! its holder's writes: each is published expecting the lease's last
+//! revision to be the holder's ([`Held::fence`], `store.rs`), so once
+//! another node has taken it over (the holder could not renew it for two
+//! thirds of the lease: NATS away, the process paused) JetStream refuses
+//! the old holder's every write.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -68,10 +71,15 @@ fn holder(node: &str, hold: Duration) -> Vec<u8> {
     serde_json::to_vec(&Holder { node: node.into(), until_ms }).expect("a holder serialises")
 }
 
+/// The lease's current revision, locked while a write fenced with it is
+/// under way (a renewal waits for it: renewed meanwhile, the revision the
+/// write expects would be stale).
+pub type Fence = Arc<tokio::sync::Mutex<u64>>;
+
 /// A lease taken and kept: a task renews it every third of its hold until
 /// [`Held::give_back`].
 pub struct Held {
-    revision: Arc<AtomicU64>,
+    revision: Fence,
     lost: Arc<AtomicBool>,
     stop: tokio::sync::oneshot::Sender<()>,
     renewer: tokio::task::JoinHandle<()>,
@@ -81,7 +89,7 @@ impl Held {
     /// Keeps the lease taken at `revision`.
     pub fn keep(bucket: &kv::Store, node: &str, hold: Duration, revision: u64) -> Held {
         let (stop, mut stopped) = tokio::sync::oneshot::channel();
-        let current = Arc::new(AtomicU64::new(revision));
+        let current = Arc::new(tokio::sync::Mutex::new(revision));
         let lost = Arc::new(AtomicBool::new(false));
         let (bucket, node) = (bucket.clone(), node.to_string());
         let (at, gone) = (Arc::clone(&current), Arc::clone(&lost));
@@ -91,8 +99,9 @@ impl Held {
                     _ = &mut stopped => return,
                     () = tokio::time::sleep(hold / 3) => {}
                 }
-                match bucket.update(LEASE, holder(&node, hold).into(), at.load(Ordering::Acquire)).await {
-                    Ok(revision) => at.store(revision, Ordering::Release),
+                let mut current = at.lock().await;
+                match bucket.update(LEASE, holder(&node, hold).into(), *current).await {
+                    Ok(revision) => *current = revision,
                     Err(e) if e.kind() == kv::UpdateErrorKind::WrongLastRevision => {
                         tracing::error!("cluster: the write lease was taken over during this node's write");
                         gone.store(true, Ordering::Release);
@@ -107,6 +116,11 @@ impl Held {
         Held { revision: current, lost, stop, renewer }
     }
 
+    /// What the holder's writes are fenced with.
+    pub fn fence(&self) -> Fence {
+        Arc::clone(&self.revision)
+    }
+
     /// Whether another node took the lease over meanwhile.
     pub fn lost(&self) -> bool {
         self.lost.load(Ordering::Acquire)
@@ -119,7 +133,7 @@ impl Held {
         let _ = stop.send(());
         let _ = renewer.await;
         if !lost.load(Ordering::Acquire) {
-            give_back(bucket, revision.load(Ordering::Acquire)).await;
+            give_back(bucket, *revision.lock().await).await;
         }
     }
 }

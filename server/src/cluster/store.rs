@@ -165,7 +165,7 @@ impl ClusterStore {
                 None => (key, Some(kv_operation("DEL")), bytes::Bytes::new()),
             }
         });
-        self.publish_windowed(messages.collect(), "a record").await
+        self.publish_windowed(messages.collect(), "a record").await.map(drop)
     }
 
     /// Purges bucket keys: their messages rolled up into one purge marker
@@ -179,31 +179,57 @@ impl ClusterStore {
             headers.insert("Nats-Rollup", "sub");
             (name.clone(), Some(headers), bytes::Bytes::new())
         });
-        self.publish_windowed(messages.collect(), "a purge").await
+        self.publish_windowed(messages.collect(), "a purge").await.map(drop)
     }
 
     /// Publishes (bucket key, headers, payload) messages, pipelined: a window
-    /// of [`ACK_WINDOW`] sent, then its acknowledgements awaited.
+    /// of [`ACK_WINDOW`] sent, then its acknowledgements awaited. Inside a
+    /// write section each is fenced with the lease (`lease.rs`): refused by
+    /// JetStream once another node has taken it over. Returns their stream
+    /// sequences.
     async fn publish_windowed(
         &self,
         messages: Vec<(String, Option<async_nats::HeaderMap>, bytes::Bytes)>,
         what: &str,
-    ) -> Result<(), StoreError> {
+    ) -> Result<Vec<u64>, StoreError> {
+        let fence = self.lease.lock().unwrap_or_else(PoisonError::into_inner).as_ref().map(lease::Held::fence);
+        let lease_subject = self.subject(keys::LEASE);
+        let mut sequences = Vec::with_capacity(messages.len());
         for window in messages.chunks(ACK_WINDOW) {
+            // The lease's revision cannot change (by a renewal) while the window is out.
+            let revision = match &fence {
+                Some(f) => Some(f.lock().await),
+                None => None,
+            };
             let mut acks = Vec::with_capacity(window.len());
             for (key, headers, payload) in window {
                 let subject = self.subject(key);
+                let mut headers = headers.clone();
+                if let Some(revision) = &revision {
+                    let h = headers.get_or_insert_with(async_nats::HeaderMap::new);
+                    h.insert("Nats-Expected-Last-Subject-Sequence", revision.to_string().as_str());
+                    h.insert("Nats-Expected-Last-Subject-Sequence-Subject", lease_subject.as_str());
+                }
                 let sent = match headers {
-                    Some(h) => self.js.publish_with_headers(subject, h.clone(), payload.clone()).await,
+                    Some(h) => self.js.publish_with_headers(subject, h, payload.clone()).await,
                     None => self.js.publish(subject, payload.clone()).await,
                 };
                 acks.push(sent.map_err(|e| unavailable(&format!("publishing {what}"), e))?);
             }
             for ack in acks {
-                ack.await.map_err(|e| unavailable(&format!("{what}'s acknowledgement"), e))?;
+                let ack = ack.await.map_err(|e| match e.kind() {
+                    jetstream::context::PublishErrorKind::WrongLastSequence => StoreError::Unavailable(
+                        "map store unavailable for this write: another node took the write lease over while it ran \
+                         (this node could not renew it in time); JetStream refused the rest of it: try again"
+                            .into(),
+                    ),
+                    _ => unavailable(&format!("{what}'s acknowledgement"), e),
+                })?;
+                sequences.push(ack.sequence);
             }
+            drop(revision);
         }
-        Ok(())
+        Ok(sequences)
     }
 
     /// Publishes a leftover journal's records (its writer died before it
@@ -260,11 +286,10 @@ impl ClusterStore {
     /// Removes the journal, then its parts (the journal first: parts that
     /// nothing names are never read).
     async fn remove_journal(&self, parts: usize) -> Result<(), StoreError> {
-        self.bucket.delete(JOURNAL).await.map_err(|e| unavailable("removing the journal", e))?;
-        for i in 0..parts {
-            self.bucket.delete(journal::part_key(i)).await.map_err(|e| unavailable("removing a journal part", e))?;
-        }
-        Ok(())
+        let removal = |key: String| (key, Some(kv_operation("DEL")), bytes::Bytes::new());
+        self.publish_windowed(vec![removal(JOURNAL.into())], "the journal's removal").await?;
+        let parts = (0..parts).map(|i| removal(journal::part_key(i))).collect();
+        self.publish_windowed(parts, "a journal part's removal").await.map(drop)
     }
 
     async fn begin_async(&self) -> Result<(), StoreError> {
@@ -299,17 +324,15 @@ impl ClusterStore {
             ));
         }
         let messages = journal::split(&writes, self.client.server_info().max_payload)?;
-        let committed = if let [whole] = &messages[..] {
-            self.bucket.put(JOURNAL, whole.clone().into()).await.map_err(|e| unavailable("writing the journal", e))?
+        let put = |key: String, value: Vec<u8>| (key, None, bytes::Bytes::from(value));
+        let journal = if let [whole] = &messages[..] {
+            whole.clone()
         } else {
-            let mut sequences = Vec::with_capacity(messages.len());
-            for (i, part) in messages.iter().enumerate() {
-                let put = self.bucket.put(journal::part_key(i), part.clone().into()).await;
-                sequences.push(put.map_err(|e| unavailable("writing a journal part", e))?);
-            }
-            let message = journal::parts_message(&sequences);
-            self.bucket.put(JOURNAL, message.into()).await.map_err(|e| unavailable("writing the journal", e))?
+            let parts = messages.iter().enumerate().map(|(i, part)| put(journal::part_key(i), part.clone()));
+            let sequences = self.publish_windowed(parts.collect(), "a journal part").await?;
+            journal::parts_message(&sequences)
         };
+        let committed = self.publish_windowed(vec![put(JOURNAL.into(), journal)], "the journal").await?[0];
         self.publish_records(&writes).await?;
         let parts = if messages.len() > 1 { messages.len() } else { 0 };
         self.remove_journal(parts).await?;
