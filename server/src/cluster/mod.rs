@@ -113,6 +113,7 @@ pub async fn open(settings: &Settings, local: Arc<SledStore>) -> anyhow::Result<
         .await
         .map_err(|_| anyhow::anyhow!("no answer from NATS at {urls} within 10 s"))?
         .with_context(|| format!("connecting to NATS at {urls}"))?;
+    check_server_version(&client.server_info().version)?;
     let js = jetstream::ContextBuilder::new()
         .timeout(Duration::from_millis(settings.cluster_write_timeout_ms))
         .build(client.clone());
@@ -194,6 +195,27 @@ pub async fn open(settings: &Settings, local: Arc<SledStore>) -> anyhow::Result<
     Ok(store)
 }
 
+/// The oldest nats-server the cluster runs on: writes are fenced with
+/// `Nats-Expected-Last-Subject-Sequence-Subject` (2.11, `lease.rs`), which an
+/// older server ignores — it would then check each record's own subject and
+/// refuse every write. (Regional nodes' subject filters need 2.10.)
+const OLDEST_NATS: (u32, u32) = (2, 11);
+
+/// Refuses a NATS server older than [`OLDEST_NATS`], saying so.
+fn check_server_version(version: &str) -> anyhow::Result<()> {
+    let mut parts = version.split(|c: char| !c.is_ascii_digit()).map(|p| p.parse::<u32>().unwrap_or(0));
+    let found = (parts.next().unwrap_or(0), parts.next().unwrap_or(0));
+    if found < OLDEST_NATS {
+        anyhow::bail!(
+            "nats-server {version} is older than {}.{}, which the cluster's fenced writes need: upgrade it \
+             (scripts/setup-nats.sh installs 2.15.1)",
+            OLDEST_NATS.0,
+            OLDEST_NATS.1
+        );
+    }
+    Ok(())
+}
+
 /// The local meta key naming the region a copy holds (absent: the whole map).
 const COPY_REGION_KEY: &str = "cluster_region";
 
@@ -246,4 +268,17 @@ async fn check_layout(bucket: &kv::Store, region: Option<&Region>, name: &str) -
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_nats_server_older_than_the_fence_is_refused() {
+        for ok in ["2.11.0", "2.15.1", "3.0.0-beta"] {
+            assert!(super::check_server_version(ok).is_ok(), "{ok}");
+        }
+        for old in ["2.10.24", "2.9.0", "1.4.1", ""] {
+            assert!(super::check_server_version(old).unwrap_err().to_string().contains("older than 2.11"), "{old}");
+        }
+    }
 }
