@@ -113,7 +113,6 @@ pub async fn open(settings: &Settings, local: Arc<SledStore>) -> anyhow::Result<
         .await
         .map_err(|_| anyhow::anyhow!("no answer from NATS at {urls} within 10 s"))?
         .with_context(|| format!("connecting to NATS at {urls}"))?;
-    check_server_version(&client.server_info().version)?;
     let js = jetstream::ContextBuilder::new()
         .timeout(Duration::from_millis(settings.cluster_write_timeout_ms))
         .build(client.clone());
@@ -146,6 +145,8 @@ pub async fn open(settings: &Settings, local: Arc<SledStore>) -> anyhow::Result<
             Err(e) => return Err(e),
         }
     };
+    // Connected now (the bucket answered): the server's INFO is in.
+    check_server_version(&client.server_info().version)?;
     let region = if settings.cluster_region.is_empty() {
         None
     } else {
@@ -203,6 +204,10 @@ const OLDEST_NATS: (u32, u32) = (2, 11);
 
 /// Refuses a NATS server older than [`OLDEST_NATS`], saying so.
 fn check_server_version(version: &str) -> anyhow::Result<()> {
+    if version.is_empty() {
+        tracing::warn!("cluster: NATS named no version; it must be 2.11 or later (fenced writes)");
+        return Ok(());
+    }
     let mut parts = version.split(|c: char| !c.is_ascii_digit()).map(|p| p.parse::<u32>().unwrap_or(0));
     let found = (parts.next().unwrap_or(0), parts.next().unwrap_or(0));
     if found < OLDEST_NATS {
@@ -274,10 +279,10 @@ async fn check_layout(bucket: &kv::Store, region: Option<&Region>, name: &str) -
 mod tests {
     #[test]
     fn a_nats_server_older_than_the_fence_is_refused() {
-        for ok in ["2.11.0", "2.15.1", "3.0.0-beta"] {
+        for ok in ["2.11.0", "2.15.1", "3.0.0-beta", ""] {
             assert!(super::check_server_version(ok).is_ok(), "{ok}");
         }
-        for old in ["2.10.24", "2.9.0", "1.4.1", ""] {
+        for old in ["2.10.24", "2.9.0", "1.4.1"] {
             assert!(super::check_server_version(old).unwrap_err().to_string().contains("older than 2.11"), "{old}");
         }
     }
