@@ -37,7 +37,8 @@ if [ "$#" -eq 0 ]; then
   # following a tenth of it (~35 s here; at 100 km sled's own floor makes a
   # tenth's store 11–13 % of a full one, at 200 km 8 %): fails on a wrong
   # answer, a query outside the region answered, or a regional store over
-  # 15 % of a full one.
-  ./scripts/bench-city-cluster.sh --km 200 --json out/bench-city-cluster.json > /dev/null
-  python3 -c 'import json, sys; d = json.load(open("out/bench-city-cluster.json")); r = d["regional"]; print("bench-city --cluster:", {k: d[k] for k in ("km", "catch_up_s", "stream_records")}, "regional", {k: r[k] for k in ("cells", "copies_fraction", "store_fraction", "catch_up_s", "inside", "outside")}); sys.exit(1 if any(x["wrong"] for x in d["query"]) or r["inside"]["wrong"] or r["outside"]["refused"] != r["outside"]["queries"] or r["store_fraction"] > 0.15 else 0)'
+  # 15 % of a full one. Then one 20 km drive ended (8 160 keyframes: a write
+  # of ~2.5 MB, past NATS's 1 MiB max_payload, so in journal parts).
+  ./scripts/bench-city-cluster.sh --km 200 --long-drive-km 20 --json out/bench-city-cluster.json > /dev/null
+  python3 -c 'import json, sys; d = json.load(open("out/bench-city-cluster.json")); r = d["regional"]; print("bench-city --cluster:", {k: d[k] for k in ("km", "catch_up_s", "stream_records", "long_drive")}, "regional", {k: r[k] for k in ("cells", "copies_fraction", "store_fraction", "catch_up_s", "inside", "outside")}); sys.exit(1 if any(x["wrong"] for x in d["query"]) or r["inside"]["wrong"] or r["outside"]["refused"] != r["outside"]["queries"] or r["store_fraction"] > 0.15 else 0)'
 fi

@@ -75,6 +75,12 @@ pub struct Args {
     /// follows (0: no regional node).
     #[arg(long, default_value_t = 0.1)]
     region_fraction: f64,
+    /// After the city: one drive this long (km; copies of the 0.59 km
+    /// drive end to end under one name, beyond the city's blocks) uploaded
+    /// by one client and ended, the end timed (0: none). On a cluster its
+    /// end is one write bigger than a NATS message from ~7 km on.
+    #[arg(long, default_value_t = 0.0)]
+    long_drive_km: f64,
 }
 
 const TOKEN: &str = "bench-city-token";
@@ -314,6 +320,12 @@ pub fn run(args: Args) -> Result<()> {
             }
         }
     };
+    let long_drive = if args.long_drive_km > 0.0 {
+        let n = (args.long_drive_km / drive_km).ceil() as usize;
+        Some(rt.block_on(long_drive(&server.url(), &base, copies, n, side, drive_km))?)
+    } else {
+        None
+    };
     server.stop();
     for s in &results {
         eprintln!(
@@ -354,6 +366,7 @@ pub fn run(args: Args) -> Result<()> {
         "catch_up_s": catch_up_s,
         "stream_records": stream_records,
         "regional": regional,
+        "long_drive": long_drive,
         "machine": format!("{} cores", std::thread::available_parallelism().map_or(0, usize::from)),
     });
     println!("{}", serde_json::to_string_pretty(&report)?);
@@ -418,6 +431,46 @@ async fn upload_copies(
         total += t.await??;
     }
     Ok(total)
+}
+
+/// One drive `long` of `n` copies (grid places from `first` on, beyond the
+/// city), uploaded in the CLI's batches by one client, then ended: its
+/// report (upload rate, the end's seconds).
+async fn long_drive(
+    url: &str,
+    base: &[objloc_core::keyframe::KeyframeUpload],
+    first: usize,
+    n: usize,
+    side: usize,
+    drive_km: f64,
+) -> Result<serde_json::Value> {
+    let mut client = ObjlocClient::connect(url, Duration::from_secs(600)).await?.with_token(TOKEN);
+    let mut msgs = Vec::with_capacity(n * base.len());
+    for copy in 0..n {
+        for (i, mut m) in copy_keyframes(base, first + copy, side).into_iter().enumerate() {
+            (m.drive, m.id) = ("long".into(), (copy * base.len() + i) as u64);
+            msgs.push(m);
+        }
+    }
+    let t = Instant::now();
+    for chunk in msgs.chunks(crate::map::DEFAULT_UPLOAD_BATCH) {
+        client.upload(chunk.to_vec(), Vec::new()).await?;
+    }
+    let upload_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let r = client.upload(Vec::new(), vec!["long".into()]).await?;
+    let end_s = t.elapsed().as_secs_f64();
+    if r.fused as usize != msgs.len() {
+        bail!("the long drive: {} of {} keyframes fused", r.fused, msgs.len());
+    }
+    eprintln!(
+        "long drive: {:.1} km, {} keyframes, uploaded at {:.0} keyframes/s, ended (fused) in {end_s:.2} s",
+        n as f64 * drive_km,
+        msgs.len(),
+        msgs.len() as f64 / upload_s.max(1e-9)
+    );
+    Ok(json!({"km": n as f64 * drive_km, "keyframes": msgs.len(), "upload_keyframes_per_s":
+        msgs.len() as f64 / upload_s.max(1e-9), "end_s": end_s}))
 }
 
 /// Waits for a fresh node on an empty `data` to catch up: (seconds, the
