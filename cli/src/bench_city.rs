@@ -411,16 +411,7 @@ async fn upload_copies(
             loop {
                 let next = queue.lock().unwrap_or_else(std::sync::PoisonError::into_inner).pop();
                 let Some(i) = next else { break };
-                let msgs = copy_keyframes(&base, i, side);
-                for chunk in msgs.chunks(crate::map::DEFAULT_UPLOAD_BATCH) {
-                    client.upload(chunk.to_vec(), Vec::new()).await?;
-                }
-                let t = Instant::now();
-                let r = client.upload(Vec::new(), vec![format!("city-{i}")]).await?;
-                fusion_s += t.elapsed().as_secs_f64();
-                if r.fused as usize != msgs.len() {
-                    anyhow::bail!("drive city-{i}: {} of {} keyframes fused", r.fused, msgs.len());
-                }
+                fusion_s += upload_drive(&mut client, &copy_keyframes(&base, i, side), &format!("city-{i}")).await?.1;
                 bar.inc(1);
             }
             anyhow::Ok(fusion_s)
@@ -431,6 +422,24 @@ async fn upload_copies(
         total += t.await??;
     }
     Ok(total)
+}
+
+/// Uploads drive `name`'s keyframes in the CLI's batches, then ends it:
+/// (seconds uploading, seconds the end took — its fusion). Every keyframe
+/// must be fused.
+async fn upload_drive(client: &mut ObjlocClient, msgs: &[pb::Keyframe], name: &str) -> Result<(f64, f64)> {
+    let t = Instant::now();
+    for chunk in msgs.chunks(crate::map::DEFAULT_UPLOAD_BATCH) {
+        client.upload(chunk.to_vec(), Vec::new()).await?;
+    }
+    let upload_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let r = client.upload(Vec::new(), vec![name.to_string()]).await?;
+    let end_s = t.elapsed().as_secs_f64();
+    if r.fused as usize != msgs.len() {
+        bail!("drive {name}: {} of {} keyframes fused", r.fused, msgs.len());
+    }
+    Ok((upload_s, end_s))
 }
 
 /// One drive `long` of `n` copies (grid places from `first` on, beyond the
@@ -452,17 +461,7 @@ async fn long_drive(
             msgs.push(m);
         }
     }
-    let t = Instant::now();
-    for chunk in msgs.chunks(crate::map::DEFAULT_UPLOAD_BATCH) {
-        client.upload(chunk.to_vec(), Vec::new()).await?;
-    }
-    let upload_s = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let r = client.upload(Vec::new(), vec!["long".into()]).await?;
-    let end_s = t.elapsed().as_secs_f64();
-    if r.fused as usize != msgs.len() {
-        bail!("the long drive: {} of {} keyframes fused", r.fused, msgs.len());
-    }
+    let (upload_s, end_s) = upload_drive(&mut client, &msgs, "long").await?;
     eprintln!(
         "long drive: {:.1} km, {} keyframes, uploaded at {:.0} keyframes/s, ended (fused) in {end_s:.2} s",
         n as f64 * drive_km,

@@ -51,34 +51,26 @@ pub fn part_key(i: usize) -> String {
 /// # Errors
 /// One write alone is bigger than a message may be.
 pub fn split(writes: &[Write], max_payload: usize) -> Result<Vec<Vec<u8>>, StoreError> {
-    let whole = encode(writes);
-    if whole.len() <= max_payload {
-        return Ok(vec![whole]);
+    if 4 + writes.iter().map(encoded_len).sum::<usize>() <= max_payload {
+        return Ok(vec![encode(writes)]);
     }
     let room = max_payload.saturating_sub(HEADROOM);
-    let mut parts = Vec::new();
-    let mut part: Vec<Vec<u8>> = Vec::new();
-    let mut bytes = 4;
-    for w in writes {
-        let mut one = Vec::new();
-        encode_write(&mut one, w);
-        if 4 + one.len() > room {
+    let (mut parts, mut start, mut bytes) = (Vec::new(), 0, 4);
+    for (i, w) in writes.iter().enumerate() {
+        let len = encoded_len(w);
+        if 4 + len > room {
             return Err(StoreError::Unavailable(format!(
-                "map store unavailable for this write: one record of it is {} bytes, more than NATS's max_payload \
-                 ({max_payload}) lets a message hold: raise max_payload",
-                one.len()
+                "map store unavailable for this write: one record of it is {len} bytes, more than NATS's max_payload \
+                 ({max_payload}) lets a message hold: raise max_payload"
             )));
         }
-        if bytes + one.len() > room {
-            parts.push(join(&part));
-            (part, bytes) = (Vec::new(), 4);
+        if bytes + len > room {
+            parts.push(encode(&writes[start..i]));
+            (start, bytes) = (i, 4);
         }
-        bytes += one.len();
-        part.push(one);
+        bytes += len;
     }
-    if !part.is_empty() {
-        parts.push(join(&part));
-    }
+    parts.push(encode(&writes[start..]));
     Ok(parts)
 }
 
@@ -155,6 +147,11 @@ fn encode(writes: &[Write]) -> Vec<u8> {
     out
 }
 
+/// The bytes [`encode_write`] writes for `w`.
+fn encoded_len(w: &Write) -> usize {
+    1 + 4 + w.key.len() + 1 + w.value.as_ref().map_or(0, |v| 4 + v.len())
+}
+
 fn encode_write(out: &mut Vec<u8>, w: &Write) {
     out.push(w.tree.tag());
     out.extend_from_slice(&(w.key.len() as u32).to_le_bytes());
@@ -167,15 +164,6 @@ fn encode_write(out: &mut Vec<u8>, w: &Write) {
         }
         None => out.push(0),
     }
-}
-
-/// A part's message from its writes, each already encoded.
-fn join(encoded: &[Vec<u8>]) -> Vec<u8> {
-    let mut out = (encoded.len() as u32).to_le_bytes().to_vec();
-    for e in encoded {
-        out.extend_from_slice(e);
-    }
-    out
 }
 
 #[cfg(test)]
@@ -213,6 +201,7 @@ mod tests {
         let parts = split(&w, limit).unwrap();
         assert!(parts.len() > 5, "{} parts", parts.len());
         assert!(parts.iter().all(|p| p.len() <= limit - HEADROOM));
+        assert_eq!(w.iter().map(encoded_len).sum::<usize>() + 4, encode(&w).len());
         let back: Vec<Write> = parts.iter().flat_map(|p| decode_writes(p).unwrap()).collect();
         assert_eq!(back, w);
         let m = parts_message(&[3, 9, 12]);

@@ -283,13 +283,12 @@ impl ClusterStore {
         Ok(Some((writes, sequences.len())))
     }
 
-    /// Removes the journal, then its parts (the journal first: parts that
-    /// nothing names are never read).
+    /// Removes the journal, then its parts (published in that order: parts
+    /// that nothing names are never read).
     async fn remove_journal(&self, parts: usize) -> Result<(), StoreError> {
-        let removal = |key: String| (key, Some(kv_operation("DEL")), bytes::Bytes::new());
-        self.publish_windowed(vec![removal(JOURNAL.into())], "the journal's removal").await?;
-        let parts = (0..parts).map(|i| removal(journal::part_key(i))).collect();
-        self.publish_windowed(parts, "a journal part's removal").await.map(drop)
+        let keys = std::iter::once(JOURNAL.to_string()).chain((0..parts).map(journal::part_key));
+        let removals = keys.map(|key| (key, Some(kv_operation("DEL")), bytes::Bytes::new()));
+        self.publish_windowed(removals.collect(), "the journal's removal").await.map(drop)
     }
 
     async fn begin_async(&self) -> Result<(), StoreError> {

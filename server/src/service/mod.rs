@@ -106,7 +106,8 @@ fn resolve_map_kind(store: &dyn MapStore, wanted: Option<MapKind>) -> Result<Map
         None if store.region().is_some() => {
             // It takes no writes, and must not guess the kind a full node records.
             return Err(StartupError::Settings(
-                "the cluster's map records no kind yet: a regional node follows a map a full node has started;                  start one first"
+                "the cluster's map records no kind yet: a regional node follows a map a full node has started; \
+                 start one first"
                     .into(),
             ));
         }
