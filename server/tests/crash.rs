@@ -1,7 +1,7 @@
 //! Crash recovery for real: `kill -9` the server binary in the middle of a
 //! bulk upload, reopen the sled store, and find every acknowledged keyframe.
 
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use objloc_core::geo::TileKey;
@@ -14,27 +14,56 @@ fn keyframe_json(id: u64, k: &objloc_core::keyframe::KeyframeUpload) -> serde_js
     objloc_core::io::http_json::keyframe(&objloc_core::keyframe::KeyframeUpload { id, ..k.clone() }).unwrap()
 }
 
-/// Waits (at most 20 s) until the server at `url` answers.
-async fn wait_until_up(client: &reqwest::Client, url: &str) {
-    let start = Instant::now();
-    while client.get(format!("{url}/healthz")).send().await.is_err() {
-        assert!(start.elapsed() < Duration::from_secs(20), "the server at {url} did not start");
-        tokio::time::sleep(Duration::from_millis(20)).await;
+/// Starts the server on the store `dir`, on free ports, and waits (at most
+/// 20 s) until it has bound them and answers; its output goes to
+/// `dir.log`. A port taken between `free_port` and the server's bind (the
+/// other test's server runs beside it) is tried again on others; any other
+/// exit fails with the log.
+async fn start_up(dir: &std::path::Path, client: &reqwest::Client) -> (std::process::Child, String) {
+    let log = dir.with_extension("log");
+    for _ in 0..5 {
+        let (grpc, http) = (free_port(), free_port());
+        let out = std::fs::File::create(&log).unwrap();
+        let mut child = Command::new(env!("CARGO_BIN_EXE_objloc-server"))
+            .args(["--data", dir.to_str().unwrap(), "--grpc", &format!("127.0.0.1:{grpc}")])
+            .args(["--http", &format!("127.0.0.1:{http}"), "--token", "crash-test-token"])
+            .stdout(out.try_clone().unwrap())
+            .stderr(out)
+            .spawn()
+            .unwrap();
+        let url = format!("http://127.0.0.1:{http}");
+        let start = Instant::now();
+        loop {
+            // Its own listeners, not another server's on a reused port.
+            let bound = std::fs::read_to_string(&log).unwrap_or_default().contains("objloc-server listening");
+            if bound && client.get(format!("{url}/healthz")).send().await.is_ok_and(|r| r.status().is_success()) {
+                return (child, url);
+            }
+            if let Some(status) = child.try_wait().unwrap() {
+                let text = std::fs::read_to_string(&log).unwrap_or_default();
+                assert!(text.contains("Address already in use"), "the server exited ({status}):\n{text}");
+                break;
+            }
+            let text = || std::fs::read_to_string(&log).unwrap_or_default();
+            assert!(start.elapsed() < Duration::from_secs(20), "the server at {url} did not start:\n{}", text());
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
     }
+    panic!("no free pair of ports in five tries");
 }
 
 #[test]
 fn kill_9_during_bulk_upload_loses_no_acknowledged_keyframe() {
     let dir = tempfile::tempdir().unwrap();
-    let (grpc, http) = (free_port(), free_port());
-    let mut child = start_server(dir.path(), http, grpc);
+    let store = dir.path().join("store");
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let demo = Demo::load();
     let base = demo.keyframes();
+    let mut child = None;
     let acknowledged: Vec<(u64, f64, f64)> = rt.block_on(async {
         let http_client = reqwest::Client::new();
-        let url = format!("http://127.0.0.1:{http}");
-        wait_until_up(&http_client, &url).await;
+        let (server, url) = start_up(&store, &http_client).await;
+        let child = child.insert(server);
         let mut acked = Vec::new();
         for batch in 0u64.. {
             let kfs: Vec<serde_json::Value> =
@@ -72,9 +101,9 @@ fn kill_9_during_bulk_upload_loses_no_acknowledged_keyframe() {
         }
         acked
     });
-    let _ = child.wait();
+    let _ = child.expect("started").wait();
     assert!(acknowledged.len() >= 12 * 20);
-    let store = SledStore::open(dir.path()).expect("the store reopens after kill -9");
+    let store = SledStore::open(&store).expect("the store reopens after kill -9");
     for (id, lat, lon) in &acknowledged {
         let tile = store.tile(TileKey::of(*lat, *lon)).unwrap();
         assert!(tile.iter().any(|k| k.id == *id), "acknowledged keyframe {id} lost");
@@ -98,16 +127,6 @@ fn next(state: &mut u64) -> u64 {
     *state
 }
 
-fn start_server(dir: &std::path::Path, http: u16, grpc: u16) -> std::process::Child {
-    Command::new(env!("CARGO_BIN_EXE_objloc-server"))
-        .args(["--data", dir.to_str().unwrap(), "--grpc", &format!("127.0.0.1:{grpc}")])
-        .args(["--http", &format!("127.0.0.1:{http}"), "--token", "crash-test-token"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap()
-}
-
 /// Crash loop: `OBJLOC_CRASH_RUNS` runs (default 5; 50 by hand) over one
 /// store, each killing the server with -9 at a seeded moment of a workload
 /// of uploads (20 keyframes each) and tile deletes. After each crash the
@@ -120,6 +139,7 @@ fn crash_loop_at_seeded_moments_keeps_every_acknowledged_write_and_no_half() {
     let runs: usize = std::env::var("OBJLOC_CRASH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(5);
     let mut seed: u64 = std::env::var("OBJLOC_CRASH_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(0x5eed_1234);
     let dir = tempfile::tempdir().unwrap();
+    let store_dir = dir.path().join("store");
     let demo = Demo::load();
     let base = demo.keyframes();
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
@@ -128,13 +148,12 @@ fn crash_loop_at_seeded_moments_keeps_every_acknowledged_write_and_no_half() {
     let mut next_id = 0u64;
     let (mut acked_writes, mut in_flight_seen) = (0usize, 0usize);
     for run in 0..runs {
-        let (grpc, http) = (free_port(), free_port());
-        let mut child = start_server(dir.path(), http, grpc);
         let kill_after = Duration::from_millis(20 + next(&mut seed) % 400);
+        let mut child = None;
         let (acked, in_flight) = rt.block_on(async {
             let client = reqwest::Client::new();
-            let url = format!("http://127.0.0.1:{http}");
-            wait_until_up(&client, &url).await;
+            let (server, url) = start_up(&store_dir, &client).await;
+            let child = child.insert(server);
             let started = Instant::now();
             let mut acked: Vec<Op> = Vec::new();
             loop {
@@ -176,6 +195,7 @@ fn crash_loop_at_seeded_moments_keeps_every_acknowledged_write_and_no_half() {
                 }
             }
         });
+        let mut child = child.expect("started");
         Command::new("kill").args(["-9", &child.id().to_string()]).status().unwrap();
         let _ = child.wait();
         // The model after the acknowledged operations, in order.
@@ -194,7 +214,7 @@ fn crash_loop_at_seeded_moments_keeps_every_acknowledged_write_and_no_half() {
             }
         }
         acked_writes += acked.len();
-        let store = SledStore::open(dir.path()).expect("the store reopens after kill -9");
+        let store = SledStore::open(&store_dir).expect("the store reopens after kill -9");
         let present = |id: u64, tile: TileKey| store.tile(tile).unwrap().iter().any(|k| k.id == id);
         // The in-flight operation's keyframes are checked below (all or none).
         let uncertain = |tile: TileKey| matches!(&in_flight, Some(Op::Delete(t)) if *t == tile);
