@@ -179,6 +179,8 @@ pub struct PairResult {
     pub times: objloc_core::registration::StageTimes,
     /// Significance of the best pose and of its rival (log₁₀ NFA).
     pub log10_nfa: (f64, f64),
+    /// The units of evidence and the radius scale that decided the NFA.
+    pub nfa_at: (usize, f64),
     /// 1σ of the position (largest axis, m) and of the heading (°).
     pub sigma: (f64, f64),
     /// Whether the planar and yaw errors lie within 2σ (localised pairs with a covariance).
@@ -311,6 +313,7 @@ pub fn run(args: Args) -> Result<()> {
                     error,
                     ms,
                     log10_nfa: (reg.log10_nfa, reg.rival_log10_nfa),
+                    nfa_at: (reg.nfa_units, reg.nfa_radius_scale),
                     sigma: (reg.sigma_position_m, reg.sigma_yaw_deg),
                     within_2sigma: error.filter(|_| reg.covariance.is_some()).map(|e| {
                         (e.rte_planar_m <= 2.0 * reg.sigma_position_m, e.rre_yaw_deg <= 2.0 * reg.sigma_yaw_deg)
@@ -345,14 +348,14 @@ pub fn run(args: Args) -> Result<()> {
 
 fn write_pairs_out(path: &PathBuf, pairs: &[(usize, &objloc_core::io::Pair)], results: &[PairResult]) -> Result<()> {
     use std::fmt::Write as _;
-    let mut s = String::from("index,src_frame,que_frame,localised,reason,rte_m,rre_deg,rte_planar_m,rre_yaw_deg,inliers,rival_inliers,hypothesis_size,gt_inliers,query_objects,map_objects,log10_nfa,rival_log10_nfa,sigma_position_m,sigma_yaw_deg,ms\n");
+    let mut s = String::from("index,src_frame,que_frame,localised,reason,rte_m,rre_deg,rte_planar_m,rre_yaw_deg,inliers,rival_inliers,hypothesis_size,gt_inliers,query_objects,map_objects,log10_nfa,rival_log10_nfa,nfa_units,nfa_radius_scale,sigma_position_m,sigma_yaw_deg,ms\n");
     for ((index, pair), r) in pairs.iter().zip(results) {
         let e = r.error.map_or(",,,".to_string(), |e| {
             format!("{:.4},{:.4},{:.4},{:.4}", e.rte_3d_m, e.rre_3d_deg, e.rte_planar_m, e.rre_yaw_deg)
         });
         let _ = writeln!(
             s,
-            "{index},{},{},{},{},{e},{},{},{},{},{},{},{:.3},{:.3},{:.4},{:.4},{:.3}",
+            "{index},{},{},{},{},{e},{},{},{},{},{},{},{:.3},{:.3},{},{:.3},{:.4},{:.4},{:.3}",
             pair.src_frame,
             pair.que_frame,
             r.localised,
@@ -365,6 +368,8 @@ fn write_pairs_out(path: &PathBuf, pairs: &[(usize, &objloc_core::io::Pair)], re
             r.sizes.1,
             r.log10_nfa.0,
             r.log10_nfa.1,
+            r.nfa_at.0,
+            r.nfa_at.1,
             r.sigma.0,
             r.sigma.1,
             r.ms

@@ -17,6 +17,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::Point3;
+use objloc_client::local_map::LocalMap;
 use objloc_client::upload::{upload_drives, AckLog};
 use objloc_client::{keyframe_message, ObjlocClient};
 use objloc_core::codec::{encode, Codec, CompactParams};
@@ -25,8 +26,11 @@ use objloc_core::geo::Enu;
 use objloc_core::io::{read_poses_csv, Dataset};
 use objloc_core::keyframe::KeyframeUpload;
 use objloc_core::metrics::{median, percentile, pose_error, recall, PoseError, THRESHOLDS};
+use objloc_core::world_change::WorldChange;
 use objloc_core::{ObjectSet, Pose};
-use objloc_server::service::{Attitude, Caller, Fix, JsonObject, LocalizeRequest, ObjectsPayload, Service};
+use objloc_server::service::{
+    Attitude, Caller, Fix, JsonObject, LocalizeRequest, ObjectsPayload, QueryWindow, Service,
+};
 use objloc_server::settings::{MapKind, Settings};
 use objloc_server::store::{MapStore, SledStore};
 use rand::SeedableRng;
@@ -86,6 +90,24 @@ pub struct Args {
     /// N(0, S) degrees each, drawn from seed and frame), as an IMU gives them.
     #[arg(long)]
     attitude_sigma_deg: Option<f64>,
+    /// Change the query frames' world: `vehicles_dropped=P`, `vehicles_moved=P`
+    /// (`vehicles_moved_m=A-B`), `row_shift=P`, `dropout=P`, `spurious=P`,
+    /// comma-separated (DESIGN.md; drawn per physical object from the seed).
+    #[arg(long)]
+    world_change: Option<String>,
+    /// The same for the map frames (the map drive's world).
+    #[arg(long)]
+    map_world_change: Option<String>,
+    /// Each query is the local map its vehicle builds from its drive's frames
+    /// within the last L metres of travel (objloc-client's `LocalMap`), sent
+    /// with its window; the answer is the latest frame's pose.
+    #[arg(long)]
+    query_window_m: Option<f64>,
+    /// The window's odometry error, % of distance: a scan d metres behind
+    /// the latest is placed off by P % of d (a direction drawn per query)
+    /// and P/100 °/m of d in heading (a sign drawn per query).
+    #[arg(long, default_value_t = 1.0)]
+    odometry_drift_pct: f64,
     /// Seed of the fix noise (each frame's noise derives from seed and frame).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -190,6 +212,18 @@ async fn run_async(args: Args) -> Result<()> {
     if !(0.0..=1.0).contains(&args.fix_outlier_rate) {
         bail!("--fix-outlier-rate must be a share in [0, 1]");
     }
+    let parse_change = |spec: &Option<String>, flag: &str| -> Result<WorldChange> {
+        spec.as_deref()
+            .map_or(Ok(WorldChange::default()), |s| WorldChange::parse(s).map_err(|e| anyhow::anyhow!("{flag}: {e}")))
+    };
+    let world_change = parse_change(&args.world_change, "--world-change")?;
+    let map_world_change = parse_change(&args.map_world_change, "--map-world-change")?;
+    if args.query_window_m.is_some_and(|l| !(l.is_finite() && l > 0.0 && l <= 200.0)) {
+        bail!("--query-window-m must be a length in (0, 200] m");
+    }
+    if !(0.0..=10.0).contains(&args.odometry_drift_pct) {
+        bail!("--odometry-drift-pct must be within [0, 10]");
+    }
     let map_ranges = parse_ranges(&args.map_frames)?;
     let query_ranges = parse_ranges(&args.query_frames)?;
     let poses_path = args.dataset.join("poses.csv");
@@ -198,6 +232,17 @@ async fn run_async(args: Args) -> Result<()> {
     }
     let poses = read_poses_csv(&poses_path)?;
     let frames = Dataset::read_all_frames(&args.dataset)?;
+    // Each frame as the world of its drive shows it: the map frames' world
+    // and the query frames' (a re-parked car is re-parked in every frame
+    // that sees it).
+    let frames: std::collections::BTreeMap<u32, ObjectSet> = frames
+        .iter()
+        .map(|(f, set)| {
+            let change = if in_ranges(&query_ranges, *f) { &world_change } else { &map_world_change };
+            let changed = poses.get(f).map_or_else(|| set.clone(), |p| change.apply(args.seed, *f, p, set));
+            (*f, changed)
+        })
+        .collect();
     let posed = |ranges: &[(u32, u32)]| -> Vec<(u32, Pose, &ObjectSet)> {
         frames
             .iter()
@@ -285,13 +330,35 @@ async fn run_async(args: Args) -> Result<()> {
         build_s
     );
 
+    // Each query's set: its frame, or the local map of its drive's last L m.
+    let queries: Vec<(ObjectSet, Option<QueryWindow>)> = query_frames
+        .iter()
+        .enumerate()
+        .map(|(j, (frame, _, set))| match args.query_window_m {
+            None => ((*set).clone(), None),
+            Some(l) => {
+                let range = query_ranges.iter().find(|&&(a, b)| (a..=b).contains(frame));
+                let same_drive = |f: u32| range.is_some_and(|&(a, b)| (a..=b).contains(&f));
+                let map = local_map(&query_frames[..=j], same_drive, l, args.odometry_drift_pct, args.seed);
+                let w = map.window();
+                let window =
+                    QueryWindow { window_m: w.window_m, scans: w.scans, odometry_sigma_pct: w.odometry_sigma_pct };
+                (map.query(), Some(window))
+            }
+        })
+        .collect();
+    let query_objects: Vec<f64> = queries.iter().map(|(s, _)| s.len() as f64).collect();
+    let query_bytes: Vec<f64> = queries
+        .iter()
+        .map(|(s, _)| encode(s, Codec::Compact(CompactParams::query())).map_or(f64::NAN, |b| b.len() as f64))
+        .collect();
     let map_xy: Vec<(f64, f64)> =
         map_frames.iter().map(|(_, p, _)| (p.translation.vector.x, p.translation.vector.y)).collect();
     let bar = ProgressBar::new(query_frames.len() as u64);
     bar.set_style(ProgressStyle::with_template("localise [{bar:40}] {pos}/{len} queries {eta}").expect("static"));
-    let jobs = query_frames.iter().map(|(f, truth, set)| {
+    let jobs = query_frames.iter().zip(&queries).map(|((f, truth, _), (set, window))| {
         let service = Arc::clone(&service);
-        let (frame, truth, set) = (*f, *truth, (*set).clone());
+        let (frame, truth, set, window) = (*f, *truth, set.clone(), *window);
         let map_xy = &map_xy;
         let bar = &bar;
         let sigma = args.gps_sigma_m;
@@ -318,6 +385,7 @@ async fn run_async(args: Args) -> Result<()> {
                 extraction_fingerprint: None,
                 prior: None,
                 attitude: attitude_sigma.map(|s| imu_attitude(seed, frame, &truth, s)),
+                window,
             };
             let a = service.localize(&Caller::default(), request).await;
             bar.inc(1);
@@ -376,7 +444,10 @@ async fn run_async(args: Args) -> Result<()> {
     let off_wrong_list: Vec<serde_json::Value> = off
         .iter()
         .filter(|o| o.error.is_some_and(|e| e.is_wrong_planar()))
-        .map(|o| json!({"frame": o.frame, "fix_error_m": o.fix_error_m, "error": o.error, "inliers": o.inliers}))
+        .map(|o| {
+            json!({"frame": o.frame, "fix_error_m": o.fix_error_m, "error": o.error, "inliers": o.inliers,
+                   "stages": o.stages, "log10_nfa": o.log10_nfa})
+        })
         .collect();
     let widened_nfa: Vec<f64> = on.iter().filter(|o| o.error.is_some() && o.stages > 1).map(|o| o.log10_nfa).collect();
     let inliers: Vec<f64> = on.iter().filter(|o| o.error.is_some()).map(|o| f64::from(o.inliers)).collect();
@@ -435,6 +506,17 @@ async fn run_async(args: Args) -> Result<()> {
         "seed": args.seed,
     });
     let mut report = report;
+    // How the world and the queries were changed (issue 30).
+    for (k, v) in [
+        ("query_window_m", json!(args.query_window_m)),
+        ("odometry_drift_pct", json!(args.query_window_m.map(|_| args.odometry_drift_pct))),
+        ("query_objects_median", json!(median(&query_objects))),
+        ("query_bytes_median", json!(median(&query_bytes))),
+        ("world_change", json!(args.world_change.as_ref().map(|_| world_change))),
+        ("map_world_change", json!(args.map_world_change.as_ref().map(|_| map_world_change))),
+    ] {
+        report[k] = v;
+    }
     // The operator's path the map came by (issue 24).
     for (k, v) in [
         ("upload_batch", json!(args.upload_batch)),
@@ -571,6 +653,48 @@ fn imu_attitude(seed: u64, frame: u32, t_world_from_lidar: &Pose, sigma_deg: f64
 /// Length of a trajectory, km.
 fn trajectory_km(poses: &[Pose]) -> f64 {
     poses.windows(2).map(|w| (w[1].translation.vector - w[0].translation.vector).norm()).sum::<f64>() / 1000.0
+}
+
+/// The local map the vehicle of the last of `frames` builds from its drive's
+/// frames within `window_m` of travel before it, with odometry drifting by
+/// `drift_pct` (see `--odometry-drift-pct`; drawn from seed and the frame).
+fn local_map(
+    frames: &[PosedFrame],
+    same_drive: impl Fn(u32) -> bool,
+    window_m: f64,
+    drift_pct: f64,
+    seed: u64,
+) -> LocalMap {
+    let (latest_frame, t_world_from_latest, _) = frames[frames.len() - 1];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6f64_6f6d ^ (u64::from(latest_frame) << 20));
+    let direction = rand::Rng::random_range(&mut rng, 0.0..std::f64::consts::TAU);
+    let turn = if rand::Rng::random_bool(&mut rng, 0.5) { 1.0 } else { -1.0 };
+    // Back from the latest frame while the drive goes on and the travel fits.
+    let mut window: Vec<(f64, &PosedFrame)> = vec![(0.0, &frames[frames.len() - 1])];
+    let mut travelled = 0.0;
+    for pair in frames.windows(2).rev() {
+        if !same_drive(pair[0].0) {
+            break;
+        }
+        travelled += (pair[1].1.translation.vector - pair[0].1.translation.vector).norm();
+        if travelled > window_m {
+            break;
+        }
+        window.push((travelled, &pair[0]));
+    }
+    let mut map = LocalMap::new(window_m).with_odometry_sigma_pct(drift_pct);
+    let t_latest_from_world = t_world_from_latest.inverse();
+    for (d, (_, t_world_from_scan, set)) in window.into_iter().rev() {
+        let true_rel = t_latest_from_world * t_world_from_scan;
+        let e = drift_pct / 100.0 * d;
+        let error = Pose::from_parts(
+            nalgebra::Translation3::new(e * direction.cos(), e * direction.sin(), 0.0),
+            nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, turn * (drift_pct / 100.0 * d).to_radians()),
+        );
+        // The odometry frame is the latest scan's: only relative poses matter.
+        map.add(set, error * true_rel);
+    }
+    map
 }
 
 fn json_objects(set: &ObjectSet) -> ObjectsPayload {

@@ -3,6 +3,7 @@
 //! are retried with exponential backoff on transient failures; errors carry
 //! the server's reason.
 
+pub mod local_map;
 pub mod upload;
 
 use std::time::Duration;
@@ -126,7 +127,24 @@ impl ObjlocClient {
             extraction_fingerprint: None,
             compact_answer: false,
             attitude: None,
+            window: None,
         })
+    }
+
+    /// The request message for a local map's query at `fix`: its fused set
+    /// and the window it was built from (the answer is the latest scan's pose).
+    ///
+    /// # Errors
+    /// A set that cannot be encoded.
+    pub fn local_map_request(
+        map: &local_map::LocalMap,
+        codec: Codec,
+        fix: pb::GpsFix,
+        request_id: String,
+    ) -> Result<pb::LocalizeRequest, ClientError> {
+        let mut req = Self::localize_request(&map.query(), codec, fix, request_id)?;
+        req.window = Some(map.window());
+        Ok(req)
     }
 
     /// Localises; retried with backoff on transient failures.

@@ -31,10 +31,33 @@ pub struct ClassInfo {
     /// Part of the paper's static set (sidewalk, building, fence, vegetation,
     /// trunk, pole, traffic-sign).
     pub is_static: bool,
+    /// How long an object of this class stays where it was seen.
+    pub permanence: Permanence,
+}
+
+/// How long an object of a class stays where a drive saw it: what a map
+/// weeks old can rely on. A convention of the label set (as polex and
+/// Kümmerle et al. rely on poles and facades), not a fit: the ground and
+/// what is built or grown into it lasts; a parked vehicle is there for hours
+/// to days and then moves; people and riders move while they are seen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Permanence {
+    /// Poles, trunks, signs, buildings, fences, vegetation, the ground.
+    Lasting,
+    /// Vehicles: parked in rows, re-parked between drives.
+    SemiStatic,
+    /// People and riders.
+    Dynamic,
 }
 
 const fn info(id: u16, name: &'static str, class_idx: u8, train_id: u8, is_static: bool) -> ClassInfo {
-    ClassInfo { id, name, class_idx, train_id, is_static }
+    let permanence = match train_id {
+        0..=4 => Permanence::SemiStatic,
+        5..=7 => Permanence::Dynamic,
+        _ => Permanence::Lasting,
+    };
+    ClassInfo { id, name, class_idx, train_id, is_static, permanence }
 }
 
 /// Label set version 1: the 19 SemanticKITTI evaluation classes. `class_idx`
@@ -142,6 +165,17 @@ impl Class {
         self.info().name
     }
 
+    /// How long objects of this class stay put ([`Permanence`]).
+    pub fn permanence(self) -> Permanence {
+        self.info().permanence
+    }
+
+    /// A vehicle (car, truck, other-vehicle, bicycle, motorcycle): parked in
+    /// rows, where a row shifted by a slot aligns with itself.
+    pub fn is_vehicle(self) -> bool {
+        self.permanence() == Permanence::SemiStatic
+    }
+
     /// Every class of the label set, in id order.
     pub fn all() -> impl Iterator<Item = Class> {
         LABEL_SET.iter().map(|c| Class(c.id))
@@ -183,6 +217,15 @@ mod tests {
     fn static_set_is_the_papers() {
         let statics: Vec<_> = Class::all().filter(|c| c.info().is_static).map(Class::name).collect();
         assert_eq!(statics, ["sidewalk", "building", "fence", "vegetation", "trunk", "pole", "traffic-sign"]);
+    }
+
+    #[test]
+    fn permanence_follows_what_moves() {
+        let of = |p: Permanence| Class::all().filter(|c| c.permanence() == p).map(Class::name).collect::<Vec<_>>();
+        assert_eq!(of(Permanence::SemiStatic), ["car", "bicycle", "motorcycle", "truck", "other-vehicle"]);
+        assert_eq!(of(Permanence::Dynamic), ["person", "bicyclist", "motorcyclist"]);
+        assert!(Class::from_name("pole").unwrap().permanence() == Permanence::Lasting);
+        assert!(Class::from_name("trunk").unwrap().permanence() == Permanence::Lasting);
     }
 
     #[test]

@@ -20,3 +20,4 @@ pub mod fixtures;
 pub mod hash;
 pub mod metrics;
 pub mod registration;
+pub mod world_change;

@@ -113,9 +113,11 @@ fn real_positives_are_accepted_and_significant() {
             );
         }
     }
-    // Measured 46/50 under NFA ≤ 1 (issue 23; ≥ 48/50 at the old log₁₀ 2.5):
-    // the refused four have 4–6 inliers that could be chance.
-    assert!(accepted * 100 >= n * 90, "{accepted}/{n} bundled 2–10 m pairs accepted");
+    // Measured 46/50 under NFA ≤ 1 with cars counted one by one (issue 23),
+    // 42/50 since a row of parked cars is one piece of evidence and residuals
+    // grow as along a kerb line (issue 30/31: the price of not following
+    // re-parked rows; a query window gets it back).
+    assert!(accepted * 100 >= n * 80, "{accepted}/{n} bundled 2–10 m pairs accepted");
 }
 
 /// Share of localised pairs whose planar and yaw errors lie within 2σ.

@@ -6,7 +6,9 @@ use objloc_core::io::pose_to_row_major;
 use objloc_proto::v1 as pb;
 
 use crate::json::object_count;
-use crate::service::{Attitude, Fix, KeyframeRequest, LocalizeAnswer, LocalizeRequest, ObjectsPayload, Prior, Stats};
+use crate::service::{
+    Attitude, Fix, KeyframeRequest, LocalizeAnswer, LocalizeRequest, ObjectsPayload, Prior, QueryWindow, Stats,
+};
 use crate::store::{StoredKeyframe, TileStats};
 
 /// Row-major 4×4 of a pose, or empty.
@@ -27,6 +29,11 @@ pub fn localize_request(req: pb::LocalizeRequest, prior: Option<Prior>) -> Local
             roll_deg: a.roll_deg,
             pitch_deg: a.pitch_deg,
             sigma_deg: a.sigma_deg,
+        }),
+        window: req.window.map(|w| QueryWindow {
+            window_m: w.window_m,
+            scans: w.scans,
+            odometry_sigma_pct: w.odometry_sigma_pct,
         }),
     }
 }
@@ -68,6 +75,10 @@ pub fn localize_response(a: &LocalizeAnswer) -> pb::LocalizeResponse {
         error: None,
         fix_error_m: a.fix_error_m,
         fix_inconsistent: a.fix_inconsistent,
+        log10_nfa: a.log10_nfa.is_finite().then_some(a.log10_nfa),
+        nfa_units: a.nfa_units,
+        nfa_radius_scale: a.nfa_radius_scale,
+        lasting_inliers: a.lasting_inliers,
     }
 }
 

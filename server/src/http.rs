@@ -24,7 +24,9 @@ use crate::json::{
     DeletedJson, LocalizeBody, LocalizeJson, ReadyJson, TileDetailJson, TileJson, TileListJson, UploadBody, UploadJson,
 };
 use crate::service::observe::{self, REQUEST_ID};
-use crate::service::{validate, Attitude, Caller, Fix, KeyframeRequest, LocalizeRequest, ObjectsPayload, Service};
+use crate::service::{
+    validate, Attitude, Caller, Fix, KeyframeRequest, LocalizeRequest, ObjectsPayload, QueryWindow, Service,
+};
 use crate::settings::Settings;
 
 /// Shared state of the HTTP routes.
@@ -150,6 +152,13 @@ struct LocalizeParams {
     /// 1σ of roll and pitch, degrees ([0, 10]; default 0.5).
     #[param(schema_with = crate::schema::attitude_sigma)]
     attitude_sigma_deg: Option<f64>,
+    /// A local-map query: the travel its scans span, metres ((0, 200]; with
+    /// `window_scans`).
+    window_m: Option<f64>,
+    /// A local-map query: the scans fused (≥ 1).
+    window_scans: Option<u32>,
+    /// A local-map query: its odometry's error, % of distance ([0, 10]; default 1).
+    odometry_sigma_pct: Option<f64>,
 }
 
 /// The fix, request id and fingerprint of a query string, each checked.
@@ -161,6 +170,7 @@ struct QueryFix {
     request_id: String,
     extraction_fingerprint: Option<u64>,
     attitude: Option<Attitude>,
+    window: Option<QueryWindow>,
 }
 
 fn query_fix(q: &HashMap<String, String>) -> Result<QueryFix, ServiceError> {
@@ -175,6 +185,11 @@ fn query_fix(q: &HashMap<String, String>) -> Result<QueryFix, ServiceError> {
             query_f64(q, "roll_deg")?,
             query_f64(q, "pitch_deg")?,
             query_f64(q, "attitude_sigma_deg")?,
+        )?,
+        window: validate::window_parts(
+            query_f64(q, "window_m")?,
+            query_f64(q, "window_scans")?,
+            query_f64(q, "odometry_sigma_pct")?,
         )?,
     };
     validate::fix_parts(f.lat, f.lon, f.accuracy_m, f.heading_deg)?;
@@ -197,6 +212,7 @@ fn octet_request(q: QueryFix, body: Bytes) -> Result<LocalizeRequest, ServiceErr
         extraction_fingerprint: q.extraction_fingerprint,
         prior: None,
         attitude: q.attitude,
+        window: q.window,
     })
 }
 
@@ -209,6 +225,7 @@ fn json_request(b: LocalizeBody) -> Result<LocalizeRequest, ServiceError> {
         timestamp_ns: b.timestamp_ns,
         prior: None,
         attitude: validate::attitude_parts(b.roll_deg, b.pitch_deg, b.attitude_sigma_deg)?,
+        window: b.window,
     })
 }
 

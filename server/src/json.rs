@@ -7,7 +7,7 @@ use objloc_core::Pose;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::service::{JsonObject, LocalizeAnswer, Readiness, Region, TileDetail, Times, UploadOutcome};
+use crate::service::{JsonObject, LocalizeAnswer, QueryWindow, Readiness, Region, TileDetail, Times, UploadOutcome};
 use crate::store::{StoredKeyframe, TileStats};
 
 /// Body of `POST /v1/localize` (JSON).
@@ -46,6 +46,9 @@ pub struct LocalizeBody {
     /// 1σ of roll and pitch, degrees (default 0.5).
     #[schema(schema_with = crate::schema::attitude_sigma)]
     pub attitude_sigma_deg: Option<f64>,
+    /// The set is a local map of this window (objloc-client's `LocalMap`);
+    /// the answer is the latest scan's pose.
+    pub window: Option<QueryWindow>,
     /// The vehicle's objects, its LiDAR frame.
     pub objects: Vec<JsonObject>,
 }
@@ -100,6 +103,8 @@ pub struct LocalizeJson {
     /// The answer lies beyond the fix's gate (`fix_gate_sigmas` × its
     /// stated σ): the vehicle's GNSS is off by more than it says.
     pub fix_inconsistent: bool,
+    /// What decided the significance test.
+    pub significance: SignificanceJson,
     /// Server time, ms.
     pub server_ms: f64,
     /// Server time per stage.
@@ -114,6 +119,20 @@ pub struct LocalizeJson {
     /// fresh the answer is).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub map_sequence: Option<u64>,
+}
+
+/// What decided an answer's significance test (docs/design.md).
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct SignificanceJson {
+    /// log₁₀ of the number of false alarms (null without three units).
+    pub log10_nfa: Option<f64>,
+    /// Units of evidence within the radius that minimised it (objects; a
+    /// row of vehicles as one).
+    pub units: u32,
+    /// That radius as a fraction of each object's inlier radius.
+    pub radius_scale: f64,
+    /// Lasting objects (poles, trunks, buildings…) the pose explains.
+    pub lasting_inliers: u32,
 }
 
 fn pose16(p: Option<&Pose>) -> Option<Vec<f64>> {
@@ -140,6 +159,12 @@ impl From<&LocalizeAnswer> for LocalizeJson {
             region: a.region,
             fix_error_m: a.fix_error_m,
             fix_inconsistent: a.fix_inconsistent,
+            significance: SignificanceJson {
+                log10_nfa: a.log10_nfa.is_finite().then_some(a.log10_nfa),
+                units: a.nfa_units,
+                radius_scale: a.nfa_radius_scale,
+                lasting_inliers: a.lasting_inliers,
+            },
             server_ms: a.times.total_ms,
             times: a.times,
             request_id: a.request_id.clone(),

@@ -33,6 +33,7 @@ fn localize_req(q: &DemoQuery, i: usize, codec: Codec) -> pb::LocalizeRequest {
         extraction_fingerprint: None,
         compact_answer: false,
         attitude: None,
+        window: None,
     }
 }
 

@@ -57,6 +57,7 @@ async fn write_the_seed_corpus() {
         extraction_fingerprint: None,
         compact_answer: true,
         attitude: None,
+        window: None,
     };
     put("localize_request", "demo-query", &request.encode_to_vec());
     let upload = pb::UploadRequest {

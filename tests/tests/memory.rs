@@ -30,6 +30,7 @@ fn request(objects: &ObjectSet, lat: f64, lon: f64, accuracy_m: f64) -> pb::Loca
         extraction_fingerprint: None,
         compact_answer: false,
         attitude: None,
+        window: None,
     }
 }
 

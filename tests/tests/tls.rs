@@ -70,6 +70,7 @@ async fn both_transports_serve_tls_and_refuse_plaintext() {
             extraction_fingerprint: None,
             compact_answer: false,
             attitude: None,
+            window: None,
         })
         .await
         .unwrap()

@@ -30,7 +30,9 @@ pub use matcher::{gate_admits, Correspondence, Hypothesis, MatchError, Matcher, 
 pub use noise::{centroid_sigma_m, CentroidNoise};
 pub use prepared::{signature_similarity, PreparedSet, Signature};
 pub use ransac::{estimate_pose_ransac, RansacParams, RansacResult};
-pub use significance::{log10_tail, search_tests, support_area_m2, ChanceModel, SignificanceParams};
+pub use significance::{
+    log10_tail, residuals_of, search_tests, support_area_m2, ChanceModel, Significance, SignificanceParams,
+};
 pub use uncertainty::{pose_uncertainty, ClassNoise, Inlier, PairNoise, PoseUncertainty, UncertaintyParams};
 
 use std::time::Instant;
@@ -194,6 +196,15 @@ pub enum NotLocalised {
         /// 2σ of the heading, degrees.
         two_sigma_yaw_deg: f64,
     },
+    /// What lasts (poles, trunks, signs, buildings) supports a different
+    /// pose at least as well as the best one: the best pose's lead is the
+    /// vehicles', which move between drives.
+    LastingDisagree {
+        /// Lasting objects explained by the best pose.
+        best: usize,
+        /// Lasting objects explained by the other pose.
+        other: usize,
+    },
     /// Two different poses have similar support.
     Ambiguous {
         /// Inliers of the best pose.
@@ -225,6 +236,10 @@ impl std::fmt::Display for NotLocalised {
             NotLocalised::Ambiguous { best, rival } => {
                 write!(f, "ambiguous: a different pose has {rival} inliers against the best's {best}")
             }
+            NotLocalised::LastingDisagree { best, other } => write!(
+                f,
+                "what lasts disagrees: a different pose explains {other} poles, trunks and other lasting objects as well as the best's {best}"
+            ),
         }
     }
 }
@@ -277,6 +292,16 @@ pub struct Registration {
     pub sigma_yaw_deg: f64,
     /// log₁₀ of the number of false alarms of the best pose's support.
     pub log10_nfa: f64,
+    /// Units of evidence (objects; a row of vehicles as one) within the
+    /// radius that decided the NFA ([`Significance`]).
+    pub nfa_units: usize,
+    /// That radius, as a fraction of each object's inlier radius.
+    pub nfa_radius_scale: f64,
+    /// Lasting objects (units) the best pose explains.
+    pub lasting_inliers: usize,
+    /// The lasting objects of a different pose they support at least as
+    /// well, if there is one (the answer is then refused).
+    pub lasting_rival_inliers: Option<usize>,
     /// The same for the best rival pose (∞ without one).
     pub rival_log10_nfa: f64,
     /// The rival lies beyond the gate's answer radius: the map outvotes the fix.
@@ -311,6 +336,10 @@ impl Registration {
             sigma_position_m: f64::INFINITY,
             sigma_yaw_deg: f64::INFINITY,
             log10_nfa: f64::INFINITY,
+            nfa_units: 0,
+            nfa_radius_scale: 1.0,
+            lasting_inliers: 0,
+            lasting_rival_inliers: None,
             rival_log10_nfa: f64::INFINITY,
             rival_beyond_gate: false,
             search_tests: 0.0,
@@ -407,6 +436,9 @@ fn decide(
             if rival_close && reg.rival_log10_nfa <= limit {
                 return Some(NotLocalised::Ambiguous { best: inliers, rival });
             }
+            if let Some(other) = reg.lasting_rival_inliers {
+                return Some(NotLocalised::LastingDisagree { best: reg.lasting_inliers, other });
+            }
             match uncertainty {
                 Some(u) if u.within_budget(&params.uncertainty) => None,
                 Some(u) => Some(NotLocalised::Uncertain {
@@ -488,6 +520,32 @@ pub fn register_gated(
         Some(g) => matcher.match_gated(query, map, g)?,
         None => matcher.match_objects(query, map)?,
     };
+    // What lasts decides: where the query's vehicles could crowd the
+    // search with their own cliques (a re-parked row, cars shuffled), its
+    // lasting objects are matched on their own as well, and their
+    // hypotheses are refined first (ICP on every object, as the others).
+    let mut matches = matches;
+    if params.decision == DecisionRule::Significance {
+        if let Some((lasting, index)) = query.lasting_part() {
+            let own = match gate {
+                Some(g) => matcher.match_gated(&lasting, map, g)?,
+                None => matcher.match_objects(&lasting, map)?,
+            };
+            let back = |c: &Correspondence| Correspondence { query: index[c.query as usize], ..*c };
+            let mut hypotheses: Vec<Hypothesis> = own
+                .hypotheses
+                .iter()
+                .map(|h| Hypothesis {
+                    core: h.core.iter().map(back).collect(),
+                    pool: h.pool.iter().map(back).collect(),
+                })
+                .collect();
+            hypotheses.append(&mut matches.hypotheses);
+            matches.hypotheses = hypotheses;
+            matches.candidates += own.candidates;
+            matches.truncated |= own.truncated;
+        }
+    }
     let match_ms = ms_since(t_match);
 
     let t_est = Instant::now();
@@ -576,7 +634,30 @@ pub fn register_gated(
         let answers = gate.is_none_or(|g| g.answers(&icp.pose));
         refined.push((inliers, icp, hyp.core.len(), answers));
     }
-    refined.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.rmse_m.total_cmp(&b.1.rmse_m)));
+    // What decides is significance: the pose whose residuals are least
+    // likely by chance ([`ChanceModel::assess`]: a row of parked cars counts
+    // as one piece of evidence, poles and trunks within centimetres as
+    // strong ones), not the pose that explains most objects — a re-parked
+    // row explains more objects at a pose the poles contradict. Under the
+    // count rule, the most inliers.
+    let chance = ChanceModel::new(query, map, params.inlier_base_m, &params.significance, tests);
+    let mut refined: Vec<(usize, IcpResult, usize, bool, Significance)> = refined
+        .into_iter()
+        .map(|(i, icp, size, answers)| {
+            let sig = chance.assess(residuals_of(query, map, &icp.pose, params.inlier_base_m));
+            (i, icp, size, answers, sig)
+        })
+        .collect();
+    let by_support = |a: &(usize, IcpResult, usize, bool, Significance),
+                      b: &(usize, IcpResult, usize, bool, Significance)| {
+        b.0.cmp(&a.0).then(a.1.rmse_m.total_cmp(&b.1.rmse_m))
+    };
+    match params.decision {
+        DecisionRule::Counts => refined.sort_by(by_support),
+        DecisionRule::Significance => {
+            refined.sort_by(|a, b| a.4.log10_nfa.total_cmp(&b.4.log10_nfa).then_with(|| by_support(a, b)))
+        }
+    }
     // The best pose that may be an answer; every other (beyond the answer
     // radius too) may be its rival.
     if let Some(i) = refined.iter().position(|r| r.3) {
@@ -592,16 +673,25 @@ pub fn register_gated(
     out.search_truncated = matches.truncated;
     out.search_tests = tests;
     out.times = StageTimes { prepare_ms: query.prepare_ms, match_ms, estimate_ms, total_ms: 0.0 };
-    if let Some((inliers, best, size, _)) = refined.first() {
+    if let Some((inliers, best, size, _, sig)) = refined.first() {
         // Inside the answer radius the fix's prior holds: a rival there needs
         // only similar support. Beyond it the map must outvote the fix: a
-        // pose there is a rival when it explains at least as many objects
-        // (the fix lies), not when it is an alias the fix rules out.
+        // pose there is a rival when it is at least as well supported (the
+        // fix lies), not when it is an alias the fix rules out.
+        let as_strong = |r: &(usize, IcpResult, usize, bool, Significance)| match params.decision {
+            DecisionRule::Counts => r.0 >= *inliers,
+            DecisionRule::Significance => {
+                r.4.log10_nfa < sig.log10_nfa || (r.4.log10_nfa == sig.log10_nfa && r.0 >= *inliers)
+            }
+        };
         let rival = refined[1..]
             .iter()
-            .filter(|(i, r, _, answers)| (*answers || i >= inliers) && poses_differ(&r.pose, &best.pose, params))
-            .max_by_key(|(i, _, _, _)| *i);
-        let rival_inliers = rival.map_or(0, |(i, _, _, _)| *i);
+            .filter(|r| (r.3 || as_strong(r)) && poses_differ(&r.1.pose, &best.pose, params))
+            .min_by(|a, b| match params.decision {
+                DecisionRule::Counts => b.0.cmp(&a.0),
+                DecisionRule::Significance => a.4.log10_nfa.total_cmp(&b.4.log10_nfa).then(b.0.cmp(&a.0)),
+            });
+        let rival_inliers = rival.map_or(0, |r| r.0);
         out.t_map_from_query = Some(best.pose);
         out.inliers = *inliers;
         out.rival_inliers = rival_inliers;
@@ -609,10 +699,26 @@ pub fn register_gated(
         out.icp_iterations = best.iterations;
         out.hypothesis_size = *size;
         out.confidence = confidence(*inliers, rival_inliers, params.min_inliers);
-        let chance = ChanceModel::new(query, map, params.inlier_base_m, &params.significance, tests);
-        out.log10_nfa = chance.log10_nfa(*inliers);
-        out.rival_log10_nfa = rival.map_or(f64::INFINITY, |(i, _, _, _)| chance.log10_nfa(*i));
+        out.log10_nfa = sig.log10_nfa;
+        out.nfa_units = sig.units;
+        out.nfa_radius_scale = sig.radius_scale;
+        out.rival_log10_nfa = rival.map_or(f64::INFINITY, |r| r.4.log10_nfa);
         out.rival_beyond_gate = rival.is_some_and(|r| !r.3);
+        // What lasts decides: a different pose (any, beyond the gate too)
+        // that the lasting objects support at least as well as the best
+        // takes the best's lead from the vehicles alone — a row re-parked a
+        // slot along, with street trees planted at its spacing.
+        let lasting_rival = (params.decision == DecisionRule::Significance)
+            .then(|| {
+                refined[1..].iter().find(|r| {
+                    r.4.lasting_units > 0
+                        && r.4.lasting_log10_p <= sig.lasting_log10_p
+                        && poses_differ(&r.1.pose, &best.pose, params)
+                })
+            })
+            .flatten();
+        out.lasting_inliers = sig.lasting_units;
+        out.lasting_rival_inliers = lasting_rival.map(|r| r.4.lasting_units);
         let inliers_at_best: Vec<Inlier> = inliers_of(query, map, &best.pose, params.inlier_base_m).collect();
         // A region's frame is centred on the fix, not on a sensor.
         let baseline = gate.map(|_| params.uncertainty.region_baseline_m);

@@ -48,6 +48,16 @@ impl CentroidNoise {
         self.sigma_m.get(class.name()).copied().unwrap_or(self.default_sigma_m)
     }
 
+    /// The table with `extra_m` of independent error added to every class
+    /// (σ² + extra²): objects moved by odometry into another scan's frame.
+    pub fn with_extra_sigma(&self, extra_m: f64) -> CentroidNoise {
+        let add = |s: f64| s.hypot(extra_m);
+        CentroidNoise {
+            sigma_m: self.sigma_m.iter().map(|(k, v)| (k.clone(), add(*v))).collect(),
+            default_sigma_m: add(self.default_sigma_m),
+        }
+    }
+
     /// Sanity checks.
     ///
     /// # Errors

@@ -148,6 +148,32 @@ impl PreparedSet {
         PreparedSet { points, classes, signatures, sigma_m, distances_m, by_class, grid, prepare_ms }
     }
 
+    /// The set's lasting objects on their own ([`crate::class::Permanence`]),
+    /// prepared, with each one's index in this set; `None` when every
+    /// object lasts or fewer than three do (no pose of their own).
+    pub fn lasting_part(&self) -> Option<(PreparedSet, Vec<u32>)> {
+        let keep: Vec<u32> = (0..self.len() as u32)
+            .filter(|&i| self.classes[i as usize].permanence() == crate::class::Permanence::Lasting)
+            .collect();
+        if keep.len() < 3 || keep.len() == self.len() {
+            return None;
+        }
+        let objects = keep
+            .iter()
+            .map(|&i| {
+                let p = &self.points[i as usize];
+                crate::object::Object {
+                    position_m: [p.x as f32, p.y as f32, p.z as f32],
+                    class: self.classes[i as usize],
+                }
+            })
+            .collect();
+        let mut part = PreparedSet::with_noise(&ObjectSet::new(objects), CentroidNoise::standard());
+        part.points = keep.iter().map(|&i| self.points[i as usize]).collect();
+        part.sigma_m = keep.iter().map(|&i| self.sigma_m[i as usize]).collect();
+        Some((part, keep))
+    }
+
     /// Bytes it holds on the heap (what a cache of prepared sets is bounded by).
     pub fn heap_bytes(&self) -> usize {
         use std::mem::size_of;

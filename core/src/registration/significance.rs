@@ -1,42 +1,67 @@
 //! Is an answer's support more than chance? An a-contrario test (the number
-//! of false alarms of Desolneux, Moisan & Morel; as in AC-RANSAC, Moisan &
-//! Stival 2004) in place of fixed inlier counts.
+//! of false alarms of Desolneux, Moisan & Morel) that weighs the residuals
+//! as AC-RANSAC / ORSA do (Moisan & Stival 2004; Moisan, Moulon & Monasse
+//! 2012), with a null model of streets as they are: objects along kerbs,
+//! cars in rows (issue 31), and what lasts deciding (issue 30).
 //!
-//! Null hypothesis: the query's objects fall on the map at a pose that is not
-//! the vehicle's. Objects lie along streets, so a wrong pose that aligns the
-//! street still puts query objects where map objects can be: the area a
-//! query object can land in is the map's *support* — the union of discs of
-//! `support_radius_m` around every map object — not the map's bounding box.
-//! A query object of class c is then an inlier by chance with probability
-//! p_c = min(1, m_c·π·r_c² / A_support) (m_c map objects of class c, r_c the
-//! inlier radius of `count_inliers`). The inlier count under the null is a
-//! sum of independent Bernoulli(p_c(i)) over the query objects.
+//! **Null hypothesis**: the query's objects fall on the map at a pose that
+//! is not the vehicle's. Objects lie along streets, so a wrong pose that
+//! aligns the street still puts query objects where map objects can be: the
+//! area a query object can land in is the map's *support* A — the union of
+//! discs of `support_radius_m` around every map object.
 //!
-//! A pose needs two correspondences (a level sensor: x, y, yaw), so of k
-//! inliers two are given by the fit: the tail is P(X ≥ k − 2) over the other
-//! query objects (the two with the largest p set aside, conservatively). The
-//! search could have produced a pose from any two same-class candidate
-//! correspondences: N_tests = C(Σ_c n_c·m_c, 2) — against a landmark region
-//! with a fix, the pairs the fix's ring admits (what the search really
-//! considered), plus every pose the earlier stages of a widening search
-//! tried ([`super::FixGate::earlier_tests`]): a wider search needs more
-//! support. NFA = N_tests · P; the answer is significant when
-//! log₁₀ NFA ≤ `max_log10_nfa`.
+//! **Units of evidence.** One object is one unit, except the vehicles of a
+//! row: vehicles closer than `row_link_m` (12 m, two parking bays of 5–6 m,
+//! so one empty bay does not split a row) to each other, chained, are one
+//! unit — a row re-parked a slot along aligns with itself, its cars agree
+//! by chance *together* (measured on kitti00 with every row re-parked one or
+//! two bays along: 7 of 272 single-scan answers wrong with cars counted one
+//! by one, none with rows).
 //!
-//! `max_log10_nfa` is 0 — NFA ≤ ε = 1, the a-contrario convention
-//! (Desolneux, Moisan & Morel: at most one detection expected by chance in
-//! the whole search of one query): a rule, not a fit. Until issue 23 it was
-//! 2.5, the most permissive value with no wrong answer on the training side,
-//! which let 4–5 chance inliers through where a lying fix put the search
-//! (≈ 300 false alarms expected). The other bounds stay as chosen on the
-//! training side of the place-disjoint split (issue 12's note): at least 4
-//! inliers, a rival pose is ambiguous from 0.8 of the best's support when it
-//! is significant itself, and 2σ of the heading ≤ 2° (`UncertaintyParams`).
+//! **Chance of a unit within a radius.** For each inlier, its planar
+//! residual d (the query codec's step, `residual_floor_m` = 3 cm, as the
+//! floor) as a fraction s = d / R of its inlier radius R = `inlier_base_m` +
+//! its class's σ. A unit is within scale s by chance with probability
+//! p_u(s) = min(1, s · Σᵢ mᵢ·π·Rᵢ²/A) (mᵢ map objects of member i's class;
+//! the union bound over a row's members). At s = 1 this is the chance the
+//! count test used; it grows as s, not s²: objects stand along kerb lines,
+//! and a pose that aligns a street puts them on the map's lines, so only the
+//! residual *along* the line is left to chance (with s², a 30 m window of
+//! eight poles and trunks off the map was localised 30 m away, 16° rotated
+//! onto another street, at log₁₀ NFA −2.7; measured on kitti00).
+//!
+//! **The test.** A pose needs two correspondences (x, y, yaw), so the two
+//! units of largest chance are set aside as the fit's. For each k, the
+//! radius is the k-th smallest unit scale s₍ₖ₎ and the tail P(X ≥ k − 2) is
+//! over the other units, X a sum of independent Bernoulli(p_u(s₍ₖ₎)). The
+//! number of tests is the poses the search could have produced — C(N, 2)
+//! over its N candidate correspondences (those a fix's ring admits), plus
+//! every pose earlier stages of a widening search tried
+//! ([`super::FixGate::earlier_tests`]) — times the radius choices (one per
+//! unit beyond the fit's two, as ORSA counts them). NFA = tests · min_k
+//! tail; the answer is significant when log₁₀ NFA ≤ `max_log10_nfa` = 0,
+//! ε = 1, the a-contrario convention (at most one detection expected by
+//! chance in the whole search of one query): a rule, not a fit.
+//!
+//! **What lasts decides** (in [`super::register_gated`]): poses are ranked
+//! by their NFA, not by how many objects they explain; the query's lasting
+//! objects are also matched on their own, so a pose they support is among
+//! those refined however many vehicles crowd the search; and a different
+//! pose that the lasting units support at least as well as the best
+//! ([`Significance::lasting_log10_p`]) refuses the answer — its lead would
+//! be the vehicles', which move.
+//!
+//! The other bounds stay as chosen on the training side of the
+//! place-disjoint split (issue 12's note): at least 4 inliers, a rival pose
+//! is ambiguous from 0.8 of the best's support when it is significant
+//! itself, and 2σ of the heading ≤ 2° (`UncertaintyParams`).
 
 use serde::{Deserialize, Serialize};
 
 use super::gate::{range_m, FixGate};
 use super::prepared::PreparedSet;
+use crate::class::Permanence;
+use crate::object::Pose;
 
 /// Parameters of the significance test.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -55,6 +80,13 @@ pub struct SignificanceParams {
     /// A significant rival pose with at least this fraction of the best's
     /// inliers makes the answer ambiguous.
     pub rival_ratio: f64,
+    /// Vehicles closer than this to each other (planar, chained) are one row:
+    /// one piece of evidence, metres. Two parking slots (a street bay is
+    /// 5–6 m long: a car and its gap), so a row with one empty slot stays one.
+    pub row_link_m: f64,
+    /// Residuals below this are no finer evidence, metres: the vehicles'
+    /// codec step ([`crate::codec::CompactParams::query`], 3 cm planar).
+    pub residual_floor_m: f64,
 }
 
 impl Default for SignificanceParams {
@@ -65,6 +97,8 @@ impl Default for SignificanceParams {
             max_log10_nfa: 0.0,
             min_inliers: 4,
             rival_ratio: 0.8,
+            row_link_m: 12.0,
+            residual_floor_m: 0.03,
         }
     }
 }
@@ -81,10 +115,13 @@ impl SignificanceParams {
             && positive(self.support_cell_m)
             && !self.max_log10_nfa.is_nan()
             && (0.0..=1.0).contains(&self.rival_ratio)
+            && positive(self.residual_floor_m)
+            && self.row_link_m.is_finite()
+            && self.row_link_m >= 0.0
             && self.min_inliers >= 3;
         if !ok {
             return Err(
-                "significance: support_radius_m and support_cell_m must be > 0, rival_ratio in [0, 1], min_inliers ≥ 3"
+                "significance: support_radius_m, support_cell_m and residual_floor_m must be > 0, row_link_m ≥ 0, rival_ratio in [0, 1], min_inliers ≥ 3"
                     .into(),
             );
         }
@@ -199,15 +236,69 @@ pub fn log10_tail(p: &[f64], k: usize) -> f64 {
     }
 }
 
-/// The null model of one registration (a query set on a map set): each
-/// query object's chance of being an inlier, and how many poses the search
-/// could have tried. Built once, it gives the NFA of any support count (the
-/// best pose's and its rival's).
+/// The null model of one registration (a query set on a map set): for each
+/// piece of evidence a query offers, its chance of landing near a same-class
+/// map object at a pose that is not the vehicle's, and how many poses the
+/// search could have tried. Built once, it judges any pose's residuals (the
+/// best pose's and its rivals').
+///
+/// A piece of evidence (a *unit*) is one object, except that the vehicles of
+/// one row are one unit together: a row shifted by a parking slot aligns
+/// with itself, so its cars agree by chance together, not one by one
+/// (vehicles closer than `row_link_m` to each other, planar, chained). A
+/// unit's chance within a radius scale s (each member's radius s·Rᵢ, Rᵢ =
+/// the inlier radius `inlier_base_m` + its σ) is bounded by the union over
+/// its members: p_u(s) = min(1, s·Σᵢ mᵢ·π·Rᵢ² / A_support) — linear in s,
+/// not s²: objects stand along kerbs, and a wrong pose that aligns a street
+/// puts the query's objects on the map's lines, where only the residual
+/// along the line is left to chance.
 pub struct ChanceModel {
-    /// Per query object whose class the map has, p of a chance inlier, largest first.
-    p_sorted: Vec<f64>,
-    /// log₁₀ of the number of two-correspondence poses.
+    /// Per query object whose class the map has: its unit; `None` otherwise.
+    unit_of: Vec<Option<u32>>,
+    /// Per query object: its full inlier radius Rᵢ, metres.
+    radius_m: Vec<f64>,
+    /// Per unit: Σ mᵢ·π·Rᵢ²/A, its chance at the full radius before the cap.
+    weight: Vec<f64>,
+    /// Per unit: whether it lasts ([`Permanence::Lasting`]).
+    lasting: Vec<bool>,
+    /// Units in the tail: all but the two of largest weight (the fit's two
+    /// correspondences, conservatively the likeliest units).
+    tail_units: Vec<u32>,
+    /// log₁₀ of the number of two-correspondence poses times the radius choices.
     log10_tests: f64,
+    /// Residuals below this are no finer evidence (the query codec's step), metres.
+    floor_m: f64,
+}
+
+/// What decided a pose's significance: the NFA at the radius scale that
+/// minimises it, and the number of units within it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Significance {
+    /// log₁₀ of the number of false alarms (∞ below three units).
+    pub log10_nfa: f64,
+    /// Units (objects, a row of vehicles as one) within the chosen radius.
+    pub units: usize,
+    /// The chosen radius as a fraction of each object's inlier radius (0–1].
+    pub radius_scale: f64,
+    /// How well what lasts supports the pose: log₁₀ of the chance of its
+    /// lasting units' residuals (the least over k of P(at least k of the
+    /// lasting units within the k-th residual)); 0 without a lasting inlier.
+    /// A score to compare poses of one query by, not a significance.
+    pub lasting_log10_p: f64,
+    /// Lasting units within their inlier radius.
+    pub lasting_units: usize,
+}
+
+impl Significance {
+    /// No support at all.
+    pub const NONE: Significance =
+        Significance { log10_nfa: f64::INFINITY, units: 0, radius_scale: 1.0, lasting_log10_p: 0.0, lasting_units: 0 };
+}
+
+/// A unit's chance within `scale` of its inlier radius, from its chance at
+/// the full radius (see [`ChanceModel`]).
+fn chance(weight: f64, scale: f64) -> f64 {
+    (scale * weight).min(1.0)
 }
 
 impl ChanceModel {
@@ -222,28 +313,143 @@ impl ChanceModel {
         tests: f64,
     ) -> ChanceModel {
         let area = support_area_m2(map, params.support_radius_m, params.support_cell_m).max(1.0);
-        let mut p_sorted: Vec<f64> = Vec::with_capacity(query.len());
-        for (class, members) in map.classes_with_members() {
-            let m = members.len() as f64;
-            for (c, sigma) in query.classes.iter().zip(&query.sigma_m) {
-                if *c == class {
-                    let r = inlier_base_m + sigma;
-                    p_sorted.push((m * std::f64::consts::PI * r * r / area).min(1.0));
+        let n = query.len();
+        let radius_m: Vec<f64> = query.sigma_m.iter().map(|s| inlier_base_m + s).collect();
+        let candidate: Vec<bool> = query.classes.iter().map(|c| !map.of_class(*c).is_empty()).collect();
+        // Rows: vehicles chained within `row_link_m` (union-find).
+        let mut parent: Vec<usize> = (0..n).collect();
+        fn root(parent: &mut [usize], mut i: usize) -> usize {
+            while parent[i] != i {
+                parent[i] = parent[parent[i]];
+                i = parent[i];
+            }
+            i
+        }
+        let link2 = params.row_link_m * params.row_link_m;
+        let vehicles: Vec<usize> = (0..n).filter(|&i| candidate[i] && query.classes[i].is_vehicle()).collect();
+        for (a, &i) in vehicles.iter().enumerate() {
+            for &j in &vehicles[a + 1..] {
+                let (p, q) = (&query.points[i], &query.points[j]);
+                if (p.x - q.x).powi(2) + (p.y - q.y).powi(2) <= link2 {
+                    let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
+                    parent[ri.max(rj)] = ri.min(rj);
                 }
             }
         }
-        p_sorted.sort_by(|a, b| b.total_cmp(a));
-        ChanceModel { p_sorted, log10_tests: tests.max(1.0).log10() }
+        let mut unit_of = vec![None; n];
+        let mut weight: Vec<f64> = Vec::new();
+        let mut lasting: Vec<bool> = Vec::new();
+        let mut index_of_root = vec![u32::MAX; n];
+        for i in 0..n {
+            if !candidate[i] {
+                continue;
+            }
+            let r = root(&mut parent, i);
+            if index_of_root[r] == u32::MAX {
+                index_of_root[r] = weight.len() as u32;
+                weight.push(0.0);
+                lasting.push(query.classes[i].permanence() == Permanence::Lasting);
+            }
+            let u = index_of_root[r];
+            unit_of[i] = Some(u);
+            let m = map.of_class(query.classes[i]).len() as f64;
+            weight[u as usize] += m * std::f64::consts::PI * radius_m[i] * radius_m[i] / area;
+        }
+        let mut by_weight: Vec<u32> = (0..weight.len() as u32).collect();
+        by_weight.sort_by(|a, b| weight[*b as usize].total_cmp(&weight[*a as usize]));
+        let tail_units = by_weight.iter().skip(2).copied().collect();
+        // ORSA's count of the radius choices: one per unit beyond the fit's two.
+        let radius_choices = weight.len().saturating_sub(2).max(1) as f64;
+        ChanceModel {
+            unit_of,
+            radius_m,
+            weight,
+            lasting,
+            tail_units,
+            log10_tests: tests.max(1.0).log10() + radius_choices.log10(),
+            floor_m: params.residual_floor_m,
+        }
     }
 
-    /// log₁₀ of the number of false alarms of a pose with `inliers` inliers
-    /// (∞ below two inliers or two candidate objects).
+    /// The significance of a pose whose inliers are `residuals`: (query
+    /// object, planar distance to its partner, metres), each within its
+    /// inlier radius. For every k, the radius is the k-th smallest unit
+    /// residual (scaled per object by its inlier radius) and the tail is
+    /// P(at least k − 2 of the tail's units within it by chance); the NFA is
+    /// the least over k, the radius choices counted among the tests
+    /// (AC-RANSAC, Moisan, Moulon & Monasse 2012).
+    pub fn assess(&self, residuals: impl IntoIterator<Item = (usize, f64)>) -> Significance {
+        let mut unit_scale = vec![f64::INFINITY; self.weight.len()];
+        for (i, d) in residuals {
+            let Some(u) = self.unit_of.get(i).copied().flatten() else { continue };
+            let s = (d.max(self.floor_m) / self.radius_m[i]).min(1.0);
+            let slot = &mut unit_scale[u as usize];
+            *slot = slot.min(s);
+        }
+        let (lasting_log10_p, lasting_units) = self.lasting_support(&unit_scale);
+        let mut scales: Vec<f64> = unit_scale.into_iter().filter(|s| s.is_finite()).collect();
+        scales.sort_by(f64::total_cmp);
+        let mut best = Significance { units: scales.len(), lasting_log10_p, lasting_units, ..Significance::NONE };
+        let mut p = Vec::with_capacity(self.tail_units.len());
+        for k in 3..=scales.len() {
+            // The largest k of a tie: the same radius, more units.
+            if k < scales.len() && scales[k] == scales[k - 1] {
+                continue;
+            }
+            let s = scales[k - 1];
+            p.clear();
+            p.extend(self.tail_units.iter().map(|&u| chance(self.weight[u as usize], s)));
+            let nfa = self.log10_tests + log10_tail(&p, k - 2);
+            if nfa < best.log10_nfa {
+                best = Significance { log10_nfa: nfa, units: k, radius_scale: s, lasting_log10_p, lasting_units };
+            }
+        }
+        best
+    }
+
+    /// [`Significance::lasting_log10_p`] and the lasting units within their
+    /// radius, from each unit's radius scale (∞ where it has no inlier).
+    fn lasting_support(&self, unit_scale: &[f64]) -> (f64, usize) {
+        let mut scales: Vec<f64> =
+            unit_scale.iter().zip(&self.lasting).filter(|(s, l)| **l && s.is_finite()).map(|(s, _)| *s).collect();
+        scales.sort_by(f64::total_cmp);
+        let lasting: Vec<f64> = self.weight.iter().zip(&self.lasting).filter(|(_, l)| **l).map(|(w, _)| *w).collect();
+        let mut best = 0.0f64;
+        let mut p = Vec::with_capacity(lasting.len());
+        for k in 1..=scales.len() {
+            let s = scales[k - 1];
+            p.clear();
+            p.extend(lasting.iter().map(|w| chance(*w, s)));
+            best = best.min(log10_tail(&p, k));
+        }
+        (best, scales.len())
+    }
+
+    /// The significance of a pose with `inliers` units all at the full
+    /// radius (the count alone, no residuals): what the test was before it
+    /// weighed residuals, kept for callers with counts only.
     pub fn log10_nfa(&self, inliers: usize) -> f64 {
-        if inliers < 2 || self.p_sorted.len() < 2 {
+        if inliers < 3 || self.weight.len() < 3 {
             return f64::INFINITY;
         }
-        self.log10_tests + log10_tail(&self.p_sorted[2..], inliers - 2)
+        let p: Vec<f64> = self.tail_units.iter().map(|&u| chance(self.weight[u as usize], 1.0)).collect();
+        self.log10_tests + log10_tail(&p, inliers - 2)
     }
+}
+
+/// The inliers of `query` under `pose` as [`ChanceModel::assess`] takes them:
+/// (query object, planar distance to its same-class partner within the
+/// inlier radius — the 3-D nearest, as [`super::inliers_of`] finds it).
+pub fn residuals_of(query: &PreparedSet, map: &PreparedSet, pose: &Pose, base_m: f64) -> Vec<(usize, f64)> {
+    let mut out = Vec::new();
+    for (i, ((p, c), sigma)) in query.points.iter().zip(&query.classes).zip(&query.sigma_m).enumerate() {
+        let moved = pose * p;
+        if let Some((j, _)) = map.nearest_of_class_within(*c, &moved, base_m + sigma) {
+            let partner = &map.points[j];
+            out.push((i, (moved.x - partner.x).hypot(moved.y - partner.y)));
+        }
+    }
+    out
 }
 
 /// The two-correspondence poses a search of `query` on `map` could produce:
@@ -279,6 +485,82 @@ mod tests {
         assert_eq!(log10_tail(&p, 0), 0.0);
         assert_eq!(log10_tail(&p, 11), f64::NEG_INFINITY);
         assert!((log10_tail(&p, 10) - 10.0 * 0.1f64.log10()).abs() < 1e-9);
+    }
+
+    use crate::class::Class;
+    use crate::object::{Object, ObjectSet};
+
+    fn prepared(objects: &[([f64; 2], &str)]) -> PreparedSet {
+        let objects = objects
+            .iter()
+            .map(|(p, c)| Object { position_m: [p[0] as f32, p[1] as f32, 0.0], class: Class::from_name(c).unwrap() })
+            .collect();
+        PreparedSet::new(&ObjectSet::new(objects))
+    }
+
+    /// 40 poles scattered over 100 m × 100 m, and a query of 10 poles.
+    fn scattered() -> (PreparedSet, PreparedSet) {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let map: Vec<([f64; 2], &str)> =
+            (0..40).map(|_| ([rng.random_range(0.0..100.0), rng.random_range(0.0..100.0)], "pole")).collect();
+        let query: Vec<([f64; 2], &str)> = (0..10).map(|i| ([f64::from(i) * 3.0, 1.0], "pole")).collect();
+        (prepared(&query), prepared(&map))
+    }
+
+    #[test]
+    fn spread_residuals_are_chance_and_tight_ones_with_the_same_count_are_not() {
+        let (query, map) = scattered();
+        let params = SignificanceParams::default();
+        let chance = ChanceModel::new(&query, &map, 0.3, &params, 1e6);
+        // Six inliers each (the same k), all but at the inlier radius (0.45 m
+        // for a pole) or within centimetres.
+        let spread = chance.assess((0..6).map(|i| (i, 0.44)));
+        let tight = chance.assess((0..6).map(|i| (i, 0.03)));
+        assert_eq!((spread.units, tight.units), (6, 6));
+        assert!(spread.log10_nfa > params.max_log10_nfa, "spread: {spread:?}");
+        assert!(tight.log10_nfa <= params.max_log10_nfa, "tight: {tight:?}");
+        // The radius chosen is the residuals' own.
+        assert!((tight.radius_scale - 0.03 / 0.45).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_tests_counted_include_the_radius_choices() {
+        let (query, map) = scattered();
+        let params = SignificanceParams::default();
+        let tests = 1e5;
+        let chance = ChanceModel::new(&query, &map, 0.3, &params, tests);
+        let sig = chance.assess((0..6).map(|i| (i, 0.2)));
+        // Every unit at the same scale: the NFA is that of k = 6, with the
+        // ten units' eight radius choices among the tests.
+        let area = support_area_m2(&map, params.support_radius_m, params.support_cell_m);
+        let p = 40.0 * std::f64::consts::PI * 0.45f64.powi(2) / area * (0.2 / 0.45);
+        let expected = tests.log10() + 8f64.log10() + log10_tail(&[p; 8], 4);
+        assert!((sig.log10_nfa - expected).abs() < 1e-9, "{} vs {expected}", sig.log10_nfa);
+    }
+
+    #[test]
+    fn a_row_of_cars_is_one_piece_of_evidence() {
+        // Six parked cars 6 m apart and three poles; a pose that aligns the
+        // whole row and nothing else.
+        let mut query: Vec<([f64; 2], &str)> = (0..6).map(|i| ([f64::from(i) * 6.0, 4.0], "car")).collect();
+        query.extend([([3.0, -5.0], "pole"), ([17.0, -5.0], "pole"), ([29.0, -6.0], "pole")]);
+        let mut map = query.clone();
+        map.extend((0..30).map(|i| ([f64::from(i) * 6.0 + 40.0, 4.0], "car")));
+        let (query, map) = (prepared(&query), prepared(&map));
+        let row_aligned = (0..6).map(|i| (i, 0.05));
+        let rows = ChanceModel::new(&query, &map, 0.3, &SignificanceParams::default(), 1e3);
+        let sig = rows.assess(row_aligned.clone());
+        assert_eq!(sig.units, 1);
+        assert!(sig.log10_nfa.is_infinite(), "a row alone decides nothing: {sig:?}");
+        assert_eq!(sig.lasting_units, 0);
+        // Counted car by car, the same row would be overwhelming.
+        let one_by_one = SignificanceParams { row_link_m: 0.0, ..SignificanceParams::default() };
+        let cars = ChanceModel::new(&query, &map, 0.3, &one_by_one, 1e3).assess(row_aligned);
+        assert!(cars.log10_nfa < -3.0, "{cars:?}");
+        // The poles agreeing as well make it an answer, and they last.
+        let all = rows.assess((0..9).map(|i| (i, 0.05)));
+        assert!(all.log10_nfa <= 0.0 && all.lasting_units == 3, "{all:?}");
     }
 
     /// The cell-by-cell scan the run-based raster must agree with, on the

@@ -82,6 +82,12 @@ pub struct LocalizeAnswer {
     pub reason_code: Option<ReasonCode>,
     /// log₁₀ of the number of false alarms of the answer's support (∞ without a pose).
     pub log10_nfa: f64,
+    /// Units of evidence within the radius that decided the NFA.
+    pub nfa_units: u32,
+    /// That radius, as a fraction of each object's inlier radius.
+    pub nfa_radius_scale: f64,
+    /// Lasting objects the pose explains.
+    pub lasting_inliers: u32,
     /// Planar distance from the request's fix to the answer, metres (a
     /// landmark map's localised answer).
     pub fix_error_m: Option<f64>,
@@ -105,7 +111,7 @@ pub fn reason_code(r: &NotLocalised) -> ReasonCode {
         NotLocalised::TooFewInliers { .. } => ReasonCode::TooFewInliers,
         NotLocalised::NotSignificant { .. } => ReasonCode::NotSignificant,
         NotLocalised::Uncertain { .. } => ReasonCode::Uncertain,
-        NotLocalised::Ambiguous { .. } => ReasonCode::Ambiguous,
+        NotLocalised::Ambiguous { .. } | NotLocalised::LastingDisagree { .. } => ReasonCode::Ambiguous,
     }
 }
 

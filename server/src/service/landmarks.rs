@@ -23,7 +23,7 @@ use std::time::Instant;
 use nalgebra::{Point3, Translation3, UnitQuaternion};
 use objloc_core::codec::answer::ReasonCode;
 use objloc_core::geo::{Enu, TileKey};
-use objloc_core::landmark::{decode_tile, query_in_range, region_radius_m, Landmark};
+use objloc_core::landmark::{decode_tile, query_in_range, region_radius_m, Landmark, ViewpointModel};
 use objloc_core::registration::{register_gated, FixGate, PreparedSet, Registration, RegistrationParams};
 use objloc_core::{Object, ObjectSet, Pose};
 
@@ -69,8 +69,15 @@ impl Service {
     pub(super) fn localize_in_landmarks(&self, query: &Query) -> Result<LocalizeAnswer, ServiceError> {
         let t_lookup = Instant::now();
         let plan = self.plan(query);
-        let (mut vehicle_set, extent_m) =
-            query_in_range(&query.objects, self.settings.landmark_range_m, &self.settings.fusion.viewpoint);
+        // A local map's objects were moved to their vehicles' centres scan by
+        // scan by the builder, and lie up to its window behind the sensor.
+        let (mut vehicle_set, extent_m) = match &query.window {
+            None => query_in_range(&query.objects, self.settings.landmark_range_m, &self.settings.fusion.viewpoint),
+            Some(w) => {
+                let centred = ViewpointModel { boxes: Default::default(), gain: 0.0 };
+                query_in_range(&query.objects, self.settings.landmark_range_m + w.window_m, &centred)
+            }
+        };
         // With the vehicle's roll and pitch the query is levelled into the
         // region's ENU vertical: the pose left to find is x, y, z and yaw.
         let levelled = query.attitude.map(|a| a.t_level_from_vehicle());
@@ -78,7 +85,12 @@ impl Service {
             vehicle_set = vehicle_set.transformed(t_level_from_vehicle);
         }
         let noise = &self.params.centroid_noise;
-        let vehicle = PreparedSet::with_noise(&vehicle_set, noise);
+        // A window's objects carry its odometry's error besides their own.
+        let vehicle_noise = match &query.window {
+            None => Cow::Borrowed(noise),
+            Some(w) => Cow::Owned(noise.with_extra_sigma(w.odometry_sigma_m())),
+        };
+        let vehicle = PreparedSet::with_noise(&vehicle_set, &vehicle_noise);
         let mut answer = LocalizeAnswer {
             times: Times { lookup_ms: ms(t_lookup), ..Times::default() },
             used_prior: plan.used_prior,

@@ -56,6 +56,8 @@ pub(super) struct Query {
     pub prior: Option<super::prior::Prior>,
     /// The vehicle's roll and pitch (checked), when it sent them.
     pub attitude: Option<super::request::Attitude>,
+    /// The local-map window the set was built from (checked), if it is one.
+    pub window: Option<super::request::QueryWindow>,
     pub timestamp_ns: Option<i64>,
     /// When the caller stops waiting: work not begun by then is not begun.
     pub deadline: Instant,
@@ -96,6 +98,7 @@ impl Service {
             Some(a) => validate::attitude_parts(Some(a.roll_deg), Some(a.pitch_deg), a.sigma_deg)?,
             None => None,
         };
+        let window = request.window.map(validate::window).transpose()?;
         let objects = validate::object_set(&request.objects, &self.set_limits()?)?;
         self.check_fingerprint(request.extraction_fingerprint, "the query")?;
         let decode_ms = ms(start);
@@ -107,6 +110,7 @@ impl Service {
             fix,
             prior: request.prior,
             attitude,
+            window,
             timestamp_ns: request.timestamp_ns,
             deadline: start + deadline,
         };
@@ -282,6 +286,9 @@ impl Service {
         answer.inliers = reg.inliers as u32;
         answer.rmse_m = reg.rmse_m;
         answer.log10_nfa = reg.log10_nfa;
+        answer.nfa_units = reg.nfa_units as u32;
+        answer.nfa_radius_scale = reg.nfa_radius_scale;
+        answer.lasting_inliers = reg.lasting_inliers as u32;
         answer.confidence = reg.confidence;
         answer.keyframe = reference.keyframe;
         answer.tile = Some(reference.tile);

@@ -44,7 +44,7 @@ pub use answer::{LocalizeAnswer, Region, Stats, Times, UploadOutcome};
 pub use auth::{Actor, Caller};
 pub use drives::DriveTotals;
 pub use prior::Prior;
-pub use request::{Attitude, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload};
+pub use request::{Attitude, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload, QueryWindow};
 pub use upload::{drives_of, UploadCheck};
 
 use crate::error::{ServiceError, StartupError};

@@ -5,7 +5,10 @@ use objloc_core::codec::{decode, MAX_ABS_COORD_M};
 use objloc_core::geo::{valid_lat_lon, MAX_LAT_DEG};
 use objloc_core::{Class, Object, ObjectSet, LABEL_SET_VERSION};
 
-use super::request::{Attitude, Fix, JsonObject, ObjectsPayload, MAX_ATTITUDE_DEG, MAX_ATTITUDE_SIGMA_DEG};
+use super::request::{
+    Attitude, Fix, JsonObject, ObjectsPayload, QueryWindow, DEFAULT_ODOMETRY_SIGMA_PCT, MAX_ATTITUDE_DEG,
+    MAX_ATTITUDE_SIGMA_DEG, MAX_ODOMETRY_SIGMA_PCT, MAX_WINDOW_M,
+};
 use crate::error::ServiceError;
 use crate::store::MAX_DRIVE_NAME;
 
@@ -149,6 +152,51 @@ pub fn attitude_parts(
         return bad(&format!("attitude_sigma_deg must be within [0, {MAX_ATTITUDE_SIGMA_DEG}]°"));
     }
     Ok(Some(Attitude { roll_deg, pitch_deg, sigma_deg }))
+}
+
+/// A local-map window from its parts (an HTTP query string): none, or a
+/// length and a scan count together, with an optional odometry error (1 %
+/// when absent).
+///
+/// # Errors
+/// A length without a count or the other way round, a value out of range.
+pub fn window_parts(
+    window_m: Option<f64>,
+    scans: Option<f64>,
+    odometry_sigma_pct: Option<f64>,
+) -> Result<Option<QueryWindow>, ServiceError> {
+    match (window_m, scans) {
+        (None, None) if odometry_sigma_pct.is_none() => Ok(None),
+        (Some(window_m), Some(scans)) => {
+            if !(scans.fract() == 0.0 && (1.0..=f64::from(u32::MAX)).contains(&scans)) {
+                return Err(ServiceError::InvalidArgument(format!("window_scans = {scans} is not a count ≥ 1")));
+            }
+            let odometry_sigma_pct = odometry_sigma_pct.unwrap_or(DEFAULT_ODOMETRY_SIGMA_PCT);
+            window(QueryWindow { window_m, scans: scans as u32, odometry_sigma_pct }).map(Some)
+        }
+        _ => Err(ServiceError::InvalidArgument("a window needs both window_m and window_scans".into())),
+    }
+}
+
+/// A local-map window, checked.
+///
+/// # Errors
+/// A length outside (0, 200] m, no scans, an odometry error outside [0, 10] %.
+pub fn window(w: QueryWindow) -> Result<QueryWindow, ServiceError> {
+    let bad = |m: String| Err(ServiceError::InvalidArgument(m));
+    if !(w.window_m.is_finite() && w.window_m > 0.0 && w.window_m <= MAX_WINDOW_M) {
+        return bad(format!("window_m = {} must be within (0, {MAX_WINDOW_M}] m", w.window_m));
+    }
+    if w.scans == 0 {
+        return bad("a window has at least one scan".into());
+    }
+    if !(0.0..=MAX_ODOMETRY_SIGMA_PCT).contains(&w.odometry_sigma_pct) {
+        return bad(format!(
+            "odometry_sigma_pct = {} must be within [0, {MAX_ODOMETRY_SIGMA_PCT}] %",
+            w.odometry_sigma_pct
+        ));
+    }
+    Ok(w)
 }
 
 /// Checks whichever parts of a fix are given (each on its own: an HTTP
