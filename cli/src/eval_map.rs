@@ -386,6 +386,7 @@ async fn run_async(args: Args) -> Result<()> {
                 prior: None,
                 attitude: attitude_sigma.map(|s| imu_attitude(seed, frame, &truth, s)),
                 window,
+                odometry: None,
             };
             let a = service.localize(&Caller::default(), request).await;
             bar.inc(1);

@@ -3,8 +3,9 @@
 //! are retried with exponential backoff on transient failures; errors carry
 //! the server's reason.
 
-pub mod local_map;
 pub mod upload;
+
+pub use objloc_core::landmark::local_map::{self, LocalMap};
 
 use std::time::Duration;
 
@@ -46,6 +47,11 @@ impl From<tonic::Status> for ClientError {
 
 fn transient(code: tonic::Code) -> bool {
     matches!(code, tonic::Code::Unavailable | tonic::Code::ResourceExhausted | tonic::Code::DeadlineExceeded)
+}
+
+/// The protocol's form of a local map's window.
+pub fn window_message(w: &objloc_core::landmark::Window) -> pb::QueryWindow {
+    pb::QueryWindow { window_m: w.window_m, scans: w.scans, odometry_sigma_pct: w.odometry_sigma_pct }
 }
 
 /// A connection to one objloc server.
@@ -128,6 +134,7 @@ impl ObjlocClient {
             compact_answer: false,
             attitude: None,
             window: None,
+            odometry: None,
         })
     }
 
@@ -137,13 +144,13 @@ impl ObjlocClient {
     /// # Errors
     /// A set that cannot be encoded.
     pub fn local_map_request(
-        map: &local_map::LocalMap,
+        map: &LocalMap,
         codec: Codec,
         fix: pb::GpsFix,
         request_id: String,
     ) -> Result<pb::LocalizeRequest, ClientError> {
         let mut req = Self::localize_request(&map.query(), codec, fix, request_id)?;
-        req.window = Some(map.window());
+        req.window = Some(window_message(&map.window()));
         Ok(req)
     }
 

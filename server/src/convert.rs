@@ -8,6 +8,7 @@ use objloc_proto::v1 as pb;
 use crate::json::object_count;
 use crate::service::{
     Attitude, Fix, KeyframeRequest, LocalizeAnswer, LocalizeRequest, ObjectsPayload, Prior, QueryWindow, Stats,
+    StreamOdometry,
 };
 use crate::store::{StoredKeyframe, TileStats};
 
@@ -34,6 +35,11 @@ pub fn localize_request(req: pb::LocalizeRequest, prior: Option<Prior>) -> Local
             window_m: w.window_m,
             scans: w.scans,
             odometry_sigma_pct: w.odometry_sigma_pct,
+        }),
+        odometry: req.odometry.map(|o| StreamOdometry {
+            t_odom_from_vehicle: o.t_odom_from_vehicle,
+            window_m: o.window_m,
+            odometry_sigma_pct: o.odometry_sigma_pct,
         }),
     }
 }

@@ -53,7 +53,18 @@ impl GrpcApi {
         prior: Option<Prior>,
     ) -> Result<(pb::LocalizeResponse, Option<Prior>), ServiceError> {
         let compact = req.compact_answer;
-        let answer = self.service.localize(caller, convert::localize_request(req, prior)).await?;
+        self.localize_item(caller, convert::localize_request(req, prior), compact, prior).await
+    }
+
+    /// [`Self::localize_one`] of a converted request.
+    async fn localize_item(
+        &self,
+        caller: &Caller,
+        req: crate::service::LocalizeRequest,
+        compact: bool,
+        prior: Option<Prior>,
+    ) -> Result<(pb::LocalizeResponse, Option<Prior>), ServiceError> {
+        let answer = self.service.localize(caller, req).await?;
         let response = if compact { convert::compact_response(&answer)? } else { convert::localize_response(&answer) };
         Ok((response, answer.prior(prior)))
     }
@@ -78,14 +89,24 @@ impl pb::localizer_server::Localizer for GrpcApi {
         // The stream's last localised position; `then` runs one item at a
         // time, so the lock is never contended.
         let last = Arc::new(std::sync::Mutex::new(None::<Prior>));
+        // The stream's local map, for items that carry odometry.
+        let window = Arc::new(std::sync::Mutex::new(None::<objloc_core::landmark::LocalMap>));
         let out = request.into_inner().then(move |item| {
-            let (api, caller, last) = (api.clone(), caller.clone(), last.clone());
+            let (api, caller, last, window) = (api.clone(), caller.clone(), last.clone(), window.clone());
             async move {
                 // A broken transport ends the stream; a bad item gets an
                 // error item and the stream (and its prior) goes on.
                 let item = item?;
                 let prior = *last.lock().expect("prior lock");
-                match timed("localize_stream", api.localize_one(&caller, item, prior)).await {
+                let compact = item.compact_answer;
+                let req = api
+                    .service
+                    .stream_window(&mut window.lock().expect("window lock"), convert::localize_request(item, prior));
+                let answered = match req {
+                    Ok(req) => timed("localize_stream", api.localize_item(&caller, req, compact, prior)).await,
+                    Err(e) => Err(e),
+                };
+                match answered {
                     Ok((answer, next)) => {
                         *last.lock().expect("prior lock") = next;
                         Ok(answer)

@@ -213,6 +213,7 @@ fn octet_request(q: QueryFix, body: Bytes) -> Result<LocalizeRequest, ServiceErr
         prior: None,
         attitude: q.attitude,
         window: q.window,
+        odometry: None,
     })
 }
 
@@ -225,7 +226,8 @@ fn json_request(b: LocalizeBody) -> Result<LocalizeRequest, ServiceError> {
         timestamp_ns: b.timestamp_ns,
         prior: None,
         attitude: validate::attitude_parts(b.roll_deg, b.pitch_deg, b.attitude_sigma_deg)?,
-        window: b.window,
+        window: b.window.map(QueryWindow::from),
+        odometry: None,
     })
 }
 

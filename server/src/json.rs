@@ -48,9 +48,31 @@ pub struct LocalizeBody {
     pub attitude_sigma_deg: Option<f64>,
     /// The set is a local map of this window (objloc-client's `LocalMap`);
     /// the answer is the latest scan's pose.
-    pub window: Option<QueryWindow>,
+    pub window: Option<WindowBody>,
     /// The vehicle's objects, its LiDAR frame.
     pub objects: Vec<JsonObject>,
+}
+
+/// How a local-map query was built (objloc-client's `LocalMap`).
+#[derive(Debug, Clone, Copy, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WindowBody {
+    /// Travel the scans span, metres, (0, 200].
+    pub window_m: f64,
+    /// Scans fused, ≥ 1.
+    pub scans: u32,
+    /// The odometry's error, % of distance, [0, 10] (default 1).
+    pub odometry_sigma_pct: Option<f64>,
+}
+
+impl From<WindowBody> for QueryWindow {
+    fn from(w: WindowBody) -> QueryWindow {
+        QueryWindow {
+            window_m: w.window_m,
+            scans: w.scans,
+            odometry_sigma_pct: w.odometry_sigma_pct.unwrap_or(crate::service::request::DEFAULT_ODOMETRY_SIGMA_PCT),
+        }
+    }
 }
 
 /// Localised or not.

@@ -258,7 +258,7 @@ impl Default for Settings {
             fix_gate_sigmas: 3.5,
             fix_widening_m: vec![30.0, 100.0],
             fix_outlier_prior: 0.01,
-            landmark_range_m: 50.0,
+            landmark_range_m: objloc_core::landmark::local_map::QUERY_RANGE_M,
             region_matcher: objloc_core::registration::GeometricParams::region(),
             http_header_read_timeout_ms: 10_000,
             http_body_read_timeout_ms: 60_000,

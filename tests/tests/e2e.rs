@@ -34,6 +34,7 @@ fn localize_req(q: &DemoQuery, i: usize, codec: Codec) -> pb::LocalizeRequest {
         compact_answer: false,
         attitude: None,
         window: None,
+        odometry: None,
     }
 }
 

@@ -58,6 +58,7 @@ async fn write_the_seed_corpus() {
         compact_answer: true,
         attitude: None,
         window: None,
+        odometry: None,
     };
     put("localize_request", "demo-query", &request.encode_to_vec());
     let upload = pb::UploadRequest {

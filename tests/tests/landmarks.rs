@@ -11,12 +11,13 @@ use std::path::Path;
 
 use common::{with_token, Server, TOKEN};
 use nalgebra::Point3;
-use objloc_client::{keyframe_message, ObjlocClient};
+use objloc_client::{keyframe_message, LocalMap, ObjlocClient};
 use objloc_core::codec::{encode, Codec, CompactParams};
 use objloc_core::geo::{Enu, TileKey};
 use objloc_core::io::{pose_from_row_major, read_poses_csv, Dataset};
 use objloc_core::keyframe::KeyframeUpload;
 use objloc_core::metrics::pose_error;
+use objloc_core::world_change::WorldChange;
 use objloc_core::{Class, Object, ObjectSet, Pose};
 use objloc_proto::v1 as pb;
 use objloc_server::settings::MapKind;
@@ -524,4 +525,208 @@ async fn a_query_levelled_by_its_attitude_localises_in_3d_on_a_tilted_street() {
     assert_eq!(r.status(), 400);
     assert!(r.text().await.unwrap().contains("roll_deg and pitch_deg"));
     s.stop().await;
+}
+
+/// The query drive's on-map frames as a changed world shows them, each
+/// with the local map of its last `window_m` of travel (true odometry).
+fn changed_queries(fx: &Fixture, change: &str, window_m: f64) -> Vec<(u32, ObjectSet, LocalMap)> {
+    let change = WorldChange::parse(change).unwrap();
+    let frames: Vec<u32> =
+        fx.frames.keys().copied().filter(|f| QUERY_FRAMES.contains(f) && fx.poses.contains_key(f)).collect();
+    let changed: Vec<ObjectSet> = frames.iter().map(|f| change.apply(7, *f, &fx.poses[f], &fx.frames[f])).collect();
+    let (on, _) = queries(fx);
+    let mut out = Vec::new();
+    for (j, f) in frames.iter().enumerate() {
+        if !on.contains(f) {
+            continue;
+        }
+        let mut map = LocalMap::new(window_m);
+        let mut start = j;
+        let mut travelled = 0.0;
+        while start > 0 {
+            let step =
+                (fx.poses[&frames[start]].translation.vector - fx.poses[&frames[start - 1]].translation.vector).norm();
+            if travelled + step > window_m {
+                break;
+            }
+            travelled += step;
+            start -= 1;
+        }
+        for k in start..=j {
+            map.add(&changed[k], fx.poses[&frames[k]]);
+        }
+        out.push((*f, changed[j].clone(), map));
+    }
+    out
+}
+
+/// Localises frame `f`'s set (single scan, or a window) over gRPC or HTTP:
+/// `Some((planar m, yaw °))` when localised.
+async fn localise_changed(
+    s: &Server,
+    fx: &Fixture,
+    client: &mut ObjlocClient,
+    f: u32,
+    set: &ObjectSet,
+    window: Option<&LocalMap>,
+    http: bool,
+) -> Option<(f64, f64)> {
+    let fix = fx.fix(f, 2.0, -1.5);
+    if http {
+        let mut body = objloc_core::io::http_json::localize_body(set, fix.lat, fix.lon, 3.0);
+        if let Some(w) = window {
+            let w = w.window();
+            body["window"] = serde_json::json!({"window_m": w.window_m, "scans": w.scans, "odometry_sigma_pct": w.odometry_sigma_pct});
+        }
+        let (r, t) = post_localize(s, &body).await;
+        assert!(r["significance"]["units"].is_u64(), "the answer says what decided: {r}");
+        (r["status"] == "localised").then(|| fx.error(f, &t, r["tile"].as_str().unwrap()))
+    } else {
+        let codec = Codec::Compact(CompactParams::query());
+        let req = match window {
+            Some(w) => ObjlocClient::local_map_request(w, codec, fix, format!("w{f}")).unwrap(),
+            None => ObjlocClient::localize_request(set, codec, fix, format!("s{f}")).unwrap(),
+        };
+        let r = client.localize(req).await.unwrap().response;
+        (r.status == pb::localize_response::Status::Localised as i32)
+            .then(|| fx.error(f, &r.t_tile_from_vehicle, &r.tile))
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_local_map_localises_where_its_single_scan_refuses_with_every_car_re_parked() {
+    let fx = Fixture::load();
+    let (_dir, s) = mapped_server(&fx).await;
+    let mut client =
+        ObjlocClient::connect(&format!("http://{}", s.grpc), std::time::Duration::from_secs(5)).await.unwrap();
+    let queries = changed_queries(&fx, "vehicles_moved=1", 30.0);
+    let (mut single_ok, mut window_ok, mut rescued, mut n) = (0, 0, 0, 0);
+    for (i, (f, scan, window)) in queries.iter().enumerate().step_by(4) {
+        let http = i % 8 == 4;
+        let single = localise_changed(&s, &fx, &mut client, *f, scan, None, http).await;
+        let local = localise_changed(&s, &fx, &mut client, *f, &window.query(), Some(window), http).await;
+        for (m, deg) in single.iter().chain(&local) {
+            assert!(*m < 2.0 && *deg < 5.0, "frame {f}: a wrong answer ({m:.2} m, {deg:.1}°) under re-parked cars");
+        }
+        n += 1;
+        single_ok += usize::from(single.is_some());
+        window_ok += usize::from(local.is_some_and(|(m, d)| m < 0.5 && d < 5.0));
+        rescued += usize::from(single.is_none() && local.is_some());
+    }
+    // Measured on the bundled fixture (every other frame): single scans 40 %,
+    // windows 85 %.
+    assert!(window_ok * 100 >= n * 70, "windows localised {window_ok} of {n} (single scans {single_ok})");
+    assert!(rescued * 5 >= n, "{rescued} of {n} refused single scans localised as windows");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_re_parked_row_of_cars_gives_the_right_pose_or_none() {
+    let fx = Fixture::load();
+    let (_dir, s) = mapped_server(&fx).await;
+    let mut client =
+        ObjlocClient::connect(&format!("http://{}", s.grpc), std::time::Duration::from_secs(5)).await.unwrap();
+    // Every frame's parked cars moved one or two bays along the road (what
+    // made 92 % of such answers follow the cars before issue 30).
+    let queries = changed_queries(&fx, "row_shift=1", 30.0);
+    let (mut single_ok, mut window_ok, mut n) = (0, 0, 0);
+    for (i, (f, scan, window)) in queries.iter().enumerate().step_by(3) {
+        let http = i % 2 == 1;
+        let single = localise_changed(&s, &fx, &mut client, *f, scan, None, http).await;
+        let local = localise_changed(&s, &fx, &mut client, *f, &window.query(), Some(window), http).await;
+        for (m, deg) in single.iter().chain(&local) {
+            assert!(*m < 2.0 && *deg < 5.0, "frame {f}: the pose followed the cars ({m:.2} m, {deg:.1}°)");
+        }
+        n += 1;
+        single_ok += usize::from(single.is_some());
+        window_ok += usize::from(local.is_some());
+    }
+    assert!(window_ok * 100 >= n * 70, "windows localised {window_ok} of {n} (single scans {single_ok})");
+    s.stop().await;
+}
+
+/// Streams `items` and returns the answers.
+async fn stream(s: &Server, items: Vec<pb::LocalizeRequest>) -> Vec<pb::LocalizeResponse> {
+    let answers = s.localizer().await.localize_stream(futures::stream::iter(items)).await.unwrap().into_inner();
+    futures::StreamExt::collect::<Vec<_>>(answers).await.into_iter().map(Result::unwrap).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_with_odometry_keeps_the_window_the_vehicle_would_and_a_bad_pose_is_an_item_error() {
+    let fx = Fixture::load();
+    let (_dir, s) = mapped_server(&fx).await;
+    let (on, _) = queries(&fx);
+    // A stretch of the query drive with every car gone, its poses as odometry.
+    let change = WorldChange::parse("vehicles_dropped=1").unwrap();
+    let frames: Vec<u32> = on.iter().copied().skip(40).take(40).collect();
+    // Both sides see the same f32 centroids: the 13-byte codec.
+    let codec = Codec::Wire13;
+    let odometry = |f: u32| pb::StreamOdometry {
+        t_odom_from_vehicle: objloc_core::io::pose_to_row_major(&fx.poses[&f]).to_vec(),
+        window_m: Some(30.0),
+        odometry_sigma_pct: Some(1.0),
+    };
+    let (mut by_server, mut by_vehicle) = (Vec::new(), Vec::new());
+    let mut map = LocalMap::new(30.0);
+    for f in &frames {
+        let set = change.apply(7, *f, &fx.poses[f], &fx.frames[f]);
+        let fix = fx.fix(*f, 1.0, 1.0);
+        let mut item = ObjlocClient::localize_request(&set, codec, fix, format!("o{f}")).unwrap();
+        item.odometry = Some(odometry(*f));
+        by_server.push(item);
+        map.add(&set, fx.poses[f]);
+        by_vehicle.push(ObjlocClient::local_map_request(&map, codec, fix, format!("o{f}")).unwrap());
+    }
+    let (a, b) = (stream(&s, by_server).await, stream(&s, by_vehicle).await);
+    let mut localised = 0;
+    for ((x, y), f) in a.iter().zip(&b).zip(&frames) {
+        assert!(x.error.is_none(), "frame {f}: {:?}", x.error);
+        assert_eq!((x.status, x.inliers, &x.reason), (y.status, y.inliers, &y.reason), "frame {f}");
+        for (u, v) in x.t_tile_from_vehicle.iter().zip(&y.t_tile_from_vehicle) {
+            assert!((u - v).abs() < 1e-4, "frame {f}: the server's window is not the vehicle's ({u} vs {v})");
+        }
+        if x.status == pb::localize_response::Status::Localised as i32 {
+            let (m, deg) = fx.error(*f, &x.t_tile_from_vehicle, &x.tile);
+            assert!(m < 2.0 && deg < 5.0, "frame {f}: wrong ({m:.2} m)");
+            localised += 1;
+        }
+    }
+    assert_eq!(a.len(), frames.len());
+    assert!(localised * 2 >= frames.len(), "{localised} of {} stream items localised", frames.len());
+    // A pose that is not one: that item is an error item, the stream goes on.
+    let mut items: Vec<pb::LocalizeRequest> = by_server_items(&fx, &frames[..3], codec, &change, odometry);
+    items[1].odometry.as_mut().unwrap().t_odom_from_vehicle[0] = f64::NAN;
+    let answers = stream(&s, items).await;
+    assert_eq!(answers.len(), 3);
+    assert_eq!(answers[1].error.as_ref().map(|e| e.kind.as_str()), Some("invalid_argument"), "{:?}", answers[1]);
+    assert!(answers[0].error.is_none() && answers[2].error.is_none());
+    // Odometry outside a stream is refused, saying why.
+    let mut client =
+        ObjlocClient::connect(&format!("http://{}", s.grpc), std::time::Duration::from_secs(5)).await.unwrap();
+    let mut req =
+        ObjlocClient::localize_request(&fx.frames[&frames[0]], codec, fx.fix(frames[0], 0.0, 0.0), "x".into()).unwrap();
+    req.odometry = Some(odometry(frames[0]));
+    let Err(e) = client.localize(req).await else { panic!("odometry outside a stream was answered") };
+    let e = e.to_string();
+    assert!(e.contains("LocalizeStream"), "{e}");
+    s.stop().await;
+}
+
+/// Stream items of `frames` (changed by `change`) with their odometry.
+fn by_server_items(
+    fx: &Fixture,
+    frames: &[u32],
+    codec: Codec,
+    change: &WorldChange,
+    odometry: impl Fn(u32) -> pb::StreamOdometry,
+) -> Vec<pb::LocalizeRequest> {
+    frames
+        .iter()
+        .map(|f| {
+            let set = change.apply(7, *f, &fx.poses[f], &fx.frames[f]);
+            let mut item = ObjlocClient::localize_request(&set, codec, fx.fix(*f, 1.0, 1.0), format!("o{f}")).unwrap();
+            item.odometry = Some(odometry(*f));
+            item
+        })
+        .collect()
 }

@@ -74,6 +74,7 @@ async fn every_log_line_of_a_request_names_its_request_id() {
         compact_answer: false,
         attitude: None,
         window: None,
+        odometry: None,
     };
     s.localizer().await.localize(msg).await.unwrap();
     s.stop().await;

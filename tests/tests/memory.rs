@@ -31,6 +31,7 @@ fn request(objects: &ObjectSet, lat: f64, lon: f64, accuracy_m: f64) -> pb::Loca
         compact_answer: false,
         attitude: None,
         window: None,
+        odometry: None,
     }
 }
 

@@ -71,6 +71,7 @@ async fn both_transports_serve_tls_and_refuse_plaintext() {
             compact_answer: false,
             attitude: None,
             window: None,
+            odometry: None,
         })
         .await
         .unwrap()

@@ -12,11 +12,13 @@
 //! ```
 
 mod fuse;
+pub mod local_map;
 mod record;
 mod region;
 mod viewpoint;
 
 pub use fuse::{fuse_pass, served_mask, FusionParams, FusionReport, PosedFrame};
+pub use local_map::{LocalMap, Window};
 pub use record::{decode_tile, encode_tile, RecordError, BOOK_BYTES, SERVED_BYTES};
 pub use region::{query_in_range, region_radius_m};
 pub use viewpoint::ViewpointModel;

@@ -98,6 +98,12 @@ impl Service {
             Some(a) => validate::attitude_parts(Some(a.roll_deg), Some(a.pitch_deg), a.sigma_deg)?,
             None => None,
         };
+        if request.odometry.is_some() {
+            return Err(ServiceError::InvalidArgument(
+                "odometry is for LocalizeStream items (the stream keeps the window); a single request sends its window"
+                    .into(),
+            ));
+        }
         let window = request.window.map(validate::window).transpose()?;
         let objects = validate::object_set(&request.objects, &self.set_limits()?)?;
         self.check_fingerprint(request.extraction_fingerprint, "the query")?;

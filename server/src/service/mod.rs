@@ -27,6 +27,7 @@ pub mod prior;
 pub mod rate_limit;
 pub mod recent;
 pub mod request;
+mod stream_window;
 pub mod tile_cache;
 mod upload;
 pub mod validate;
@@ -44,7 +45,9 @@ pub use answer::{LocalizeAnswer, Region, Stats, Times, UploadOutcome};
 pub use auth::{Actor, Caller};
 pub use drives::DriveTotals;
 pub use prior::Prior;
-pub use request::{Attitude, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload, QueryWindow};
+pub use request::{
+    Attitude, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload, QueryWindow, StreamOdometry,
+};
 pub use upload::{drives_of, UploadCheck};
 
 use crate::error::{ServiceError, StartupError};

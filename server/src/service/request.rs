@@ -95,41 +95,25 @@ pub struct LocalizeRequest {
     pub attitude: Option<Attitude>,
     /// The set is a local map of this window (objloc-client's `LocalMap`).
     pub window: Option<QueryWindow>,
+    /// A stream's item: this scan's odometry pose (the stream keeps the window).
+    pub odometry: Option<StreamOdometry>,
 }
 
-/// How a local-map query was built: the vehicle's last `window_m` metres of
-/// scans, fused into the latest scan's frame with its odometry (centroids
-/// of vehicles already moved to their centres, objects beyond the fusion
-/// range of their own scan left out).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct QueryWindow {
-    /// Travel the scans span, metres, (0, 200].
-    pub window_m: f64,
-    /// Scans fused, ≥ 1.
-    pub scans: u32,
-    /// The odometry's error, % of the distance travelled (translation; and
-    /// heading, that many hundredths of a degree per metre), [0, 10].
-    pub odometry_sigma_pct: f64,
+/// A stream item's odometry: the scan's pose in the vehicle's odometry
+/// frame, and the window the stream keeps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StreamOdometry {
+    /// Row-major 4×4 (as sent; checked when used).
+    pub t_odom_from_vehicle: Vec<f64>,
+    /// Travel the window keeps, metres (default [`objloc_core::landmark::local_map::DEFAULT_WINDOW_M`]).
+    pub window_m: Option<f64>,
+    /// The odometry's error, % of distance (default [`DEFAULT_ODOMETRY_SIGMA_PCT`]).
+    pub odometry_sigma_pct: Option<f64>,
 }
 
-/// Longest local-map window accepted, metres.
-pub const MAX_WINDOW_M: f64 = 200.0;
-/// A window's odometry error when the vehicle states none, % of distance
-/// (wheel + IMU odometry of a production car; LiDAR odometry does better).
-pub const DEFAULT_ODOMETRY_SIGMA_PCT: f64 = 1.0;
-/// Largest odometry error a window may state, %.
-pub const MAX_ODOMETRY_SIGMA_PCT: f64 = 10.0;
-
-impl QueryWindow {
-    /// σ its odometry adds to each fused object, metres: the RMS of an
-    /// error growing linearly from 0 (the latest scan) to P % of the window
-    /// (its oldest), for translation and, as large at these values, for
-    /// heading's lateral effect — (P/100)·L/√3 each, √2 of it together.
-    pub fn odometry_sigma_m(&self) -> f64 {
-        self.odometry_sigma_pct / 100.0 * self.window_m / 3f64.sqrt() * std::f64::consts::SQRT_2
-    }
-}
+pub use objloc_core::landmark::local_map::{DEFAULT_ODOMETRY_SIGMA_PCT, MAX_ODOMETRY_SIGMA_PCT, MAX_WINDOW_M};
+/// How a local-map query was built (the core's [`objloc_core::landmark::Window`]).
+pub use objloc_core::landmark::Window as QueryWindow;
 
 /// Largest keyframe id (2⁶³ − 1): the OpenAPI document's `int64`, and
 /// what every transport accepts (gRPC's `uint64` included). JSON numbers
