@@ -711,7 +711,7 @@ pub fn register_gated(
         let lasting_rival = (params.decision == DecisionRule::Significance)
             .then(|| {
                 refined[1..].iter().find(|r| {
-                    r.4.lasting_units > 0
+                    r.4.lasting_units >= 3
                         && r.4.lasting_log10_p <= sig.lasting_log10_p
                         && poses_differ(&r.1.pose, &best.pose, params)
                 })
