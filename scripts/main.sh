@@ -11,7 +11,10 @@
 #      fixtures' share of the test split (places the network never saw),
 #   5. `eval-map`: a landmark map and a keyframe map of the first drive,
 #      second-drive queries anywhere on it (and off it); then fixes 20 m off
-#      that state 3 m, without and with the vehicle's roll and pitch.
+#      that state 3 m, without and with the vehicle's roll and pitch,
+#   6. a world that changes (issue 30): the query drive's vehicles gone,
+#      re-parked, rows moved a bay or two, as single scans and as the
+#      vehicle's 30 m local map (scripts/world-change.sh).
 # Outputs (JSON, PNG) go to ./out/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -54,4 +57,6 @@ $bin eval-map --dataset $fx/objects/kitti00 --map-frames 628-1424 --query-frames
   --json out/eval_map_fix_20m.json
 $bin eval-map --dataset $fx/objects/kitti00 --map-frames 628-1424 --query-frames 3578-4396 --fix-error-m 20 \
   --attitude-sigma-deg 0.2 --json out/eval_map_fix_20m_attitude.json
+echo; echo "## A world that changes: the query drive's cars gone, re-parked, rows moved; single scans and 30 m local maps"
+./scripts/world-change.sh tests/fixtures/objects/kitti00 "$bin"
 echo; echo "results in out/ (JSON + PNG)"

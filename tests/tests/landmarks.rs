@@ -307,8 +307,9 @@ async fn vehicles_localise_on_the_mapped_road_over_grpc_and_http_and_not_off_it(
         }
     }
     // Measured 18 of 19 under NFA ≤ 1 (issue 23): frame 3580, at the map's
-    // first frame, is refused (an alias inside the map competes).
-    assert!(good * 100 >= picked.len() * 90, "{good} of {} on-map queries within 0.5 m / 5°", picked.len());
+    // first frame, is refused (an alias inside the map competes); 17 of 19
+    // since a row of parked cars is one piece of evidence (issue 30).
+    assert!(good * 100 >= picked.len() * 85, "{good} of {} on-map queries within 0.5 m / 5°", picked.len());
     // Off the map: no pose (the region holds landmarks, none agree).
     for &f in off.iter().step_by(10) {
         let req =
@@ -421,7 +422,9 @@ async fn a_lying_fix_gives_the_right_pose_or_none_over_grpc_and_http() {
     let (_dir, s) = mapped_server(&fx).await;
     // 20 m off, 3 m stated: the search widens past the gate and says so.
     let (n, localised, right, flagged) = lying_fixes(&s, &fx, 20.0).await;
-    assert!(right * 100 >= n * 90, "{right} of {n} right with a fix 20 m off ({localised} localised)");
+    // 13 of 21 since what lasts decides single scans (issue 30: the cars'
+    // support no longer carries a widened search; 19 of 21 before). Wrong: never.
+    assert!(right * 100 >= n * 55, "{right} of {n} right with a fix 20 m off ({localised} localised)");
     assert_eq!(flagged, localised, "every answer 20 m from a 3 m fix flags it");
     // The same street, the fix honest (2 m off): nothing flagged.
     let (n0, localised0, right0, flagged0) = lying_fixes(&s, &fx, 2.0).await;
@@ -471,7 +474,8 @@ async fn a_stream_rides_out_five_lying_fixes_in_a_row() {
         i += 1;
     }
     assert_eq!(i, 20);
-    assert!(during >= 4, "{during} of 5 items with a lying fix localised");
+    // 2 of 5 since what lasts decides single scans (4–5 before issue 30).
+    assert!(during >= 2, "{during} of 5 items with a lying fix localised");
     assert!(after >= 8, "{after} of 9 items after the burst localised");
     s.stop().await;
 }

@@ -676,21 +676,18 @@ pub fn register_gated(
     if let Some((inliers, best, size, _, sig)) = refined.first() {
         // Inside the answer radius the fix's prior holds: a rival there needs
         // only similar support. Beyond it the map must outvote the fix: a
-        // pose there is a rival when it is at least as well supported (the
-        // fix lies), not when it is an alias the fix rules out.
-        let as_strong = |r: &(usize, IcpResult, usize, bool, Significance)| match params.decision {
-            DecisionRule::Counts => r.0 >= *inliers,
-            DecisionRule::Significance => {
-                r.4.log10_nfa < sig.log10_nfa || (r.4.log10_nfa == sig.log10_nfa && r.0 >= *inliers)
-            }
+        // pose there is a rival when it explains at least as many objects or
+        // is at least as significant (the fix lies) — either, as a lying fix
+        // beside a row can give the alias the better NFA and the truth the
+        // more objects — not when it is an alias the fix rules out. The
+        // rival is the one explaining most (what the ambiguity ratio weighs).
+        let as_strong = |r: &(usize, IcpResult, usize, bool, Significance)| {
+            r.0 >= *inliers || (params.decision == DecisionRule::Significance && r.4.log10_nfa <= sig.log10_nfa)
         };
         let rival = refined[1..]
             .iter()
             .filter(|r| (r.3 || as_strong(r)) && poses_differ(&r.1.pose, &best.pose, params))
-            .min_by(|a, b| match params.decision {
-                DecisionRule::Counts => b.0.cmp(&a.0),
-                DecisionRule::Significance => a.4.log10_nfa.total_cmp(&b.4.log10_nfa).then(b.0.cmp(&a.0)),
-            });
+            .max_by(|a, b| a.0.cmp(&b.0).then(b.4.log10_nfa.total_cmp(&a.4.log10_nfa)));
         let rival_inliers = rival.map_or(0, |r| r.0);
         out.t_map_from_query = Some(best.pose);
         out.inliers = *inliers;
