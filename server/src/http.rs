@@ -149,15 +149,18 @@ struct LocalizeParams {
     /// The vehicle's pitch, degrees (with `roll_deg`; ±45).
     #[param(schema_with = crate::schema::attitude_angle)]
     pitch_deg: Option<f64>,
-    /// 1σ of roll and pitch, degrees ([0, 10]; default 0.5).
+    /// 1σ of roll and pitch, degrees ([0.005, 10]; default 0.5).
     #[param(schema_with = crate::schema::attitude_sigma)]
     attitude_sigma_deg: Option<f64>,
     /// A local-map query: the travel its scans span, metres ((0, 200]; with
     /// `window_scans`).
+    #[param(schema_with = crate::schema::window_m_param)]
     window_m: Option<f64>,
-    /// A local-map query: the scans fused (≥ 1).
+    /// A local-map query: the scans fused (≥ 1; with `window_m`).
+    #[param(schema_with = crate::schema::scans_param)]
     window_scans: Option<u32>,
     /// A local-map query: its odometry's error, % of distance ([0, 10]; default 1).
+    #[param(schema_with = crate::schema::odometry_pct)]
     odometry_sigma_pct: Option<f64>,
 }
 

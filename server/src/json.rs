@@ -58,10 +58,13 @@ pub struct LocalizeBody {
 #[serde(deny_unknown_fields)]
 pub struct WindowBody {
     /// Travel the scans span, metres, (0, 200].
+    #[schema(schema_with = crate::schema::window_m)]
     pub window_m: f64,
     /// Scans fused, ≥ 1.
+    #[schema(schema_with = crate::schema::scans)]
     pub scans: u32,
     /// The odometry's error, % of distance, [0, 10] (default 1).
+    #[schema(schema_with = crate::schema::odometry_pct)]
     pub odometry_sigma_pct: Option<f64>,
 }
 

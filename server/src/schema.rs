@@ -70,9 +70,44 @@ pub fn attitude_angle() -> Object {
     number(true).minimum(Some(-max)).maximum(Some(max)).build()
 }
 
+fn window_length(nullable: bool) -> Object {
+    number(nullable).exclusive_minimum(Some(0.0)).maximum(Some(crate::service::request::MAX_WINDOW_M)).build()
+}
+
+fn window_scans(nullable: bool) -> Object {
+    let t = if nullable { SchemaType::from_iter([Type::Integer, Type::Null]) } else { SchemaType::Type(Type::Integer) };
+    ObjectBuilder::new().schema_type(t).minimum(Some(1.0)).maximum(Some(f64::from(u32::MAX))).build()
+}
+
+/// A local map's length, metres: (0, `MAX_WINDOW_M`].
+pub fn window_m() -> Object {
+    window_length(false)
+}
+
+/// A local map's length in a query string, or absent.
+pub fn window_m_param() -> Object {
+    window_length(true)
+}
+
+/// A local map's scans: ≥ 1.
+pub fn scans() -> Object {
+    window_scans(false)
+}
+
+/// A local map's scans in a query string, or absent.
+pub fn scans_param() -> Object {
+    window_scans(true)
+}
+
+/// A window's odometry error, % of distance: [0, `MAX_ODOMETRY_SIGMA_PCT`], or null.
+pub fn odometry_pct() -> Object {
+    number(true).minimum(Some(0.0)).maximum(Some(crate::service::request::MAX_ODOMETRY_SIGMA_PCT)).build()
+}
+
 /// An attitude's σ, degrees, or null.
 pub fn attitude_sigma() -> Object {
-    number(true).minimum(Some(0.0)).maximum(Some(crate::service::request::MAX_ATTITUDE_SIGMA_DEG)).build()
+    use crate::service::request::{MAX_ATTITUDE_SIGMA_DEG, MIN_ATTITUDE_SIGMA_DEG};
+    number(true).minimum(Some(MIN_ATTITUDE_SIGMA_DEG)).maximum(Some(MAX_ATTITUDE_SIGMA_DEG)).build()
 }
 
 /// A SemanticKITTI id of this server's label set.

@@ -246,3 +246,25 @@ async fn a_quiet_drive_is_fused_by_itself_and_open_drives_are_bounded() {
     assert!(c.upload(messages(&third[..3]), vec!["c".into()]).await.is_ok());
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_close_naming_an_unknown_drive_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = landmark_server(dir.path(), |_| {}).await;
+    let first = drive("kitti00-first", 0.0);
+    // A real drive, uploaded and left open.
+    assert!(post_keyframes(&s, &first[..20], &[]).await.status().is_success());
+    let before = stats(&s).await;
+    // Ending it together with a drive that does not exist: refused, and
+    // neither the new keyframes nor the real drive's end are written.
+    let r = post_keyframes(&s, &first[20..40], &["kitti00-first", "no-such-drive"]).await;
+    assert_eq!(r.status(), 404);
+    let body = r.text().await.unwrap();
+    assert!(body.contains("no-such-drive") && body.contains("nothing of this upload was written"), "{body}");
+    assert_eq!(stats(&s).await, before, "a failed request wrote");
+    // The same without the unknown name ends the drive.
+    let r = post_keyframes(&s, &first[20..40], &["kitti00-first"]).await;
+    assert!(r.status().is_success(), "{}", r.text().await.unwrap());
+    assert!(stats(&s).await.landmarks > 0);
+    s.stop().await;
+}

@@ -41,7 +41,12 @@
 //! unit beyond the fit's two, as ORSA counts them). NFA = tests · min_k
 //! tail; the answer is significant when log₁₀ NFA ≤ `max_log10_nfa` = 0,
 //! ε = 1, the a-contrario convention (at most one detection expected by
-//! chance in the whole search of one query): a rule, not a fit.
+//! chance in the whole search of one query): a rule, not a fit. Where the
+//! query has lasting and other units, the lasting units are also tested on
+//! their own (their own tail and radius choices) and the smaller NFA of the
+//! two counts twice (ε split between two tests, Bonferroni): re-parked cars
+//! that explain nothing must not drown the poles that do (every car
+//! re-parked, kitti00 30 m windows: 88.6 → 93.0 % localised, none wrong).
 //!
 //! **What lasts decides** (in [`super::register_gated`]): poses are ranked
 //! by their NFA, not by how many objects they explain; the query's lasting
@@ -266,6 +271,9 @@ pub struct ChanceModel {
     tail_units: Vec<u32>,
     /// log₁₀ of the number of two-correspondence poses times the radius choices.
     log10_tests: f64,
+    /// The test of the lasting units on their own, where the query has both
+    /// lasting and other units: its tail and its log₁₀ tests.
+    lasting_test: Option<(Vec<u32>, f64)>,
     /// Residuals below this are no finer evidence (the query codec's step), metres.
     floor_m: f64,
 }
@@ -360,6 +368,11 @@ impl ChanceModel {
         let tail_units = by_weight.iter().skip(2).copied().collect();
         // ORSA's count of the radius choices: one per unit beyond the fit's two.
         let radius_choices = weight.len().saturating_sub(2).max(1) as f64;
+        let lasting_units: Vec<u32> = by_weight.iter().copied().filter(|u| lasting[*u as usize]).collect();
+        let lasting_test = (!lasting_units.is_empty() && lasting_units.len() < weight.len()).then(|| {
+            let choices = lasting_units.len().saturating_sub(2).max(1) as f64;
+            (lasting_units.iter().skip(2).copied().collect(), tests.max(1.0).log10() + choices.log10())
+        });
         ChanceModel {
             unit_of,
             radius_m,
@@ -367,6 +380,7 @@ impl ChanceModel {
             lasting,
             tail_units,
             log10_tests: tests.max(1.0).log10() + radius_choices.log10(),
+            lasting_test,
             floor_m: params.residual_floor_m,
         }
     }
@@ -387,10 +401,36 @@ impl ChanceModel {
             *slot = slot.min(s);
         }
         let (lasting_log10_p, lasting_units) = self.lasting_support(&unit_scale);
-        let mut scales: Vec<f64> = unit_scale.into_iter().filter(|s| s.is_finite()).collect();
+        let all = self.min_nfa(&unit_scale, &self.tail_units, self.log10_tests);
+        let best = match &self.lasting_test {
+            // What lasts is tested on its own as well (the same search, the
+            // lasting units only, ε split between the two tests): re-parked
+            // cars that explain nothing must not drown the poles that do.
+            Some((tail, log10_tests)) => {
+                let lasting_scale: Vec<f64> =
+                    unit_scale.iter().zip(&self.lasting).map(|(s, l)| if *l { *s } else { f64::INFINITY }).collect();
+                let own = self.min_nfa(&lasting_scale, tail, *log10_tests);
+                let (nfa, k, s) = if own.0 < all.0 { own } else { all };
+                (nfa + 2f64.log10(), k, s)
+            }
+            None => all,
+        };
+        Significance {
+            log10_nfa: best.0,
+            units: if best.0.is_finite() { best.1 } else { unit_scale.iter().filter(|s| s.is_finite()).count() },
+            radius_scale: best.2,
+            lasting_log10_p,
+            lasting_units,
+        }
+    }
+
+    /// The least NFA over k of the units with a finite scale in
+    /// `unit_scale`, the tail over `tail`: (log₁₀ NFA, k, radius scale).
+    fn min_nfa(&self, unit_scale: &[f64], tail: &[u32], log10_tests: f64) -> (f64, usize, f64) {
+        let mut scales: Vec<f64> = unit_scale.iter().copied().filter(|s| s.is_finite()).collect();
         scales.sort_by(f64::total_cmp);
-        let mut best = Significance { units: scales.len(), lasting_log10_p, lasting_units, ..Significance::NONE };
-        let mut p = Vec::with_capacity(self.tail_units.len());
+        let mut best = (f64::INFINITY, scales.len(), 1.0);
+        let mut p = Vec::with_capacity(tail.len());
         for k in 3..=scales.len() {
             // The largest k of a tie: the same radius, more units.
             if k < scales.len() && scales[k] == scales[k - 1] {
@@ -398,10 +438,10 @@ impl ChanceModel {
             }
             let s = scales[k - 1];
             p.clear();
-            p.extend(self.tail_units.iter().map(|&u| chance(self.weight[u as usize], s)));
-            let nfa = self.log10_tests + log10_tail(&p, k - 2);
-            if nfa < best.log10_nfa {
-                best = Significance { log10_nfa: nfa, units: k, radius_scale: s, lasting_log10_p, lasting_units };
+            p.extend(tail.iter().map(|&u| chance(self.weight[u as usize], s)));
+            let nfa = log10_tests + log10_tail(&p, k - 2);
+            if nfa < best.0 {
+                best = (nfa, k, s);
             }
         }
         best

@@ -30,7 +30,7 @@ pub struct Attitude {
     pub roll_deg: f64,
     /// Degrees, within ±45.
     pub pitch_deg: f64,
-    /// 1σ of each, degrees ([0, 10]; [`DEFAULT_ATTITUDE_SIGMA_DEG`] when absent).
+    /// 1σ of each, degrees ([`MIN_ATTITUDE_SIGMA_DEG`]–10; [`DEFAULT_ATTITUDE_SIGMA_DEG`] when absent).
     pub sigma_deg: Option<f64>,
 }
 
@@ -39,6 +39,10 @@ pub struct Attitude {
 pub const DEFAULT_ATTITUDE_SIGMA_DEG: f64 = 0.5;
 /// Largest roll or pitch accepted, degrees (a vehicle on a road).
 pub const MAX_ATTITUDE_DEG: f64 = 45.0;
+/// Smallest attitude σ accepted, degrees: a navigation-grade INS's roll and
+/// pitch (~0.005–0.01°); below it a σ is a claim no IMU makes, and σ = 0
+/// would make the pose covariance singular.
+pub const MIN_ATTITUDE_SIGMA_DEG: f64 = 0.005;
 /// Largest attitude σ accepted, degrees.
 pub const MAX_ATTITUDE_SIGMA_DEG: f64 = 10.0;
 

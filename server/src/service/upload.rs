@@ -92,6 +92,19 @@ impl Service {
         let this = Arc::clone(self);
         let tiles: Vec<TileKey> = records.iter().map(|r| r.0).collect();
         let (outcome, fusion) = blocking("upload", move || {
+            // A request that fails writes nothing: every drive it ends is
+            // known (on the map, or opened by this upload) before anything is
+            // staged or fused.
+            if this.map_kind == MapKind::Landmarks {
+                for name in &close_drives {
+                    let uploading = records.iter().any(|(_, k)| &k.drive == name);
+                    if !uploading && crate::store::drive(this.store.as_ref(), name)?.is_none() {
+                        return Err(ServiceError::NotFound(format!(
+                            "no drive {name:?} on this map: nothing to close (nothing of this upload was written)"
+                        )));
+                    }
+                }
+            }
             let (mut outcome, mut fusion) = this.in_section(|| {
                 if !records.is_empty() {
                     this.first_write_meta(fingerprint)?;

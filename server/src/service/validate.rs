@@ -7,7 +7,7 @@ use objloc_core::{Class, Object, ObjectSet, LABEL_SET_VERSION};
 
 use super::request::{
     Attitude, Fix, JsonObject, ObjectsPayload, QueryWindow, DEFAULT_ODOMETRY_SIGMA_PCT, MAX_ATTITUDE_DEG,
-    MAX_ATTITUDE_SIGMA_DEG, MAX_ODOMETRY_SIGMA_PCT, MAX_WINDOW_M,
+    MAX_ATTITUDE_SIGMA_DEG, MAX_ODOMETRY_SIGMA_PCT, MAX_WINDOW_M, MIN_ATTITUDE_SIGMA_DEG,
 };
 use crate::error::ServiceError;
 use crate::store::MAX_DRIVE_NAME;
@@ -129,7 +129,7 @@ pub fn fix(fix: Option<Fix>) -> Result<Fix, ServiceError> {
 }
 
 /// The vehicle's attitude from its parts: none, or roll and pitch together
-/// (each within ±45°) with an optional σ in [0, 10]°.
+/// (each within ±45°) with an optional σ in [0.005, 10]°.
 ///
 /// # Errors
 /// One of roll and pitch without the other, a σ without them, a value out
@@ -148,8 +148,10 @@ pub fn attitude_parts(
     if ![roll_deg, pitch_deg].iter().all(|a| a.is_finite() && a.abs() <= MAX_ATTITUDE_DEG) {
         return bad(&format!("roll_deg and pitch_deg must be within ±{MAX_ATTITUDE_DEG}°"));
     }
-    if sigma_deg.is_some_and(|s| !(0.0..=MAX_ATTITUDE_SIGMA_DEG).contains(&s)) {
-        return bad(&format!("attitude_sigma_deg must be within [0, {MAX_ATTITUDE_SIGMA_DEG}]°"));
+    if sigma_deg.is_some_and(|s| !(MIN_ATTITUDE_SIGMA_DEG..=MAX_ATTITUDE_SIGMA_DEG).contains(&s)) {
+        return bad(&format!(
+            "attitude_sigma_deg must be within [{MIN_ATTITUDE_SIGMA_DEG}, {MAX_ATTITUDE_SIGMA_DEG}]° (the best IMU's roll and pitch to a consumer one's)"
+        ));
     }
     Ok(Some(Attitude { roll_deg, pitch_deg, sigma_deg }))
 }
