@@ -616,7 +616,13 @@ async fn query(
         let t_tile = pose_from_row_major(&r.t_tile_from_vehicle).map_err(anyhow::Error::msg)?;
         let tile = TileKey::parse(&r.tile).map_err(anyhow::Error::msg)?;
         let est = tile.enu().moved_pose(&t_tile, &here);
-        if pose_error(&est, &truth).is_wrong_planar() {
+        let e = pose_error(&est, &truth);
+        if e.is_wrong_planar() {
+            // Named, so a wrong answer can be looked at (the JSON counts them).
+            eprintln!(
+                "wrong answer: query frame {} on copy {copy}: {:.2} m, {:.1}° off ({} inliers; {})",
+                q.frame, e.rte_planar_m, e.rre_yaw_deg, r.inliers, r.reason
+            );
             wrong += 1;
         }
     }

@@ -295,12 +295,20 @@ pub struct Significance {
     pub lasting_log10_p: f64,
     /// Lasting units within their inlier radius.
     pub lasting_units: usize,
+    /// Units within their inlier radius (the count the residuals refine).
+    pub inlier_units: usize,
 }
 
 impl Significance {
     /// No support at all.
-    pub const NONE: Significance =
-        Significance { log10_nfa: f64::INFINITY, units: 0, radius_scale: 1.0, lasting_log10_p: 0.0, lasting_units: 0 };
+    pub const NONE: Significance = Significance {
+        log10_nfa: f64::INFINITY,
+        units: 0,
+        radius_scale: 1.0,
+        lasting_log10_p: 0.0,
+        lasting_units: 0,
+        inlier_units: 0,
+    };
 }
 
 /// A unit's chance within `scale` of its inlier radius, from its chance at
@@ -415,12 +423,14 @@ impl ChanceModel {
             }
             None => all,
         };
+        let inlier_units = unit_scale.iter().filter(|s| s.is_finite()).count();
         Significance {
             log10_nfa: best.0,
-            units: if best.0.is_finite() { best.1 } else { unit_scale.iter().filter(|s| s.is_finite()).count() },
+            units: if best.0.is_finite() { best.1 } else { inlier_units },
             radius_scale: best.2,
             lasting_log10_p,
             lasting_units,
+            inlier_units,
         }
     }
 
