@@ -45,16 +45,19 @@
 //! query has lasting and other units, the lasting units are also tested on
 //! their own (their own tail and radius choices) and the smaller NFA of the
 //! two counts twice (ε split between two tests, Bonferroni): re-parked cars
-//! that explain nothing must not drown the poles that do (every car
-//! re-parked, kitti00 30 m windows: 88.6 → 93.0 % localised, none wrong).
+//! that explain nothing must not drown the poles that do.
 //!
-//! **What lasts decides** (in [`super::register_gated`]): poses are ranked
-//! by their NFA, not by how many objects they explain; the query's lasting
-//! objects are also matched on their own, so a pose they support is among
-//! those refined however many vehicles crowd the search; and a different
-//! pose that the lasting units support at least as well as the best
-//! ([`Significance::lasting_log10_p`]) refuses the answer — its lead would
-//! be the vehicles', which move.
+//! **What lasts decides** (in [`super::register_gated`]): the query's
+//! lasting objects are also matched on their own, so a pose they support is
+//! among those refined however many vehicles crowd the search; a different
+//! pose that three or more lasting units support at least as well as the
+//! best ([`Significance::lasting_log10_p`]) refuses the answer — its lead
+//! would be the vehicles', which move; and an answer must be significant by
+//! its residuals *and* by its count (residual power must not turn structure
+//! the independence model misses — street trees at a regular spacing — into
+//! evidence). Poses are ranked by support (most inliers), not by NFA: ranked
+//! by NFA, a lasting hypothesis on regularly planted trees won 16 m along
+//! the street over the truth (bench-city, kitti00 frame 3633, honest fix).
 //!
 //! The other bounds stay as chosen on the training side of the
 //! place-disjoint split (issue 12's note): at least 4 inliers, a rival pose
