@@ -202,9 +202,19 @@ pub fn inliers_of<'a>(
     pose: &'a Pose,
     base_m: f64,
 ) -> impl Iterator<Item = Inlier> + 'a {
-    query.points.iter().zip(&query.classes).zip(&query.sigma_m).filter_map(move |((p, c), sigma)| {
+    indexed_inliers_of(query, map, pose, base_m).map(|(_, inlier)| inlier)
+}
+
+/// [`inliers_of`] with each inlier's index in `query`.
+pub fn indexed_inliers_of<'a>(
+    query: &'a PreparedSet,
+    map: &'a PreparedSet,
+    pose: &'a Pose,
+    base_m: f64,
+) -> impl Iterator<Item = (usize, Inlier)> + 'a {
+    query.points.iter().zip(&query.classes).zip(&query.sigma_m).enumerate().filter_map(move |(i, ((p, c), sigma))| {
         let moved = pose * p;
-        map.nearest_of_class_within(*c, &moved, base_m + sigma).map(|(j, _)| (*c, moved, map.points[j]))
+        map.nearest_of_class_within(*c, &moved, base_m + sigma).map(|(j, _)| (i, (*c, moved, map.points[j])))
     })
 }
 

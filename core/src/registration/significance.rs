@@ -274,9 +274,11 @@ pub struct ChanceModel {
     tail_units: Vec<u32>,
     /// log₁₀ of the number of two-correspondence poses times the radius choices.
     log10_tests: f64,
-    /// The test of the lasting units on their own, where the query has both
-    /// lasting and other units: its tail and its log₁₀ tests.
-    lasting_test: Option<(Vec<u32>, f64)>,
+    /// The lasting units, largest weight first.
+    lasting_units: Vec<u32>,
+    /// log₁₀ tests of the lasting units tested on their own, where the query
+    /// has both lasting and other units (`None` otherwise: one test).
+    lasting_log10_tests: Option<f64>,
     /// Residuals below this are no finer evidence (the query codec's step), metres.
     floor_m: f64,
 }
@@ -380,9 +382,9 @@ impl ChanceModel {
         // ORSA's count of the radius choices: one per unit beyond the fit's two.
         let radius_choices = weight.len().saturating_sub(2).max(1) as f64;
         let lasting_units: Vec<u32> = by_weight.iter().copied().filter(|u| lasting[*u as usize]).collect();
-        let lasting_test = (!lasting_units.is_empty() && lasting_units.len() < weight.len()).then(|| {
+        let lasting_log10_tests = (!lasting_units.is_empty() && lasting_units.len() < weight.len()).then(|| {
             let choices = lasting_units.len().saturating_sub(2).max(1) as f64;
-            (lasting_units.iter().skip(2).copied().collect(), tests.max(1.0).log10() + choices.log10())
+            tests.max(1.0).log10() + choices.log10()
         });
         ChanceModel {
             unit_of,
@@ -391,7 +393,8 @@ impl ChanceModel {
             lasting,
             tail_units,
             log10_tests: tests.max(1.0).log10() + radius_choices.log10(),
-            lasting_test,
+            lasting_units,
+            lasting_log10_tests,
             floor_m: params.residual_floor_m,
         }
     }
@@ -411,16 +414,20 @@ impl ChanceModel {
             let slot = &mut unit_scale[u as usize];
             *slot = slot.min(s);
         }
-        let (lasting_log10_p, lasting_units) = self.lasting_support(&unit_scale);
-        let all = self.min_nfa(&unit_scale, &self.tail_units, self.log10_tests);
-        let best = match &self.lasting_test {
+        let lasting_scale: Vec<f64> =
+            unit_scale.iter().zip(&self.lasting).map(|(s, l)| if *l { *s } else { f64::INFINITY }).collect();
+        // How well what lasts supports the pose: the same least tail over k,
+        // nothing given by a fit and no tests counted (a score, not a test).
+        let lasting_log10_p = self.min_nfa(&lasting_scale, &self.lasting_units, 0.0, 0).0.min(0.0);
+        let lasting_units = lasting_scale.iter().filter(|s| s.is_finite()).count();
+        let all = self.min_nfa(&unit_scale, &self.tail_units, self.log10_tests, 2);
+        let best = match self.lasting_log10_tests {
             // What lasts is tested on its own as well (the same search, the
             // lasting units only, ε split between the two tests): re-parked
             // cars that explain nothing must not drown the poles that do.
-            Some((tail, log10_tests)) => {
-                let lasting_scale: Vec<f64> =
-                    unit_scale.iter().zip(&self.lasting).map(|(s, l)| if *l { *s } else { f64::INFINITY }).collect();
-                let own = self.min_nfa(&lasting_scale, tail, *log10_tests);
+            Some(log10_tests) => {
+                let tail = self.lasting_units.get(2..).unwrap_or(&[]);
+                let own = self.min_nfa(&lasting_scale, tail, log10_tests, 2);
                 let (nfa, k, s) = if own.0 < all.0 { own } else { all };
                 (nfa + 2f64.log10(), k, s)
             }
@@ -438,13 +445,14 @@ impl ChanceModel {
     }
 
     /// The least NFA over k of the units with a finite scale in
-    /// `unit_scale`, the tail over `tail`: (log₁₀ NFA, k, radius scale).
-    fn min_nfa(&self, unit_scale: &[f64], tail: &[u32], log10_tests: f64) -> (f64, usize, f64) {
+    /// `unit_scale`, `given` of them by the fit and the tail over `tail`:
+    /// (log₁₀ NFA, k, radius scale); ∞ with `given` units or fewer.
+    fn min_nfa(&self, unit_scale: &[f64], tail: &[u32], log10_tests: f64, given: usize) -> (f64, usize, f64) {
         let mut scales: Vec<f64> = unit_scale.iter().copied().filter(|s| s.is_finite()).collect();
         scales.sort_by(f64::total_cmp);
         let mut best = (f64::INFINITY, scales.len(), 1.0);
         let mut p = Vec::with_capacity(tail.len());
-        for k in 3..=scales.len() {
+        for k in given + 1..=scales.len() {
             // The largest k of a tie: the same radius, more units.
             if k < scales.len() && scales[k] == scales[k - 1] {
                 continue;
@@ -452,30 +460,12 @@ impl ChanceModel {
             let s = scales[k - 1];
             p.clear();
             p.extend(tail.iter().map(|&u| chance(self.weight[u as usize], s)));
-            let nfa = log10_tests + log10_tail(&p, k - 2);
+            let nfa = log10_tests + log10_tail(&p, k - given);
             if nfa < best.0 {
                 best = (nfa, k, s);
             }
         }
         best
-    }
-
-    /// [`Significance::lasting_log10_p`] and the lasting units within their
-    /// radius, from each unit's radius scale (∞ where it has no inlier).
-    fn lasting_support(&self, unit_scale: &[f64]) -> (f64, usize) {
-        let mut scales: Vec<f64> =
-            unit_scale.iter().zip(&self.lasting).filter(|(s, l)| **l && s.is_finite()).map(|(s, _)| *s).collect();
-        scales.sort_by(f64::total_cmp);
-        let lasting: Vec<f64> = self.weight.iter().zip(&self.lasting).filter(|(_, l)| **l).map(|(w, _)| *w).collect();
-        let mut best = 0.0f64;
-        let mut p = Vec::with_capacity(lasting.len());
-        for k in 1..=scales.len() {
-            let s = scales[k - 1];
-            p.clear();
-            p.extend(lasting.iter().map(|w| chance(*w, s)));
-            best = best.min(log10_tail(&p, k));
-        }
-        (best, scales.len())
     }
 
     /// The significance of a pose with `inliers` units all at the full
@@ -494,15 +484,9 @@ impl ChanceModel {
 /// (query object, planar distance to its same-class partner within the
 /// inlier radius — the 3-D nearest, as [`super::inliers_of`] finds it).
 pub fn residuals_of(query: &PreparedSet, map: &PreparedSet, pose: &Pose, base_m: f64) -> Vec<(usize, f64)> {
-    let mut out = Vec::new();
-    for (i, ((p, c), sigma)) in query.points.iter().zip(&query.classes).zip(&query.sigma_m).enumerate() {
-        let moved = pose * p;
-        if let Some((j, _)) = map.nearest_of_class_within(*c, &moved, base_m + sigma) {
-            let partner = &map.points[j];
-            out.push((i, (moved.x - partner.x).hypot(moved.y - partner.y)));
-        }
-    }
-    out
+    super::icp::indexed_inliers_of(query, map, pose, base_m)
+        .map(|(i, (_, moved, partner))| (i, (moved.x - partner.x).hypot(moved.y - partner.y)))
+        .collect()
 }
 
 /// The two-correspondence poses a search of `query` on `map` could produce:
