@@ -280,8 +280,13 @@ async fn soak(args: &Args, server: &std::path::Path, dir: &std::path::Path) -> R
                             expect(r.status(), &[200, 404])?;
                         }
                     }
-                    for path in ["/readyz", "/metrics", "/v1/recent"] {
+                    for path in ["/readyz", "/metrics"] {
                         expect(http.get(format!("{url}{path}")).send().await.map_err(transport)?.status(), &[200])?;
+                    }
+                    // Where vehicles were needs a token (the operator's here).
+                    for path in ["/v1/recent", "/v1/trajectory"] {
+                        let r = http.get(format!("{url}{path}")).bearer_auth(TOKEN).send().await.map_err(transport)?;
+                        expect(r.status(), &[200])?;
                     }
                     Ok(())
                 }

@@ -2,9 +2,10 @@
 // beyond this server: the map is drawn in SVG in a local metric frame
 // (east/north metres from the first tile's centre), every tile a <g
 // data-tile="{key}">, every shown localisation a row and a glyph with
-// data-localisation="{request_id}". Reads need no token unless the server
-// says so; deleting and uploading need the operator's token, which stays in
-// this page's memory only.
+// data-localisation="{request_id}". The map's reads need no token unless
+// the server says so; what follows vehicles (the live localisations, the
+// mapped trajectory) needs a viewer's or an operator's token, deleting and
+// uploading an operator's. The token stays in this page's memory only.
 "use strict";
 
 const EARTH_RADIUS_M = 6378137;
@@ -291,7 +292,8 @@ function scheduleVisible() {
 async function loadTrajectory() {
   const layer = $("layer-trajectory");
   layer.replaceChildren();
-  if (!state.origin) return;
+  // Where the mapping vehicles drove is theirs: shown with a token only.
+  if (!state.origin || !state.token) return;
   const { points } = await getJson("/v1/trajectory");
   if (points.length < 2) return;
   // The store lists positions tile by tile, not in drive order: a jump of
@@ -377,6 +379,9 @@ function drawLocalisations() {
 }
 
 async function pollRecent() {
+  // Where vehicles were is theirs: the server answers it with a token only.
+  $("recent-hint").hidden = !!state.token;
+  if (!state.token) return;
   try {
     const page = await getJson(`/v1/recent?after=${state.recentSeq}`);
     if (page.latest_seq < state.recentSeq) state.recent = []; // the server restarted
@@ -431,11 +436,14 @@ async function refreshHealth() {
 function setToken(token) {
   state.token = token.trim();
   const on = !!state.token;
-  $("token-state").textContent = on ? "operator" : "read-only";
+  $("token-state").textContent = on ? "token set" : "read-only";
   $("token-state").className = on ? "operator" : "";
   $("upload-file").disabled = !on;
+  state.recent = [];
+  state.recentSeq = 0;
+  drawLocalisations();
   selectTile(state.selected);
-  loadTiles().then(() => showError(null)).catch(showError);
+  loadTiles().then(() => showError(null)).then(pollRecent).catch(showError);
 }
 
 /** The upload body of a file: an upload body (`{"keyframes": […]}`), a JSON

@@ -33,7 +33,7 @@ pub async fn serve(
     app: Router,
     tls: Option<TlsAcceptor>,
     header_read_timeout: Duration,
-    h2_idle: Duration,
+    h2_idle: crate::connections::H2Idle,
     limits: ConnectionLimits,
     mut shutdown: tokio::sync::watch::Receiver<bool>,
 ) -> std::io::Result<()> {

@@ -63,7 +63,7 @@ fn admitted(
     listener: TcpListener,
     limits: ConnectionLimits,
     handshake: std::time::Duration,
-    idle: std::time::Duration,
+    idle: connections::H2Idle,
 ) -> impl futures::Stream<Item = std::io::Result<connections::CountedStream>> {
     use futures::StreamExt;
     tokio_stream::wrappers::TcpListenerStream::new(listener).filter_map(move |s| {
@@ -115,10 +115,17 @@ pub async fn run(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
     let settings = service.settings().clone();
-    let limits = ConnectionLimits::new(settings.max_connections, settings.max_connections_per_client);
+    let limits = ConnectionLimits::new(
+        settings.max_connections,
+        settings.max_connections_per_client,
+        settings.max_connections_per_network,
+    );
     // A gRPC peer's HTTP/2 preface is its "head": the same bound as HTTP's.
     let handshake = std::time::Duration::from_millis(settings.http_header_read_timeout_ms);
-    let h2_idle = std::time::Duration::from_millis(settings.http2_idle_timeout_ms);
+    let h2_idle = connections::H2Idle {
+        first_stream_within: std::time::Duration::from_millis(settings.http2_first_stream_timeout_ms),
+        idle_for: std::time::Duration::from_millis(settings.http2_idle_timeout_ms),
+    };
     let mut builder = tonic::transport::Server::builder()
         .max_concurrent_streams(settings.grpc_max_streams_per_connection)
         // A peer that stops answering pings is dropped (a vanished vehicle's

@@ -29,6 +29,11 @@ struct Args {
     /// Write token (repeatable; also OBJLOC_TOKENS, comma-separated).
     #[arg(long = "token")]
     tokens: Vec<String>,
+    /// Viewer token: reads, and what follows vehicles (`/v1/recent`, the
+    /// trajectory, the console's live view), never writes (repeatable; also
+    /// OBJLOC_VIEWER_TOKENS, comma-separated).
+    #[arg(long = "viewer-token")]
+    viewer_tokens: Vec<String>,
     /// TOML settings file (keys of Settings); flags and env override it.
     #[arg(long, env = "OBJLOC_CONFIG")]
     config: Option<PathBuf>,
@@ -128,6 +133,10 @@ async fn serve(args: Args) -> anyhow::Result<()> {
     settings.tokens.extend(args.tokens);
     if let Ok(env_tokens) = std::env::var("OBJLOC_TOKENS") {
         settings.tokens.extend(env_tokens.split(',').filter(|t| !t.is_empty()).map(String::from));
+    }
+    settings.viewer_tokens.extend(args.viewer_tokens);
+    if let Ok(env_tokens) = std::env::var("OBJLOC_VIEWER_TOKENS") {
+        settings.viewer_tokens.extend(env_tokens.split(',').filter(|t| !t.is_empty()).map(String::from));
     }
     let store = SledStore::open(&settings.data_dir).with_context(|| {
         format!("opening store {} (is another objloc-server using it?)", settings.data_dir.display())

@@ -15,8 +15,12 @@ pub struct Settings {
     pub grpc_addr: String,
     /// HTTP listen address.
     pub http_addr: String,
-    /// Bearer tokens allowed to write (upload, delete).
+    /// Operators' bearer tokens: writes (upload, delete) and every read.
     pub tokens: Vec<String>,
+    /// Viewers' bearer tokens: reads only, among them those that follow
+    /// vehicles (`/v1/recent`, `/v1/trajectory`, the console's live view),
+    /// which need an operator's or a viewer's token always.
+    pub viewer_tokens: Vec<String>,
     /// Require a token for reads too.
     pub auth_reads: bool,
     /// Largest request body, bytes.
@@ -72,14 +76,15 @@ pub struct Settings {
     /// Burst allowance of the rate limit, requests.
     pub rate_limit_burst: f64,
     /// Failed authentications allowed per second per peer address after
-    /// the burst (0 turns the limit off).
+    /// the burst (0 turns the limit off); a network (/24, /64) gets 8× it.
+    /// An address or network past its budget waits, right token or not.
     pub auth_failures_per_s: f64,
     /// Failed authentications a peer may make at once.
     pub auth_failure_burst: f64,
-    /// Failed authentications checked per second from all peers together
-    /// (burst: 10 s of it; 0 turns the bound off): a guesser with many
-    /// addresses gets no more; peers that authenticated before are still
-    /// checked while it is spent.
+    /// Failed authentications checked and logged per second from all peers
+    /// together (burst: 10 s of it; 0 turns the bound off); past it wrong
+    /// tokens are refused as rate-limited. A right token is checked before
+    /// it: nobody's failures lock an operator out.
     pub auth_failures_total_per_s: f64,
     /// Correspondence search: `geometric` (learning-free), `learned` (the
     /// paper's network on ONNX Runtime) or `hybrid` (learned scores checked by
@@ -108,6 +113,16 @@ pub struct Settings {
     /// spans more than `max_search_tiles` or the matcher's object bound, and
     /// costs a registration; `[]` trusts the fix.
     pub fix_widening_m: Vec<f64>,
+    /// A landmark map: the widest gate a fix's stated accuracy opens,
+    /// metres (its `fix_gate_sigmas` × σ capped here; the answer says so). A
+    /// fix stating more is no better than the widest widening, and the
+    /// region (its cost) is the server's to bound, not the vehicle's to ask.
+    pub max_fix_gate_m: f64,
+    /// A landmark map: the most query objects × region landmarks one stage
+    /// matches (the work grows with both). Past it the query's nearest
+    /// objects are used, as many as fit (at least `MIN_OBJECTS_USED`).
+    /// 131 072: 128 objects against 1 024 landmarks, 8× a scan's 40 × 400.
+    pub max_search_pairs: u64,
     /// The prior share of fixes that lie beyond their gate, in (0, 1]: a
     /// widened answer must be significant at NFA ≤ ε × this (the false-alarm
     /// budget split between the fix's gate and beyond it). 0.01: one fix in
@@ -129,6 +144,11 @@ pub struct Settings {
     /// it forever; a LocalizeStream sending items slower than this is cut
     /// too). Under TLS the frames are not visible: pings and the counts bound it.
     pub http2_idle_timeout_ms: u64,
+    /// A cleartext HTTP/2 connection that opens no stream within this of
+    /// its start is closed, ms: a handshake is not a request (4 096
+    /// handshaken connections kept alive by pings held every place for the
+    /// 5 min of `http2_idle_timeout_ms`).
+    pub http2_first_stream_timeout_ms: u64,
     /// An HTTP request's body must arrive within this after its head, ms
     /// (408 `body_timeout` otherwise): a client trickling a body holds no
     /// buffer longer. Size it for the largest upload on the slowest link.
@@ -139,6 +159,10 @@ pub struct Settings {
     /// Connections open at once from one IP address (0: no bound; behind a
     /// load balancer every connection has its address).
     pub max_connections_per_client: usize,
+    /// Connections open at once from one network, /24 (IPv6: /64) (0: no
+    /// bound): 64 addresses of one network hold an eighth of the default
+    /// table, not all of it.
+    pub max_connections_per_network: usize,
     /// Concurrent gRPC streams (calls) on one HTTP/2 connection.
     pub grpc_max_streams_per_connection: u32,
     /// After a shutdown signal, open connections get this long to finish
@@ -224,6 +248,7 @@ impl Default for Settings {
             grpc_addr: "127.0.0.1:50051".into(),
             http_addr: "127.0.0.1:8080".into(),
             tokens: Vec::new(),
+            viewer_tokens: Vec::new(),
             auth_reads: false,
             max_request_bytes: 1 << 20,
             max_upload_bytes: 64 << 20,
@@ -257,14 +282,18 @@ impl Default for Settings {
             fusion: objloc_core::landmark::FusionParams::default(),
             fix_gate_sigmas: 3.5,
             fix_widening_m: vec![30.0, 100.0],
+            max_fix_gate_m: 100.0,
+            max_search_pairs: 131_072,
             fix_outlier_prior: 0.01,
             landmark_range_m: objloc_core::landmark::local_map::QUERY_RANGE_M,
             region_matcher: objloc_core::registration::GeometricParams::region(),
             http_header_read_timeout_ms: 10_000,
             http_body_read_timeout_ms: 60_000,
             http2_idle_timeout_ms: 300_000,
+            http2_first_stream_timeout_ms: 10_000,
             max_connections: 4_096,
             max_connections_per_client: 64,
+            max_connections_per_network: 512,
             grpc_max_streams_per_connection: 64,
             shutdown_grace_ms: 10_000,
             recent_localisations: 200,
@@ -362,6 +391,9 @@ impl Settings {
         if !positive(self.fix_gate_sigmas) || !positive(self.landmark_range_m) {
             return Err("fix_gate_sigmas and landmark_range_m must be > 0".into());
         }
+        if !(positive(self.max_fix_gate_m) && self.max_fix_gate_m <= 1_000.0) || self.max_search_pairs < 1_024 {
+            return Err("max_fix_gate_m must be in (0, 1000] m and max_search_pairs ≥ 1024".into());
+        }
         if self.fix_widening_m.len() > 8 || !self.fix_widening_m.iter().all(|w| positive(*w) && *w <= 1_000.0) {
             return Err("fix_widening_m: at most 8 gates, each > 0 and ≤ 1000 m".into());
         }
@@ -381,8 +413,8 @@ impl Settings {
         if self.tls_cert.is_some() != self.tls_key.is_some() {
             return Err("tls_cert and tls_key go together: give both or neither".into());
         }
-        if self.tokens.iter().any(|t| t.len() < 8) {
-            return Err("tokens must be at least 8 characters".into());
+        if self.tokens.iter().chain(&self.viewer_tokens).any(|t| t.len() < 8) {
+            return Err("tokens (operators' and viewers') must be at least 8 characters".into());
         }
         Ok(())
     }

@@ -2,9 +2,9 @@
 // playwright-core) against a real `objloc-server --demo` on loopback:
 // started by scripts/browser-test.sh, which passes
 //   BASE_URL, TOKEN, MAP_FILE (objloc map demo), QUERIES_FILE, SCREENSHOT.
-// Checks: every tile is drawn with its glyphs; a localisation sent to the
-// server appears, live, in the list and on the map; without a token the
-// operator actions are off; with it a tile is deleted and goes, and a drive
+// Checks: every tile is drawn with its glyphs; without a token the operator
+// actions and the live view are off; with it a localisation sent to the
+// server appears, live, in the list and on the map, a tile is deleted and goes, and a drive
 // uploaded through the page (with progress) brings it back. Exits non-zero
 // on the first failed check, or on any error the page logs.
 
@@ -47,6 +47,28 @@ try {
   await page.waitForFunction(() => document.getElementById("h-version").textContent !== "…");
   check((await page.textContent("#h-map")).includes(`${tiles.length} tiles`), "health shows the map's tiles");
 
+  // Read-only without a token.
+  const victim = tiles[0].key;
+  await page.locator(`[data-tile="${victim}"] rect`).click({ position: { x: 4, y: 30 } });
+  await page.waitForFunction((k) => document.getElementById("t-key").textContent === k, victim);
+  check(await page.locator("#tile-delete").isDisabled(), "delete is off without a token");
+  check(await page.locator("#upload-file").isDisabled(), "upload is off without a token");
+
+  // Where vehicles were is theirs: without a token the live view is off
+  // (and never asked for: a 401 would show in the page's log).
+  check(await page.locator("#recent-hint").isVisible(), "the live view asks for a token");
+  check((await api("/v1/recent")).status === 401 && (await api("/v1/trajectory")).status === 401,
+    "the server refuses the live view and the trajectory without a token");
+  check(await page.locator("path.trajectory").count() === 0, "no trajectory is drawn without a token");
+
+  // With the token: the operator actions and the live view are on.
+  await page.fill("#token", TOKEN);
+  await page.click("#token-form button");
+  await page.waitForFunction(() => !document.getElementById("tile-delete").disabled);
+  check(await page.locator("#recent-hint").isHidden(), "the live view is on with the token");
+  await page.locator("path.trajectory").first().waitFor({ state: "attached" });
+  check(true, "the mapped trajectory is drawn with the token");
+
   // A localisation sent by a vehicle (HTTP here) appears, live.
   const query = JSON.parse(readFileSync(QUERIES_FILE, "utf8").split("\n")[0]);
   query.request_id = "browser-test-1";
@@ -66,17 +88,7 @@ try {
   await farRow.waitFor();
   check((await farRow.textContent()).includes("no_map_here"), "a refused localisation shows its reason");
 
-  // Read-only without a token.
-  const victim = tiles[0].key;
-  await page.locator(`[data-tile="${victim}"] rect`).click({ position: { x: 4, y: 30 } });
-  await page.waitForFunction((k) => document.getElementById("t-key").textContent === k, victim);
-  check(await page.locator("#tile-delete").isDisabled(), "delete is off without a token");
-  check(await page.locator("#upload-file").isDisabled(), "upload is off without a token");
-
-  // With the token: delete the tile; it goes from the page and the server.
-  await page.fill("#token", TOKEN);
-  await page.click("#token-form button");
-  await page.waitForFunction(() => !document.getElementById("tile-delete").disabled);
+  // Delete the tile; it goes from the page and the server.
   await page.click("#tile-delete");
   await page.waitForFunction((k) => !document.querySelector(`[data-tile="${k}"]`), victim);
   check((await api(`/v1/tiles/${victim}`)).status === 404, `tile ${victim} is deleted on the server`);

@@ -1007,11 +1007,18 @@ fn tokio_stream_of<T>(mut rx: tokio::sync::mpsc::Receiver<T>) -> impl futures::S
 
 /// What the console reads: the page itself (offline: our files only), each
 /// tile's glyphs and last write, the trajectory, and the ring of the last
-/// localisations — bounded, newest kept, paged by number.
+/// localisations — bounded, newest kept, paged by number; what follows
+/// vehicles (the ring, the trajectory) only with an operator's or a
+/// viewer's token.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_console_reads_tiles_trajectory_and_recent_localisations() {
+    const VIEWER: &str = "viewer-token-for-the-console";
     let dir = tempfile::tempdir().unwrap();
-    let s = Server::start(dir.path(), |st| st.recent_localisations = 5).await;
+    let s = Server::start(dir.path(), |st| {
+        st.recent_localisations = 5;
+        st.viewer_tokens = vec![VIEWER.into()];
+    })
+    .await;
     let demo = Demo::load();
     upload_demo(&s, &demo).await;
     let http = reqwest::Client::new();
@@ -1032,7 +1039,14 @@ async fn the_console_reads_tiles_trajectory_and_recent_localisations() {
     // Glyphs lie in the tile's frame: within its ~200 m square (plus the
     // keyframes' 30-odd metres of reach).
     assert!(view["glyphs"].as_array().unwrap().iter().all(|g| g["x"].as_f64().unwrap().abs() < 200.0));
-    let trajectory: serde_json::Value = http.get(s.url("/v1/trajectory")).send().await.unwrap().json().await.unwrap();
+    for path in ["/v1/trajectory", "/v1/recent"] {
+        assert_eq!(http.get(s.url(path)).send().await.unwrap().status(), 401, "{path} without a token");
+        let r = http.get(s.url(path)).bearer_auth("not-a-token-at-all").send().await.unwrap();
+        assert_eq!(r.status(), 401, "{path} with a made-up token");
+        assert_eq!(http.get(s.url(path)).bearer_auth(TOKEN).send().await.unwrap().status(), 200, "{path}");
+    }
+    let trajectory: serde_json::Value =
+        http.get(s.url("/v1/trajectory")).bearer_auth(VIEWER).send().await.unwrap().json().await.unwrap();
     assert_eq!(trajectory["points"].as_array().unwrap().len(), demo.keyframes().len());
 
     for (i, q) in demo.queries.iter().take(7).enumerate() {
@@ -1040,14 +1054,19 @@ async fn the_console_reads_tiles_trajectory_and_recent_localisations() {
         req.request_id = format!("console-{i}");
         s.localizer().await.localize(req).await.unwrap();
     }
-    let recent: serde_json::Value = http.get(s.url("/v1/recent")).send().await.unwrap().json().await.unwrap();
+    let recent: serde_json::Value =
+        http.get(s.url("/v1/recent")).bearer_auth(VIEWER).send().await.unwrap().json().await.unwrap();
     let ids: Vec<&str> =
         recent["localisations"].as_array().unwrap().iter().map(|l| l["request_id"].as_str().unwrap()).collect();
     assert_eq!(ids, ["console-2", "console-3", "console-4", "console-5", "console-6"], "{recent}");
     assert!(recent["localisations"].as_array().unwrap().iter().any(|l| l["localised"] == true), "{recent}");
-    let after: serde_json::Value = http.get(s.url("/v1/recent?after=6")).send().await.unwrap().json().await.unwrap();
+    let after: serde_json::Value =
+        http.get(s.url("/v1/recent?after=6")).bearer_auth(VIEWER).send().await.unwrap().json().await.unwrap();
     assert_eq!(after["localisations"].as_array().unwrap().len(), 1);
-    assert_eq!(http.get(s.url("/v1/recent?after=-1")).send().await.unwrap().status(), 400);
+    assert_eq!(http.get(s.url("/v1/recent?after=-1")).bearer_auth(VIEWER).send().await.unwrap().status(), 400);
+    // A viewer reads; it never writes.
+    let r = http.delete(s.url(&format!("/v1/tiles/{key}"))).bearer_auth(VIEWER).send().await.unwrap();
+    assert_eq!(r.status(), 401, "a viewer's token deletes nothing");
 
     let r = http.delete(s.url(&format!("/v1/tiles/{key}"))).bearer_auth(TOKEN).send().await.unwrap();
     assert!(r.status().is_success());

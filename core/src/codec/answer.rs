@@ -56,6 +56,8 @@ pub enum ReasonCode {
     HeadingDisagrees = 7,
     /// An empty set, or one over the object limit.
     BadSet = 8,
+    /// The search area holds more map than the server matches at once.
+    SearchTooWide = 9,
     /// Anything else.
     Other = 15,
 }
@@ -73,6 +75,7 @@ impl ReasonCode {
             ReasonCode::Uncertain => "uncertain",
             ReasonCode::HeadingDisagrees => "heading_disagrees",
             ReasonCode::BadSet => "bad_set",
+            ReasonCode::SearchTooWide => "search_too_wide",
             ReasonCode::Other => "other",
         }
     }
@@ -88,6 +91,7 @@ impl ReasonCode {
             6 => ReasonCode::Uncertain,
             7 => ReasonCode::HeadingDisagrees,
             8 => ReasonCode::BadSet,
+            9 => ReasonCode::SearchTooWide,
             _ => ReasonCode::Other,
         }
     }

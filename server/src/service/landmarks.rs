@@ -57,7 +57,15 @@ struct Plan {
     used_prior: bool,
     /// The prior and the fix disagree: an answer outside the prior's stage drops it.
     disagree: bool,
+    /// The gate the fix's stated accuracy asked for, when it was wider
+    /// than `max_fix_gate_m` (and capped to it).
+    capped_from_m: Option<f64>,
 }
+
+/// The fewest query objects a stage matches when `max_search_pairs` trims
+/// a query: two fix a pose, the rest check it; fewer would refuse what a
+/// sparse street can still localise.
+pub const MIN_OBJECTS_USED: usize = 16;
 
 impl Service {
     /// Localises `query` against the landmarks around its fix, widening the
@@ -101,6 +109,7 @@ impl Service {
         let mut best: Option<(Registration, Reference)> = None;
         let mut earlier_tests = 0.0;
         let mut searched = 0u32;
+        let mut trimmed_queries = 0u32;
         for stage in &plan.stages {
             self.check_deadline(query.deadline)?;
             let radius_m = region_radius_m(stage.ring_m, extent_m, self.settings.fusion.max_radius_m);
@@ -114,8 +123,23 @@ impl Service {
                 Err(_) if stage.prior_only => continue,
                 Err(_) => break,
             };
-            if !own && region.0.len() > self.params.max_objects {
-                continue;
+            if region.0.len() > self.params.max_objects {
+                if !own {
+                    continue;
+                }
+                // The map is too dense here for the area asked: the server's
+                // bound, said as such (not the vehicle's objects).
+                metrics::counter!("objloc_search_too_wide_total").increment(1);
+                answer.reason = Some(format!(
+                    "the search area ({radius_m:.0} m around the fix) holds {} map landmarks, more than this server \
+                     matches at once ({}): send a fix with a smaller accuracy_m",
+                    region.0.len(),
+                    self.params.max_objects
+                ));
+                answer.reason_code = Some(ReasonCode::SearchTooWide);
+                answer.region =
+                    Some(Region { landmarks: region.0.len() as u32, tiles: region.1, radius_m, stages: searched + 1 });
+                return Ok(answer);
             }
             searched += 1;
             answer.region =
@@ -124,13 +148,19 @@ impl Service {
                 continue;
             }
             let t_register = Instant::now();
+            let landmarks = region.0.len();
             let map = PreparedSet::with_noise(&ObjectSet::new(region.0), noise);
             // Preparing the sets is a third of the work: a caller gone meanwhile gets no
             // matching (a job overruns its deadline by one registration at most).
             self.check_deadline(query.deadline)?;
             let gate = FixGate { x: 0.0, y: 0.0, radius_m: stage.ring_m, answer_radius_m: stage.gate_m, earlier_tests };
             let params = self.stage_params(stage, levelled.is_some());
-            let mut reg = register_gated(&vehicle, &map, self.region_matcher.as_ref(), &params, Some(&gate))
+            let trimmed = self.within_pair_budget(&vehicle_set, landmarks, &vehicle_noise);
+            if trimmed.is_some() {
+                trimmed_queries += 1;
+            }
+            let vehicle = trimmed.as_ref().unwrap_or(&vehicle);
+            let mut reg = register_gated(vehicle, &map, self.region_matcher.as_ref(), &params, Some(&gate))
                 .map_err(|e| ServiceError::Internal(e.to_string()))?;
             if let (Some(t_level_from_vehicle), Some(a)) = (&levelled, &query.attitude) {
                 reg.t_map_from_query = reg.t_map_from_query.map(|t| t * t_level_from_vehicle);
@@ -179,14 +209,59 @@ impl Service {
             let error_m = e.hypot(n);
             answer.fix_error_m = Some(error_m);
             answer.fix_inconsistent = error_m > self.settings.fix_gate_sigmas * self.fix_sigma_m(query);
-        } else if searched > 1 {
-            let widest = answer.region.map_or(0.0, |r| r.radius_m);
-            let reason = answer.reason.take().unwrap_or_default();
-            answer.reason = Some(format!("{reason} (searched {searched} stages, up to {widest:.0} m from the fix)"));
+        } else {
+            let mut notes = Vec::new();
+            if searched > 1 {
+                let widest = answer.region.map_or(0.0, |r| r.radius_m);
+                notes.push(format!("searched {searched} stages, up to {widest:.0} m from the fix"));
+            }
+            if let Some(asked) = plan.capped_from_m {
+                notes.push(format!(
+                    "the stated accuracy asked for a {asked:.0} m gate; this server searches at most {:.0} m \
+                     (max_fix_gate_m)",
+                    self.settings.max_fix_gate_m
+                ));
+            }
+            if trimmed_queries > 0 {
+                notes.push(format!(
+                    "the nearest objects only: objects × landmarks is bounded by max_search_pairs = {}",
+                    self.settings.max_search_pairs
+                ));
+            }
+            if !notes.is_empty() {
+                let reason = answer.reason.take().unwrap_or_default();
+                answer.reason = Some(format!("{reason} ({})", notes.join("; ")));
+            }
+        }
+        if plan.capped_from_m.is_some() {
+            metrics::counter!("objloc_fix_gate_capped_total").increment(1);
         }
         let kept = answer.localised && plan.stages.first().is_some_and(|s| s.prior_only && reg_in(s, &answer));
         answer.prior_dropped = plan.disagree && !kept;
         Ok(answer)
+    }
+
+    /// The query's nearest objects, as many as `max_search_pairs` allows
+    /// against `landmarks` (at least [`MIN_OBJECTS_USED`]), prepared; `None`
+    /// when the whole query fits. Nearest first: near objects are seen
+    /// best and lie where the map is densest around the vehicle.
+    fn within_pair_budget(
+        &self,
+        query: &ObjectSet,
+        landmarks: usize,
+        noise: &objloc_core::registration::CentroidNoise,
+    ) -> Option<PreparedSet> {
+        let fits = usize::try_from(self.settings.max_search_pairs / landmarks.max(1) as u64).unwrap_or(usize::MAX);
+        let keep = fits.max(MIN_OBJECTS_USED);
+        if query.len() <= keep {
+            return None;
+        }
+        let range = |o: &Object| f64::from(o.position_m[0]).hypot(f64::from(o.position_m[1]));
+        let mut objects = query.objects.clone();
+        objects.sort_by(|a, b| range(a).total_cmp(&range(b)));
+        objects.truncate(keep);
+        let nearest = ObjectSet { objects, label_set_version: query.label_set_version };
+        Some(PreparedSet::with_noise(&nearest, noise))
     }
 
     /// A stage's registration parameters. The false-alarm budget ε is split
@@ -217,7 +292,8 @@ impl Service {
         let k = self.settings.fix_gate_sigmas;
         let fix = query.fix;
         let s_fix = self.fix_sigma_m(query);
-        let mut plan = Plan { stages: Vec::new(), used_prior: false, disagree: false };
+        let cap = self.settings.max_fix_gate_m;
+        let mut plan = Plan { stages: Vec::new(), used_prior: false, disagree: false, capped_from_m: None };
         let mut first = (fix.lat, fix.lon, k * s_fix);
         if let Some(p) = query.prior.and_then(|p| p.predict(query.timestamp_ns)) {
             plan.used_prior = true;
@@ -228,10 +304,14 @@ impl Service {
                 first = (lat, lon, k * sigma);
             } else {
                 plan.disagree = true;
-                let gate_m = k * p.sigma_m;
+                let gate_m = (k * p.sigma_m).min(cap);
                 let (lat, lon) = (p.lat, p.lon);
                 plan.stages.push(Stage { lat, lon, gate_m, ring_m: gate_m, prior_only: true, widened: false });
             }
+        }
+        if first.2 > cap {
+            plan.capped_from_m = Some(first.2);
+            first.2 = cap;
         }
         let mut gates = vec![first.2];
         for &w in &self.settings.fix_widening_m {

@@ -124,21 +124,24 @@ impl Service {
     /// The mapped trajectory: every keyframe's (or fused frame's) WGS84
     /// position, thinned evenly to at most [`MAX_TRAJECTORY_POINTS`].
     ///
+    /// Where the mapping vehicles drove: an operator's or a viewer's token.
+    ///
     /// # Errors
     /// Auth or store failure.
     pub fn trajectory(&self, caller: &Caller) -> Result<Vec<[f64; 2]>, ServiceError> {
-        self.auth.read(caller)?;
+        self.auth.view(caller)?;
         let all = self.store.mapped_positions()?;
         let step = all.len().div_ceil(MAX_TRAJECTORY_POINTS).max(1);
         Ok(all.iter().step_by(step).map(|&(lat, lon)| [lat, lon]).collect())
     }
 
-    /// The last localisations numbered after `after`.
+    /// The last localisations numbered after `after`: where vehicles were,
+    /// so an operator's or a viewer's token, always.
     ///
     /// # Errors
     /// Auth.
     pub fn recent(&self, caller: &Caller, after: u64) -> Result<RecentPage, ServiceError> {
-        self.auth.read(caller)?;
+        self.auth.view(caller)?;
         Ok(self.recent.after(after))
     }
 }

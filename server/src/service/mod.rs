@@ -223,10 +223,13 @@ impl Service {
             region_matcher,
             auth: Auth::new(
                 settings.tokens.clone(),
+                settings.viewer_tokens.clone(),
                 settings.auth_reads,
-                settings.auth_failures_per_s,
-                settings.auth_failure_burst,
-                settings.auth_failures_total_per_s,
+                auth::FailureBudget {
+                    per_address_per_s: settings.auth_failures_per_s,
+                    burst: settings.auth_failure_burst,
+                    all_per_s: settings.auth_failures_total_per_s,
+                },
             ),
             rate: RateLimiter::new(settings.rate_limit_per_s, settings.rate_limit_burst),
             cache: TileCache::new(settings.cache_bytes, settings.cache_empty_tiles),

@@ -31,6 +31,11 @@ impl RateLimiter {
         RateLimiter { rate_per_s, burst, buckets: Mutex::new(HashMap::new()) }
     }
 
+    /// The sustained rate, per second (≤ 0: off).
+    pub fn rate_per_s(&self) -> f64 {
+        self.rate_per_s
+    }
+
     /// Takes one request from `client`'s bucket.
     ///
     /// # Errors
