@@ -187,6 +187,18 @@ impl pb::map_admin_server::MapAdmin for GrpcApi {
         .await
     }
 
+    async fn abort_drive(
+        &self,
+        request: Request<pb::AbortDriveRequest>,
+    ) -> Result<Response<pb::AbortDriveResponse>, Status> {
+        observed("abort_drive", async {
+            let who = caller(&request);
+            let dropped = self.service.abort_drive(&who, request.into_inner().drive).await?;
+            Ok(Response::new(pb::AbortDriveResponse { dropped }))
+        })
+        .await
+    }
+
     async fn stats(&self, request: Request<pb::StatsRequest>) -> Result<Response<pb::StatsResponse>, Status> {
         observed("stats", async {
             let s = self.service.stats(&caller(&request))?;

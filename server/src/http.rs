@@ -21,7 +21,8 @@ use objloc_core::extract::ExtractParams;
 
 use crate::error::ServiceError;
 use crate::json::{
-    DeletedJson, LocalizeBody, LocalizeJson, ReadyJson, TileDetailJson, TileJson, TileListJson, UploadBody, UploadJson,
+    AbortedJson, DeletedJson, LocalizeBody, LocalizeJson, ReadyJson, TileDetailJson, TileJson, TileListJson,
+    UploadBody, UploadJson,
 };
 use crate::service::observe::{self, REQUEST_ID};
 use crate::service::{
@@ -45,6 +46,7 @@ pub fn router(state: HttpState) -> Router {
         .route("/v1/keyframes", post(upload))
         .route("/v1/tiles", get(list_tiles))
         .route("/v1/tiles/{key}", get(get_tile).delete(delete_tile))
+        .route("/v1/drives/{name}", axum::routing::delete(abort_drive))
         .route("/healthz", get(healthz))
         .route("/readyz", get(ready))
         .route("/metrics", get(render_metrics))
@@ -395,6 +397,39 @@ async fn delete_tile(
     Ok(Json(DeletedJson { deleted }))
 }
 
+/// The drive name of a path.
+#[derive(utoipa::IntoParams)]
+#[into_params(parameter_in = Path)]
+#[allow(dead_code)] // documents the parameter; axum extracts it as a String
+pub(crate) struct DrivePath {
+    /// The drive's name, as its keyframes carry it.
+    #[param(max_length = 256)]
+    name: String,
+}
+
+/// Abort an open drive of a landmark map: its staged keyframes are
+/// dropped, never fused.
+#[utoipa::path(delete, path = "/v1/drives/{name}", tag = "map", security(("bearer" = [])),
+    params(DrivePath),
+    responses(
+        (status = 200, description = "aborted", body = AbortedJson),
+        (status = 400, description = "a keyframe map (it has no drives)", body = crate::error::ErrorBody),
+        (status = 401, description = "missing or wrong token", body = crate::error::ErrorBody),
+        (status = 404, description = "no open drive of that name", body = crate::error::ErrorBody),
+        (status = 421, description = "a regional node, which takes no writes", body = crate::error::ErrorBody),
+        (status = 429, description = "too many failed authentications from this address", body = crate::error::ErrorBody),
+        (status = 503, description = "the cluster's map store (NATS) cannot take writes now", body = crate::error::ErrorBody),
+    ))]
+async fn abort_drive(
+    State(s): State<HttpState>,
+    ConnectInfo(peer): ConnectInfo<SocketAddr>,
+    headers: HeaderMap,
+    Path(name): Path<String>,
+) -> Result<Json<AbortedJson>, ServiceError> {
+    let dropped = s.service.abort_drive(&caller(&headers, Some(peer)), name).await?;
+    Ok(Json(AbortedJson { dropped }))
+}
+
 /// Liveness.
 #[utoipa::path(get, path = "/healthz", tag = "operations", responses(
     (status = 200, description = "the process answers", body = String, content_type = "text/plain")))]
@@ -430,7 +465,7 @@ async fn openapi() -> Json<utoipa::openapi::OpenApi> {
 /// The OpenAPI path items of these routes (collected by `openapi.rs`).
 pub mod paths {
     pub use super::{
-        __path_delete_tile, __path_get_tile, __path_healthz, __path_list_tiles, __path_localize, __path_openapi,
-        __path_ready, __path_render_metrics, __path_upload,
+        __path_abort_drive, __path_delete_tile, __path_get_tile, __path_healthz, __path_list_tiles, __path_localize,
+        __path_openapi, __path_ready, __path_render_metrics, __path_upload,
     };
 }

@@ -349,5 +349,12 @@ pub struct DeletedJson {
     pub deleted: u32,
 }
 
+/// `DELETE /v1/drives/{name}`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct AbortedJson {
+    /// Staged keyframes dropped (not fused).
+    pub dropped: u32,
+}
+
 /// `GET /readyz`.
 pub type ReadyJson = Readiness;

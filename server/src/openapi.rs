@@ -23,7 +23,7 @@ impl Modify for Bearer {
 #[derive(OpenApi)]
 #[openapi(
     info(title = "objloc", description = "Localisation from compact object sets; map administration."),
-    paths(localize, upload, list_tiles, get_tile, delete_tile, healthz, ready, render_metrics, openapi,
+    paths(localize, upload, list_tiles, get_tile, delete_tile, abort_drive, healthz, ready, render_metrics, openapi,
         index, asset, tile_view, trajectory, recent),
     modifiers(&Bearer),
 )]

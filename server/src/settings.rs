@@ -43,6 +43,12 @@ pub struct Settings {
     pub max_open_drives: usize,
     /// Keyframes one drive may stage before it ends.
     pub max_keyframes_per_drive: usize,
+    /// Named drives one operator token may hold open at once (of
+    /// `max_open_drives`): one token's 64 forgotten drives refused every
+    /// other token's new drive.
+    pub max_open_drives_per_token: usize,
+    /// Keyframes one operator token's open drives may stage together.
+    pub max_staged_keyframes_per_token: u64,
     /// Localisations running at once (on the blocking pool); more are refused.
     pub max_in_flight: usize,
     /// A client's share of those (its verified token, else its address;
@@ -261,6 +267,9 @@ impl Default for Settings {
             max_open_drives: 64,
             // 200 km of keyframes at one per metre: a day's drive.
             max_keyframes_per_drive: 200_000,
+            max_open_drives_per_token: 16,
+            // Five of the longest drives.
+            max_staged_keyframes_per_token: 1_000_000,
             max_in_flight: 64,
             max_in_flight_per_client: None,
             deadline_ms: 2_000,
@@ -358,6 +367,9 @@ impl Settings {
         }
         if self.max_in_flight == 0 || self.max_keyframes_tried == 0 || self.max_objects == 0 {
             return Err("max_in_flight, max_keyframes_tried and max_objects must be ≥ 1".into());
+        }
+        if self.max_open_drives_per_token == 0 || self.max_staged_keyframes_per_token == 0 {
+            return Err("max_open_drives_per_token and max_staged_keyframes_per_token must be ≥ 1".into());
         }
         if self.drive_quiet_s == 0 || self.max_open_drives == 0 || self.max_keyframes_per_drive == 0 {
             return Err("drive_quiet_s, max_open_drives and max_keyframes_per_drive must be ≥ 1".into());

@@ -21,7 +21,10 @@ fn a_bad_setting_is_one_line_naming_it() {
     let (code, stderr) = start(&["--token", "short"], &[]);
     assert_eq!(code, 1, "{stderr}");
     assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
-    assert!(stderr.starts_with("objloc-server: settings: tokens must be at least 8 characters"), "{stderr}");
+    assert!(
+        stderr.starts_with("objloc-server: settings: tokens (operators' and viewers') must be at least 8 characters"),
+        "{stderr}"
+    );
 }
 
 #[test]

@@ -268,3 +268,50 @@ async fn a_close_naming_an_unknown_drive_writes_nothing() {
     assert!(stats(&s).await.landmarks > 0);
     s.stop().await;
 }
+
+/// Issue 34: one token's forgotten drives held every place of
+/// `max_open_drives`, and the only way to end one fused its junk. A token
+/// holds at most `max_open_drives_per_token`, and an operator can abort a
+/// drive (HTTP `DELETE /v1/drives/{name}`, gRPC `AbortDrive`): its staged
+/// keyframes are dropped, never served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_token_holds_its_share_of_open_drives_and_an_aborted_drive_is_never_fused() {
+    const OTHER: &str = "another-operator-token";
+    let dir = tempfile::tempdir().unwrap();
+    let s = landmark_server(dir.path(), |st| {
+        st.tokens.push(OTHER.into());
+        st.max_open_drives = 8;
+        st.max_open_drives_per_token = 2;
+    })
+    .await;
+    let mut mine = client(&s).await;
+    let mut theirs =
+        ObjlocClient::connect(&format!("http://{}", s.grpc), Duration::from_secs(30)).await.unwrap().with_token(OTHER);
+    let five = |name: &str| messages(&drive(name, 0.0)[..5]);
+    for name in ["a1", "a2"] {
+        mine.upload(five(name), Vec::new()).await.unwrap();
+    }
+    let e = mine.upload(five("a3"), Vec::new()).await.unwrap_err().to_string();
+    assert!(e.contains("max_open_drives_per_token"), "{e}");
+    theirs.upload(five("b1"), Vec::new()).await.expect("another token opens its own");
+    let open = stats(&s).await;
+    assert_eq!((open.open_drives, open.staged_keyframes, open.landmarks), (3, 15, 0), "{open:?}");
+
+    // Abort: a token is needed, the drive must be open, and what was staged goes.
+    let http = reqwest::Client::new();
+    assert_eq!(http.delete(s.url("/v1/drives/a1")).send().await.unwrap().status(), 401);
+    assert_eq!(http.delete(s.url("/v1/drives/no-such")).bearer_auth(TOKEN).send().await.unwrap().status(), 404);
+    let r: serde_json::Value =
+        http.delete(s.url("/v1/drives/a1")).bearer_auth(TOKEN).send().await.unwrap().json().await.unwrap();
+    assert_eq!(r["dropped"], 5, "{r}");
+    let mut admin = s.admin().await;
+    let r = admin.abort_drive(with_token(pb::AbortDriveRequest { drive: "a2".into() }, TOKEN)).await.unwrap();
+    assert_eq!(r.into_inner().dropped, 5);
+    let after = stats(&s).await;
+    assert_eq!((after.open_drives, after.staged_keyframes, after.landmarks, after.drives), (1, 5, 0, 1), "{after:?}");
+    // The token's share is back, and an aborted drive's keyframes are new again.
+    let again = mine.upload(five("a1"), vec!["a1".into()]).await.unwrap();
+    assert_eq!((again.stored, again.fused), (5, 5), "{again:?}");
+    mine.upload(five("a3"), Vec::new()).await.expect("a3 opens now");
+    s.stop().await;
+}

@@ -51,6 +51,8 @@ async fn thousands_of_idle_connections_cost_little_memory_each() {
     let s = Server::start(dir.path(), |st| {
         st.max_connections = total + 16;
         st.max_connections_per_client = per_client + 2;
+        // Every address here is in 127.0.0.0/24.
+        st.max_connections_per_network = 0;
         // Idle HTTP/1.1 connections are dropped after the header timeout:
         // keep them for the length of the measurement.
         st.http_header_read_timeout_ms = 120_000;

@@ -736,3 +736,51 @@ fn by_server_items(
         })
         .collect()
 }
+
+/// Issue 34: a stated accuracy of hundreds of metres opened a region of the
+/// whole street per query (and at ≥ 150 m blamed the vehicle's objects for
+/// the region's size). The gate a fix opens is the server's bound
+/// (`max_fix_gate_m`, said in the reason), and the work of one stage is
+/// bounded by objects × landmarks (`max_search_pairs`: the nearest objects).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wide_stated_accuracy_opens_the_servers_bound_and_no_more() {
+    let fx = Fixture::load();
+    let dir = tempfile::tempdir().unwrap();
+    // The fixture's street is sparse (a few hundred landmarks per region):
+    // a pair budget of 16 384 makes 400 objects more than one stage matches.
+    let s = Server::start(dir.path(), |st| {
+        st.map_kind = Some(MapKind::Landmarks);
+        st.max_search_pairs = 16_384;
+    })
+    .await;
+    upload(&s, &fx.drive()).await;
+    let (on, _) = queries(&fx);
+    let f = on[on.len() / 2];
+    let fix = fx.fix(f, 2.0, 1.0);
+    // 300 m stated: a 1 050 m gate asked for, 100 m searched.
+    let mut body = fx.json_query(f, &fix);
+    body["accuracy_m"] = serde_json::json!(300.0);
+    let (answer, _) = post_localize(&s, &body).await;
+    let radius = answer["region"]["radius_m"].as_f64().unwrap();
+    assert!(radius <= 100.0 + 80.0, "a {radius:.0} m region for a 300 m fix: {answer}");
+    if answer["status"] != "localised" {
+        assert!(answer["reason"].as_str().unwrap().contains("max_fix_gate_m"), "{answer}");
+    }
+    // 400 objects (the frame's, repeated a metre apart), 100 m stated: the
+    // nearest objects are matched, and a refusal says why.
+    let mut objects = Vec::new();
+    for k in 0..400 {
+        let o = &fx.frames[&f].objects[k % fx.frames[&f].len()];
+        let d = (k / fx.frames[&f].len()) as f32;
+        objects.push(serde_json::json!({"x": o.position_m[0] + d, "y": o.position_m[1], "z": o.position_m[2], "class": o.class.id()}));
+    }
+    let big = serde_json::json!({"lat": fix.lat, "lon": fix.lon, "accuracy_m": 100.0, "objects": objects});
+    let t = std::time::Instant::now();
+    let (answer, _) = post_localize(&s, &big).await;
+    assert!(answer["status"].is_string(), "answered: {answer}");
+    if answer["status"] != "localised" {
+        assert!(answer["reason"].as_str().unwrap().contains("max_search_pairs"), "{answer}");
+    }
+    println!("400 objects, 100 m: {} in {:.0} ms", answer["status"], t.elapsed().as_secs_f64() * 1e3);
+    s.stop().await;
+}

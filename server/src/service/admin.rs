@@ -58,9 +58,15 @@ impl Service {
     ///
     /// # Errors
     /// Auth (when reads need a token) or store failure.
-    pub fn tiles(&self, caller: &Caller) -> Result<Vec<TileStats>, ServiceError> {
-        self.auth.read(caller)?;
-        Ok(self.store.tiles()?)
+    pub fn tiles(&self, caller: &Caller) -> Result<std::sync::Arc<Vec<TileStats>>, ServiceError> {
+        let client = self.auth.read(caller)?;
+        self.rate.check(&client.0)?;
+        self.tile_list()
+    }
+
+    /// Every tile's totals, from the read cache.
+    fn tile_list(&self) -> Result<std::sync::Arc<Vec<TileStats>>, ServiceError> {
+        self.reads.tiles(self.read_state(), || Ok(self.store.tiles()?))
     }
 
     /// One tile's keyframes; `key` in its text form (`17-68645-45215`).
@@ -73,8 +79,8 @@ impl Service {
         let keyframes = self.store.tile(key)?;
         if keyframes.is_empty() {
             // A landmark tile: its totals (the landmarks are the map's, not listed).
-            return match self.store.tiles()?.into_iter().find(|t| t.key == key && t.landmarks > 0) {
-                Some(stats) => Ok(TileDetail { stats, keyframes }),
+            return match self.tile_list()?.iter().find(|t| t.key == key && t.landmarks > 0) {
+                Some(stats) => Ok(TileDetail { stats: stats.clone(), keyframes }),
                 None => Err(ServiceError::NotFound(format!("tile {key}"))),
             };
         }
@@ -115,8 +121,15 @@ impl Service {
     /// # Errors
     /// Auth or store failure.
     pub fn stats(&self, caller: &Caller) -> Result<Stats, ServiceError> {
-        self.auth.read(caller)?;
-        self.totals(true)
+        let client = self.auth.read(caller)?;
+        self.rate.check(&client.0)?;
+        let state = self.read_state();
+        let mut stats = (*self.totals()?).clone();
+        // A read of every served record: once per map state, like the totals.
+        let digest =
+            self.reads.digest(state, || Ok(format!("{:016x}", crate::store::served_digest(self.store.as_ref())?)))?;
+        stats.map_digest = (*digest).clone();
+        Ok(stats)
     }
 
     /// Metres of road the map covers (see `objloc_core::coverage`).
@@ -159,10 +172,17 @@ impl Service {
         Ok(())
     }
 
-    /// The map's totals; with `digest`, its digest too (a read of every
-    /// served record: the stats call's, not readiness polling's).
-    fn totals(&self, digest: bool) -> Result<Stats, ServiceError> {
-        let tiles = self.store.tiles()?;
+    /// The map's totals (its digest left empty: `stats` adds it), from the
+    /// read cache: readiness polls, `/metrics` and `Stats` scan the store
+    /// once per map state, not once each.
+    fn totals(&self) -> Result<std::sync::Arc<Stats>, ServiceError> {
+        let state = self.read_state();
+        self.reads.totals(state, || self.computed_totals())
+    }
+
+    /// The map's totals, computed from the store.
+    fn computed_totals(&self) -> Result<Stats, ServiceError> {
+        let tiles = self.tile_list()?;
         let bytes = self.store.map_bytes()?;
         // A regional node holds its tiles' shares of the road, not the whole map's.
         let mapped_m = match self.store.region() {
@@ -184,11 +204,7 @@ impl Service {
             bookkeeping_bytes: bytes.bookkeeping,
             map_bytes_per_km: if mapped_km > 0.0 { map_bytes as f64 / mapped_km } else { 0.0 },
             map_id: self.map_id()?,
-            map_digest: if digest {
-                format!("{:016x}", crate::store::served_digest(self.store.as_ref())?)
-            } else {
-                String::new()
-            },
+            map_digest: String::new(),
             drives: self.drive_totals()?,
         };
         metrics::gauge!("objloc_store_keyframes").set(s.keyframes as f64);
@@ -207,7 +223,7 @@ impl Service {
                 r.lag_records, self.settings.cluster_max_lag_records
             )
         });
-        match self.totals(false) {
+        match self.totals() {
             Ok(s) => Readiness {
                 ready: behind.is_none(),
                 cluster,
@@ -241,7 +257,7 @@ impl Service {
 
     /// Refreshes the store gauges (before `/metrics` renders).
     pub fn refresh_gauges(&self) {
-        let _ = self.totals(false);
+        let _ = self.totals();
         let (bytes, empty) = match self.map_kind {
             MapKind::Keyframes => self.cache.usage(),
             MapKind::Landmarks => self.landmarks.usage(),

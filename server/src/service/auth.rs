@@ -84,6 +84,12 @@ impl Actor {
     pub fn system(name: &str) -> Actor {
         Actor(format!("system:{name}"))
     }
+
+    /// The owner number of what it opens (a drive): its token
+    /// fingerprint's 32 bits, 0 for an internal actor.
+    pub fn owner(&self) -> u32 {
+        self.0.strip_prefix("token:").and_then(|h| u32::from_str_radix(h, 16).ok()).unwrap_or(0)
+    }
 }
 
 /// The id of a token in logs, audit records and rate limits (never the token).
@@ -427,6 +433,8 @@ mod tests {
     fn ids_never_contain_the_token_and_budgets_follow_what_was_verified() {
         let id = token_id("a-secret-token");
         assert!(id.starts_with("token:") && !id.contains("secret"));
+        assert_ne!(Actor(id.clone()).owner(), 0);
+        assert_eq!(Actor::system("demo").owner(), 0);
         let auth = Auth::new(vec!["a-secret-token".into()], Vec::new(), false, budget(0.0, 1.0, 0.0));
         let peer = Some("10.1.2.3:4444".parse().unwrap());
         let known = Caller { authorization: Some("Bearer a-secret-token".into()), peer };

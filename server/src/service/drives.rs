@@ -27,6 +27,18 @@ use crate::store::{self, conflict, content_hash, encode_record, identify, identi
 /// Meta key of the open-drive count (u32 LE).
 const OPEN_DRIVES_KEY: &str = "open_drives";
 
+/// Meta key of an owner's open drives and staged keyframes (u32 · u64 LE).
+fn owner_key(owner: u32) -> String {
+    format!("drives_by/{owner:08x}")
+}
+
+/// What one owner's open drives hold.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct Held {
+    open: u32,
+    staged: u64,
+}
+
 /// A drive fused at its end.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Closed {
@@ -58,6 +70,7 @@ impl Service {
     pub(super) fn stage_blocking(
         &self,
         records: Vec<(TileKey, StoredKeyframe)>,
+        owner: u32,
     ) -> Result<(Written, Option<FusionReport>), ServiceError> {
         let store = self.store.as_ref();
         let mut w = Written::default();
@@ -84,17 +97,41 @@ impl Service {
         let opened_before = open;
         let now = unix_ms();
         let mut writes = Vec::new();
+        let mut held: BTreeMap<u32, Held> = BTreeMap::new();
         for (name, ks) in &by_drive {
             let mut rec = store::drive(store, name)?.unwrap_or_default();
             if !rec.open() {
                 if open >= self.settings.max_open_drives {
                     return Err(ServiceError::DriveLimit(format!(
-                        "{open} drives are open (max_open_drives): end one (close_drives) or wait drive_quiet_s \
-                         ({} s) before opening drive {name:?}; nothing was written",
+                        "{open} drives are open (max_open_drives): end one (close_drives), abort one, or wait \
+                         drive_quiet_s ({} s) before opening drive {name:?}; nothing was written",
                         self.settings.drive_quiet_s
                     )));
                 }
                 open += 1;
+                rec.owner = owner;
+            }
+            let mine = match held.entry(rec.owner) {
+                std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::btree_map::Entry::Vacant(e) => e.insert(self.held_by(rec.owner)?),
+            };
+            if !rec.open() {
+                if mine.open as usize >= self.settings.max_open_drives_per_token && rec.owner != 0 {
+                    return Err(ServiceError::DriveLimit(format!(
+                        "this token holds {} open drives (max_open_drives_per_token): end one (close_drives) or \
+                         abort one before opening drive {name:?}; nothing was written",
+                        mine.open
+                    )));
+                }
+                mine.open += 1;
+            }
+            mine.staged += ks.len() as u64;
+            if mine.staged > self.settings.max_staged_keyframes_per_token && rec.owner != 0 {
+                return Err(ServiceError::DriveLimit(format!(
+                    "the open drives of drive {name:?}'s token would stage {} keyframes, more than \
+                     max_staged_keyframes_per_token ({}): end or abort some; nothing was written",
+                    mine.staged, self.settings.max_staged_keyframes_per_token
+                )));
             }
             let staged = rec.staged as usize + ks.len();
             if staged > self.settings.max_keyframes_per_drive {
@@ -114,6 +151,9 @@ impl Service {
         }
         if open != opened_before {
             self.store.set_meta(OPEN_DRIVES_KEY, &(open as u32).to_le_bytes())?;
+        }
+        for (owner, h) in held {
+            self.set_held_by(owner, h)?;
         }
         store.put_records(writes)?;
         let mut report = None;
@@ -148,8 +188,7 @@ impl Service {
             }
             let staged = store::staged(store, name)?;
             let keyframes = staged.len() as u32;
-            let open = self.open_drives()?.saturating_sub(1);
-            self.store.set_meta(OPEN_DRIVES_KEY, &open.to_le_bytes())?;
+            self.no_longer_open(&rec)?;
             rec.fused = rec.fused.saturating_add(keyframes);
             rec.passes = rec.passes.saturating_add(1);
             rec.staged = 0;
@@ -190,6 +229,62 @@ impl Service {
                 _ => {}
             }
         }
+    }
+
+    /// Aborts drive `name`: its staged keyframes are dropped, not fused
+    /// (a drive opened by mistake, or junk), in a write section of its own;
+    /// a drive never fused is forgotten, its name free again. Returns the
+    /// keyframes dropped.
+    ///
+    /// # Errors
+    /// No such drive, or one with nothing staged ([`ServiceError::NotFound`]);
+    /// store failure.
+    pub(super) fn abort_drive_blocking(&self, name: &str) -> Result<u32, ServiceError> {
+        self.in_section(|| {
+            let store = self.store.as_ref();
+            let rec = store::drive(store, name)?.filter(store::DriveRecord::open).ok_or_else(|| {
+                ServiceError::NotFound(format!("no open drive {name:?} on this map: nothing to abort"))
+            })?;
+            let staged = store::staged_keys(store, name)?;
+            let dropped = staged.len() as u32;
+            let mut writes: Vec<store::Write> =
+                staged.iter().map(|k| store::Write::remove(store::Tree::Staged, k)).collect();
+            self.no_longer_open(&rec)?;
+            if rec.passes == 0 {
+                writes.push(store::Write::remove(store::Tree::Drives, name.as_bytes()));
+            } else {
+                let kept = store::DriveRecord { staged: 0, ..rec };
+                writes.push(store::Write::put(store::Tree::Drives, name.as_bytes(), &kept.encode()));
+            }
+            store.put_records(writes)?;
+            tracing::info!(drive = name, dropped, "drive aborted: its staged keyframes dropped");
+            metrics::counter!("objloc_drives_aborted_total").increment(1);
+            Ok(dropped)
+        })
+    }
+
+    /// An open drive ends (fused or aborted): the open counts, in all and
+    /// its owner's, drop by it (inside the section that ends it).
+    fn no_longer_open(&self, rec: &store::DriveRecord) -> Result<(), ServiceError> {
+        let open = self.open_drives()?.saturating_sub(1);
+        self.store.set_meta(OPEN_DRIVES_KEY, &open.to_le_bytes())?;
+        let h = self.held_by(rec.owner)?;
+        let left = Held { open: h.open.saturating_sub(1), staged: h.staged.saturating_sub(u64::from(rec.staged)) };
+        self.set_held_by(rec.owner, left)
+    }
+
+    /// What `owner`'s open drives hold.
+    fn held_by(&self, owner: u32) -> Result<Held, ServiceError> {
+        Ok(self.store.meta(&owner_key(owner))?.filter(|v| v.len() == 12).map_or(Held::default(), |v| Held {
+            open: u32::from_le_bytes(v[..4].try_into().expect("4 bytes")),
+            staged: u64::from_le_bytes(v[4..].try_into().expect("8 bytes")),
+        }))
+    }
+
+    fn set_held_by(&self, owner: u32, h: Held) -> Result<(), ServiceError> {
+        let mut v = h.open.to_le_bytes().to_vec();
+        v.extend_from_slice(&h.staged.to_le_bytes());
+        Ok(self.store.set_meta(&owner_key(owner), &v)?)
     }
 
     /// Named drives open now: a count kept with the drive records (each

@@ -129,10 +129,14 @@ impl Service {
     /// # Errors
     /// Auth or store failure.
     pub fn trajectory(&self, caller: &Caller) -> Result<Vec<[f64; 2]>, ServiceError> {
-        self.auth.view(caller)?;
-        let all = self.store.mapped_positions()?;
-        let step = all.len().div_ceil(MAX_TRAJECTORY_POINTS).max(1);
-        Ok(all.iter().step_by(step).map(|&(lat, lon)| [lat, lon]).collect())
+        let client = self.auth.view(caller)?;
+        self.rate.check(&client.0)?;
+        let thinned = self.reads.trajectory(self.read_state(), || {
+            let all = self.store.mapped_positions()?;
+            let step = all.len().div_ceil(MAX_TRAJECTORY_POINTS).max(1);
+            Ok(all.iter().step_by(step).map(|&(lat, lon)| [lat, lon]).collect())
+        })?;
+        Ok((*thinned).clone())
     }
 
     /// The last localisations numbered after `after`: where vehicles were,
@@ -141,7 +145,8 @@ impl Service {
     /// # Errors
     /// Auth.
     pub fn recent(&self, caller: &Caller, after: u64) -> Result<RecentPage, ServiceError> {
-        self.auth.view(caller)?;
+        let client = self.auth.view(caller)?;
+        self.rate.check(&client.0)?;
         Ok(self.recent.after(after))
     }
 }

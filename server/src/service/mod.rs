@@ -25,6 +25,7 @@ pub mod map_view;
 pub mod observe;
 pub mod prior;
 pub mod rate_limit;
+mod read_cache;
 pub mod recent;
 pub mod request;
 mod stream_window;
@@ -94,6 +95,8 @@ pub struct Service {
     work: Arc<fair::FairGate>,
     /// The last localisations (the console's list).
     recent: recent::RecentLog,
+    /// Map-wide reads' answers, per map state.
+    reads: read_cache::ReadCache,
 }
 
 /// The store's kind; an empty store without one takes `wanted` (keyframes
@@ -240,6 +243,7 @@ impl Service {
                 settings.max_in_flight_per_client.unwrap_or(settings.max_in_flight.div_ceil(4)),
             ),
             recent: recent::RecentLog::new(settings.recent_localisations),
+            reads: read_cache::ReadCache::default(),
             settings,
         })
     }
@@ -265,6 +269,11 @@ impl Service {
         self.stored_map_version().unwrap_or(0)
     }
 
+    /// The state map-wide reads are cached for (`read_cache.rs`).
+    fn read_state(&self) -> (u64, u64) {
+        self.reads.state(self.map_version())
+    }
+
     fn stored_map_version(&self) -> Result<u64, ServiceError> {
         Ok(self.store.meta(MAP_VERSION_KEY)?.and_then(|v| v.try_into().ok()).map_or(0, u64::from_le_bytes))
     }
@@ -285,7 +294,9 @@ impl Service {
         self.store.begin()?;
         match writes() {
             Ok(out) => {
-                self.store.commit()?;
+                let committed = self.store.commit();
+                self.reads.invalidate();
+                committed?;
                 Ok(out)
             }
             Err(e) => {
@@ -298,6 +309,7 @@ impl Service {
     /// Drops cached tiles a write elsewhere changed (a cluster node applying
     /// the shared map's records).
     pub fn tiles_changed(&self, tiles: &[TileKey]) {
+        self.reads.invalidate();
         for &t in tiles {
             self.cache.invalidate(t);
             self.landmarks.invalidate(t);

@@ -56,6 +56,26 @@ impl Service {
         self.upload_checked(actor, check).await
     }
 
+    /// Aborts a named drive of a landmark map: its staged keyframes are
+    /// dropped, not fused (an operator's token; audited). Returns how many.
+    ///
+    /// # Errors
+    /// A missing or wrong token; not a landmark map; no open drive of that
+    /// name; store failure.
+    pub async fn abort_drive(self: &Arc<Self>, caller: &Caller, name: String) -> Result<u32, ServiceError> {
+        let actor = self.auth.write(caller)?;
+        if self.map_kind != MapKind::Landmarks {
+            return Err(ServiceError::InvalidArgument(
+                "a keyframe map stores each upload as it comes: it has no drives to abort".into(),
+            ));
+        }
+        let this = Arc::clone(self);
+        let drive = name.clone();
+        let dropped = blocking("abort drive", move || this.abort_drive_blocking(&drive)).await?;
+        self.audit.record(&actor, "abort_drive", serde_json::json!({"drive": name, "dropped": dropped}));
+        Ok(dropped)
+    }
+
     /// A new upload to check as it arrives.
     ///
     /// # Errors
@@ -88,6 +108,7 @@ impl Service {
         check: UploadCheck,
     ) -> Result<UploadOutcome, ServiceError> {
         let UploadCheck { records, fingerprint, close_drives, .. } = check;
+        let owner = actor.owner();
         let acknowledged: Vec<u64> = records.iter().map(|r| r.1.id).collect();
         let this = Arc::clone(self);
         let tiles: Vec<TileKey> = records.iter().map(|r| r.0).collect();
@@ -123,7 +144,7 @@ impl Service {
                             None,
                         ))
                     }
-                    MapKind::Landmarks => this.stage_blocking(records),
+                    MapKind::Landmarks => this.stage_blocking(records, owner),
                 }
             })?;
             if this.map_kind == MapKind::Landmarks {

@@ -20,9 +20,13 @@ pub struct DriveRecord {
     pub fused: u32,
     /// Fusion passes it took (1 unless keyframes arrived after it closed).
     pub passes: u32,
+    /// Who opened it now: the 32 bits of its operator token's fingerprint
+    /// (`auth::token_id`), 0 for the server's own or a record from before
+    /// owners. Open drives and staged keyframes are bounded per owner.
+    pub owner: u32,
 }
 
-const DRIVE_RECORD_VERSION: u8 = 1;
+const DRIVE_RECORD_VERSION: u8 = 2;
 
 impl DriveRecord {
     /// Whether keyframes wait for the drive's end.
@@ -30,27 +34,32 @@ impl DriveRecord {
         self.staged > 0
     }
 
-    /// `version u8 · staged u32 · last_write_ms u64 · fused u32 · passes u32`, LE.
+    /// `version u8 · staged u32 · last_write_ms u64 · fused u32 · passes u32
+    /// · owner u32`, LE (version 1 had no owner).
     pub fn encode(&self) -> Vec<u8> {
         let mut v = vec![DRIVE_RECORD_VERSION];
         v.extend_from_slice(&self.staged.to_le_bytes());
         v.extend_from_slice(&self.last_write_ms.to_le_bytes());
         v.extend_from_slice(&self.fused.to_le_bytes());
         v.extend_from_slice(&self.passes.to_le_bytes());
+        v.extend_from_slice(&self.owner.to_le_bytes());
         v
     }
 
     /// The record, or `None` when it does not parse.
     pub fn decode(v: &[u8]) -> Option<DriveRecord> {
-        if v.len() != 21 || v[0] != DRIVE_RECORD_VERSION {
-            return None;
-        }
+        let owned = match (v.first(), v.len()) {
+            (Some(1), 21) => false,
+            (Some(&DRIVE_RECORD_VERSION), 25) => true,
+            _ => return None,
+        };
         let u32_at = |at: usize| u32::from_le_bytes(v[at..at + 4].try_into().expect("4 bytes"));
         Some(DriveRecord {
             staged: u32_at(1),
             last_write_ms: u64::from_le_bytes(v[5..13].try_into().expect("8 bytes")),
             fused: u32_at(13),
             passes: u32_at(17),
+            owner: if owned { u32_at(21) } else { 0 },
         })
     }
 }
@@ -108,6 +117,20 @@ pub fn staged(store: &dyn MapStore, drive: &str) -> Result<Vec<Fresh>, StoreErro
         let r = decode_record(&k, &v)?;
         if r.drive == drive {
             out.push((TileKey::of(r.lat, r.lon), r, content_hash(&v)));
+        }
+    }
+    Ok(out)
+}
+
+/// The store keys of a named drive's staged keyframes.
+///
+/// # Errors
+/// Engine failure or a corrupt record.
+pub fn staged_keys(store: &dyn MapStore, drive: &str) -> Result<Vec<Vec<u8>>, StoreError> {
+    let mut out = Vec::new();
+    for (k, v) in store.scan(Tree::Staged, &keys::drive_prefix(drive))? {
+        if decode_record(&k, &v)?.drive == drive {
+            out.push(k);
         }
     }
     Ok(out)

@@ -37,7 +37,7 @@ mod sled_store;
 use objloc_core::geo::TileKey;
 use objloc_core::Pose;
 
-pub use drives::{describe, drive, drives, identify, staged, DriveRecord, Fresh, Identified};
+pub use drives::{describe, drive, drives, identify, staged, staged_keys, DriveRecord, Fresh, Identified};
 pub use keys::{content_hash, encode_record, identity, FusedRecord, MAX_DRIVE_NAME};
 pub use plan::conflict;
 pub use section::Section;
