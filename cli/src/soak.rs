@@ -4,7 +4,8 @@
 //! plus hostile clients: fixes a kilometre wide anywhere on Earth, sets of
 //! the largest accepted size, undecodable bodies, wrong tokens, request
 //! heads that never finish, connections held idle, gRPC peers that send
-//! nothing, made-up tokens (issue 26). It reports requests,
+//! nothing, made-up tokens (issue 26), connections that say hello and then
+//! only ping, and a flood of map-wide reads (issue 34). It reports requests,
 //! errors by kind, p50/p99 per operation, the server's RSS at start, end and
 //! peak, and whether the map equals what was acknowledged: the demo tiles
 //! untouched, the soak's own tiles holding exactly the acknowledged
@@ -424,6 +425,52 @@ async fn soak(args: &Args, server: &std::path::Path, dir: &std::path::Path) -> R
             drop(idle);
         }));
     }
+    // Issue 34's floods, from a third address (127.0.0.3): connections that say hello (the
+    // HTTP/2 preface and SETTINGS) and then only ping, reconnecting whenever the server
+    // closes or pushes one out; and map-wide reads (gRPC Stats, /readyz, /metrics) as fast
+    // as two clients can ask. Neither may cost a well-behaved client an answer.
+    let flood_ip = std::net::IpAddr::from([127, 0, 0, 3]);
+    for _ in 0..32 {
+        let (tally, port) = (Arc::clone(&tally), node.grpc);
+        tasks.push(tokio::spawn(async move {
+            while Instant::now() < stop_at {
+                let t = Instant::now();
+                let held = hello_and_ping(flood_ip, port, stop_at).await;
+                // Refused, closed or pushed out are all this client's due; only a
+                // connection the server answered with an error would be an error.
+                record(&tally, "hostile_hello_ping", t, held);
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+        }));
+    }
+    for _ in 0..2 {
+        let (tally, grpc, http_url) = (Arc::clone(&tally), grpc.clone(), url.clone());
+        tasks.push(tokio::spawn(async move {
+            let http = reqwest::Client::builder().timeout(Duration::from_secs(10)).local_address(flood_ip).build();
+            let channel = tonic::transport::Endpoint::from_shared(grpc)
+                .map(|e| e.local_address(Some(flood_ip)).connect_timeout(Duration::from_secs(5)));
+            let (Ok(http), Ok(endpoint)) = (http, channel) else { return };
+            let Ok(channel) = endpoint.connect().await else { return };
+            let mut admin = pb::map_admin_client::MapAdminClient::new(channel);
+            while Instant::now() < stop_at {
+                let t = Instant::now();
+                let r = match admin.stats(pb::StatsRequest {}).await {
+                    Ok(_) => Ok(()),
+                    Err(e) if e.code() == tonic::Code::ResourceExhausted => Ok(()),
+                    Err(e) => Err(format!("grpc stats: {}", e.code())),
+                };
+                record(&tally, "hostile_stats_flood", t, r);
+                for path in ["/readyz", "/metrics"] {
+                    let t = Instant::now();
+                    let r = match http.get(format!("{http_url}{path}")).send().await {
+                        Ok(r) => expect(r.status(), &[200, 429]),
+                        Err(e) => Err(transport(e)),
+                    };
+                    record(&tally, "hostile_stats_flood", t, r);
+                }
+            }
+        }));
+    }
     // RSS every second, and a progress line.
     let mut rss_max = rss_start;
     let total = Duration::from_secs_f64(args.minutes * 60.0);
@@ -514,4 +561,33 @@ async fn soak(args: &Args, server: &std::path::Path, dir: &std::path::Path) -> R
         "demo_tiles_untouched": demo_untouched,
         "map_equals_acknowledged": map_ok,
     }))
+}
+
+/// One connection from `from` to the gRPC port that sends the HTTP/2
+/// preface, SETTINGS and its ACK, then a PING every 100 ms until the server
+/// closes it or `stop` passes. Its end is this client's due either way.
+async fn hello_and_ping(from: std::net::IpAddr, port: u16, stop: Instant) -> Result<(), String> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    const HELLO: &[u8] =
+        b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00\x00\x00\x00\x04\x01\x00\x00\x00\x00";
+    const PING: &[u8] = b"\x00\x00\x08\x06\x00\x00\x00\x00\x00\x01\x02\x03\x04\x05\x06\x07\x08";
+    let socket = tokio::net::TcpSocket::new_v4().map_err(transport)?;
+    socket.bind((from, 0).into()).map_err(transport)?;
+    let Ok(mut peer) = socket.connect(([127, 0, 0, 1], port).into()).await else { return Ok(()) };
+    if peer.write_all(HELLO).await.is_err() {
+        return Ok(());
+    }
+    let mut buf = [0u8; 512];
+    while Instant::now() < stop {
+        match tokio::time::timeout(Duration::from_millis(100), peer.read(&mut buf)).await {
+            Ok(Ok(0) | Err(_)) => return Ok(()),
+            Ok(Ok(_)) => {}
+            Err(_) => {
+                if peer.write_all(PING).await.is_err() {
+                    return Ok(());
+                }
+            }
+        }
+    }
+    Ok(())
 }

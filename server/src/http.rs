@@ -413,9 +413,8 @@ pub(crate) struct DrivePath {
     params(DrivePath),
     responses(
         (status = 200, description = "aborted", body = AbortedJson),
-        (status = 400, description = "a keyframe map (it has no drives)", body = crate::error::ErrorBody),
         (status = 401, description = "missing or wrong token", body = crate::error::ErrorBody),
-        (status = 404, description = "no open drive of that name", body = crate::error::ErrorBody),
+        (status = 404, description = "no open drive of that name (a keyframe map has none)", body = crate::error::ErrorBody),
         (status = 421, description = "a regional node, which takes no writes", body = crate::error::ErrorBody),
         (status = 429, description = "too many failed authentications from this address", body = crate::error::ErrorBody),
         (status = 503, description = "the cluster's map store (NATS) cannot take writes now", body = crate::error::ErrorBody),

@@ -8,7 +8,9 @@ mod common;
 use std::net::{IpAddr, SocketAddr};
 use std::time::{Duration, Instant};
 
-use common::{with_token, Server, TOKEN};
+use common::{upload_demo, with_token, Server, TOKEN};
+use objloc_core::codec::{encode, Codec};
+use objloc_demo::Demo;
 use objloc_proto::v1 as pb;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
@@ -205,5 +207,111 @@ async fn one_address_guessing_tokens_locks_no_operator_out() {
     let mut admin = s.admin().await;
     let r = admin.delete_tile(with_token(pb::DeleteTileRequest { key: "17-1-1".into() }, TOKEN)).await;
     assert_eq!(r.unwrap_err().code(), tonic::Code::NotFound, "over gRPC too");
+    s.stop().await;
+}
+
+/// The counter `name` of the server's `/metrics` (0 when absent).
+async fn counter(s: &Server, name: &str) -> f64 {
+    let text = reqwest::get(s.url("/metrics")).await.unwrap().text().await.unwrap();
+    text.lines().filter(|l| l.starts_with(name)).filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok()).sum()
+}
+
+/// `n` demo localisations over one gRPC connection from `from`: (answered, latencies in ms).
+async fn vehicle(s: &Server, demo: &Demo, from: IpAddr, n: usize) -> (usize, Vec<f64>) {
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", s.grpc))
+        .unwrap()
+        .local_address(Some(from))
+        .connect()
+        .await
+        .unwrap();
+    let mut c = pb::localizer_client::LocalizerClient::new(channel);
+    let (mut answered, mut ms) = (0, Vec::new());
+    for i in 0..n {
+        let q = &demo.queries[i % demo.queries.len()];
+        let req = pb::LocalizeRequest {
+            objects: Some(pb::ObjectSet { payload: encode(&q.objects, Codec::Wire13).unwrap().into() }),
+            fix: Some(pb::GpsFix { lat: q.lat, lon: q.lon, accuracy_m: Some(10.0), heading_deg: None }),
+            request_id: format!("v{i}"),
+            ..Default::default()
+        };
+        let t = Instant::now();
+        answered += usize::from(c.localize(req).await.is_ok());
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    ms.sort_by(f64::total_cmp);
+    (answered, ms)
+}
+
+/// Issue 34: map-wide reads (`Stats`, `/readyz`, `/metrics`, tile lists,
+/// the trajectory) scanned the store on every call, with no budget: two
+/// connections of Stats took a vehicle's p99 from 10 to 77 ms. Now they are
+/// answered from what was computed once per map state; the flood costs
+/// the vehicle no answer, and the store is scanned a handful of times, not
+/// once per read.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_map_wide_reads_scans_the_map_once_per_state_and_costs_a_vehicle_no_answer() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Server::start(dir.path(), |_| {}).await;
+    let demo = Demo::load();
+    upload_demo(&s, &demo).await;
+    let me = IpAddr::from([127, 0, 3, 1]);
+    let (alone, quiet) = vehicle(&s, &demo, me, 200).await;
+    let misses_before = counter(&s, "objloc_read_cache_misses_total").await;
+    let hits_before = counter(&s, "objloc_read_cache_hits_total").await;
+    let stop = Instant::now() + Duration::from_secs(4);
+    let flood: Vec<_> = (0..8u8)
+        .map(|i| {
+            let (grpc, http_url) = (s.grpc, s.url(""));
+            tokio::spawn(async move {
+                let from = IpAddr::from([127, 0, 4, 1 + i]);
+                let channel = tonic::transport::Endpoint::from_shared(format!("http://{grpc}"))
+                    .unwrap()
+                    .local_address(Some(from))
+                    .connect()
+                    .await
+                    .unwrap();
+                let mut admin = pb::map_admin_client::MapAdminClient::new(channel);
+                let http = reqwest::Client::builder().local_address(from).build().unwrap();
+                let mut reads = 0;
+                while Instant::now() < stop {
+                    admin.stats(pb::StatsRequest {}).await.unwrap();
+                    admin.list_tiles(pb::ListTilesRequest {}).await.unwrap();
+                    for path in ["readyz", "metrics", "v1/tiles"] {
+                        assert_eq!(http.get(format!("{http_url}/{path}")).send().await.unwrap().status(), 200);
+                    }
+                    reads += 5;
+                }
+                reads
+            })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let (answered, loaded) = vehicle(&s, &demo, me, 200).await;
+    let mut reads = 0;
+    for f in flood {
+        reads += f.await.unwrap();
+    }
+    let misses = counter(&s, "objloc_read_cache_misses_total").await - misses_before;
+    let hits = counter(&s, "objloc_read_cache_hits_total").await - hits_before;
+    let p = |v: &[f64], q: f64| v[((v.len() as f64 * q) as usize).min(v.len() - 1)];
+    println!(
+        "vehicle alone: p50 {:.1} / p99 {:.1} ms; under {reads} map-wide reads from 8 clients: p50 {:.1} / p99 {:.1} ms, \
+         {answered}/200 answered; the store scanned {misses} times",
+        p(&quiet, 0.5),
+        p(&quiet, 0.99),
+        p(&loaded, 0.5),
+        p(&loaded, 0.99)
+    );
+    assert_eq!((alone, answered), (200, 200), "the vehicle is answered alone and under the flood");
+    assert!(reads > 200, "{reads} reads");
+    assert!(misses <= 10.0, "{misses} scans of the store for {reads} reads of one map state");
+    assert!(hits >= reads as f64 / 2.0, "{hits} reads answered from memory of {reads}");
+    // A write moves the state on: the next read sees it.
+    let before: u64 = s.admin().await.stats(pb::StatsRequest {}).await.unwrap().into_inner().tiles;
+    let mut admin = s.admin().await;
+    let key = admin.list_tiles(pb::ListTilesRequest {}).await.unwrap().into_inner().tiles[0].key.clone();
+    admin.delete_tile(with_token(pb::DeleteTileRequest { key }, TOKEN)).await.unwrap();
+    let after = admin.stats(pb::StatsRequest {}).await.unwrap().into_inner().tiles;
+    assert_eq!(after + 1, before, "the delete is in the next Stats");
     s.stop().await;
 }

@@ -60,14 +60,14 @@ impl Service {
     /// dropped, not fused (an operator's token; audited). Returns how many.
     ///
     /// # Errors
-    /// A missing or wrong token; not a landmark map; no open drive of that
-    /// name; store failure.
+    /// A missing or wrong token; no open drive of that name (a keyframe map
+    /// has none); store failure.
     pub async fn abort_drive(self: &Arc<Self>, caller: &Caller, name: String) -> Result<u32, ServiceError> {
         let actor = self.auth.write(caller)?;
         if self.map_kind != MapKind::Landmarks {
-            return Err(ServiceError::InvalidArgument(
-                "a keyframe map stores each upload as it comes: it has no drives to abort".into(),
-            ));
+            return Err(ServiceError::NotFound(format!(
+                "no open drive {name:?}: a keyframe map stores each upload as it comes, it has no drives to abort"
+            )));
         }
         let this = Arc::clone(self);
         let drive = name.clone();
