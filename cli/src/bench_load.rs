@@ -78,6 +78,10 @@ pub struct Args {
     /// Write the results as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// The server's process id (on this machine): its CPU time per request
+    /// (user + system, from /proc, over the run) is reported beside the rate.
+    #[arg(long)]
+    server_pid: Option<u32>,
 }
 
 /// What a load run measured.
@@ -198,10 +202,20 @@ pub fn run(args: Args) -> Result<()> {
     let reqs = Arc::new(requests_of(&queries, codec, args.accuracy_m)?);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async {
+        let cpu_before = args.server_pid.and_then(crate::process::cpu_s);
         let r = load(&args.server, reqs, args.concurrency, args.requests, args.max_seconds).await?;
+        let cpu_after = args.server_pid.and_then(crate::process::cpu_s);
         let (lat, errors, wall) = (&r.latencies_ms, &r.errors, r.wall_s);
         let n_err: usize = errors.values().sum();
+        let server_cpu_ms_per_request = match (cpu_before, cpu_after) {
+            (Some(a), Some(b)) if lat.len() + n_err > 0 => Some((b - a) * 1e3 / (lat.len() + n_err) as f64),
+            _ => None,
+        };
+        if args.server_pid.is_some() && server_cpu_ms_per_request.is_none() {
+            bail!("cannot read /proc/{}/stat: is --server-pid a process on this machine?", args.server_pid.unwrap_or(0));
+        }
         let v = json!({
+            "server_cpu_ms_per_request": server_cpu_ms_per_request,
             "requests": lat.len() + n_err, "errors": n_err, "errors_by_kind": errors,
             "rps": (lat.len() + n_err) as f64 / wall,
             "p50_ms": percentile(lat, 50.0), "p90_ms": percentile(lat, 90.0), "p99_ms": percentile(lat, 99.0),
@@ -212,6 +226,9 @@ pub fn run(args: Args) -> Result<()> {
             "{} requests in {wall:.2} s: {:.0} req/s · p50 {:.2} ms · p90 {:.2} ms · p99 {:.2} ms · errors {n_err} {:?}",
             v["requests"], v["rps"].as_f64().unwrap_or(0.0), v["p50_ms"].as_f64().unwrap_or(0.0), v["p90_ms"].as_f64().unwrap_or(0.0), v["p99_ms"].as_f64().unwrap_or(0.0), errors
         );
+        if let Some(c) = server_cpu_ms_per_request {
+            println!("server CPU {c:.3} ms per request (user + system, /proc/{}/stat)", args.server_pid.unwrap_or(0));
+        }
         if args.server.len() > 1 {
             println!("per server: {:?}", args.server.iter().zip(&r.per_server).collect::<Vec<_>>());
         }

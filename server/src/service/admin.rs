@@ -80,7 +80,7 @@ impl Service {
         if keyframes.is_empty() {
             // A landmark tile: its totals (the landmarks are the map's, not listed).
             return match self.tile_list()?.iter().find(|t| t.key == key && t.landmarks > 0) {
-                Some(stats) => Ok(TileDetail { stats: stats.clone(), keyframes }),
+                Some(stats) => Ok(TileDetail { stats: *stats, keyframes }),
                 None => Err(ServiceError::NotFound(format!("tile {key}"))),
             };
         }
