@@ -238,10 +238,10 @@ async fn a_car_seen_twice_is_transient_and_one_gone_from_later_drives_decays() {
     // The third drive adds its fused identities (key: name length, name, id
     // 8 B; value: pass, position and content hash 28 B), their positions by
     // tile (key: tile 9 B and the identity; value 16 B) and its drive record
-    // (name, 21 B), and takes one landmark's bookkeeping away.
+    // (name, 25 B), and takes one landmark's bookkeeping away.
     let name = drive_name(2_000_000).len() as u64;
     let identity = 1 + name + 8;
-    let added = (frames.len() as u64) * (identity + 28 + 9 + identity + 16) + name + 21;
+    let added = (frames.len() as u64) * (identity + 28 + 9 + identity + 16) + name + 25;
     let removed = two.bookkeeping_bytes + added - three.bookkeeping_bytes;
     assert_eq!(removed, objloc_core::landmark::BOOK_BYTES as u64, "exactly one landmark's bookkeeping went");
     assert!((0.5..0.7).contains(&three.mapped_km), "three drives of one road are one road: {} km", three.mapped_km);
