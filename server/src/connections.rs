@@ -69,10 +69,9 @@ struct Open {
     evicting: usize,
 }
 
-/// What a connection has done: whether it handshook, whether and when it
-/// last made a request, and its eviction.
+/// What a connection has done: whether and when it last made a request,
+/// and its eviction (its handshake is `CountedStream`'s: it buys nothing here).
 pub struct Activity {
-    heard: AtomicBool,
     requested: AtomicBool,
     /// Its network ([`network_of`]), to weigh it by what that network holds.
     net: IpAddr,
@@ -167,17 +166,15 @@ impl ConnectionLimits {
         if self.max_per_network > 0 && open.per_network.get(&net) >= self.max_per_network {
             return refuse("per-network bound");
         }
+        let now_ms = u64::try_from(self.epoch.elapsed().as_millis()).unwrap_or(u64::MAX);
         let activity = Arc::new(Activity {
-            heard: AtomicBool::new(false),
             requested: AtomicBool::new(false),
             net,
-            last_ms: AtomicU64::new(0),
+            last_ms: AtomicU64::new(now_ms),
             evicted: AtomicBool::new(false),
             waker: AtomicWaker::new(),
             epoch: self.epoch,
         });
-        let now_ms = activity.now_ms();
-        activity.last_ms.store(now_ms, Ordering::Release);
         // Places of evicted connections come back as their tasks see it
         // (one poll): until then the count may pass the bound by those.
         if open.total - open.evicting >= self.max_total {
@@ -419,7 +416,6 @@ impl AsyncRead for CountedStream {
             this.received += got;
             if this.received >= this.handshake_bytes {
                 this.handshake = None;
-                activity.heard.store(true, Ordering::Release);
             } else if got == 0 && deadline.as_mut().poll(cx).is_ready() {
                 metrics::counter!("objloc_connections_handshake_timeouts_total").increment(1);
                 return Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "no handshake in time")));
@@ -479,9 +475,8 @@ mod tests {
         assert!(tls.feed(&[0x16, 3, 1]) && tls.feed(&[0x17]), "TLS: any record");
     }
 
-    /// Marks a connection handshaken, its last request `ago` back.
+    /// Marks a connection as having made a request, its last `ago` back.
     fn used(a: &Admitted, ago: Duration) {
-        a.activity.heard.store(true, Ordering::Release);
         a.activity.requested.store(true, Ordering::Release);
         let now = a.activity.now_ms();
         a.activity.last_ms.store(now.saturating_sub(ago.as_millis() as u64), Ordering::Release);
@@ -538,7 +533,6 @@ mod tests {
         // A connection that has asked for nothing goes at once, handshake or not.
         drop((old_request, older_request, fourth));
         let handshaken = full.admit(a).unwrap();
-        handshaken.activity.heard.store(true, Ordering::Release);
         assert!(full.admit(a).is_some() && handshaken.activity.evicted());
     }
 
@@ -550,9 +544,6 @@ mod tests {
         // handshaken connections of one /24 that never ask for anything.
         let vehicle = table.admit("192.168.7.7:1".parse().unwrap()).unwrap();
         let flood: Vec<_> = (1..=9).map(|i| table.admit(flood_net(i)).unwrap()).collect();
-        for f in &flood {
-            f.activity.heard.store(true, Ordering::Release);
-        }
         // The flood reconnecting pushes out its own; so does a newcomer.
         let again: Vec<_> = (0..20).map(|i| table.admit(flood_net(i as u8 + 20)).unwrap()).collect();
         let newcomer = table.admit("172.16.0.1:1".parse().unwrap()).unwrap();

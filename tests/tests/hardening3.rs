@@ -26,6 +26,31 @@ fn query() -> serde_json::Value {
                        "objects": [{"x": 1.0, "y": 2.0, "z": 0.0, "class": 80}]})
 }
 
+/// Reads and drops what the server sends on `peer`, pinging (HTTP/2) when
+/// it is quiet for `every`, until it closes `peer` (true) or `stop` passes.
+async fn ping_until_closed(peer: &mut tokio::net::TcpStream, h2: bool, every: Duration, stop: Instant) -> bool {
+    let mut buf = [0u8; 512];
+    while Instant::now() < stop {
+        match tokio::time::timeout(every, peer.read(&mut buf)).await {
+            Ok(Ok(0) | Err(_)) => return true,
+            Ok(Ok(_)) => {}
+            Err(_) if h2 && peer.write_all(H2_PING).await.is_err() => return true,
+            Err(_) => {}
+        }
+    }
+    false
+}
+
+/// A gRPC channel to `to` from the local address `from`.
+async fn grpc_from(to: SocketAddr, from: IpAddr) -> Result<tonic::transport::Channel, tonic::transport::Error> {
+    tonic::transport::Endpoint::from_shared(format!("http://{to}"))
+        .unwrap()
+        .local_address(Some(from))
+        .connect_timeout(Duration::from_secs(5))
+        .connect()
+        .await
+}
+
 /// A connection from `from` that says hello and then only pings (gRPC
 /// port) or sends one byte (HTTP port), reconnecting whenever it is closed,
 /// until `stop`; returns how many times it connected.
@@ -42,17 +67,7 @@ async fn hello_and_wait(from: IpAddr, to: SocketAddr, h2: bool, stop: Instant) -
         if peer.write_all(if h2 { H2_HELLO } else { b"G" }).await.is_err() {
             continue;
         }
-        let mut buf = [0u8; 512];
-        loop {
-            let wait = tokio::time::timeout(Duration::from_millis(100), peer.read(&mut buf));
-            match wait.await {
-                Ok(Ok(0) | Err(_)) => break, // closed: reconnect
-                Ok(Ok(_)) => {}
-                Err(_) if Instant::now() >= stop => return connects,
-                Err(_) if h2 && peer.write_all(H2_PING).await.is_err() => break,
-                Err(_) => {}
-            }
-        }
+        ping_until_closed(&mut peer, h2, Duration::from_millis(100), stop).await;
     }
     connects
 }
@@ -98,13 +113,7 @@ async fn connections_that_say_hello_and_wait_make_room_for_a_client_that_asks() 
     }
     for i in 0..20 {
         asked += 1;
-        let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", s.grpc))
-            .unwrap()
-            .local_address(Some(victim))
-            .connect_timeout(Duration::from_secs(5))
-            .connect()
-            .await;
-        let Ok(channel) = channel else { continue };
+        let Ok(channel) = grpc_from(s.grpc, victim).await else { continue };
         let mut c = pb::localizer_client::LocalizerClient::new(channel);
         let r = c.localize(pb::LocalizeRequest { request_id: format!("v{i}"), ..Default::default() }).await;
         answered += usize::from(r.is_err_and(|e| e.code() == tonic::Code::InvalidArgument));
@@ -133,22 +142,8 @@ async fn a_handshake_without_a_stream_holds_a_place_for_seconds_not_the_idle_bou
     let mut peer = tokio::net::TcpStream::connect(s.grpc).await.unwrap();
     peer.write_all(H2_HELLO).await.unwrap();
     let start = Instant::now();
-    let mut buf = [0u8; 512];
-    let closed = tokio::time::timeout(Duration::from_secs(5), async {
-        loop {
-            match tokio::time::timeout(Duration::from_millis(200), peer.read(&mut buf)).await {
-                Ok(Ok(0) | Err(_)) => break,
-                Ok(Ok(_)) => {}
-                Err(_) => {
-                    if peer.write_all(H2_PING).await.is_err() {
-                        break;
-                    }
-                }
-            }
-        }
-    })
-    .await;
-    assert!(closed.is_ok(), "a stream-less connection that pings is still open after 5 s");
+    let closed = ping_until_closed(&mut peer, true, Duration::from_millis(200), start + Duration::from_secs(5)).await;
+    assert!(closed, "a stream-less connection that pings is still open after 5 s");
     assert!(start.elapsed() >= Duration::from_millis(900), "closed before the bound: {:?}", start.elapsed());
     // A client that calls keeps its connection between calls.
     let mut c = s.localizer().await;
@@ -218,13 +213,7 @@ async fn counter(s: &Server, name: &str) -> f64 {
 
 /// `n` demo localisations over one gRPC connection from `from`: (answered, latencies in ms).
 async fn vehicle(s: &Server, demo: &Demo, from: IpAddr, n: usize) -> (usize, Vec<f64>) {
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", s.grpc))
-        .unwrap()
-        .local_address(Some(from))
-        .connect()
-        .await
-        .unwrap();
-    let mut c = pb::localizer_client::LocalizerClient::new(channel);
+    let mut c = pb::localizer_client::LocalizerClient::new(grpc_from(s.grpc, from).await.unwrap());
     let (mut answered, mut ms) = (0, Vec::new());
     for i in 0..n {
         let q = &demo.queries[i % demo.queries.len()];
@@ -264,13 +253,7 @@ async fn a_flood_of_map_wide_reads_scans_the_map_once_per_state_and_costs_a_vehi
             let (grpc, http_url) = (s.grpc, s.url(""));
             tokio::spawn(async move {
                 let from = IpAddr::from([127, 0, 4, 1 + i]);
-                let channel = tonic::transport::Endpoint::from_shared(format!("http://{grpc}"))
-                    .unwrap()
-                    .local_address(Some(from))
-                    .connect()
-                    .await
-                    .unwrap();
-                let mut admin = pb::map_admin_client::MapAdminClient::new(channel);
+                let mut admin = pb::map_admin_client::MapAdminClient::new(grpc_from(grpc, from).await.unwrap());
                 let http = reqwest::Client::builder().local_address(from).build().unwrap();
                 let mut reads = 0;
                 while Instant::now() < stop {

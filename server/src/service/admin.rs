@@ -66,7 +66,7 @@ impl Service {
 
     /// Every tile's totals, from the read cache.
     fn tile_list(&self) -> Result<std::sync::Arc<Vec<TileStats>>, ServiceError> {
-        self.reads.tiles(self.read_state(), || Ok(self.store.tiles()?))
+        self.reads.tiles.get(self.read_state(), || Ok(self.store.tiles()?))
     }
 
     /// One tile's keyframes; `key` in its text form (`17-68645-45215`).
@@ -123,11 +123,14 @@ impl Service {
     pub fn stats(&self, caller: &Caller) -> Result<Stats, ServiceError> {
         let client = self.auth.read(caller)?;
         self.rate.check(&client.0)?;
+        // The totals and the digest of one map state.
         let state = self.read_state();
-        let mut stats = (*self.totals()?).clone();
+        let mut stats = (*self.reads.totals.get(state, || self.computed_totals())?).clone();
         // A read of every served record: once per map state, like the totals.
-        let digest =
-            self.reads.digest(state, || Ok(format!("{:016x}", crate::store::served_digest(self.store.as_ref())?)))?;
+        let digest = self
+            .reads
+            .digest
+            .get(state, || Ok(format!("{:016x}", crate::store::served_digest(self.store.as_ref())?)))?;
         stats.map_digest = (*digest).clone();
         Ok(stats)
     }
@@ -176,8 +179,7 @@ impl Service {
     /// read cache: readiness polls, `/metrics` and `Stats` scan the store
     /// once per map state, not once each.
     fn totals(&self) -> Result<std::sync::Arc<Stats>, ServiceError> {
-        let state = self.read_state();
-        self.reads.totals(state, || self.computed_totals())
+        self.reads.totals.get(self.read_state(), || self.computed_totals())
     }
 
     /// The map's totals, computed from the store.

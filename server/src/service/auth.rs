@@ -52,18 +52,12 @@ impl Caller {
         self.peer.map_or_else(|| "unknown".to_string(), |p| format!("peer:{}", p.ip()))
     }
 
-    /// The peer's network: its /24 (IPv4, mapped ones included) or /64.
+    /// The peer's network ([`crate::connections::network_of`]: its /24, or /64).
     fn network_key(&self) -> String {
-        match self.peer.map(|p| p.ip().to_canonical()) {
+        match self.peer.map(|p| crate::connections::network_of(p.ip())) {
             None => "unknown".to_string(),
-            Some(IpAddr::V4(v4)) => {
-                let [a, b, c, _] = v4.octets();
-                format!("net:{a}.{b}.{c}.0/24")
-            }
-            Some(IpAddr::V6(v6)) => {
-                let s = v6.segments();
-                format!("net:{:x}:{:x}:{:x}:{:x}::/64", s[0], s[1], s[2], s[3])
-            }
+            Some(net @ IpAddr::V4(_)) => format!("net:{net}/24"),
+            Some(net @ IpAddr::V6(_)) => format!("net:{net}/64"),
         }
     }
 }

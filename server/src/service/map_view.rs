@@ -131,7 +131,7 @@ impl Service {
     pub fn trajectory(&self, caller: &Caller) -> Result<Vec<[f64; 2]>, ServiceError> {
         let client = self.auth.view(caller)?;
         self.rate.check(&client.0)?;
-        let thinned = self.reads.trajectory(self.read_state(), || {
+        let thinned = self.reads.trajectory.get(self.read_state(), || {
             let all = self.store.mapped_positions()?;
             let step = all.len().div_ceil(MAX_TRAJECTORY_POINTS).max(1);
             Ok(all.iter().step_by(step).map(|&(lat, lon)| [lat, lon]).collect())

@@ -25,14 +25,49 @@ struct Entry<T> {
     value: Arc<T>,
 }
 
+/// One read's cached answer.
+pub struct Slot<T>(Mutex<Option<Entry<T>>>);
+
+impl<T> Default for Slot<T> {
+    fn default() -> Self {
+        Slot(Mutex::new(None))
+    }
+}
+
+impl<T> Slot<T> {
+    /// The answer for `state`, computed by `compute` when it has none.
+    /// Readers that miss together compute once (the lock is held while
+    /// computing: the second waits for the first's answer); a failure is
+    /// not kept.
+    pub fn get(
+        &self,
+        state: (u64, u64),
+        compute: impl FnOnce() -> Result<T, ServiceError>,
+    ) -> Result<Arc<T>, ServiceError> {
+        let mut held = self.0.lock().expect("read cache lock");
+        if let Some(e) = held.as_ref().filter(|e| e.state == state && e.at.elapsed() < MAX_AGE) {
+            metrics::counter!("objloc_read_cache_hits_total").increment(1);
+            return Ok(Arc::clone(&e.value));
+        }
+        metrics::counter!("objloc_read_cache_misses_total").increment(1);
+        let value = Arc::new(compute()?);
+        *held = Some(Entry { state, at: Instant::now(), value: Arc::clone(&value) });
+        Ok(value)
+    }
+}
+
 /// The cached answers, each for the state it was computed in.
 #[derive(Default)]
 pub struct ReadCache {
     writes: AtomicU64,
-    totals: Mutex<Option<Entry<Stats>>>,
-    digest: Mutex<Option<Entry<String>>>,
-    tiles: Mutex<Option<Entry<Vec<TileStats>>>>,
-    trajectory: Mutex<Option<Entry<Vec<[f64; 2]>>>>,
+    /// The map's totals (its digest left empty).
+    pub totals: Slot<Stats>,
+    /// The served map's digest.
+    pub digest: Slot<String>,
+    /// The tile list.
+    pub tiles: Slot<Vec<TileStats>>,
+    /// The mapped trajectory (thinned).
+    pub trajectory: Slot<Vec<[f64; 2]>>,
 }
 
 impl ReadCache {
@@ -45,61 +80,6 @@ impl ReadCache {
     pub fn state(&self, map_version: u64) -> (u64, u64) {
         (self.writes.load(Ordering::Acquire), map_version)
     }
-
-    /// `slot`'s answer for `state`, computed by `compute` when it has none.
-    /// Readers that miss together compute once (the slot's lock is held
-    /// while computing: the second waits for the first's answer).
-    fn get<T>(
-        slot: &Mutex<Option<Entry<T>>>,
-        state: (u64, u64),
-        compute: impl FnOnce() -> Result<T, ServiceError>,
-    ) -> Result<Arc<T>, ServiceError> {
-        let mut held = slot.lock().expect("read cache lock");
-        if let Some(e) = held.as_ref().filter(|e| e.state == state && e.at.elapsed() < MAX_AGE) {
-            metrics::counter!("objloc_read_cache_hits_total").increment(1);
-            return Ok(Arc::clone(&e.value));
-        }
-        metrics::counter!("objloc_read_cache_misses_total").increment(1);
-        let value = Arc::new(compute()?);
-        *held = Some(Entry { state, at: Instant::now(), value: Arc::clone(&value) });
-        Ok(value)
-    }
-
-    /// The map's totals.
-    pub fn totals(
-        &self,
-        state: (u64, u64),
-        f: impl FnOnce() -> Result<Stats, ServiceError>,
-    ) -> Result<Arc<Stats>, ServiceError> {
-        Self::get(&self.totals, state, f)
-    }
-
-    /// The served map's digest.
-    pub fn digest(
-        &self,
-        state: (u64, u64),
-        f: impl FnOnce() -> Result<String, ServiceError>,
-    ) -> Result<Arc<String>, ServiceError> {
-        Self::get(&self.digest, state, f)
-    }
-
-    /// The tile list.
-    pub fn tiles(
-        &self,
-        state: (u64, u64),
-        f: impl FnOnce() -> Result<Vec<TileStats>, ServiceError>,
-    ) -> Result<Arc<Vec<TileStats>>, ServiceError> {
-        Self::get(&self.tiles, state, f)
-    }
-
-    /// The mapped trajectory (thinned).
-    pub fn trajectory(
-        &self,
-        state: (u64, u64),
-        f: impl FnOnce() -> Result<Vec<[f64; 2]>, ServiceError>,
-    ) -> Result<Arc<Vec<[f64; 2]>>, ServiceError> {
-        Self::get(&self.trajectory, state, f)
-    }
 }
 
 #[cfg(test)]
@@ -111,7 +91,7 @@ mod tests {
         let cache = ReadCache::default();
         let mut computed = 0;
         for _ in 0..100 {
-            let v = cache.tiles(cache.state(7), || {
+            let v = cache.tiles.get(cache.state(7), || {
                 computed += 1;
                 Ok(Vec::new())
             });
@@ -119,17 +99,17 @@ mod tests {
         }
         assert_eq!(computed, 1, "one scan for a hundred reads");
         cache.invalidate();
-        let _ = cache.tiles(cache.state(7), || {
+        let _ = cache.tiles.get(cache.state(7), || {
             computed += 1;
             Ok(Vec::new())
         });
-        let _ = cache.tiles(cache.state(8), || {
+        let _ = cache.tiles.get(cache.state(8), || {
             computed += 1;
             Ok(Vec::new())
         });
         assert_eq!(computed, 3, "a local write, then another node's, each make it stale");
-        let failed = cache.trajectory(cache.state(8), || Err(ServiceError::Internal("store".into())));
+        let failed = cache.trajectory.get(cache.state(8), || Err(ServiceError::Internal("store".into())));
         assert!(failed.is_err());
-        assert!(cache.trajectory(cache.state(8), || Ok(vec![[1.0, 2.0]])).is_ok(), "a failure is not cached");
+        assert!(cache.trajectory.get(cache.state(8), || Ok(vec![[1.0, 2.0]])).is_ok(), "a failure is not cached");
     }
 }

@@ -6,7 +6,7 @@
 use objloc_core::geo::TileKey;
 
 use super::keys::{self, content_hash, decode_record, FusedRecord};
-use super::{MapStore, StoreError, StoredKeyframe, Tree};
+use super::{MapStore, Record, StoreError, StoredKeyframe, Tree};
 
 /// A named drive's state (tree `drives`, key its name).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
@@ -105,21 +105,29 @@ pub fn drives(store: &dyn MapStore) -> Result<Vec<(String, DriveRecord)>, StoreE
 /// so the hash is taken of the bytes, not recomputed).
 pub type Fresh = (TileKey, StoredKeyframe, u64);
 
-/// A named drive's staged keyframes, by id.
-///
-/// # Errors
-/// Engine failure or a corrupt record.
-pub fn staged(store: &dyn MapStore, drive: &str) -> Result<Vec<Fresh>, StoreError> {
+/// A named drive's staged records (key, value), each with its keyframe, by id.
+fn staged_records(store: &dyn MapStore, drive: &str) -> Result<Vec<(Record, StoredKeyframe)>, StoreError> {
     let mut out = Vec::new();
     for (k, v) in store.scan(Tree::Staged, &keys::drive_prefix(drive))? {
         // The prefix `len · name` names one drive exactly; the check
         // guards a corrupt key.
         let r = decode_record(&k, &v)?;
         if r.drive == drive {
-            out.push((TileKey::of(r.lat, r.lon), r, content_hash(&v)));
+            out.push(((k, v), r));
         }
     }
     Ok(out)
+}
+
+/// A named drive's staged keyframes, by id.
+///
+/// # Errors
+/// Engine failure or a corrupt record.
+pub fn staged(store: &dyn MapStore, drive: &str) -> Result<Vec<Fresh>, StoreError> {
+    Ok(staged_records(store, drive)?
+        .into_iter()
+        .map(|((_, v), r)| (TileKey::of(r.lat, r.lon), r, content_hash(&v)))
+        .collect())
 }
 
 /// The store keys of a named drive's staged keyframes.
@@ -127,13 +135,7 @@ pub fn staged(store: &dyn MapStore, drive: &str) -> Result<Vec<Fresh>, StoreErro
 /// # Errors
 /// Engine failure or a corrupt record.
 pub fn staged_keys(store: &dyn MapStore, drive: &str) -> Result<Vec<Vec<u8>>, StoreError> {
-    let mut out = Vec::new();
-    for (k, v) in store.scan(Tree::Staged, &keys::drive_prefix(drive))? {
-        if decode_record(&k, &v)?.drive == drive {
-            out.push(k);
-        }
-    }
-    Ok(out)
+    Ok(staged_records(store, drive)?.into_iter().map(|((k, _), _)| k).collect())
 }
 
 /// How an uploaded keyframe stands against the map.
