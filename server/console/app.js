@@ -439,6 +439,7 @@ function setToken(token) {
   $("token-state").textContent = on ? "token set" : "read-only";
   $("token-state").className = on ? "operator" : "";
   $("upload-file").disabled = !on;
+  $("recent-hint").hidden = on; // at once, not after the next poll
   state.recent = [];
   state.recentSeq = 0;
   drawLocalisations();
