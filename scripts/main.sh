@@ -14,7 +14,9 @@
 #      that state 3 m, without and with the vehicle's roll and pitch,
 #   6. a world that changes (issue 30): the query drive's vehicles gone,
 #      re-parked, rows moved a bay or two, as single scans and as the
-#      vehicle's 30 m local map (scripts/world-change.sh).
+#      vehicle's 30 m local map (scripts/world-change.sh),
+#   7. ROS 2 bags (issue 33): `objloc bag` writes the demo's queries as an
+#      MCAP, `objloc replay` localises it against `objloc-server --demo`.
 # Outputs (JSON, PNG) go to ./out/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -59,4 +61,16 @@ $bin eval-map --dataset $fx/objects/kitti00 --map-frames 628-1424 --query-frames
   --attitude-sigma-deg 0.2 --json out/eval_map_fix_20m_attitude.json
 echo; echo "## A world that changes: the query drive's cars gone, re-parked, rows moved; single scans and 30 m local maps"
 ./scripts/world-change.sh tests/fixtures/objects/kitti00 "$bin"
-echo; echo "results in out/ (JSON + PNG)"
+echo; echo "## ROS 2 bags: the demo's queries as an MCAP, replayed against objloc-server --demo (single scans, then 30 m windows)"
+$bin bag --demo -o out/demo.mcap
+srv_data=$(mktemp -d)
+target/release/objloc-server --demo --map-kind landmarks --data "$srv_data" --grpc 127.0.0.1:50571 --http 127.0.0.1:8571 \
+  > out/replay-server.log 2>&1 &
+srv=$!
+trap 'kill $srv 2>/dev/null || true; rm -rf "$srv_data"' EXIT
+for _ in $(seq 100); do curl -sf http://127.0.0.1:8571/readyz > /dev/null && break; sleep 0.1; done
+$bin replay --mcap out/demo.mcap --server http://127.0.0.1:50571 --out out/demo-answers.mcap --json out/replay.json
+$bin replay --mcap out/demo.mcap --server http://127.0.0.1:50571 --out out/demo-answers-window.mcap --window-m 30 \
+  --json out/replay-window.json
+echo "(open out/demo-answers.mcap in Foxglove: the fixes, the answers and the objects on the map)"
+echo; echo "results in out/ (JSON + PNG + MCAP)"

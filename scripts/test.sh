@@ -30,6 +30,10 @@ if [ "$#" -eq 0 ]; then
   python3 -c 'import json; d = json.load(open("out/cluster-demo.json")); print("cluster demo:", {k: d[k] for k in ("nodes", "records", "converged", "replication_lag_ms_p50", "replication_lag_ms_p99", "localised_per_node", "lost", "duplicated")})'
   # The operator's path batched every way (issue 24): one map digest or a failing exit.
   python3 scripts/upload-batches.py --dataset tests/fixtures/objects/kitti00 --frames 628-1424 --json out/upload-batches.json
+  # The Python package built from the Rust core (pip install ./python), its
+  # codecs and extraction against the CLI's bytes, its client on real servers,
+  # and objloc bag / objloc replay read back by the mcap + mcap-ros2-support readers.
+  ./scripts/python-test.sh
   # A 100 km city (issue 25; ~5 s here): fails on a wrong answer.
   target/release/objloc bench-city --km 100 --json out/bench-city.json --plot out/bench-city.png > /dev/null
   python3 -c 'import json, sys; d = json.load(open("out/bench-city.json")); q = d["query"]; print("bench-city:", {k: d[k] for k in ("km", "landmarks", "map_bytes_per_km", "rss_mb_peak", "store_bytes", "restart_ready_s")}, "ingest", [round(i["keyframes_per_s"]) for i in d["ingest"]], "p99 ms", [round(x["p99_ms"], 2) for x in q]); sys.exit(1 if any(x["wrong"] for x in q) else 0)'

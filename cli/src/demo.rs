@@ -11,7 +11,6 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use objloc_client::{keyframe_message, ObjlocClient};
-use objloc_core::degrade::gaussian;
 use objloc_core::geo::{Enu, TileKey};
 use objloc_core::io::pose_from_row_major;
 use objloc_core::metrics::{median, percentile, pose_error, PoseError};
@@ -20,7 +19,6 @@ use objloc_proto::v1 as pb;
 use objloc_server::service::Service;
 use objloc_server::settings::Settings;
 use objloc_server::store::SledStore;
-use rand::SeedableRng;
 
 /// Arguments of `objloc demo`.
 #[derive(clap::Args)]
@@ -132,10 +130,7 @@ async fn run_async(args: Args) -> Result<()> {
         "query", "query B", "full B", "cmpct B", "latency", "status", "err xy m", "err yaw°"
     );
     for (i, q) in demo.queries.iter().enumerate() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
-        rng.set_stream(i as u64);
-        let here = Enu { lat0: q.lat, lon0: q.lon };
-        let (lat, lon) = here.to_geodetic(args.gps_noise_m * gaussian(&mut rng), args.gps_noise_m * gaussian(&mut rng));
+        let (lat, lon) = demo.noisy_fix(i, args.gps_noise_m, args.seed);
         let fix = pb::GpsFix { lat, lon, accuracy_m: Some(10.0), heading_deg: None };
         let req = ObjlocClient::localize_request(&q.objects, codec, fix, format!("demo-{}", q.frame))?;
         // The same query once more for the compact answer a vehicle would ask for.

@@ -36,7 +36,7 @@ pub struct Args {
 
 /// The bytes of `path`, zstd-decompressed when it ends in `.zst` (the
 /// bundled fixtures are stored that way).
-fn read_maybe_zstd(path: &Path) -> Result<Vec<u8>> {
+pub fn read_maybe_zstd(path: &Path) -> Result<Vec<u8>> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     if path.extension().is_some_and(|e| e == "zst") {
         return zstd::decode_all(&bytes[..]).with_context(|| format!("{}: not valid zstd", path.display()));

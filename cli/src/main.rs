@@ -6,12 +6,14 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
 
+mod bag;
 mod bandwidth;
 mod bench_city;
 mod bench_load;
 mod centroid_noise;
 mod cluster_demo;
 mod demo;
+mod encode;
 mod eval;
 mod eval_map;
 mod extract;
@@ -20,6 +22,8 @@ mod map;
 mod plot;
 mod process;
 mod register_scans;
+mod replay;
+mod ros2;
 mod round_trip;
 mod soak;
 
@@ -73,6 +77,8 @@ struct Cli {
 enum Command {
     /// Extract objects from a labelled scan and write them (.csv, .ol13 wire13, .olc compact).
     Extract(extract::Args),
+    /// An object set from one format into another (.csv, .ol13 wire13, .olc compact).
+    Encode(encode::Args),
     /// Bytes per object and per scan for each codec over a dataset's frames.
     BenchBandwidth(bandwidth::Args),
     /// Evaluate registration on the pairs of a dataset folder (the paper's metrics).
@@ -98,6 +104,10 @@ enum Command {
     Map(MapCommand),
     /// Upload a map file to a server (resumable per server; each drive ended after its last batch).
     Upload(map::UploadArgs),
+    /// A ROS 2 bag (MCAP) of a dataset's frames or the demo's queries: objects, fixes, odometry, truth.
+    Bag(bag::Args),
+    /// Localise every scan of a ROS 2 bag (MCAP) against a server and write the answers as an MCAP.
+    Replay(replay::Args),
     /// A city of N km of real drives uploaded by a fleet, then queried: cost, latency, memory, start-up as it grows.
     BenchCity(bench_city::Args),
     /// A server's map totals as JSON: size, landmarks, drives open, map id and digest.
@@ -133,6 +143,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Extract(a) => extract::run(a),
+        Command::Encode(a) => encode::run(a),
         Command::BenchBandwidth(a) => bandwidth::run(a),
         Command::Eval(a) => eval::run(a),
         Command::EvalMap(a) => eval_map::run(a),
@@ -148,6 +159,8 @@ fn main() -> ExitCode {
         Command::Upload(a) => map::upload(a),
         Command::Stats(a) => map::stats(a),
         Command::BenchCity(a) => bench_city::run(a),
+        Command::Bag(a) => bag::run(a),
+        Command::Replay(a) => replay::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -13,6 +13,7 @@ use objloc_core::codec::{encode, Codec};
 use objloc_core::io::{kitti_enu_from_lidar, pose_from_row_major};
 use objloc_core::{Class, Object, ObjectSet, Pose};
 
+use objloc_core::degrade::gaussian;
 use objloc_core::geo::Enu;
 use objloc_core::keyframe::KeyframeUpload;
 
@@ -135,6 +136,19 @@ impl Demo {
                 KeyframeUpload::at_pose(DEMO_DRIVE, u64::from(*frame), objects, &self.poses[frame], &origin)
             })
             .collect()
+    }
+
+    /// The GPS fix `objloc demo` (and the bag `objloc bag --demo` writes)
+    /// gives query `index`: its true position moved by N(0, σ²) east and
+    /// north, drawn from stream `index` of `seed` (the same fix whatever
+    /// else is drawn).
+    pub fn noisy_fix(&self, index: usize, sigma_m: f64, seed: u64) -> (f64, f64) {
+        use rand::SeedableRng;
+        let q = &self.queries[index];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(index as u64);
+        let here = Enu { lat0: q.lat, lon0: q.lon };
+        here.to_geodetic(sigma_m * gaussian(&mut rng), sigma_m * gaussian(&mut rng))
     }
 
     /// Ground truth of `query` in the demo ENU frame: the refined pair

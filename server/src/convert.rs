@@ -53,6 +53,7 @@ pub fn localize_response(a: &LocalizeAnswer) -> pb::LocalizeResponse {
             pb::localize_response::Status::NotLocalised
         } as i32,
         reason: a.reason.clone().unwrap_or_default(),
+        reason_code: a.reason_code_text().unwrap_or_default().to_string(),
         t_keyframe_from_vehicle: pose16(a.t_keyframe_from_vehicle.as_ref()),
         t_tile_from_vehicle: pose16(a.t_tile_from_vehicle.as_ref()),
         lat: a.lat,

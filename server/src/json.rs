@@ -95,6 +95,8 @@ pub struct LocalizeJson {
     pub status: AnswerStatus,
     /// Why not localised.
     pub reason: Option<String>,
+    /// Why not localised, machine-readable (no_map_here, not_significant, …; the compact answer's code).
+    pub reason_code: Option<&'static str>,
     /// Vehicle pose in the matched keyframe's LiDAR frame, 4×4 row-major.
     pub t_keyframe_from_vehicle: Option<Vec<f64>>,
     /// Vehicle pose in the tile's ENU frame, 4×4 row-major.
@@ -169,6 +171,7 @@ impl From<&LocalizeAnswer> for LocalizeJson {
         LocalizeJson {
             status: if a.localised { AnswerStatus::Localised } else { AnswerStatus::NotLocalised },
             reason: a.reason.clone(),
+            reason_code: a.reason_code_text(),
             t_keyframe_from_vehicle: pose16(a.t_keyframe_from_vehicle.as_ref()),
             t_tile_from_vehicle: pose16(a.t_tile_from_vehicle.as_ref()),
             lat: a.localised.then_some(a.lat),

@@ -116,6 +116,11 @@ pub fn reason_code(r: &NotLocalised) -> ReasonCode {
 }
 
 impl LocalizeAnswer {
+    /// Why not localised, as the compact answer's code names it (None when localised).
+    pub fn reason_code_text(&self) -> Option<&'static str> {
+        (!self.localised).then(|| self.compact().reason.as_str())
+    }
+
     /// The compact form (core/src/codec/answer.rs).
     pub fn compact(&self) -> CompactAnswer {
         let pose = match (self.localised, self.tile, self.t_tile_from_vehicle) {
