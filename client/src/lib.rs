@@ -216,12 +216,48 @@ impl ObjlocClient {
         }
     }
 
+    /// Opens a `LocalizeStream`: requests go one by one, each answered in
+    /// order; an item with `odometry` is added to the window the server
+    /// keeps for the stream (the answer is that scan's pose). Not retried: a
+    /// stream's window is the server's state.
+    ///
+    /// # Errors
+    /// The server's refusal to open it (e.g. a wrong token).
+    pub async fn open_stream(&mut self) -> Result<LocalizeStream, ClientError> {
+        // A small buffer: the stream waits for each answer before the next request anyway.
+        let (requests, rx) = futures::channel::mpsc::channel(4);
+        let answers = self.localizer.localize_stream(self.authed(rx)).await?.into_inner();
+        Ok(LocalizeStream { requests, answers })
+    }
+
     /// Map totals.
     ///
     /// # Errors
     /// The server's refusal.
     pub async fn stats(&mut self) -> Result<pb::StatsResponse, ClientError> {
         Ok(self.admin.stats(self.authed(pb::StatsRequest {})).await?.into_inner())
+    }
+}
+
+/// An open `LocalizeStream` (see [`ObjlocClient::open_stream`]).
+pub struct LocalizeStream {
+    requests: futures::channel::mpsc::Sender<pb::LocalizeRequest>,
+    answers: tonic::Streaming<pb::LocalizeResponse>,
+}
+
+impl LocalizeStream {
+    /// Sends one request and waits for its answer. An item the server
+    /// refused comes back as an answer with `error` set (the stream goes on).
+    ///
+    /// # Errors
+    /// The stream ended or failed.
+    pub async fn localize(&mut self, req: pb::LocalizeRequest) -> Result<pb::LocalizeResponse, ClientError> {
+        use futures::SinkExt;
+        self.requests
+            .send(req)
+            .await
+            .map_err(|_| ClientError::Connect("the stream is closed (the server ended it)".into()))?;
+        self.answers.message().await?.ok_or_else(|| ClientError::BadAnswer("the server ended the stream".into()))
     }
 }
 

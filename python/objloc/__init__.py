@@ -30,6 +30,7 @@ __all__ = [
     "ObjectSet",
     "ObjlocError",
     "ServerError",
+    "Stream",
     "extract",
     "extraction_fingerprint",
     "to_enu",
@@ -206,6 +207,52 @@ class Answer:
         return cls(**d)
 
 
+def _fix(lat, lon, accuracy_m, heading_deg, roll_deg, pitch_deg, attitude_sigma_deg) -> dict:
+    return {
+        "lat": float(lat),
+        "lon": float(lon),
+        "accuracy_m": accuracy_m,
+        "heading_deg": heading_deg,
+        "roll_deg": roll_deg,
+        "pitch_deg": pitch_deg,
+        "attitude_sigma_deg": attitude_sigma_deg,
+    }
+
+
+class Stream:
+    """An open LocalizeStream (`Client.stream()`): one answer per scan, in
+    order. The server fuses the scans of the last `window_m` metres with
+    their odometry poses and localises that; the answer is this scan's pose.
+    A scan the server refuses raises ServerError and the stream goes on."""
+
+    def __init__(self, native: "_objloc.NativeStream"):
+        self._native = native
+
+    def localize(
+        self,
+        objects: ObjectSet,
+        pose: np.ndarray,
+        lat: float,
+        lon: float,
+        accuracy_m: Optional[float] = None,
+        window_m: float = 30.0,
+        odometry_sigma_pct: float = 1.0,
+        roll_deg: Optional[float] = None,
+        pitch_deg: Optional[float] = None,
+        attitude_sigma_deg: Optional[float] = None,
+        heading_deg: Optional[float] = None,
+        codec: str = "compact",
+        request_id: str = "",
+    ) -> Answer:
+        """Sends a scan's objects with its 4×4 pose in the odometry frame at a GNSS fix."""
+        fix = _fix(lat, lon, accuracy_m, heading_deg, roll_deg, pitch_deg, attitude_sigma_deg)
+        d = self._native.localize(
+            objects._native, _pose_values(pose), fix, window_m=float(window_m),
+            odometry_sigma_pct=float(odometry_sigma_pct), codec=codec, request_id=request_id,
+        )
+        return Answer._from(d)
+
+
 class Client:
     """A connection to an objloc server's gRPC endpoint (e.g.
     "http://127.0.0.1:50051"). Calls block (the GIL released) with a
@@ -240,17 +287,14 @@ class Client:
             objects = objects.query()
         if not isinstance(objects, ObjectSet):
             raise TypeError("objects is an objloc.ObjectSet or an objloc.LocalMap")
-        fix = {
-            "lat": float(lat),
-            "lon": float(lon),
-            "accuracy_m": accuracy_m,
-            "heading_deg": heading_deg,
-            "roll_deg": roll_deg,
-            "pitch_deg": pitch_deg,
-            "attitude_sigma_deg": attitude_sigma_deg,
-        }
+        fix = _fix(lat, lon, accuracy_m, heading_deg, roll_deg, pitch_deg, attitude_sigma_deg)
         d = self._native.localize(objects._native, fix, window=window, codec=codec, request_id=request_id)
         return Answer._from(d)
+
+    def stream(self) -> "Stream":
+        """Opens a LocalizeStream: send each scan with its odometry pose, and
+        the server keeps the road just driven (its window) for you."""
+        return Stream(self._native.stream())
 
     def upload(
         self,

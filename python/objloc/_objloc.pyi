@@ -34,6 +34,18 @@ class NativeLocalMap:
     def span_m(self) -> float: ...
     def __len__(self) -> int: ...
 
+class NativeStream:
+    def localize(
+        self,
+        objects: NativeObjectSet,
+        pose: Sequence[float],
+        fix: dict,
+        window_m: float = 30.0,
+        odometry_sigma_pct: float = 1.0,
+        codec: str = "compact",
+        request_id: str = "",
+    ) -> dict: ...
+
 class NativeClient:
     def __init__(self, url: str, token: Optional[str] = None, timeout_s: float = 10.0) -> None: ...
     def localize(
@@ -51,4 +63,5 @@ class NativeClient:
         origin: Tuple[float, float],
         batch: int = 50,
     ) -> int: ...
+    def stream(self) -> NativeStream: ...
     def stats(self) -> dict: ...

@@ -4,10 +4,11 @@
 //! and the server.
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use objloc_client::upload::{upload_drives, AckLog};
-use objloc_client::{keyframe_message, ClientError, LocalMap, ObjlocClient};
+use objloc_client::{keyframe_message, ClientError, LocalMap, LocalizeStream, ObjlocClient};
 use objloc_core::codec::{decode, encode, Codec, CompactParams};
 use objloc_core::extract::{extract_objects, ExtractParams};
 use objloc_core::geo::Enu;
@@ -16,6 +17,7 @@ use objloc_core::keyframe::KeyframeUpload;
 use objloc_core::landmark::local_map::{MAX_ODOMETRY_SIGMA_PCT, MAX_WINDOW_M};
 use objloc_core::{Class, ClassFilter, Object, ObjectSet, Pose};
 use objloc_proto::v1 as pb;
+use prost::Message;
 use pyo3::create_exception;
 use pyo3::exceptions::{PyException, PyValueError};
 use pyo3::prelude::*;
@@ -215,10 +217,111 @@ impl PyLocalMap {
     }
 }
 
+/// An answer's fields as the dict `objloc.Answer` is made from.
+fn answer_dict<'py>(
+    py: Python<'py>,
+    r: &pb::LocalizeResponse,
+    latency_ms: f64,
+    request_bytes: usize,
+    response_bytes: usize,
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let localised = r.status == pb::localize_response::Status::Localised as i32;
+    d.set_item("status", if localised { "localised" } else { "not_localised" })?;
+    d.set_item("reason", &r.reason)?;
+    d.set_item("reason_code", &r.reason_code)?;
+    d.set_item("t_tile_from_vehicle", r.t_tile_from_vehicle.clone())?;
+    d.set_item("tile", &r.tile)?;
+    d.set_item("lat", r.lat)?;
+    d.set_item("lon", r.lon)?;
+    d.set_item("heading_deg", r.heading_deg)?;
+    d.set_item("covariance", (r.covariance.len() == 36).then(|| r.covariance.clone()))?;
+    d.set_item("confidence", r.confidence)?;
+    d.set_item("inliers", r.inliers)?;
+    d.set_item("rmse_m", r.rmse_m)?;
+    d.set_item("log10_nfa", r.log10_nfa)?;
+    d.set_item("fix_error_m", r.fix_error_m)?;
+    d.set_item("fix_inconsistent", r.fix_inconsistent)?;
+    d.set_item("map_version", r.map_version)?;
+    d.set_item("server_ms", r.server_ms)?;
+    d.set_item("latency_ms", latency_ms)?;
+    d.set_item("request_bytes", request_bytes)?;
+    d.set_item("response_bytes", response_bytes)?;
+    d.set_item("request_id", &r.request_id)?;
+    Ok(d)
+}
+
+/// The request for `objects` at `fix`.
+fn request(objects: &PySet, fix: &FixArgs, codec: &str, request_id: String) -> PyResult<pb::LocalizeRequest> {
+    let gps = pb::GpsFix { lat: fix.lat, lon: fix.lon, accuracy_m: fix.accuracy_m, heading_deg: fix.heading_deg };
+    // What vehicles send: the compact codec at the query step (as `objloc localize` sends it).
+    let codec = match codec_named(codec)? {
+        Codec::Compact(_) => Codec::Compact(CompactParams::query()),
+        other => other,
+    };
+    let mut req = ObjlocClient::localize_request(&objects.inner, codec, gps, request_id).map_err(client_error)?;
+    req.attitude = match (fix.roll_deg, fix.pitch_deg) {
+        (Some(roll_deg), Some(pitch_deg)) => {
+            Some(pb::Attitude { roll_deg, pitch_deg, sigma_deg: fix.attitude_sigma_deg })
+        }
+        (None, None) if fix.attitude_sigma_deg.is_none() => None,
+        _ => {
+            return Err(PyValueError::new_err(
+                "attitude: give roll_deg and pitch_deg together (attitude_sigma_deg only with them)",
+            ))
+        }
+    };
+    Ok(req)
+}
+
+/// An open LocalizeStream (`Client.stream()`).
+#[pyclass(name = "NativeStream", module = "objloc._objloc")]
+struct PyStream {
+    rt: Arc<tokio::runtime::Runtime>,
+    stream: LocalizeStream,
+}
+
+#[pymethods]
+impl PyStream {
+    /// Sends a scan with its odometry pose (16 numbers, row-major) and
+    /// returns the answer's dict; an item the server refused raises
+    /// ServerError (the stream goes on).
+    #[pyo3(signature = (objects, pose, fix, window_m = 30.0, odometry_sigma_pct = 1.0, codec = "compact", request_id = String::new()))]
+    #[allow(clippy::too_many_arguments)]
+    fn localize<'py>(
+        &mut self,
+        py: Python<'py>,
+        objects: &PySet,
+        pose: Vec<f64>,
+        fix: FixArgs,
+        window_m: f64,
+        odometry_sigma_pct: f64,
+        codec: &str,
+        request_id: String,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        pose_of(&pose)?;
+        let mut req = request(objects, &fix, codec, request_id)?;
+        req.odometry = Some(pb::StreamOdometry {
+            t_odom_from_vehicle: pose,
+            window_m: Some(window_m),
+            odometry_sigma_pct: Some(odometry_sigma_pct),
+        });
+        let request_bytes = req.encoded_len() + 5;
+        let t = Instant::now();
+        let (stream, rt) = (&mut self.stream, &self.rt);
+        let r = py.detach(|| rt.block_on(stream.localize(req))).map_err(client_error)?;
+        let latency_ms = t.elapsed().as_secs_f64() * 1e3;
+        if let Some(e) = &r.error {
+            return Err(ServerError::new_err((e.message.clone(), format!("{:?}", tonic::Code::from_i32(e.code)))));
+        }
+        answer_dict(py, &r, latency_ms, request_bytes, r.encoded_len() + 5)
+    }
+}
+
 /// A connection to one objloc server (objloc-client inside, its own runtime).
 #[pyclass(name = "NativeClient", module = "objloc._objloc")]
 struct PyClient {
-    rt: tokio::runtime::Runtime,
+    rt: Arc<tokio::runtime::Runtime>,
     client: ObjlocClient,
 }
 
@@ -253,7 +356,7 @@ impl PyClient {
             Some(t) => client.with_token(t),
             None => client,
         };
-        Ok(PyClient { rt, client })
+        Ok(PyClient { rt: Arc::new(rt), client })
     }
 
     /// Localises `objects` (with `window`: a local map's query) at a fix.
@@ -268,55 +371,22 @@ impl PyClient {
         codec: &str,
         request_id: String,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let gps = pb::GpsFix { lat: fix.lat, lon: fix.lon, accuracy_m: fix.accuracy_m, heading_deg: fix.heading_deg };
-        // What vehicles send: the compact codec at the query step (as `objloc localize` sends it).
-        let codec = match codec_named(codec)? {
-            Codec::Compact(_) => Codec::Compact(CompactParams::query()),
-            other => other,
-        };
-        let mut req = ObjlocClient::localize_request(&objects.inner, codec, gps, request_id).map_err(client_error)?;
+        let mut req = request(objects, &fix, codec, request_id)?;
         req.window =
             window.map(|(window_m, scans, odometry_sigma_pct)| pb::QueryWindow { window_m, scans, odometry_sigma_pct });
-        req.attitude = match (fix.roll_deg, fix.pitch_deg) {
-            (Some(roll_deg), Some(pitch_deg)) => {
-                Some(pb::Attitude { roll_deg, pitch_deg, sigma_deg: fix.attitude_sigma_deg })
-            }
-            (None, None) if fix.attitude_sigma_deg.is_none() => None,
-            _ => {
-                return Err(PyValueError::new_err(
-                    "attitude: give roll_deg and pitch_deg together (attitude_sigma_deg only with them)",
-                ))
-            }
-        };
         let t = Instant::now();
         let (client, rt) = (&mut self.client, &self.rt);
         let answer = py.detach(|| rt.block_on(client.localize(req))).map_err(client_error)?;
         let latency_ms = t.elapsed().as_secs_f64() * 1e3;
-        let r = &answer.response;
-        let d = PyDict::new(py);
-        let localised = r.status == pb::localize_response::Status::Localised as i32;
-        d.set_item("status", if localised { "localised" } else { "not_localised" })?;
-        d.set_item("reason", &r.reason)?;
-        d.set_item("reason_code", &r.reason_code)?;
-        d.set_item("t_tile_from_vehicle", r.t_tile_from_vehicle.clone())?;
-        d.set_item("tile", &r.tile)?;
-        d.set_item("lat", r.lat)?;
-        d.set_item("lon", r.lon)?;
-        d.set_item("heading_deg", r.heading_deg)?;
-        d.set_item("covariance", (r.covariance.len() == 36).then(|| r.covariance.clone()))?;
-        d.set_item("confidence", r.confidence)?;
-        d.set_item("inliers", r.inliers)?;
-        d.set_item("rmse_m", r.rmse_m)?;
-        d.set_item("log10_nfa", r.log10_nfa)?;
-        d.set_item("fix_error_m", r.fix_error_m)?;
-        d.set_item("fix_inconsistent", r.fix_inconsistent)?;
-        d.set_item("map_version", r.map_version)?;
-        d.set_item("server_ms", r.server_ms)?;
-        d.set_item("latency_ms", latency_ms)?;
-        d.set_item("request_bytes", answer.request_bytes)?;
-        d.set_item("response_bytes", answer.response_bytes)?;
-        d.set_item("request_id", &r.request_id)?;
-        Ok(d)
+        answer_dict(py, &answer.response, latency_ms, answer.request_bytes, answer.response_bytes)
+    }
+
+    /// Opens a LocalizeStream: the server keeps its window of the scans sent
+    /// with their odometry.
+    fn stream(&mut self, py: Python<'_>) -> PyResult<PyStream> {
+        let (client, rt) = (&mut self.client, &self.rt);
+        let stream = py.detach(|| rt.block_on(client.open_stream())).map_err(client_error)?;
+        Ok(PyStream { rt: self.rt.clone(), stream })
     }
 
     /// Uploads one drive's keyframes — (id, objects, 4×4 pose in an ENU
@@ -379,6 +449,7 @@ fn _objloc(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PySet>()?;
     m.add_class::<PyLocalMap>()?;
     m.add_class::<PyClient>()?;
+    m.add_class::<PyStream>()?;
     m.add_function(wrap_pyfunction!(extract, m)?)?;
     m.add_function(wrap_pyfunction!(extraction_fingerprint, m)?)?;
     m.add_function(wrap_pyfunction!(to_geodetic, m)?)?;

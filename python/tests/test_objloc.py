@@ -172,6 +172,28 @@ def test_a_local_map_localises_the_latest_scan(demo_server, demo_queries):
     assert checked >= max(single, 8), f"windows localised {checked}, single scans {single}"
 
 
+def test_a_stream_keeps_the_window_on_the_server(demo_server, demo_queries):
+    poses = read_poses(KITTI00 / "poses.csv")
+    by_frame = {int(q["request_id"].rsplit("-", 1)[1]): q for q in demo_queries}
+    ends = [f for f in sorted(by_frame) if (KITTI00 / "frames" / f"{f:06d}.csv").exists()][:30]
+    client = objloc.Client(demo_server.url)
+    stream = client.stream()
+    localised = 0
+    for i, f in enumerate(ends):
+        q = by_frame[f]
+        scan = read_frame(KITTI00 / "frames" / f"{f:06d}.csv")
+        if i == 3:
+            # A refused item is an error of that item; the stream goes on.
+            with pytest.raises(objloc.ServerError) as e:
+                stream.localize(scan, poses[f], 200.0, q["lon"])
+            assert e.value.args[1] == "InvalidArgument"
+        a = stream.localize(scan, poses[f], q["lat"], q["lon"], accuracy_m=10.0, window_m=30.0)
+        if a.localised:
+            localised += 1
+            assert planar_m(WORLD_ORIGIN, q["lat"], q["lon"], a.lat, a.lon) < 1.0, f
+    assert localised >= 0.8 * len(ends), f"{localised} of {len(ends)}"
+
+
 def test_a_drive_uploaded_from_python_makes_a_map_that_localises(empty_server):
     poses = read_poses(KITTI00 / "poses.csv")
     drive = [(f, read_frame(KITTI00 / "frames" / f"{f:06d}.csv"), poses[f]) for f in sorted(poses) if 628 <= f <= 1424]
@@ -194,6 +216,20 @@ def test_a_drive_uploaded_from_python_makes_a_map_that_localises(empty_server):
             true_lat, true_lon = objloc.to_geodetic(WORLD_ORIGIN, e, n)
             wrong += planar_m(WORLD_ORIGIN, true_lat, true_lon, a.lat, a.lon) > 2.0
     assert wrong == 0 and localised >= len(second) // 3, f"{localised} of {len(second)} localised, {wrong} wrong"
+
+    # The second drive as a bag (objloc bag --dataset), replayed against this map: scored, never wrong.
+    bag = empty_server.log.name + ".mcap"
+    run_objloc("bag", "--dataset", str(KITTI00), "--frames", "3578-4396", "-o", bag)
+    summaries = []
+    for window in ("0", "30"):
+        out, summary = bag + f".{window}.out.mcap", bag + f".{window}.json"
+        run_objloc("replay", "--mcap", bag, "--server", empty_server.url, "--out", out, "--json", summary, "--window-m", window)
+        summaries.append(json.load(open(summary)))
+    single, windows = summaries
+    for r in summaries:
+        assert r["scored"] == r["scans"] > 300 and r["wrong"] == 0 and r["errors"] == {}, r
+    assert single["localised"] >= 0.25 * single["scans"] and windows["localised"] >= single["localised"], summaries
+    assert windows["bytes_sent_mean"] <= 400 and windows["window_m"] == 30
 
 
 def read_mcap(path, topics=None):
