@@ -333,3 +333,23 @@ def test_replay_extracts_labelled_scans_a_ros2_writer_recorded(demo_server, tmp_
     # Frames far from the demo's blocks: refused, each with the objects objloc.extract finds.
     assert [a["objects"] for a in answers] == expected
     assert all(a["status"] == "not_localised" and a["reason_code"] == "no_map_here" for a in answers), answers
+
+    # objloc bag --scans: the labelled scan of a frame as a PointCloud2 with a label field, extracted on replay.
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    first = sorted(f.name for f in (KITTI00 / "frames").glob("*.csv") if f.name >= "003578")[0][:6]
+    for ext in ("bin.zst", "label.zst"):
+        (scans / f"{first}.{ext}").write_bytes((FIXTURES / "scans" / "kitti00" / f"000052.{ext}").read_bytes())
+    bag2, out2, summary2 = tmp_path / "with-scans.mcap", tmp_path / "out2.mcap", tmp_path / "r2.json"
+    run_objloc("bag", "--dataset", str(KITTI00), "--frames", f"{int(first)}-{int(first) + 5}", "--scans", str(scans), "-o", str(bag2))
+    channels, messages = read_mcap(bag2, topics=["/velodyne_points"])
+    assert channels["/velodyne_points"] == ("cdr", "sensor_msgs/msg/PointCloud2")
+    (cloud,) = [d for _, _, d in messages]
+    assert [f.name for f in cloud.fields] == ["x", "y", "z", "intensity", "label"] and cloud.width > 10000
+    run_objloc("replay", "--mcap", str(bag2), "--server", demo_server.url, "--out", str(out2), "--json", str(summary2),
+               "--scan-topic", "/velodyne_points")
+    assert json.load(open(summary2))["scans"] == 1
+    with open(out2, "rb") as f:
+        (answer,) = [json.loads(m.data) for _, c, m in make_reader(f).iter_messages(topics=["/objloc/answer"])]
+    points, labels = read_scan(str(FIXTURES / "scans" / "kitti00" / "000052"))
+    assert answer["objects"] == len(objloc.extract(points, labels))
