@@ -554,3 +554,52 @@ fn report(args: &Args, roles: &Roles, t: &Tally, elapsed_s: f64) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bag::objects_cloud;
+
+    fn set() -> ObjectSet {
+        let o = |x: f32, id: u16| Object { position_m: [x, -x, 0.5], class: Class::from_id(id).expect("a class") };
+        ObjectSet::new(vec![o(1.0, 10), o(2.5, 80), o(-7.25, 71)])
+    }
+
+    #[test]
+    fn an_object_cloud_reads_back_as_the_set_it_was_written_from() {
+        let cloud = objects_cloud(&set(), Header::default());
+        let bytes = msgs::to_cdr(&cloud).expect("encodes");
+        let back: PointCloud2 = msgs::from_cdr(&bytes).expect("decodes");
+        assert_eq!(objects_of(&back).expect("reads"), set());
+    }
+
+    #[test]
+    fn a_cloud_whose_sizes_lie_is_an_error_not_a_panic() {
+        let good = objects_cloud(&set(), Header::default());
+        for (width, height, step, row) in
+            [(4, 1, 16, 64), (3, 2, 16, 48), (3, 1, 0, 48), (3, 1, 16, 32), (u32::MAX, 1, 16, 48)]
+        {
+            let c = PointCloud2 { width, height, point_step: step, row_step: row, ..good.clone() };
+            assert!(objects_of(&c).is_err(), "{width}×{height} step {step} row {row}");
+        }
+        let mut c = good.clone();
+        c.fields[3].offset = 15; // a uint16 that ends past the 16-byte point
+        assert!(objects_of(&c).unwrap_err().to_string().contains("past the point step"));
+        let mut c = good;
+        c.fields.pop();
+        assert!(objects_of(&c).unwrap_err().to_string().contains("no field \"class\""));
+    }
+
+    #[test]
+    fn big_endian_fields_are_read_as_such() {
+        let mut cloud = objects_cloud(&set(), Header::default());
+        cloud.is_bigendian = true;
+        for p in cloud.data.0.chunks_mut(16) {
+            for f in p[..12].chunks_mut(4) {
+                f.reverse();
+            }
+            p[12..14].reverse();
+        }
+        assert_eq!(objects_of(&cloud).expect("reads"), set());
+    }
+}
