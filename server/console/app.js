@@ -31,6 +31,7 @@ const state = {
   tiles: new Map(),        // key → {info, view}
   selected: null,
   recentSeq: 0,
+  recentGen: 0,            // bumped by a token change: polls asked before it are dropped
   recent: [],              // newest last
   mapVersion: null,
   lastCounts: null,        // {t, total} for requests/s
@@ -383,11 +384,17 @@ async function pollRecent() {
   $("recent-hint").hidden = !!state.token;
   if (!state.token) return;
   try {
-    const page = await getJson(`/v1/recent?after=${state.recentSeq}`);
-    if (page.latest_seq < state.recentSeq) state.recent = []; // the server restarted
-    state.recentSeq = page.latest_seq;
-    if (page.localisations.length) {
-      state.recent = state.recent.concat(page.localisations).slice(-page.capacity);
+    const gen = state.recentGen, after = state.recentSeq;
+    const page = await getJson(`/v1/recent?after=${after}`);
+    // A token changed meanwhile: this page was asked for by the old one.
+    if (gen !== state.recentGen) return;
+    if (page.latest_seq < state.recentSeq) { state.recent = []; state.recentSeq = 0; } // the server restarted
+    // Two polls can be in flight (the timer's and a token change's) and ask
+    // from the same place: keep only what the other has not shown yet.
+    const fresh = Math.min(page.localisations.length, Math.max(0, page.latest_seq - state.recentSeq));
+    state.recentSeq = Math.max(state.recentSeq, page.latest_seq);
+    if (fresh > 0) {
+      state.recent = state.recent.concat(page.localisations.slice(-fresh)).slice(-page.capacity);
       drawLocalisations();
     }
   } catch (e) { showError(e); }
@@ -442,6 +449,7 @@ function setToken(token) {
   $("recent-hint").hidden = on; // at once, not after the next poll
   state.recent = [];
   state.recentSeq = 0;
+  state.recentGen += 1;
   drawLocalisations();
   selectTile(state.selected);
   loadTiles().then(() => showError(null)).then(pollRecent).catch(showError);
