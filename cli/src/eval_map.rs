@@ -387,6 +387,7 @@ async fn run_async(args: Args) -> Result<()> {
                 attitude: attitude_sigma.map(|s| imu_attitude(seed, frame, &truth, s)),
                 window,
                 odometry: None,
+                return_matches: false,
             };
             let a = service.localize(&Caller::default(), request).await;
             bar.inc(1);

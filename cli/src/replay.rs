@@ -414,6 +414,8 @@ async fn replay(args: Args) -> Result<()> {
         };
         let mut req = req?;
         req.timestamp_ns = i64::try_from(stamp.ns()).ok();
+        // The landmarks each answer matched, for the scene.
+        req.return_matches = true;
         let sent_objects = req.objects.as_ref().map_or(0, |o| o.payload.len());
         let t = Instant::now();
         let answer = client.localize(req).await;
@@ -469,6 +471,17 @@ async fn replay(args: Args) -> Result<()> {
             let centres: Vec<([f64; 3], [f64; 4])> =
                 set.objects.iter().map(|o| ((est * o.point()).coords.into(), colour(o.class))).collect();
             out.write_json("/objloc/scene", *ns, &foxglove::spheres(*ns, "map", "objects", &centres, 0.8))?;
+            // The map's side of the match: hollow-looking (translucent, larger) spheres around the landmarks.
+            let matched: Vec<([f64; 3], [f64; 4])> = r
+                .matches
+                .iter()
+                .map(|m| {
+                    let p = tile.enu().moved(&nalgebra::Point3::new(m.x, m.y, m.z), &map_origin);
+                    let c = u16::try_from(m.class).ok().and_then(Class::from_id).map_or([1.0; 4], colour);
+                    (p.coords.into(), [c[0], c[1], c[2], 0.35])
+                })
+                .collect();
+            out.write_json("/objloc/scene", *ns, &foxglove::spheres(*ns, "map", "matched_landmarks", &matched, 1.6))?;
             if let (Some(truth), Some(_)) = (truth.get(ns), origin) {
                 let e = pose_error(&est, truth);
                 tally.scored += 1;
@@ -488,7 +501,7 @@ async fn replay(args: Args) -> Result<()> {
             "status": if localised { "localised" } else { "not_localised" },
             "reason": r.reason, "reason_code": r.reason_code, "lat": r.lat, "lon": r.lon, "heading_deg": r.heading_deg,
             "tile": r.tile, "inliers": r.inliers, "log10_nfa": r.log10_nfa, "fix_error_m": r.fix_error_m,
-            "objects": set.len(), "request_bytes": a.request_bytes, "payload_bytes": sent_objects, "latency_ms": latency_ms,
+            "objects": set.len(), "matched_landmarks": r.matches.len(), "request_bytes": a.request_bytes, "payload_bytes": sent_objects, "latency_ms": latency_ms,
             "error_planar_m": error.map(|e| e.rte_planar_m), "error_yaw_deg": error.map(|e| e.rre_yaw_deg),
         });
         out.write_json("/objloc/answer", *ns, &msg)?;

@@ -135,6 +135,7 @@ impl ObjlocClient {
             attitude: None,
             window: None,
             odometry: None,
+            return_matches: false,
         })
     }
 

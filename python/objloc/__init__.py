@@ -192,6 +192,10 @@ class Answer:
     request_bytes: int
     response_bytes: int
     request_id: str
+    #: With return_matches (a landmark map): the landmarks the pose matched, N×3 in the tile frame…
+    matches: np.ndarray
+    #: …and their SemanticKITTI ids.
+    match_classes: np.ndarray
 
     @property
     def localised(self) -> bool:
@@ -204,11 +208,14 @@ class Answer:
         d = dict(d)
         d["t_tile_from_vehicle"] = np.asarray(pose, dtype=np.float64).reshape(4, 4) if len(pose) == 16 else None
         d["covariance"] = None if cov is None else np.asarray(cov, dtype=np.float64).reshape(6, 6)
+        m = np.asarray(d["matches"], dtype=np.float64).reshape(-1, 4)
+        d["matches"], d["match_classes"] = m[:, :3], m[:, 3].astype(np.uint16)
         return cls(**d)
 
 
-def _fix(lat, lon, accuracy_m, heading_deg, roll_deg, pitch_deg, attitude_sigma_deg) -> dict:
+def _fix(lat, lon, accuracy_m, heading_deg, roll_deg, pitch_deg, attitude_sigma_deg, return_matches) -> dict:
     return {
+        "return_matches": bool(return_matches),
         "lat": float(lat),
         "lon": float(lon),
         "accuracy_m": accuracy_m,
@@ -243,9 +250,10 @@ class Stream:
         heading_deg: Optional[float] = None,
         codec: str = "compact",
         request_id: str = "",
+        return_matches: bool = False,
     ) -> Answer:
         """Sends a scan's objects with its 4×4 pose in the odometry frame at a GNSS fix."""
-        fix = _fix(lat, lon, accuracy_m, heading_deg, roll_deg, pitch_deg, attitude_sigma_deg)
+        fix = _fix(lat, lon, accuracy_m, heading_deg, roll_deg, pitch_deg, attitude_sigma_deg, return_matches)
         d = self._native.localize(
             objects._native, _pose_values(pose), fix, window_m=float(window_m),
             odometry_sigma_pct=float(odometry_sigma_pct), codec=codec, request_id=request_id,
@@ -276,6 +284,7 @@ class Client:
         heading_deg: Optional[float] = None,
         codec: str = "compact",
         request_id: str = "",
+        return_matches: bool = False,
     ) -> Answer:
         """Localises a scan's objects, or a LocalMap's window, at a GNSS fix
         (WGS84 degrees; `accuracy_m` its stated 1-σ). `codec` "compact" sends
@@ -287,7 +296,7 @@ class Client:
             objects = objects.query()
         if not isinstance(objects, ObjectSet):
             raise TypeError("objects is an objloc.ObjectSet or an objloc.LocalMap")
-        fix = _fix(lat, lon, accuracy_m, heading_deg, roll_deg, pitch_deg, attitude_sigma_deg)
+        fix = _fix(lat, lon, accuracy_m, heading_deg, roll_deg, pitch_deg, attitude_sigma_deg, return_matches)
         d = self._native.localize(objects._native, fix, window=window, codec=codec, request_id=request_id)
         return Answer._from(d)
 

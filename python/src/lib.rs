@@ -248,6 +248,8 @@ fn answer_dict<'py>(
     d.set_item("request_bytes", request_bytes)?;
     d.set_item("response_bytes", response_bytes)?;
     d.set_item("request_id", &r.request_id)?;
+    let matches: Vec<[f64; 4]> = r.matches.iter().map(|m| [m.x, m.y, m.z, f64::from(m.class)]).collect();
+    d.set_item("matches", matches)?;
     Ok(d)
 }
 
@@ -260,6 +262,7 @@ fn request(objects: &PySet, fix: &FixArgs, codec: &str, request_id: String) -> P
         other => other,
     };
     let mut req = ObjlocClient::localize_request(&objects.inner, codec, gps, request_id).map_err(client_error)?;
+    req.return_matches = fix.return_matches;
     req.attitude = match (fix.roll_deg, fix.pitch_deg) {
         (Some(roll_deg), Some(pitch_deg)) => {
             Some(pb::Attitude { roll_deg, pitch_deg, sigma_deg: fix.attitude_sigma_deg })
@@ -336,6 +339,7 @@ struct FixArgs {
     roll_deg: Option<f64>,
     pitch_deg: Option<f64>,
     attitude_sigma_deg: Option<f64>,
+    return_matches: bool,
 }
 
 #[pymethods]

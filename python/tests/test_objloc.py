@@ -6,6 +6,7 @@ independent `mcap` + `mcap-ros2-support` readers."""
 import json
 import math
 import re
+import urllib.request
 
 import numpy as np
 import pytest
@@ -122,7 +123,29 @@ def test_the_demo_queries_localise_through_the_client(demo_server, demo_queries)
         assert a.t_tile_from_vehicle.shape == (4, 4) and a.covariance.shape == (6, 6)
         assert np.all(np.diag(a.covariance)[:3] > 0) and a.reason_code == ""
         assert a.request_bytes < 200 and a.latency_ms > 0
+    # Asked for, the answer names the landmarks it matched: one per inlier, each beside an object the pose placed.
+    for q, _ in localised[:10]:
+        objects = objloc.ObjectSet.from_arrays(
+            [[o["x"], o["y"], o["z"]] for o in q["objects"]], [o["class"] for o in q["objects"]]
+        )
+        a = client.localize(objects, q["lat"], q["lon"], accuracy_m=q["accuracy_m"], return_matches=True)
+        assert a.localised and a.matches.shape == (a.inliers, 3) and len(a.match_classes) == a.inliers
+        placed = (a.t_tile_from_vehicle[:3, :3] @ objects.xyz.T).T + a.t_tile_from_vehicle[:3, 3]
+        for m, c in zip(a.matches, a.match_classes):
+            same = placed[objects.classes == c]
+            assert np.linalg.norm(same - m, axis=1).min() < 2.0, (q["request_id"], m, c)
+    # The same over HTTP JSON: "return_matches" in the body, "matches" in the answer (absent when not asked).
+    q = localised[0][0]
+    for asked in (True, False):
+        body = json.dumps({**q, "return_matches": asked}).encode()
+        req = urllib.request.Request(f"http://127.0.0.1:{demo_server.http_port}/v1/localize", data=body,
+                                     headers={"content-type": "application/json"})
+        with urllib.request.urlopen(req, timeout=10) as r:
+            answer = json.load(r)
+        assert answer["status"] == "localised"
+        assert len(answer.get("matches", [])) == (answer["inliers"] if asked else 0), answer
     for _, a in answers:
+        assert a.matches.shape == (0, 3)  # not asked for
         if not a.localised:
             assert a.reason and a.reason_code in {"not_significant", "ambiguous", "too_few_inliers", "no_consistent_matches"}
 
@@ -278,6 +301,12 @@ def test_a_replayed_bag_answers_as_objloc_demo_and_reads_back_without_objloc(dem
     assert len(answers) == 78
     assert sum(a["status"] == "localised" for a in answers) == s["localised"]
     assert all(a["reason_code"] and a["reason"] for a in answers if a["status"] == "not_localised")
+    assert all(a["matched_landmarks"] == a["inliers"] > 0 for a in answers if a["status"] == "localised")
+    with open(out, "rb") as f:
+        entities = [e for _, c, m in make_reader(f).iter_messages(topics=["/objloc/scene"]) for e in json.loads(m.data)["entities"]]
+    assert {e["id"] for e in entities} == {"objects", "matched_landmarks"}
+    assert sum(len(e["spheres"]) for e in entities if e["id"] == "matched_landmarks") == sum(
+        a["inliers"] for a in answers if a["status"] == "localised")
 
 
 ROS2_TIME = "int32 sec\nuint32 nanosec\n"

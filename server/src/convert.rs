@@ -41,6 +41,7 @@ pub fn localize_request(req: pb::LocalizeRequest, prior: Option<Prior>) -> Local
             window_m: o.window_m,
             odometry_sigma_pct: o.odometry_sigma_pct,
         }),
+        return_matches: req.return_matches,
     }
 }
 
@@ -54,6 +55,11 @@ pub fn localize_response(a: &LocalizeAnswer) -> pb::LocalizeResponse {
         } as i32,
         reason: a.reason.clone().unwrap_or_default(),
         reason_code: a.reason_code_text().unwrap_or_default().to_string(),
+        matches: a
+            .matches
+            .iter()
+            .map(|(p, class)| pb::MatchedLandmark { x: p.x, y: p.y, z: p.z, class: u32::from(class.id()) })
+            .collect(),
         t_keyframe_from_vehicle: pose16(a.t_keyframe_from_vehicle.as_ref()),
         t_tile_from_vehicle: pose16(a.t_tile_from_vehicle.as_ref()),
         lat: a.lat,

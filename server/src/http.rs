@@ -164,6 +164,8 @@ struct LocalizeParams {
     /// A local-map query: its odometry's error, % of distance ([0, 10]; default 1).
     #[param(schema_with = crate::schema::odometry_pct)]
     odometry_sigma_pct: Option<f64>,
+    /// Answer with the map landmarks the pose matched (`matches`; landmark maps).
+    return_matches: Option<bool>,
 }
 
 /// The fix, request id and fingerprint of a query string, each checked.
@@ -176,6 +178,7 @@ struct QueryFix {
     extraction_fingerprint: Option<u64>,
     attitude: Option<Attitude>,
     window: Option<QueryWindow>,
+    return_matches: Option<bool>,
 }
 
 fn query_fix(q: &HashMap<String, String>) -> Result<QueryFix, ServiceError> {
@@ -196,6 +199,14 @@ fn query_fix(q: &HashMap<String, String>) -> Result<QueryFix, ServiceError> {
             query_f64(q, "window_scans")?,
             query_f64(q, "odometry_sigma_pct")?,
         )?,
+        return_matches: match q.get("return_matches").map(String::as_str) {
+            None => None,
+            Some("true") => Some(true),
+            Some("false") => Some(false),
+            Some(other) => {
+                return Err(ServiceError::InvalidArgument(format!("return_matches={other:?}: true or false")))
+            }
+        },
     };
     validate::fix_parts(f.lat, f.lon, f.accuracy_m, f.heading_deg)?;
     Ok(f)
@@ -219,6 +230,7 @@ fn octet_request(q: QueryFix, body: Bytes) -> Result<LocalizeRequest, ServiceErr
         attitude: q.attitude,
         window: q.window,
         odometry: None,
+        return_matches: q.return_matches.unwrap_or(false),
     })
 }
 
@@ -233,6 +245,7 @@ fn json_request(b: LocalizeBody) -> Result<LocalizeRequest, ServiceError> {
         attitude: validate::attitude_parts(b.roll_deg, b.pitch_deg, b.attitude_sigma_deg)?,
         window: b.window.map(QueryWindow::from),
         odometry: None,
+        return_matches: b.return_matches,
     })
 }
 

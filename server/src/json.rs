@@ -49,6 +49,9 @@ pub struct LocalizeBody {
     /// The set is a local map of this window (objloc-client's `LocalMap`);
     /// the answer is the latest scan's pose.
     pub window: Option<WindowBody>,
+    /// Answer with the map landmarks the pose matched (`matches`; landmark maps).
+    #[serde(default)]
+    pub return_matches: bool,
     /// The vehicle's objects, its LiDAR frame.
     pub objects: Vec<JsonObject>,
 }
@@ -88,6 +91,19 @@ pub enum AnswerStatus {
     NotLocalised,
 }
 
+/// A map landmark an answer matched, in the answer's tile frame (ENU, metres).
+#[derive(Debug, Serialize, ToSchema)]
+pub struct MatchedJson {
+    /// East, metres.
+    pub x: f64,
+    /// North, metres.
+    pub y: f64,
+    /// Up, metres.
+    pub z: f64,
+    /// SemanticKITTI id.
+    pub class: u16,
+}
+
 /// The answer of `POST /v1/localize`.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct LocalizeJson {
@@ -97,6 +113,9 @@ pub struct LocalizeJson {
     pub reason: Option<String>,
     /// Why not localised, machine-readable (no_map_here, not_significant, …; the compact answer's code).
     pub reason_code: Option<&'static str>,
+    /// With `return_matches`: the map landmarks the pose matched, in the tile's ENU frame.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub matches: Vec<MatchedJson>,
     /// Vehicle pose in the matched keyframe's LiDAR frame, 4×4 row-major.
     pub t_keyframe_from_vehicle: Option<Vec<f64>>,
     /// Vehicle pose in the tile's ENU frame, 4×4 row-major.
@@ -172,6 +191,7 @@ impl From<&LocalizeAnswer> for LocalizeJson {
             status: if a.localised { AnswerStatus::Localised } else { AnswerStatus::NotLocalised },
             reason: a.reason.clone(),
             reason_code: a.reason_code_text(),
+            matches: a.matches.iter().map(|(p, c)| MatchedJson { x: p.x, y: p.y, z: p.z, class: c.id() }).collect(),
             t_keyframe_from_vehicle: pose16(a.t_keyframe_from_vehicle.as_ref()),
             t_tile_from_vehicle: pose16(a.t_tile_from_vehicle.as_ref()),
             lat: a.localised.then_some(a.lat),

@@ -35,6 +35,7 @@ fn localize_req(q: &DemoQuery, i: usize, codec: Codec) -> pb::LocalizeRequest {
         attitude: None,
         window: None,
         odometry: None,
+        return_matches: false,
     }
 }
 

@@ -59,6 +59,7 @@ async fn write_the_seed_corpus() {
         attitude: None,
         window: None,
         odometry: None,
+        return_matches: false,
     };
     put("localize_request", "demo-query", &request.encode_to_vec());
     let upload = pb::UploadRequest {

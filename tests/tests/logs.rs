@@ -75,6 +75,7 @@ async fn every_log_line_of_a_request_names_its_request_id() {
         attitude: None,
         window: None,
         odometry: None,
+        return_matches: false,
     };
     s.localizer().await.localize(msg).await.unwrap();
     s.stop().await;

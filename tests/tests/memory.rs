@@ -32,6 +32,7 @@ fn request(objects: &ObjectSet, lat: f64, lon: f64, accuracy_m: f64) -> pb::Loca
         attitude: None,
         window: None,
         odometry: None,
+        return_matches: false,
     }
 }
 

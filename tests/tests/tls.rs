@@ -72,6 +72,7 @@ async fn both_transports_serve_tls_and_refuse_plaintext() {
             attitude: None,
             window: None,
             odometry: None,
+            return_matches: false,
         })
         .await
         .unwrap()

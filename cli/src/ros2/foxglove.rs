@@ -128,6 +128,7 @@ pub fn answer_schema() -> Value {
             "log10_nfa": {"type": ["number", "null"]},
             "fix_error_m": {"type": ["number", "null"]},
             "objects": {"type": "integer"},
+            "matched_landmarks": {"type": "integer"},
             "request_bytes": {"type": "integer"},
             "latency_ms": {"type": "number"},
             "error_planar_m": {"type": ["number", "null"]},

@@ -24,7 +24,7 @@ mod uncertainty;
 pub use clique::{max_clique, BitGraph, CliqueSearch};
 pub use gate::FixGate;
 pub use geometric::{GeometricMatcher, GeometricParams};
-pub use icp::{count_inliers, inliers_of, refine_icp, yaw_rad, IcpMode, IcpParams, IcpResult};
+pub use icp::{count_inliers, indexed_inliers_of, inliers_of, refine_icp, yaw_rad, IcpMode, IcpParams, IcpResult};
 pub use kabsch::{kabsch_level, kabsch_planar_weighted, kabsch_weighted, tilt_deg};
 pub use matcher::{gate_admits, Correspondence, Hypothesis, MatchError, Matcher, Matches};
 pub use noise::{centroid_sigma_m, CentroidNoise};

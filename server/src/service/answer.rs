@@ -101,6 +101,9 @@ pub struct LocalizeAnswer {
     pub map_version: u64,
     /// In a cluster: the stream sequence this node's copy had applied.
     pub map_sequence: Option<u64>,
+    /// Asked for (`return_matches`) and localised in a landmark map: the
+    /// landmarks the inliers matched, in the tile frame.
+    pub matches: Vec<(nalgebra::Point3<f64>, objloc_core::Class)>,
 }
 
 /// The reason code of a registration's refusal.

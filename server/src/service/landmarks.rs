@@ -24,14 +24,19 @@ use nalgebra::{Point3, Translation3, UnitQuaternion};
 use objloc_core::codec::answer::ReasonCode;
 use objloc_core::geo::{Enu, TileKey};
 use objloc_core::landmark::{decode_tile, query_in_range, region_radius_m, Landmark, ViewpointModel};
-use objloc_core::registration::{register_gated, FixGate, PreparedSet, Registration, RegistrationParams};
-use objloc_core::{Object, ObjectSet, Pose};
+use objloc_core::registration::{
+    indexed_inliers_of, register_gated, FixGate, PreparedSet, Registration, RegistrationParams,
+};
+use objloc_core::{Class, Object, ObjectSet, Pose};
 
 use super::answer::{LocalizeAnswer, Region, Times};
 use super::localize::{Query, Reference};
 use super::request::DEFAULT_ATTITUDE_SIGMA_DEG;
 use super::{ms, Service};
 use crate::error::ServiceError;
+
+/// A map landmark an inlier matched: its position (a stage's frame, then the tile's) and class.
+type Matched = (Point3<f64>, Class);
 use crate::store::StoreError;
 
 /// Where one stage of the search looks: a centre, how far from it an
@@ -106,7 +111,7 @@ impl Service {
         };
         // The refusal to report when no stage localises: the one with the
         // most support (the fix's own area on a tie).
-        let mut best: Option<(Registration, Reference)> = None;
+        let mut best: Option<(Registration, Reference, Vec<Matched>)> = None;
         let mut earlier_tests = 0.0;
         let mut searched = 0u32;
         let mut trimmed_queries = 0u32;
@@ -162,6 +167,13 @@ impl Service {
             let vehicle = trimmed.as_ref().unwrap_or(&vehicle);
             let mut reg = register_gated(vehicle, &map, self.region_matcher.as_ref(), &params, Some(&gate))
                 .map_err(|e| ServiceError::Internal(e.to_string()))?;
+            // The landmarks the answer's inliers are (in the stage's frame, before levelling moves the pose).
+            let matched = match (&reg.t_map_from_query, query.return_matches && reg.is_localised()) {
+                (Some(pose), true) => indexed_inliers_of(vehicle, &map, pose, params.inlier_base_m)
+                    .map(|(_, (class, _, partner))| (partner, class))
+                    .collect(),
+                _ => Vec::new(),
+            };
             if let (Some(t_level_from_vehicle), Some(a)) = (&levelled, &query.attitude) {
                 reg.t_map_from_query = reg.t_map_from_query.map(|t| t * t_level_from_vehicle);
                 // Roll and pitch are the IMU's: their variance is its.
@@ -188,14 +200,14 @@ impl Service {
             // nothing near the fix is significant.
             let outvoted =
                 !stage.prior_only && reg.rival_beyond_gate && reg.log10_nfa <= params.significance.max_log10_nfa;
-            if done || outvoted || best.as_ref().is_none_or(|(b, _)| reg.inliers > b.inliers) {
-                best = Some((reg, reference));
+            if done || outvoted || best.as_ref().is_none_or(|(b, _, _)| reg.inliers > b.inliers) {
+                best = Some((reg, reference, matched));
             }
             if done || outvoted {
                 break;
             }
         }
-        let Some((reg, reference)) = best else {
+        let Some((reg, reference, matched)) = best else {
             let radius_m = answer.region.map_or(0.0, |r| r.radius_m);
             answer.reason = Some(format!("no map landmark within {radius_m:.0} m of the fix"));
             answer.reason_code = Some(ReasonCode::NoMapHere);
@@ -204,6 +216,8 @@ impl Service {
         };
         self.answer(&mut answer, &reg, &reference, query.fix.heading_deg);
         if answer.localised {
+            answer.matches =
+                matched.into_iter().map(|(p, class)| (reference.t_tile_from_reference * p, class)).collect();
             let fix = Enu { lat0: query.fix.lat, lon0: query.fix.lon };
             let (e, n) = fix.to_enu(answer.lat, answer.lon);
             let error_m = e.hypot(n);

@@ -59,6 +59,8 @@ pub(super) struct Query {
     /// The local-map window the set was built from (checked), if it is one.
     pub window: Option<super::request::QueryWindow>,
     pub timestamp_ns: Option<i64>,
+    /// Answer with the landmarks the pose matched.
+    pub return_matches: bool,
     /// When the caller stops waiting: work not begun by then is not begun.
     pub deadline: Instant,
 }
@@ -118,6 +120,7 @@ impl Service {
             attitude,
             window,
             timestamp_ns: request.timestamp_ns,
+            return_matches: request.return_matches,
             deadline: start + deadline,
         };
         // Matching and ICP are CPU work: on the blocking pool, bounded by the

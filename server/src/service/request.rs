@@ -101,6 +101,8 @@ pub struct LocalizeRequest {
     pub window: Option<QueryWindow>,
     /// A stream's item: this scan's odometry pose (the stream keeps the window).
     pub odometry: Option<StreamOdometry>,
+    /// Answer with the landmarks the pose matched (landmark maps).
+    pub return_matches: bool,
 }
 
 /// A stream item's odometry: the scan's pose in the vehicle's odometry
