@@ -102,7 +102,7 @@ pub fn run(args: Args) -> Result<()> {
     let mut with_scans = 0;
     for f in &frames {
         let ns = START_NS + u64::from(f.number) * FRAME_NS;
-        let header = |frame_id: &str| Header { stamp: Time::from_ns(ns), frame_id: frame_id.to_string() };
+        let header = |frame_id: &str| Header { stamp: Time::from_ns(ns), frame_id: frame_id.into() };
         let s2 = args.fix_accuracy_m * args.fix_accuracy_m;
         bag.write_cdr(
             topics::FIX,

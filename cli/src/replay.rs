@@ -197,8 +197,8 @@ struct FieldReader {
 
 impl FieldReader {
     fn of(cloud: &PointCloud2, name: &str) -> Result<FieldReader> {
-        let f = cloud.fields.iter().find(|f| f.name == name).with_context(|| {
-            let names: Vec<&str> = cloud.fields.iter().map(|f| f.name.as_str()).collect();
+        let f = cloud.fields.iter().find(|f| f.name.0 == name).with_context(|| {
+            let names: Vec<&str> = cloud.fields.iter().map(|f| f.name.0.as_str()).collect();
             format!("the cloud has no field {name:?} (it has {names:?})")
         })?;
         let size = match f.datatype {

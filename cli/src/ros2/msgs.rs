@@ -27,11 +27,41 @@ impl Time {
     }
 }
 
+/// A ROS `string`: written as CDR writes strings (length with the NUL, the
+/// bytes, the NUL); read as the `uint8` sequence it is on the wire, element
+/// by element, so a length that lies about the message fails at the message's
+/// end instead of allocating what it claims (the `cdr` crate's own string
+/// reader allocates the claimed length first).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RosString(pub String);
+
+impl From<&str> for RosString {
+    fn from(s: &str) -> RosString {
+        RosString(s.to_string())
+    }
+}
+
+impl Serialize for RosString {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&self.0)
+    }
+}
+
+impl<'de> Deserialize<'de> for RosString {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<RosString, D::Error> {
+        let mut bytes = Vec::<u8>::deserialize(d)?;
+        if bytes.last() == Some(&0) {
+            bytes.pop();
+        }
+        String::from_utf8(bytes).map(RosString).map_err(|_| serde::de::Error::custom("a string that is not UTF-8"))
+    }
+}
+
 /// `std_msgs/Header`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Header {
     pub stamp: Time,
-    pub frame_id: String,
+    pub frame_id: RosString,
 }
 
 /// A `uint8[]`: written in one piece; read element by element, so a length
@@ -95,7 +125,7 @@ impl<'de, const N: usize> Deserialize<'de> for Fixed<N> {
 /// `sensor_msgs/PointField`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PointField {
-    pub name: String,
+    pub name: RosString,
     pub offset: u32,
     pub datatype: u8,
     pub count: u32,
@@ -224,7 +254,7 @@ pub struct TwistWithCovariance {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Odometry {
     pub header: Header,
-    pub child_frame_id: String,
+    pub child_frame_id: RosString,
     pub pose: PoseWithCovariance,
     pub twist: TwistWithCovariance,
 }
@@ -392,6 +422,18 @@ mod tests {
         for n in 0..bytes.len() {
             assert!(from_cdr::<PoseStamped>(&bytes[..n]).is_err(), "{n} bytes decoded");
         }
+    }
+
+    #[test]
+    fn a_length_that_lies_is_an_error_at_the_messages_end() {
+        let mut bytes = to_cdr(&Header { stamp: Time::default(), frame_id: "velodyne".into() }).expect("encodes");
+        // The frame_id's length (after the 4-byte encapsulation and the 8-byte stamp): 4 GiB claimed.
+        bytes[12..16].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(from_cdr::<Header>(&bytes).is_err());
+        let back = from_cdr::<Header>(
+            &to_cdr(&Header { stamp: Time::default(), frame_id: "velodyne".into() }).expect("encodes"),
+        );
+        assert_eq!(back.expect("decodes").frame_id.0, "velodyne");
     }
 
     #[test]
