@@ -180,8 +180,7 @@ fn demo_frames(args: &Args) -> Result<(Enu, Vec<Frame>, String)> {
 
 /// A dataset's frames in its world frame (poses.csv) taken as ENU at the origin.
 fn dataset_frames(args: &Args) -> Result<(Enu, Vec<Frame>, String)> {
-    use objloc_core::degrade::gaussian;
-    use rand::SeedableRng;
+    use crate::eval_map::{in_ranges, simulated_fix};
     let dir = args.dataset.as_ref().expect("clap requires --dataset without --demo");
     let (lat0, lon0) = match &args.origin {
         Some(o) => crate::localize::parse_lat_lon(o)?,
@@ -193,15 +192,14 @@ fn dataset_frames(args: &Args) -> Result<(Enu, Vec<Frame>, String)> {
         .with_context(|| format!("{}: a bag needs the dataset's poses.csv (DESIGN.md)", dir.display()))?;
     let mut frames = Vec::new();
     for (number, objects) in Dataset::read_all_frames(dir)? {
-        if ranges.as_ref().is_some_and(|r| !r.iter().any(|&(a, b)| (a..=b).contains(&number))) {
+        if ranges.as_ref().is_some_and(|r| !in_ranges(r, number)) {
             continue;
         }
         let Some(truth) = poses.get(&number) else { continue };
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
-        rng.set_stream(u64::from(number));
         let p = truth.translation.vector;
-        let fix = origin
-            .to_geodetic(p.x + args.gps_noise_m * gaussian(&mut rng), p.y + args.gps_noise_m * gaussian(&mut rng));
+        // eval-map's fix of this frame and seed: a bag replays what eval-map measures.
+        let (east, north) = simulated_fix(args.seed, number, (p.x, p.y), args.gps_noise_m, None, 0.0);
+        let fix = origin.to_geodetic(east, north);
         frames.push(Frame { number, objects, truth: *truth, fix });
     }
     Ok((origin, frames, format!("{} frames {}", dir.display(), args.frames.as_deref().unwrap_or("all"))))

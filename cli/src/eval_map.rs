@@ -166,7 +166,7 @@ pub fn parse_ranges(text: &str) -> Result<Vec<(u32, u32)>> {
         .collect()
 }
 
-fn in_ranges(ranges: &[(u32, u32)], f: u32) -> bool {
+pub(crate) fn in_ranges(ranges: &[(u32, u32)], f: u32) -> bool {
     ranges.iter().any(|&(a, b)| (a..=b).contains(&f))
 }
 
@@ -612,8 +612,9 @@ fn served_landmarks_xy(
 
 /// A query's simulated fix (world east, north), from (seed, frame) alone:
 /// truth + N(0, σ) per axis; or exactly `error_m` off in a random direction;
-/// or, for an `outlier_rate` share of the frames, 15–80 m off.
-fn simulated_fix(
+/// or, for an `outlier_rate` share of the frames, 15–80 m off. (`objloc bag`
+/// gives its frames the same fixes.)
+pub(crate) fn simulated_fix(
     seed: u64,
     frame: u32,
     truth: (f64, f64),

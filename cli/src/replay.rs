@@ -123,13 +123,27 @@ pub fn run(args: Args) -> Result<()> {
     rt.block_on(replay(args))
 }
 
-fn schema_name<'a>(ch: &'a mcap::Channel<'_>) -> &'a str {
-    ch.schema.as_ref().map_or("", |s| s.name.as_str())
+/// What a bag says of one topic: its schema and its messages' encoding
+/// (read to check the topic's type, and copied to the output).
+struct ChannelInfo {
+    schema_name: String,
+    schema_encoding: String,
+    schema_data: Vec<u8>,
+    message_encoding: String,
+}
+
+impl ChannelInfo {
+    fn of(ch: &mcap::Channel<'_>) -> ChannelInfo {
+        let (schema_name, schema_encoding, schema_data) =
+            ch.schema.as_ref().map_or_else(Default::default, |s| (s.name.clone(), s.encoding.clone(), s.data.to_vec()));
+        ChannelInfo { schema_name, schema_encoding, schema_data, message_encoding: ch.message_encoding.clone() }
+    }
 }
 
 /// Checks that `topic`, when the bag has it, carries `schema` in CDR.
-fn check_type(channels: &BTreeMap<String, (String, String)>, topic: &str, schema: &str) -> Result<()> {
-    if let Some((name, encoding)) = channels.get(topic) {
+fn check_type(channels: &BTreeMap<String, ChannelInfo>, topic: &str, schema: &str) -> Result<()> {
+    if let Some(c) = channels.get(topic) {
+        let (name, encoding) = (&c.schema_name, &c.message_encoding);
         let short = schema.replace("/msg/", "/");
         if (name != schema && *name != short) || encoding != "cdr" {
             bail!("{topic} carries {name} in {encoding:?}; objloc replay reads {schema} in CDR there");
@@ -138,14 +152,14 @@ fn check_type(channels: &BTreeMap<String, (String, String)>, topic: &str, schema
     Ok(())
 }
 
-fn roles(args: &Args, channels: &BTreeMap<String, (String, String)>) -> Result<Roles> {
+fn roles(args: &Args, channels: &BTreeMap<String, ChannelInfo>) -> Result<Roles> {
     let (cloud, scans) = match &args.scan_topic {
         Some(t) => (t.clone(), true),
         None if channels.contains_key(&args.objects_topic) => (args.objects_topic.clone(), false),
         None => (topics::SCAN.to_string(), true),
     };
     if !channels.contains_key(&cloud) {
-        let have: Vec<String> = channels.iter().map(|(t, (s, _))| format!("{t} ({s})")).collect();
+        let have: Vec<String> = channels.iter().map(|(t, c)| format!("{t} ({})", c.schema_name)).collect();
         bail!(
             "the bag has no {cloud} (nor {}): name the scans with --scan-topic or the object sets with --objects-topic; it has {}",
             args.objects_topic,
@@ -307,23 +321,11 @@ fn colour(class: Class) -> [f64; 4] {
 async fn replay(args: Args) -> Result<()> {
     let buf = std::fs::read(&args.mcap).with_context(|| format!("reading {}", args.mcap.display()))?;
     let mut messages = Vec::new();
-    let mut channels: BTreeMap<String, (String, String)> = BTreeMap::new();
-    let mut schemas: BTreeMap<String, (String, String, Vec<u8>, String)> = BTreeMap::new();
+    let mut channels: BTreeMap<String, ChannelInfo> = BTreeMap::new();
     for m in mcap::MessageStream::new(&buf).with_context(|| format!("{}: not an MCAP file", args.mcap.display()))? {
         let m = m.with_context(|| format!("{}: a damaged record", args.mcap.display()))?;
         let topic = m.channel.topic.clone();
-        if !channels.contains_key(&topic) {
-            channels.insert(topic.clone(), (schema_name(&m.channel).to_string(), m.channel.message_encoding.clone()));
-            let (enc, data) = m
-                .channel
-                .schema
-                .as_ref()
-                .map_or((String::new(), Vec::new()), |s| (s.encoding.clone(), s.data.to_vec()));
-            schemas.insert(
-                topic.clone(),
-                (schema_name(&m.channel).to_string(), enc, data, m.channel.message_encoding.clone()),
-            );
-        }
+        channels.entry(topic.clone()).or_insert_with(|| ChannelInfo::of(&m.channel));
         messages.push((m.log_time, topic, m.data.into_owned()));
     }
     // Stable: messages of one stamp keep the file's order (objloc bag writes a frame's fix first).
@@ -334,8 +336,8 @@ async fn replay(args: Args) -> Result<()> {
 
     let file = std::fs::File::create(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let mut out = BagWriter::new(std::io::BufWriter::new(file))?;
-    for (topic, (name, enc, data, msg_enc)) in &schemas {
-        out.channel(topic, (name, enc, data), msg_enc)?;
+    for (topic, c) in &channels {
+        out.channel(topic, (&c.schema_name, &c.schema_encoding, &c.schema_data), &c.message_encoding)?;
     }
     out.ros2_channel("/objloc/pose", &msgs::POSE_WITH_COVARIANCE_STAMPED_SCHEMA)?;
     out.json_channel("/objloc/answer", "objloc.Answer", &foxglove::answer_schema())?;
@@ -442,6 +444,9 @@ async fn replay(args: Args) -> Result<()> {
             *ns,
             &foxglove::location_fix(*ns, f.latitude, f.longitude, accuracy_m, [1.0, 0.6, 0.1, 1.0]),
         )?;
+        // Scored when the bag has the truth of this scan in the frame of its objloc metadata.
+        let truth_here = truth.get(ns).filter(|_| origin.is_some());
+        tally.scored += usize::from(truth_here.is_some());
         let mut error = None;
         if localised {
             tally.localised += 1;
@@ -482,9 +487,8 @@ async fn replay(args: Args) -> Result<()> {
                 })
                 .collect();
             out.write_json("/objloc/scene", *ns, &foxglove::spheres(*ns, "map", "matched_landmarks", &matched, 1.6))?;
-            if let (Some(truth), Some(_)) = (truth.get(ns), origin) {
+            if let Some(truth) = truth_here {
                 let e = pose_error(&est, truth);
-                tally.scored += 1;
                 tally.wrong += usize::from(e.is_wrong_planar());
                 tally.within_0_5m_5deg += usize::from(e.within_planar(0.5, 5.0));
                 error = Some(e);
@@ -492,9 +496,6 @@ async fn replay(args: Args) -> Result<()> {
         } else {
             let code = if r.reason_code.is_empty() { "other".to_string() } else { r.reason_code.clone() };
             *tally.reasons.entry(code).or_default() += 1;
-        }
-        if origin.is_some() && !localised && truth.contains_key(ns) {
-            tally.scored += 1;
         }
         let msg = json!({
             "timestamp": foxglove::time(*ns), "scan": tally.scans,

@@ -14,7 +14,7 @@ use objloc_core::extract::{extract_objects, ExtractParams};
 use objloc_core::geo::Enu;
 use objloc_core::io::{parse_labels, parse_scan, pose_from_row_major, LabelFormat};
 use objloc_core::keyframe::KeyframeUpload;
-use objloc_core::landmark::local_map::{MAX_ODOMETRY_SIGMA_PCT, MAX_WINDOW_M};
+use objloc_core::landmark::Window;
 use objloc_core::{Class, ClassFilter, Object, ObjectSet, Pose};
 use objloc_proto::v1 as pb;
 use prost::Message;
@@ -178,14 +178,8 @@ struct PyLocalMap {
 impl PyLocalMap {
     #[new]
     fn new(window_m: f64, odometry_sigma_pct: f64) -> PyResult<PyLocalMap> {
-        if !(window_m.is_finite() && window_m > 0.0 && window_m <= MAX_WINDOW_M) {
-            return Err(PyValueError::new_err(format!("window_m {window_m}: a window is (0, {MAX_WINDOW_M}] m")));
-        }
-        if !(0.0..=MAX_ODOMETRY_SIGMA_PCT).contains(&odometry_sigma_pct) {
-            return Err(PyValueError::new_err(format!(
-                "odometry_sigma_pct {odometry_sigma_pct}: the server takes [0, {MAX_ODOMETRY_SIGMA_PCT}] % of distance"
-            )));
-        }
+        // What the server would refuse is refused here (LocalMap::new panics on a length ≤ 0).
+        Window { window_m, scans: 1, odometry_sigma_pct }.check().map_err(PyValueError::new_err)?;
         Ok(PyLocalMap { inner: LocalMap::new(window_m).with_odometry_sigma_pct(odometry_sigma_pct) })
     }
 

@@ -301,82 +301,76 @@ const ODOMETRY: &str = "std_msgs/Header header\nstring child_frame_id\ngeometry_
 const POSE_WITH_COVARIANCE_STAMPED: &str = "std_msgs/Header header\nPoseWithCovariance pose\n";
 const POSE_STAMPED: &str = "std_msgs/Header header\nPose pose\n";
 
+/// A message definition: the name a dependency line gives it, its text,
+/// and the definitions its fields use.
+struct Def {
+    name: &'static str,
+    text: &'static str,
+    uses: &'static [&'static Def],
+}
+
+static TIME_DEF: Def = Def { name: "builtin_interfaces/Time", text: TIME, uses: &[] };
+static HEADER_DEF: Def = Def { name: "std_msgs/Header", text: HEADER, uses: &[&TIME_DEF] };
+static POINT_FIELD_DEF: Def = Def { name: "sensor_msgs/PointField", text: POINT_FIELD, uses: &[] };
+static NAV_SAT_STATUS_DEF: Def = Def { name: "sensor_msgs/NavSatStatus", text: NAV_SAT_STATUS, uses: &[] };
+static POINT_DEF: Def = Def { name: "geometry_msgs/Point", text: POINT, uses: &[] };
+static VECTOR3_DEF: Def = Def { name: "geometry_msgs/Vector3", text: POINT, uses: &[] };
+static QUATERNION_DEF: Def = Def { name: "geometry_msgs/Quaternion", text: QUATERNION, uses: &[] };
+static POSE_DEF: Def = Def { name: "geometry_msgs/Pose", text: POSE, uses: &[&POINT_DEF, &QUATERNION_DEF] };
+static POSE_WITH_COVARIANCE_DEF: Def =
+    Def { name: "geometry_msgs/PoseWithCovariance", text: POSE_WITH_COVARIANCE, uses: &[&POSE_DEF] };
+static TWIST_DEF: Def = Def { name: "geometry_msgs/Twist", text: TWIST, uses: &[&VECTOR3_DEF] };
+static TWIST_WITH_COVARIANCE_DEF: Def =
+    Def { name: "geometry_msgs/TwistWithCovariance", text: TWIST_WITH_COVARIANCE, uses: &[&TWIST_DEF] };
+
 /// A message type's schema: its ROS name and its `ros2msg` text with every
-/// dependency appended.
+/// definition it uses, directly or not, appended once each.
 pub struct Schema {
     /// e.g. `sensor_msgs/msg/PointCloud2`.
     pub name: &'static str,
     own: &'static str,
-    deps: &'static [(&'static str, &'static str)],
+    uses: &'static [&'static Def],
 }
 
 impl Schema {
-    /// The schema record's data.
+    /// The schema record's data (dependencies depth first, as rosbag2 lists them).
     pub fn text(&self) -> String {
-        let mut s = self.own.to_string();
-        for (name, text) in self.deps {
-            s.push_str(&"=".repeat(80));
-            s.push_str("\nMSG: ");
-            s.push_str(name);
-            s.push('\n');
-            s.push_str(text);
+        fn append(uses: &[&'static Def], seen: &mut Vec<&'static str>, s: &mut String) {
+            for d in uses {
+                if seen.contains(&d.name) {
+                    continue;
+                }
+                seen.push(d.name);
+                s.push_str(&"=".repeat(80));
+                s.push_str("\nMSG: ");
+                s.push_str(d.name);
+                s.push('\n');
+                s.push_str(d.text);
+                append(d.uses, seen, s);
+            }
         }
+        let mut s = self.own.to_string();
+        append(self.uses, &mut Vec::new(), &mut s);
         s
     }
 }
 
-pub const POINT_CLOUD2_SCHEMA: Schema = Schema {
-    name: "sensor_msgs/msg/PointCloud2",
-    own: POINT_CLOUD2,
-    deps: &[("std_msgs/Header", HEADER), ("builtin_interfaces/Time", TIME), ("sensor_msgs/PointField", POINT_FIELD)],
-};
-pub const NAV_SAT_FIX_SCHEMA: Schema = Schema {
-    name: "sensor_msgs/msg/NavSatFix",
-    own: NAV_SAT_FIX,
-    deps: &[
-        ("std_msgs/Header", HEADER),
-        ("builtin_interfaces/Time", TIME),
-        ("sensor_msgs/NavSatStatus", NAV_SAT_STATUS),
-    ],
-};
+pub const POINT_CLOUD2_SCHEMA: Schema =
+    Schema { name: "sensor_msgs/msg/PointCloud2", own: POINT_CLOUD2, uses: &[&HEADER_DEF, &POINT_FIELD_DEF] };
+pub const NAV_SAT_FIX_SCHEMA: Schema =
+    Schema { name: "sensor_msgs/msg/NavSatFix", own: NAV_SAT_FIX, uses: &[&HEADER_DEF, &NAV_SAT_STATUS_DEF] };
 pub const ODOMETRY_SCHEMA: Schema = Schema {
     name: "nav_msgs/msg/Odometry",
     own: ODOMETRY,
-    deps: &[
-        ("std_msgs/Header", HEADER),
-        ("builtin_interfaces/Time", TIME),
-        ("geometry_msgs/PoseWithCovariance", POSE_WITH_COVARIANCE),
-        ("geometry_msgs/Pose", POSE),
-        ("geometry_msgs/Point", POINT),
-        ("geometry_msgs/Quaternion", QUATERNION),
-        ("geometry_msgs/TwistWithCovariance", TWIST_WITH_COVARIANCE),
-        ("geometry_msgs/Twist", TWIST),
-        ("geometry_msgs/Vector3", POINT),
-    ],
+    uses: &[&HEADER_DEF, &POSE_WITH_COVARIANCE_DEF, &TWIST_WITH_COVARIANCE_DEF],
 };
 pub const POSE_WITH_COVARIANCE_STAMPED_SCHEMA: Schema = Schema {
     name: "geometry_msgs/msg/PoseWithCovarianceStamped",
     own: POSE_WITH_COVARIANCE_STAMPED,
-    deps: &[
-        ("std_msgs/Header", HEADER),
-        ("builtin_interfaces/Time", TIME),
-        ("geometry_msgs/PoseWithCovariance", POSE_WITH_COVARIANCE),
-        ("geometry_msgs/Pose", POSE),
-        ("geometry_msgs/Point", POINT),
-        ("geometry_msgs/Quaternion", QUATERNION),
-    ],
+    uses: &[&HEADER_DEF, &POSE_WITH_COVARIANCE_DEF],
 };
-pub const POSE_STAMPED_SCHEMA: Schema = Schema {
-    name: "geometry_msgs/msg/PoseStamped",
-    own: POSE_STAMPED,
-    deps: &[
-        ("std_msgs/Header", HEADER),
-        ("builtin_interfaces/Time", TIME),
-        ("geometry_msgs/Pose", POSE),
-        ("geometry_msgs/Point", POINT),
-        ("geometry_msgs/Quaternion", QUATERNION),
-    ],
-};
+pub const POSE_STAMPED_SCHEMA: Schema =
+    Schema { name: "geometry_msgs/msg/PoseStamped", own: POSE_STAMPED, uses: &[&HEADER_DEF, &POSE_DEF] };
 
 #[cfg(test)]
 mod tests {

@@ -62,6 +62,28 @@ pub struct Window {
 }
 
 impl Window {
+    /// Checks what a window may state: a length in (0, 200] m, at least one
+    /// scan, an odometry error in [0, 10] % (the server's request check and
+    /// the Python package's `LocalMap` both).
+    ///
+    /// # Errors
+    /// What is out of range, and the range.
+    pub fn check(&self) -> Result<(), String> {
+        if !(self.window_m.is_finite() && self.window_m > 0.0 && self.window_m <= MAX_WINDOW_M) {
+            return Err(format!("window_m = {} must be within (0, {MAX_WINDOW_M}] m", self.window_m));
+        }
+        if self.scans == 0 {
+            return Err("a window has at least one scan".into());
+        }
+        if !(0.0..=MAX_ODOMETRY_SIGMA_PCT).contains(&self.odometry_sigma_pct) {
+            return Err(format!(
+                "odometry_sigma_pct = {} must be within [0, {MAX_ODOMETRY_SIGMA_PCT}] %",
+                self.odometry_sigma_pct
+            ));
+        }
+        Ok(())
+    }
+
     /// σ its odometry adds to each fused object, metres: the RMS of an
     /// error growing linearly from 0 (the latest scan) to P % of the window
     /// (its oldest), for translation and, as large at these values, for

@@ -7,7 +7,7 @@ use objloc_core::{Class, Object, ObjectSet, LABEL_SET_VERSION};
 
 use super::request::{
     Attitude, Fix, JsonObject, ObjectsPayload, QueryWindow, DEFAULT_ODOMETRY_SIGMA_PCT, MAX_ATTITUDE_DEG,
-    MAX_ATTITUDE_SIGMA_DEG, MAX_ODOMETRY_SIGMA_PCT, MAX_WINDOW_M, MIN_ATTITUDE_SIGMA_DEG,
+    MAX_ATTITUDE_SIGMA_DEG, MIN_ATTITUDE_SIGMA_DEG,
 };
 use crate::error::ServiceError;
 use crate::store::MAX_DRIVE_NAME;
@@ -185,19 +185,7 @@ pub fn window_parts(
 /// # Errors
 /// A length outside (0, 200] m, no scans, an odometry error outside [0, 10] %.
 pub fn window(w: QueryWindow) -> Result<QueryWindow, ServiceError> {
-    let bad = |m: String| Err(ServiceError::InvalidArgument(m));
-    if !(w.window_m.is_finite() && w.window_m > 0.0 && w.window_m <= MAX_WINDOW_M) {
-        return bad(format!("window_m = {} must be within (0, {MAX_WINDOW_M}] m", w.window_m));
-    }
-    if w.scans == 0 {
-        return bad("a window has at least one scan".into());
-    }
-    if !(0.0..=MAX_ODOMETRY_SIGMA_PCT).contains(&w.odometry_sigma_pct) {
-        return bad(format!(
-            "odometry_sigma_pct = {} must be within [0, {MAX_ODOMETRY_SIGMA_PCT}] %",
-            w.odometry_sigma_pct
-        ));
-    }
+    w.check().map_err(ServiceError::InvalidArgument)?;
     Ok(w)
 }
 
