@@ -141,7 +141,7 @@ mod tests {
         }
         assert_eq!(parse("lease"), Some(Key::Lease));
         assert_eq!(parse("layout"), Some(Key::Layout));
-        for bad in ["r9.00", "r0.0", "r0.", "x0.00", "r0.zz", "r0"] {
+        for bad in ["r99.00", "r0.0", "r0.", "x0.00", "r0.zz", "r0"] {
             assert_eq!(parse(bad), None, "{bad}");
         }
         // A tiled record is named under its cells; the old name still reads.

@@ -12,7 +12,7 @@ use objloc_core::landmark::{decode_tile, encode_tile, fuse_pass, served_mask, Fu
 
 use super::Service;
 use crate::error::ServiceError;
-use crate::store::{identity, DriveRecord, Fresh, FusedRecord, LandmarkWrite, StoreError, FUSION_PASS_KEY};
+use crate::store::{DriveRecord, Fresh, FusedKeyframe, LandmarkWrite, StoreError, FUSION_PASS_KEY};
 
 impl Service {
     /// Fuses keyframes new to the map as one pass (blocking, inside a write
@@ -91,9 +91,7 @@ impl Service {
                 .collect(),
             fused: fresh
                 .iter()
-                .map(|(_, k, hash)| {
-                    (identity(&k.drive, k.id), FusedRecord { pass, lat: k.lat, lon: k.lon, hash: Some(*hash) })
-                })
+                .map(|(_, k, hash)| FusedKeyframe { drive: k.drive.clone(), id: k.id, lat: k.lat, lon: k.lon, hash: *hash })
                 .collect(),
             pass,
             drive,

@@ -441,10 +441,13 @@ mod tests {
         store
             .put_landmarks(&LandmarkWrite {
                 tiles: vec![(tile, served, book)],
-                fused: vec![(
-                    crate::store::identity("", 1),
-                    crate::store::FusedRecord { pass: 1, lat: 49.011, lon: 8.4237, hash: None },
-                )],
+                fused: vec![crate::store::FusedKeyframe {
+                    drive: String::new(),
+                    id: 1,
+                    lat: 49.011,
+                    lon: 8.4237,
+                    hash: 7,
+                }],
                 pass: 1,
                 drive: None,
             })

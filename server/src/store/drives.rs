@@ -174,6 +174,19 @@ pub fn identify(store: &dyn MapStore, k: &StoredKeyframe, record: &[u8]) -> Resu
             return Ok(same_or(&held, format!("stored in tile {tile}: {}", describe(&old))));
         }
     }
+    for (key, v) in store.scan(Tree::FusedBlocks, &keys::fused_block_prefix(&k.drive, k.id))? {
+        let bad = || StoreError::Corrupt { key: keys::hex(&key), detail: "bad fused block".into() };
+        let (Some(pass), Some(hash)) = (keys::pass_of_block_key(&key), keys::hash_in_block(&v, k.id).map_err(|()| bad())?)
+        else {
+            continue;
+        };
+        return Ok(if hash == content_hash(record) {
+            Identified::Unchanged
+        } else {
+            Identified::Conflict(format!("fused in pass {pass}"))
+        });
+    }
+    // Stores from before fused blocks: a record per fused keyframe.
     if let Some(v) = store.get(Tree::Fused, &id)? {
         let f = FusedRecord::decode(&v)
             .ok_or_else(|| StoreError::Corrupt { key: keys::hex(&id), detail: "bad fused record".into() })?;

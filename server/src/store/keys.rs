@@ -148,6 +148,97 @@ impl FusedRecord {
     }
 }
 
+/// Ids a fused block covers: a block record holds the keyframes of one
+/// drive whose ids differ only in their low byte, fused in one pass (a
+/// record per keyframe cost ~110 B each in sled, 3× its bytes).
+const BLOCK_IDS: u64 = 256;
+/// Bytes of a fused block's entry: `id low byte u8 · content hash u64 LE`.
+const BLOCK_ENTRY: usize = 9;
+
+/// The key prefix of the fused blocks of `drive` holding `id` (tree
+/// `fused_blocks`): `name length u8 · name · id / 256 (u64 BE)`, the
+/// unnamed drive with length 0 — prefix-free, so a scan of it finds that
+/// block's records only.
+pub fn fused_block_prefix(drive: &str, id: u64) -> Vec<u8> {
+    let mut k = Vec::with_capacity(1 + drive.len() + 12);
+    k.push(drive.len() as u8);
+    k.extend_from_slice(drive.as_bytes());
+    k.extend_from_slice(&(id / BLOCK_IDS).to_be_bytes());
+    k
+}
+
+/// The fused blocks one pass writes: key [`fused_block_prefix`] · pass
+/// (u32 BE), value the block's entries ascending by id — each keyframe's
+/// content hash ([`content_hash`]). A pass writes each of its blocks once:
+/// no record is ever read back to be rewritten.
+pub fn fused_blocks(pass: u32, fused: &[(String, u64, u64)]) -> Vec<(Vec<u8>, Vec<u8>)> {
+    let mut blocks: std::collections::BTreeMap<Vec<u8>, Vec<(u8, u64)>> = std::collections::BTreeMap::new();
+    for (drive, id, hash) in fused {
+        let mut key = fused_block_prefix(drive, *id);
+        key.extend_from_slice(&pass.to_be_bytes());
+        blocks.entry(key).or_default().push(((id % BLOCK_IDS) as u8, *hash));
+    }
+    blocks
+        .into_iter()
+        .map(|(key, mut entries)| {
+            entries.sort_unstable();
+            entries.dedup_by_key(|e| e.0);
+            let mut v = Vec::with_capacity(entries.len() * BLOCK_ENTRY);
+            for (low, hash) in entries {
+                v.push(low);
+                v.extend_from_slice(&hash.to_le_bytes());
+            }
+            (key, v)
+        })
+        .collect()
+}
+
+/// The content hash a fused block record holds for `id` (`None`: not in
+/// it), or an error for a record that does not parse.
+pub fn hash_in_block(v: &[u8], id: u64) -> Result<Option<u64>, ()> {
+    if v.len() % BLOCK_ENTRY != 0 {
+        return Err(());
+    }
+    let low = (id % BLOCK_IDS) as u8;
+    Ok(v.chunks_exact(BLOCK_ENTRY)
+        .find(|e| e[0] == low)
+        .map(|e| u64::from_le_bytes(e[1..].try_into().expect("8 bytes"))))
+}
+
+/// The pass of a fused block's key (its last 4 bytes).
+pub fn pass_of_block_key(key: &[u8]) -> Option<u32> {
+    Some(u32::from_be_bytes(key.get(key.len().checked_sub(4)?..)?.try_into().ok()?))
+}
+
+/// The positions one pass fused in one tile (tree `tile_positions`): key
+/// `tile (9 B) · pass u32 BE`, value `(lat f64 · lon f64)*` LE — what the
+/// mapped length is measured against, read by tile; written once per pass.
+pub fn tile_positions(pass: u32, positions: &[(f64, f64)]) -> Vec<(Vec<u8>, Vec<u8>)> {
+    let mut by_tile: std::collections::BTreeMap<TileKey, Vec<u8>> = std::collections::BTreeMap::new();
+    for &(lat, lon) in positions {
+        let v = by_tile.entry(TileKey::of(lat, lon)).or_default();
+        v.extend_from_slice(&lat.to_le_bytes());
+        v.extend_from_slice(&lon.to_le_bytes());
+    }
+    by_tile
+        .into_iter()
+        .map(|(tile, v)| {
+            let mut key = tile.to_bytes().to_vec();
+            key.extend_from_slice(&pass.to_be_bytes());
+            (key, v)
+        })
+        .collect()
+}
+
+/// The (lat, lon) pairs of a [`tile_positions`] value, or `None` when it does not parse.
+pub fn decode_positions(v: &[u8]) -> Option<Vec<(f64, f64)>> {
+    if v.len() % 16 != 0 {
+        return None;
+    }
+    let f = |b: &[u8]| f64::from_le_bytes(b.try_into().expect("8 bytes"));
+    Some(v.chunks_exact(16).map(|c| (f(&c[..8]), f(&c[8..]))).collect())
+}
+
 /// Hex of bytes (error messages).
 pub fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
@@ -170,5 +261,45 @@ mod tests {
         assert_eq!(FusedRecord::decode(&r.encode()), Some(r));
         let legacy = FusedRecord { hash: None, ..r };
         assert_eq!(FusedRecord::decode(&legacy.encode()), Some(legacy));
+    }
+
+    #[test]
+    fn a_pass_writes_one_block_per_drive_and_id_block_and_each_keyframe_is_found_in_its_own() {
+        let fused = vec![
+            ("a".to_string(), 7, 70),
+            ("a".to_string(), 300, 3000),
+            ("a".to_string(), 5, 50),
+            (String::new(), 7, 700),
+            ("ab".to_string(), 7, 7000),
+        ];
+        let blocks = fused_blocks(9, &fused);
+        assert_eq!(blocks.len(), 4, "a's ids 5 and 7 share a block; 300 has its own; '' and 'ab' theirs");
+        for (drive, id, hash) in &fused {
+            let prefix = fused_block_prefix(drive, *id);
+            let mine: Vec<_> = blocks.iter().filter(|(k, _)| k.starts_with(&prefix)).collect();
+            assert_eq!(mine.len(), 1, "{drive} {id}: prefixes are prefix-free");
+            assert_eq!(pass_of_block_key(&mine[0].0), Some(9));
+            assert_eq!(hash_in_block(&mine[0].1, *id), Ok(Some(*hash)));
+            assert_eq!(hash_in_block(&mine[0].1, id + 1), Ok(None));
+        }
+        assert_eq!(hash_in_block(&[1, 2, 3], 1), Err(()), "a record that is not whole entries");
+        // Unnamed ids up to 2^64 − 1 never take a named drive's prefix.
+        assert!(!fused_block_prefix("", u64::MAX).starts_with(&fused_block_prefix("a", 0)[..2]));
+    }
+
+    #[test]
+    fn a_pass_writes_its_positions_once_per_tile() {
+        let far = (49.1, 8.5);
+        let positions = [(49.011, 8.4237), (49.011_001, 8.423_701), far];
+        let records = tile_positions(4, &positions);
+        assert_eq!(records.len(), 2);
+        let mut back: Vec<(f64, f64)> = records.iter().flat_map(|(_, v)| decode_positions(v).unwrap()).collect();
+        back.sort_by(|a, b| a.0.total_cmp(&b.0));
+        assert_eq!(back, positions.to_vec());
+        for (key, _) in &records {
+            assert_eq!(key.len(), 13);
+            assert_eq!(&key[9..], &4u32.to_be_bytes());
+        }
+        assert_eq!(decode_positions(&[0; 15]), None);
     }
 }

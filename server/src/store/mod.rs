@@ -15,14 +15,23 @@
 //!   tree `fused`, key identity, value `keys::FusedRecord` (the pass that
 //!   fused it, where, and a hash of its content) — what makes a re-upload
 //!   change nothing, a reused identity with other content a conflict, and
-//!   what the mapped length is measured against.
+//!   what the mapped length is measured against. Written by stores before
+//!   fused blocks; read as they are, no longer written.
 //! - tree `staged`: key identity, value the keyframe record — a named
 //!   drive's keyframes uploaded but not yet fused (fusion waits for the
 //!   drive's end: `service/drives.rs`); tree `drives`: key the drive's name,
 //!   value `drives::DriveRecord`; tree `positions`: key `tile · identity`,
 //!   value lat, lon (f64 LE) of each fused keyframe — the `fused` positions
 //!   by tile, so that what a fusion reads is bounded by the tiles it
-//!   touches ([`positions_near`]), not the map.
+//!   touches ([`positions_near`]), not the map. Written by stores before
+//!   fused blocks; read as they are, no longer written.
+//! - tree `fused_blocks` (what `fused` and `positions` were, in ~1/100 of the
+//!   keys): key `keys::fused_block_prefix · pass`, value the content hash of
+//!   each keyframe of that drive and id block the pass fused
+//!   (`keys::fused_blocks`); tree `tile_positions`: key `tile · pass`, the
+//!   positions that pass fused in the tile (`keys::tile_positions`). A pass
+//!   writes each of its records once and never rewrites one: sled spent
+//!   ~110 B of disk on each small record (a store 38× its served map).
 //!
 //! A write is one sled transaction (all or nothing) flushed before it is
 //! acknowledged; an identical re-upload writes nothing; a fusion writes
@@ -39,6 +48,7 @@ use objloc_core::Pose;
 
 pub use drives::{describe, drive, drives, identify, staged, staged_keys, DriveRecord, Fresh, Identified};
 pub use keys::{content_hash, encode_record, identity, FusedRecord, MAX_DRIVE_NAME};
+
 pub use plan::conflict;
 pub use section::Section;
 pub use sled_store::{SledStore, DEFAULT_MIN_FREE_BYTES};
@@ -136,12 +146,27 @@ pub struct TileStats {
 pub struct LandmarkWrite {
     /// (tile, served record, bookkeeping record).
     pub tiles: Vec<(TileKey, Vec<u8>, Vec<u8>)>,
-    /// Keyframes fused: identity and record.
-    pub fused: Vec<(Vec<u8>, FusedRecord)>,
+    /// Keyframes fused.
+    pub fused: Vec<FusedKeyframe>,
     /// The pass.
     pub pass: u32,
     /// The drive's record after the fusion (a named drive).
     pub drive: Option<(String, DriveRecord)>,
+}
+
+/// A keyframe a fusion took in: who it is, where it was, and what it held.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FusedKeyframe {
+    /// Its drive.
+    pub drive: String,
+    /// Its id in the drive.
+    pub id: u64,
+    /// Where it was.
+    pub lat: f64,
+    /// Where it was.
+    pub lon: f64,
+    /// [`content_hash`] of its record.
+    pub hash: u64,
 }
 
 /// Keys + values of the stored map, by what they are for.
@@ -296,11 +321,15 @@ pub enum Tree {
     Drives,
     /// `positions`.
     Positions,
+    /// `fused_blocks`.
+    FusedBlocks,
+    /// `tile_positions`.
+    TilePositions,
 }
 
 impl Tree {
     /// Every tree, in tag order.
-    pub const ALL: [Tree; 9] = [
+    pub const ALL: [Tree; 11] = [
         Tree::Meta,
         Tree::Keyframes,
         Tree::Landmarks,
@@ -310,6 +339,8 @@ impl Tree {
         Tree::Staged,
         Tree::Drives,
         Tree::Positions,
+        Tree::FusedBlocks,
+        Tree::TilePositions,
     ];
 
     /// The tag.
@@ -325,7 +356,7 @@ impl Tree {
     /// Whether its keys begin with their tile (9 bytes): the trees a
     /// localisation reads, which a regional node holds for its region.
     pub fn is_tiled(self) -> bool {
-        matches!(self, Tree::Keyframes | Tree::Landmarks | Tree::Book | Tree::Positions)
+        matches!(self, Tree::Keyframes | Tree::Landmarks | Tree::Book | Tree::Positions | Tree::TilePositions)
     }
 
     /// The tile a record of this tree belongs to (`None` for the trees
@@ -407,11 +438,18 @@ pub fn positions_near(
                 }
             }
         }
+        for (k, v) in store.scan(Tree::TilePositions, &tile.to_bytes())? {
+            out.extend(keys::decode_positions(&v).ok_or_else(|| StoreError::Corrupt {
+                key: keys::hex(&k),
+                detail: "tile positions: not whole (lat, lon) pairs".into(),
+            })?);
+        }
     }
     Ok(out)
 }
 
-/// A fused keyframe's position record: key `tile · identity`, value lat, lon.
+/// A fused keyframe's position record (tree `positions`, stores before
+/// fused blocks): key `tile · identity`, value lat, lon.
 pub fn position_record(identity: &[u8], lat: f64, lon: f64) -> (Vec<u8>, Vec<u8>) {
     let mut key = TileKey::of(lat, lon).to_bytes().to_vec();
     key.extend_from_slice(identity);

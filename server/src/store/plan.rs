@@ -4,7 +4,7 @@
 use objloc_core::geo::TileKey;
 
 use super::drives::{describe, identify, Identified};
-use super::keys::{encode_record, identity, record_key};
+use super::keys::{encode_record, fused_blocks, identity, record_key, tile_positions};
 use super::{LandmarkWrite, PutOutcome, SledStore, StoreError, StoredKeyframe, Tree, Write};
 
 /// How many conflicts an error names one by one.
@@ -81,8 +81,10 @@ impl SledStore {
             writes.push(Write::remove(Tree::Book, &key.to_bytes()));
         }
         // The tile's road is unmapped again: its fused positions go with it.
-        for (k, _) in super::MapStore::scan(self, Tree::Positions, &key.to_bytes())? {
-            writes.push(Write::remove(Tree::Positions, &k));
+        for tree in [Tree::Positions, Tree::TilePositions] {
+            for (k, _) in super::MapStore::scan(self, tree, &key.to_bytes())? {
+                writes.push(Write::remove(tree, &k));
+            }
         }
         Ok((writes, n))
     }
@@ -100,11 +102,18 @@ impl SledStore {
             });
             writes.push(if b.len() <= 1 { Write::remove(Tree::Book, &key) } else { Write::put(Tree::Book, &key, b) });
         }
-        for (id, record) in &write.fused {
-            writes.push(Write::put(Tree::Fused, id, &record.encode()));
-            writes.push(Write::remove(Tree::Staged, id));
-            let (key, value) = super::position_record(id, record.lat, record.lon);
-            writes.push(Write::put(Tree::Positions, &key, &value));
+        // What the pass fused, in a record per drive and id block and one
+        // per tile (`keys::fused_blocks`, `keys::tile_positions`).
+        for k in &write.fused {
+            writes.push(Write::remove(Tree::Staged, &identity(&k.drive, k.id)));
+        }
+        let fused: Vec<(String, u64, u64)> = write.fused.iter().map(|k| (k.drive.clone(), k.id, k.hash)).collect();
+        for (key, value) in fused_blocks(write.pass, &fused) {
+            writes.push(Write::put(Tree::FusedBlocks, &key, &value));
+        }
+        let positions: Vec<(f64, f64)> = write.fused.iter().map(|k| (k.lat, k.lon)).collect();
+        for (key, value) in tile_positions(write.pass, &positions) {
+            writes.push(Write::put(Tree::TilePositions, &key, &value));
         }
         if let Some((name, record)) = &write.drive {
             writes.push(Write::put(Tree::Drives, name.as_bytes(), &record.encode()));

@@ -25,6 +25,8 @@ pub struct SledStore {
     staged: sled::Tree,
     drives: sled::Tree,
     positions: sled::Tree,
+    fused_blocks: sled::Tree,
+    tile_positions: sled::Tree,
     // The write section: held from begin to commit/abort; writes outside a
     // section take it for themselves.
     section: Section,
@@ -52,6 +54,8 @@ impl SledStore {
         let staged = db.open_tree("staged")?;
         let drives = db.open_tree("drives")?;
         let positions = db.open_tree("positions")?;
+        let fused_blocks = db.open_tree("fused_blocks")?;
+        let tile_positions = db.open_tree("tile_positions")?;
         let store = SledStore {
             db,
             keyframes,
@@ -63,6 +67,8 @@ impl SledStore {
             staged,
             drives,
             positions,
+            fused_blocks,
+            tile_positions,
             section: Section::default(),
             dir: dir.to_path_buf(),
             // Off until the server sets it (tools writing a store offline
@@ -129,7 +135,7 @@ impl SledStore {
         }
         let count = u64::from_le_bytes(body[body.len() - 8..].try_into().expect("8 bytes"));
         let records = &body[7..body.len() - 8];
-        let mut batches: [sled::Batch; 8] = Default::default();
+        let mut batches: [sled::Batch; 10] = Default::default();
         let (mut pos, mut n) = (0usize, 0u64);
         let take = |pos: &mut usize, len: usize| -> Result<&[u8], StoreError> {
             let s = records.get(*pos..*pos + len).ok_or_else(|| bad("record runs past the end"))?;
@@ -148,7 +154,8 @@ impl SledStore {
                     1
                 }
                 Some(Tree::Ids) | None => return Err(bad("unknown tree tag")),
-                Some(t @ (Tree::Staged | Tree::Drives | Tree::Positions)) => usize::from(t.tag()) - 1,
+                // The id index (tag 5) is derived, not exported: the trees after it sit one slot lower.
+                Some(t) if t.tag() > Tree::Ids.tag() => usize::from(t.tag()) - 1,
                 Some(t) => usize::from(t.tag()),
             };
             batches[slot].insert(k, v);
@@ -203,7 +210,7 @@ impl SledStore {
     }
 
     /// The exported trees with their tags (the id index is derived, not exported).
-    fn trees(&self) -> [(u8, &sled::Tree); 8] {
+    fn trees(&self) -> [(u8, &sled::Tree); 10] {
         [
             (Tree::Meta.tag(), &self.meta),
             (Tree::Keyframes.tag(), &self.keyframes),
@@ -213,6 +220,8 @@ impl SledStore {
             (Tree::Staged.tag(), &self.staged),
             (Tree::Drives.tag(), &self.drives),
             (Tree::Positions.tag(), &self.positions),
+            (Tree::FusedBlocks.tag(), &self.fused_blocks),
+            (Tree::TilePositions.tag(), &self.tile_positions),
         ]
     }
 
@@ -228,6 +237,8 @@ impl SledStore {
             Tree::Staged => &self.staged,
             Tree::Drives => &self.drives,
             Tree::Positions => &self.positions,
+            Tree::FusedBlocks => &self.fused_blocks,
+            Tree::TilePositions => &self.tile_positions,
         }
     }
 
@@ -292,8 +303,10 @@ impl SledStore {
             &self.staged,
             &self.drives,
             &self.positions,
+            &self.fused_blocks,
+            &self.tile_positions,
         )
-            .transaction(|(meta, keyframes, landmarks, book, fused, ids, staged, drives, positions)| {
+            .transaction(|(meta, keyframes, landmarks, book, fused, ids, staged, drives, positions, blocks, by_tile)| {
                 for w in writes {
                     let tree = match w.tree {
                         Tree::Meta => meta,
@@ -305,6 +318,8 @@ impl SledStore {
                         Tree::Staged => staged,
                         Tree::Drives => drives,
                         Tree::Positions => positions,
+                        Tree::FusedBlocks => blocks,
+                        Tree::TilePositions => by_tile,
                     };
                     match &w.value {
                         Some(v) => tree.insert(w.key.as_slice(), v.as_slice())?,
@@ -432,6 +447,13 @@ impl MapStore for SledStore {
                 out.push((lat, lon));
             }
         }
+        for kv in self.tile_positions.iter() {
+            let (k, v) = kv?;
+            out.extend(super::keys::decode_positions(&v).ok_or_else(|| StoreError::Corrupt {
+                key: hex(&k),
+                detail: "tile positions: not whole (lat, lon) pairs".into(),
+            })?);
+        }
         Ok(out)
     }
 
@@ -449,7 +471,9 @@ impl MapStore for SledStore {
                 + bytes(&self.fused)?
                 + bytes(&self.staged)?
                 + bytes(&self.drives)?
-                + bytes(&self.positions)?,
+                + bytes(&self.positions)?
+                + bytes(&self.fused_blocks)?
+                + bytes(&self.tile_positions)?,
         })
     }
 
