@@ -313,6 +313,7 @@ pub fn run(args: Args) -> Result<()> {
                     queries: args.queries,
                     full_bytes: fresh_bytes,
                     full_tiles: stats.tiles,
+                    full_record_bytes: stats.map_bytes + stats.bookkeeping_bytes,
                     rt: &rt,
                     args: &|region: &[String]| cluster_args("city-regional", region),
                 })?;
@@ -501,6 +502,8 @@ struct RegionalRun<'a> {
     queries: usize,
     full_bytes: u64,
     full_tiles: u64,
+    /// The full copy's record bytes (served + bookkeeping, `Stats`).
+    full_record_bytes: u64,
     rt: &'a tokio::runtime::Runtime,
     args: &'a dyn Fn(&[String]) -> Result<Vec<String>>,
 }
@@ -527,10 +530,13 @@ fn regional_node(run: &RegionalRun<'_>) -> Result<serde_json::Value> {
     let outs: Vec<usize> = (inside..run.copies).collect();
     let a = run.rt.block_on(query(&node.url(), run.demo, &ins, run.side, run.queries, &mut rng))?;
     let b = run.rt.block_on(query(&node.url(), run.demo, &outs, run.side, run.queries.min(50), &mut rng))?;
-    let tiles = run
+    let stats = run
         .rt
-        .block_on(async { ObjlocClient::connect(&node.url(), Duration::from_secs(60)).await?.stats().await })?
-        .tiles;
+        .block_on(async { ObjlocClient::connect(&node.url(), Duration::from_secs(60)).await?.stats().await })?;
+    let tiles = stats.tiles;
+    // What the node holds, beside its disk: sled's files have a floor of a
+    // few MB whatever they hold, which a small region's copy is mostly.
+    let record_bytes = stats.map_bytes + stats.bookkeeping_bytes;
     node.stop();
     let report = json!({
         "copies": inside,
@@ -541,6 +547,8 @@ fn regional_node(run: &RegionalRun<'_>) -> Result<serde_json::Value> {
         "store_bytes": store_bytes,
         "full_store_bytes": run.full_bytes,
         "store_fraction": store_bytes as f64 / run.full_bytes.max(1) as f64,
+        "record_bytes": record_bytes,
+        "records_fraction": record_bytes as f64 / run.full_record_bytes.max(1) as f64,
         "catch_up_s": catch_up_s,
         "inside": {"queries": a.answered, "localised": a.localised, "wrong": a.wrong, "refused": a.refused,
             "p50_ms": a.p50_ms, "p99_ms": a.p99_ms},
@@ -548,14 +556,15 @@ fn regional_node(run: &RegionalRun<'_>) -> Result<serde_json::Value> {
         "wall_s": t.elapsed().as_secs_f64(),
     });
     eprintln!(
-        "regional node: {} cells ({} of {} copies), {} tiles; store {:.1} MB = {:.1} % of a full copy's; caught up in \
-         {catch_up_s:.1} s; inside {}/{} localised, {} wrong; outside {}/{} refused",
+        "regional node: {} cells ({} of {} copies), {} tiles; store {:.1} MB = {:.1} % of a full copy's, records {:.1} \
+         %; caught up in {catch_up_s:.1} s; inside {}/{} localised, {} wrong; outside {}/{} refused",
         cells.len(),
         inside,
         run.copies,
         tiles,
         store_bytes as f64 / 1e6,
         100.0 * store_bytes as f64 / run.full_bytes.max(1) as f64,
+        100.0 * record_bytes as f64 / run.full_record_bytes.max(1) as f64,
         a.localised,
         a.answered,
         a.wrong,

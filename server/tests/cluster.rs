@@ -597,15 +597,16 @@ fn long_drive(demo: &Demo, name: &str, copies: usize) -> Vec<Value> {
 #[test]
 fn a_drive_ended_with_more_records_than_jetstream_lets_wait_for_acknowledgement_is_written() {
     // Ending a drive writes its landmarks, bookkeeping, positions, fused
-    // identities and staged removals in one section: 3 600 keyframes are
-    // over 5 000 records, past what the JetStream context lets await their
-    // acknowledgement at once (a write that big hung until its timeout).
+    // blocks and a staged removal per keyframe in one section: 5 520
+    // keyframes are over 5 000 records, past what the JetStream context lets
+    // await their acknowledgement at once (a write that big hung until its
+    // timeout).
     let dir = tempfile::tempdir().unwrap();
     let _nats = Nats::start(&nats_bin(), &dir.path().join("nats")).unwrap();
     let url = _nats.url();
     let args = ["--token", TOKEN, "--map-kind", "landmarks"];
     let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &args).unwrap();
-    let drive = long_drive(&Demo::load(), "big", 15);
+    let drive = long_drive(&Demo::load(), "big", 23);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
         let http = reqwest::Client::new();
@@ -626,7 +627,7 @@ fn a_drive_ended_with_more_records_than_jetstream_lets_wait_for_acknowledgement_
 #[test]
 fn a_drive_end_bigger_than_a_nats_message_is_written_in_parts_that_every_node_reads() {
     // NATS with a small max_payload (64 KiB, the default is 1 MiB): ending a
-    // drive of 960 keyframes writes ~250 bytes of records for each in one
+    // drive of 3 840 keyframes writes ~70 bytes of records for each in one
     // section — several messages' worth, as a long drive is at the default.
     let dir = tempfile::tempdir().unwrap();
     let limit = 64 * 1024;
@@ -648,7 +649,7 @@ fn a_drive_end_bigger_than_a_nats_message_is_written_in_parts_that_every_node_re
     let args = ["--token", TOKEN, "--map-kind", "landmarks"];
     let mut a = Node::start(bin(), &dir.path().join("a"), &url, "a", &args).unwrap();
     let mut b = Node::start(bin(), &dir.path().join("b"), &url, "b", &args).unwrap();
-    let drive = long_drive(&demo, "long", 4);
+    let drive = long_drive(&demo, "long", 16);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
         let http = reqwest::Client::new();

@@ -567,4 +567,46 @@ mod tests {
         assert!(s.put(&[(b, StoredKeyframe { lat: 49.01, lon: 8.42, ..kf(8) })]).is_err());
         assert_eq!(s.tile(b).unwrap()[0].drive, "second");
     }
+
+    #[test]
+    fn fused_keyframes_are_known_by_their_blocks_and_a_store_from_before_them_still_reads() {
+        use crate::store::{drives, keys, FusedKeyframe, FusedRecord, Identified};
+        let dir = tempfile::tempdir().unwrap();
+        let s = SledStore::open(dir.path()).unwrap();
+        let named = |id: u64| StoredKeyframe { drive: "d".into(), ..kf(id) };
+        let hash = |k: &StoredKeyframe| keys::content_hash(&keys::encode_record(k));
+        let fused: Vec<FusedKeyframe> = [1, 2, 300]
+            .iter()
+            .map(|&id| {
+                let k = named(id);
+                FusedKeyframe { drive: k.drive.clone(), id, lat: k.lat, lon: k.lon, hash: hash(&k) }
+            })
+            .collect();
+        s.put_landmarks(&LandmarkWrite { fused, pass: 3, ..LandmarkWrite::default() }).unwrap();
+        assert_eq!(s.fused_blocks.len(), 2, "ids 1 and 2 share a block, 300 has its own");
+        assert_eq!(s.tile_positions.len(), 1, "one tile");
+        let identify = |k: &StoredKeyframe| drives::identify(&s, k, &keys::encode_record(k)).unwrap();
+        for id in [1, 2, 300] {
+            assert_eq!(identify(&named(id)), Identified::Unchanged);
+        }
+        let moved = StoredKeyframe { lat: 49.01, ..named(2) };
+        assert!(matches!(identify(&moved), Identified::Conflict(m) if m == "fused in pass 3"));
+        assert_eq!(identify(&named(3)), Identified::New);
+        assert_eq!(identify(&kf(1)), Identified::New, "the unnamed drive's id 1 is another keyframe");
+        // A store from before fused blocks: a record per keyframe in `fused` and `positions`.
+        let old = named(4);
+        let id = keys::identity(&old.drive, old.id);
+        let record = FusedRecord { pass: 1, lat: 49.0, lon: 8.4, hash: Some(hash(&old)) };
+        let (pkey, pvalue) = super::super::position_record(&id, 49.0, 8.4);
+        s.put_records(vec![Write::put(Tree::Fused, &id, &record.encode()), Write::put(Tree::Positions, &pkey, &pvalue)])
+            .unwrap();
+        assert_eq!(identify(&old), Identified::Unchanged);
+        assert!(matches!(identify(&StoredKeyframe { lat: 49.01, ..old }), Identified::Conflict(_)));
+        let tiles = std::iter::once(TileKey::of(49.0, 8.4)).collect();
+        assert_eq!(super::super::positions_near(&s, &tiles).unwrap(), vec![(49.0, 8.4); 4]);
+        assert_eq!(s.mapped_positions().unwrap().len(), 4);
+        // The tile's delete takes both kinds of positions with it.
+        s.delete_tile(TileKey::of(49.0, 8.4)).unwrap();
+        assert!(super::super::positions_near(&s, &tiles).unwrap().is_empty());
+    }
 }
