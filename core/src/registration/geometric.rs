@@ -132,15 +132,19 @@ impl GeometricMatcher {
         all
     }
 
-    fn consistent(&self, q: &PreparedSet, m: &PreparedSet, a: &Correspondence, b: &Correspondence, lean: f64) -> bool {
-        if a.query == b.query || a.map == b.map {
-            return false;
-        }
-        let (ia, ib, ja, jb) = (a.query as usize, b.query as usize, a.map as usize, b.map as usize);
-        let slack = q.sigma_m[ia] + q.sigma_m[ib];
-        if f64::from((q.distance_m(ia, ib) - m.distance_m(ja, jb)).abs()) > self.params.distance_tol_m + slack {
-            return false;
-        }
+    /// Whether two correspondences' vertical offsets agree (the vertical
+    /// half of the consistency graph's edge rule, `hypotheses_from`): within
+    /// the tolerance, the two objects' centroid noise (`slack`) and what a
+    /// tilt of `lean` = sin θ adds per metre apart.
+    fn vertical_consistent(
+        &self,
+        q: &PreparedSet,
+        m: &PreparedSet,
+        (ia, ib): (usize, usize),
+        (ja, jb): (usize, usize),
+        slack: f64,
+        lean: f64,
+    ) -> bool {
         match self.params.vertical_tol_m {
             Some(tol) => {
                 let dz_q = q.points[ia].z - q.points[ib].z;
@@ -178,9 +182,28 @@ impl GeometricMatcher {
         let mut g = BitGraph::new(n);
         // Vertical slack per metre of horizontal separation.
         let lean = self.params.max_tilt_deg.to_radians().sin();
+        // The edge rule: two correspondences may both hold when they pair
+        // distinct objects on both sides, their pairwise distances agree
+        // within the tolerance and the two query objects' centroid noise,
+        // and so do their vertical offsets. Up to 384² / 2 pairs: what each
+        // check reads is laid out per candidate once (a sixth of a keyframe
+        // query's CPU).
+        let (qi, mj): (Vec<usize>, Vec<usize>) =
+            candidates.iter().map(|c| (c.query as usize, c.map as usize)).unzip();
+        let sigma: Vec<f64> = qi.iter().map(|&i| query.sigma_m[i]).collect();
+        let tol = self.params.distance_tol_m;
         for a in 0..n {
+            let (ia, ja, sa) = (qi[a], mj[a], sigma[a]);
             for b in a + 1..n {
-                if self.consistent(query, map, &candidates[a], &candidates[b], lean) {
+                let (ib, jb) = (qi[b], mj[b]);
+                if ia == ib || ja == jb {
+                    continue;
+                }
+                let slack = sa + sigma[b];
+                if f64::from((query.distance_m(ia, ib) - map.distance_m(ja, jb)).abs()) > tol + slack {
+                    continue;
+                }
+                if self.vertical_consistent(query, map, (ia, ib), (ja, jb), slack, lean) {
                     g.add_edge(a, b);
                 }
             }

@@ -21,7 +21,11 @@ const MAX_CELLS_PER_AXIS: usize = 256;
 #[derive(Debug, Clone)]
 pub struct Grid {
     lo: [f64; 2],
-    cell_m: f64,
+    /// 1 / the cell's side: a cell's index by a product, not a quotient (ICP asks
+    /// for every query object at every iteration; the division was a third
+    /// of a look-up). Any monotone map of a coordinate to its cell keeps
+    /// the grid exact: a point's cell lies between its square's end cells.
+    inv_cell: f64,
     nx: usize,
     ny: usize,
     starts: Vec<u32>,
@@ -43,7 +47,8 @@ impl Grid {
         let cell_m = cell_m.max(span / MAX_CELLS_PER_AXIS as f64).max(f64::MIN_POSITIVE);
         let nx = ((hi[0] - lo[0]) / cell_m) as usize + 1;
         let ny = ((hi[1] - lo[1]) / cell_m) as usize + 1;
-        let mut grid = Grid { lo, cell_m, nx, ny, starts: vec![0; nx * ny + 1], items: vec![0; points.len()] };
+        let mut grid =
+            Grid { lo, inv_cell: 1.0 / cell_m, nx, ny, starts: vec![0; nx * ny + 1], items: vec![0; points.len()] };
         let cells: Vec<usize> = points.iter().map(|p| grid.cell_of(p.x, p.y)).collect();
         for &c in &cells {
             grid.starts[c + 1] += 1;
@@ -60,7 +65,7 @@ impl Grid {
     }
 
     fn axis(&self, v: f64, lo: f64, n: usize) -> usize {
-        (((v - lo) / self.cell_m).max(0.0) as usize).min(n - 1)
+        (((v - lo) * self.inv_cell).max(0.0) as usize).min(n - 1)
     }
 
     fn cell_of(&self, x: f64, y: f64) -> usize {

@@ -96,6 +96,20 @@ type Pairs = Vec<(Point3<f64>, Point3<f64>, f64)>;
 
 fn associate(query: &PreparedSet, map: &PreparedSet, pose: &Pose, gate_m: f64, params: &IcpParams) -> Pairs {
     let mut pairs = Vec::with_capacity(query.len());
+    associate_into(&mut pairs, query, map, pose, gate_m, params);
+    pairs
+}
+
+/// [`associate`] into `pairs` (cleared first): an iteration's buffer reused by the next.
+fn associate_into(
+    pairs: &mut Pairs,
+    query: &PreparedSet,
+    map: &PreparedSet,
+    pose: &Pose,
+    gate_m: f64,
+    params: &IcpParams,
+) {
+    pairs.clear();
     for ((p, c), sigma) in query.points.iter().zip(&query.classes).zip(&query.sigma_m) {
         let moved = pose * p;
         if let Some((j, d)) = map.nearest_of_class_within(*c, &moved, gate_m) {
@@ -103,7 +117,6 @@ fn associate(query: &PreparedSet, map: &PreparedSet, pose: &Pose, gate_m: f64, p
             pairs.push((*p, map.points[j], weight_of_sigma(*sigma, params) * robust));
         }
     }
-    pairs
 }
 
 /// Refines `initial` (`t_map_from_query`) on all objects.
@@ -147,9 +160,10 @@ fn run_stage(
     planar: bool,
     params: &IcpParams,
 ) -> (usize, bool) {
+    let (mut pairs, mut levelled) = (Vec::with_capacity(query.len()), Vec::with_capacity(query.len()));
     for it in 1..=params.max_iterations_per_stage {
-        let pairs = associate(query, map, pose, gate, params);
-        let next = if planar { kabsch_planar_planar_from(&pairs, pose) } else { kabsch_weighted(&pairs) };
+        associate_into(&mut pairs, query, map, pose, gate, params);
+        let next = if planar { kabsch_planar_planar_from(&pairs, pose, &mut levelled) } else { kabsch_weighted(&pairs) };
         let Some(next) = next else { return (it, false) };
         let delta = pose.inverse() * next;
         *pose = next;
@@ -163,12 +177,14 @@ fn run_stage(
 }
 
 /// Planar update keeping the current roll/pitch: the query points are first
-/// levelled by the current tilt, then a 4-DoF fit finds yaw and translation.
-fn kabsch_planar_planar_from(pairs: &Pairs, current: &Pose) -> Option<Pose> {
+/// levelled by the current tilt (into `levelled`, a buffer), then a 4-DoF
+/// fit finds yaw and translation.
+fn kabsch_planar_planar_from(pairs: &Pairs, current: &Pose, levelled: &mut Pairs) -> Option<Pose> {
     let (roll, pitch, _) = current.rotation.euler_angles();
     let tilt = nalgebra::UnitQuaternion::from_euler_angles(roll, pitch, 0.0);
-    let levelled: Pairs = pairs.iter().map(|(q, m, w)| (tilt * q, *m, *w)).collect();
-    let yaw_t = kabsch_planar_weighted(&levelled)?;
+    levelled.clear();
+    levelled.extend(pairs.iter().map(|(q, m, w)| (tilt * q, *m, *w)));
+    let yaw_t = kabsch_planar_weighted(levelled)?;
     Some(yaw_t * Pose::from_parts(nalgebra::Translation3::identity(), tilt))
 }
 

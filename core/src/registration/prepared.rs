@@ -9,10 +9,12 @@
 
 use nalgebra::Point3;
 
+use std::sync::OnceLock;
 use std::time::Instant;
 
 use super::grid::Grid;
 use super::noise::CentroidNoise;
+use super::significance::support_area_m2;
 use crate::class::Class;
 use crate::object::ObjectSet;
 
@@ -85,6 +87,9 @@ pub struct PreparedSet {
     grid: Grid,
     /// Time preparing took, milliseconds (reported as `prepare_ms`).
     pub prepare_ms: f64,
+    /// The support area of the first (radius, cell) asked, by their bits
+    /// ([`PreparedSet::support_area_m2`]).
+    support_area: OnceLock<([u64; 2], f64)>,
 }
 
 impl PreparedSet {
@@ -124,11 +129,13 @@ impl PreparedSet {
                 near.clear();
                 grid.for_each_near(&points[i], SIGNATURE_RADIUS_M, |j| {
                     // The square root only for those near the radius or
-                    // inside (the margin keeps the f32 test's verdict).
-                    if j == i || (points[i] - points[j]).norm_squared() > SIGNATURE_RADIUS_M.powi(2) * (1.0 + 1e-5) {
+                    // inside (the margin keeps the f32 test's verdict); it
+                    // is `pair_distance_m`'s (a norm is the root of its square).
+                    let d2 = (points[i] - points[j]).norm_squared();
+                    if j == i || d2 > SIGNATURE_RADIUS_M.powi(2) * (1.0 + 1e-5) {
                         return;
                     }
-                    let d = f64::from(pair_distance_m(&points, i, j));
+                    let d = f64::from(d2.sqrt() as f32);
                     if d <= SIGNATURE_RADIUS_M {
                         near.push((d, j as u32));
                     }
@@ -145,7 +152,32 @@ impl PreparedSet {
             .collect();
         let sigma_m = classes.iter().map(|c| noise.sigma_m(*c)).collect();
         let prepare_ms = start.elapsed().as_secs_f64() * 1e3;
-        PreparedSet { points, classes, signatures, sigma_m, distances_m, by_class, grid, prepare_ms }
+        PreparedSet {
+            points,
+            classes,
+            signatures,
+            sigma_m,
+            distances_m,
+            by_class,
+            grid,
+            prepare_ms,
+            support_area: OnceLock::new(),
+        }
+    }
+
+    /// The area of the union of discs of `radius_m` around its objects
+    /// ([`support_area_m2`]): computed once for the first (radius, cell)
+    /// asked and kept — a keyframe is prepared once and met by every query
+    /// against it (the raster was 3 % of a keyframe map's CPU per answer) —
+    /// and computed afresh for any other.
+    pub fn support_area_m2(&self, radius_m: f64, cell_m: f64) -> f64 {
+        let key = [radius_m.to_bits(), cell_m.to_bits()];
+        let (held, area) = self.support_area.get_or_init(|| (key, support_area_m2(self, radius_m, cell_m)));
+        if *held == key {
+            *area
+        } else {
+            support_area_m2(self, radius_m, cell_m)
+        }
     }
 
     /// The set's lasting objects on their own ([`crate::class::Permanence`]),

@@ -333,7 +333,7 @@ impl ChanceModel {
         params: &SignificanceParams,
         tests: f64,
     ) -> ChanceModel {
-        let area = support_area_m2(map, params.support_radius_m, params.support_cell_m).max(1.0);
+        let area = map.support_area_m2(params.support_radius_m, params.support_cell_m).max(1.0);
         let n = query.len();
         let radius_m: Vec<f64> = query.sigma_m.iter().map(|s| inlier_base_m + s).collect();
         let candidate: Vec<bool> = query.classes.iter().map(|c| !map.of_class(*c).is_empty()).collect();
