@@ -5,11 +5,13 @@
 # scans and as the vehicle's 30 m local map (1 % odometry drift), through
 # `objloc eval-map`. Prints the markdown table of the README and writes
 # out/world-change.json. Usage: scripts/world-change.sh [DATASET] [BIN]
-# (default: the bundled kitti00, target/release/objloc).
+# (default: the bundled kitti00, target/release/objloc); WINDOW_M=L sets the
+# window's length (default 30 m).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ds=${1:-tests/fixtures/objects/kitti00}
 bin=${2:-target/release/objloc}
+window_m=${WINDOW_M:-30}
 mkdir -p out/world-change
 scenarios=(
   "as recorded|"
@@ -29,17 +31,18 @@ for i in "${!scenarios[@]}"; do
   IFS='|' read -r name args <<<"${scenarios[$i]}"
   for mode in single window; do
     extra=""
-    [ "$mode" = window ] && extra="--query-window-m 30 --odometry-drift-pct 1"
+    [ "$mode" = window ] && extra="--query-window-m $window_m --odometry-drift-pct 1"
     # shellcheck disable=SC2086
     "$bin" eval-map --dataset "$ds" --map-frames 628-1424 --query-frames 3578-4396 --seed 7 $args $extra \
       --json "out/world-change/$i-$mode.json" > /dev/null 2>&1
   done
 done
-python3 - "${scenarios[@]}" <<'PY'
+python3 - "$window_m" "${scenarios[@]}" <<'PY'
 import json, sys
-names = [s.split('|')[0] for s in sys.argv[1:]]
+window_m = sys.argv[1]
+names = [s.split('|')[0] for s in sys.argv[2:]]
 rows, out = [], []
-print("| query drive's world | single scan: on-map @0.5 m · wrong · off-map wrong | 30 m window: on-map @0.5 m · wrong · off-map wrong | window objects · bytes |")
+print(f"| query drive's world | single scan: on-map @0.5 m · wrong · off-map wrong | {window_m} m window: on-map @0.5 m · wrong · off-map wrong | window objects · bytes |")
 print("|---|---|---|---|")
 for i, name in enumerate(names):
     s = json.load(open(f"out/world-change/{i}-single.json"))

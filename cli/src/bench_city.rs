@@ -530,9 +530,8 @@ fn regional_node(run: &RegionalRun<'_>) -> Result<serde_json::Value> {
     let outs: Vec<usize> = (inside..run.copies).collect();
     let a = run.rt.block_on(query(&node.url(), run.demo, &ins, run.side, run.queries, &mut rng))?;
     let b = run.rt.block_on(query(&node.url(), run.demo, &outs, run.side, run.queries.min(50), &mut rng))?;
-    let stats = run
-        .rt
-        .block_on(async { ObjlocClient::connect(&node.url(), Duration::from_secs(60)).await?.stats().await })?;
+    let stats =
+        run.rt.block_on(async { ObjlocClient::connect(&node.url(), Duration::from_secs(60)).await?.stats().await })?;
     let tiles = stats.tiles;
     // What the node holds, beside its disk: sled's files have a floor of a
     // few MB whatever they hold, which a small region's copy is mostly.

@@ -188,8 +188,7 @@ impl GeometricMatcher {
         // and so do their vertical offsets. Up to 384² / 2 pairs: what each
         // check reads is laid out per candidate once (a sixth of a keyframe
         // query's CPU).
-        let (qi, mj): (Vec<usize>, Vec<usize>) =
-            candidates.iter().map(|c| (c.query as usize, c.map as usize)).unzip();
+        let (qi, mj): (Vec<usize>, Vec<usize>) = candidates.iter().map(|c| (c.query as usize, c.map as usize)).unzip();
         let sigma: Vec<f64> = qi.iter().map(|&i| query.sigma_m[i]).collect();
         let tol = self.params.distance_tol_m;
         for a in 0..n {

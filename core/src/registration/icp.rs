@@ -163,7 +163,8 @@ fn run_stage(
     let (mut pairs, mut levelled) = (Vec::with_capacity(query.len()), Vec::with_capacity(query.len()));
     for it in 1..=params.max_iterations_per_stage {
         associate_into(&mut pairs, query, map, pose, gate, params);
-        let next = if planar { kabsch_planar_planar_from(&pairs, pose, &mut levelled) } else { kabsch_weighted(&pairs) };
+        let next =
+            if planar { kabsch_planar_planar_from(&pairs, pose, &mut levelled) } else { kabsch_weighted(&pairs) };
         let Some(next) = next else { return (it, false) };
         let delta = pose.inverse() * next;
         *pose = next;

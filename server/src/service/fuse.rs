@@ -91,7 +91,13 @@ impl Service {
                 .collect(),
             fused: fresh
                 .iter()
-                .map(|(_, k, hash)| FusedKeyframe { drive: k.drive.clone(), id: k.id, lat: k.lat, lon: k.lon, hash: *hash })
+                .map(|(_, k, hash)| FusedKeyframe {
+                    drive: k.drive.clone(),
+                    id: k.id,
+                    lat: k.lat,
+                    lon: k.lon,
+                    hash: *hash,
+                })
                 .collect(),
             pass,
             drive,

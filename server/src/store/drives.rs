@@ -176,7 +176,8 @@ pub fn identify(store: &dyn MapStore, k: &StoredKeyframe, record: &[u8]) -> Resu
     }
     for (key, v) in store.scan(Tree::FusedBlocks, &keys::fused_block_prefix(&k.drive, k.id))? {
         let bad = || StoreError::Corrupt { key: keys::hex(&key), detail: "bad fused block".into() };
-        let (Some(pass), Some(hash)) = (keys::pass_of_block_key(&key), keys::hash_in_block(&v, k.id).map_err(|()| bad())?)
+        let (Some(pass), Some(hash)) =
+            (keys::pass_of_block_key(&key), keys::hash_in_block(&v, k.id).map_err(|()| bad())?)
         else {
             continue;
         };

@@ -196,7 +196,7 @@ pub fn fused_blocks(pass: u32, fused: &[(String, u64, u64)]) -> Vec<(Vec<u8>, Ve
 /// The content hash a fused block record holds for `id` (`None`: not in
 /// it), or an error for a record that does not parse.
 pub fn hash_in_block(v: &[u8], id: u64) -> Result<Option<u64>, ()> {
-    if v.len() % BLOCK_ENTRY != 0 {
+    if !v.len().is_multiple_of(BLOCK_ENTRY) {
         return Err(());
     }
     let low = (id % BLOCK_IDS) as u8;
@@ -232,7 +232,7 @@ pub fn tile_positions(pass: u32, positions: &[(f64, f64)]) -> Vec<(Vec<u8>, Vec<
 
 /// The (lat, lon) pairs of a [`tile_positions`] value, or `None` when it does not parse.
 pub fn decode_positions(v: &[u8]) -> Option<Vec<(f64, f64)>> {
-    if v.len() % 16 != 0 {
+    if !v.len().is_multiple_of(16) {
         return None;
     }
     let f = |b: &[u8]| f64::from_le_bytes(b.try_into().expect("8 bytes"));

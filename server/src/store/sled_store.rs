@@ -306,31 +306,33 @@ impl SledStore {
             &self.fused_blocks,
             &self.tile_positions,
         )
-            .transaction(|(meta, keyframes, landmarks, book, fused, ids, staged, drives, positions, blocks, by_tile)| {
-                for w in writes {
-                    let tree = match w.tree {
-                        Tree::Meta => meta,
-                        Tree::Keyframes => keyframes,
-                        Tree::Landmarks => landmarks,
-                        Tree::Book => book,
-                        Tree::Fused => fused,
-                        Tree::Ids => ids,
-                        Tree::Staged => staged,
-                        Tree::Drives => drives,
-                        Tree::Positions => positions,
-                        Tree::FusedBlocks => blocks,
-                        Tree::TilePositions => by_tile,
-                    };
-                    match &w.value {
-                        Some(v) => tree.insert(w.key.as_slice(), v.as_slice())?,
-                        None => tree.remove(w.key.as_slice())?,
-                    };
-                }
-                if let Some(seq) = applied {
-                    meta.insert(APPLIED_SEQUENCE_KEY, &seq.to_le_bytes()[..])?;
-                }
-                Ok(())
-            })
+            .transaction(
+                |(meta, keyframes, landmarks, book, fused, ids, staged, drives, positions, blocks, by_tile)| {
+                    for w in writes {
+                        let tree = match w.tree {
+                            Tree::Meta => meta,
+                            Tree::Keyframes => keyframes,
+                            Tree::Landmarks => landmarks,
+                            Tree::Book => book,
+                            Tree::Fused => fused,
+                            Tree::Ids => ids,
+                            Tree::Staged => staged,
+                            Tree::Drives => drives,
+                            Tree::Positions => positions,
+                            Tree::FusedBlocks => blocks,
+                            Tree::TilePositions => by_tile,
+                        };
+                        match &w.value {
+                            Some(v) => tree.insert(w.key.as_slice(), v.as_slice())?,
+                            None => tree.remove(w.key.as_slice())?,
+                        };
+                    }
+                    if let Some(seq) = applied {
+                        meta.insert(APPLIED_SEQUENCE_KEY, &seq.to_le_bytes()[..])?;
+                    }
+                    Ok(())
+                },
+            )
             .map_err(|e: TransactionError<()>| StoreError::Engine(format!("{e:?}")))?;
         self.db.flush()?;
         Ok(())
@@ -598,8 +600,11 @@ mod tests {
         let id = keys::identity(&old.drive, old.id);
         let record = FusedRecord { pass: 1, lat: 49.0, lon: 8.4, hash: Some(hash(&old)) };
         let (pkey, pvalue) = super::super::position_record(&id, 49.0, 8.4);
-        s.put_records(vec![Write::put(Tree::Fused, &id, &record.encode()), Write::put(Tree::Positions, &pkey, &pvalue)])
-            .unwrap();
+        s.put_records(vec![
+            Write::put(Tree::Fused, &id, &record.encode()),
+            Write::put(Tree::Positions, &pkey, &pvalue),
+        ])
+        .unwrap();
         assert_eq!(identify(&old), Identified::Unchanged);
         assert!(matches!(identify(&StoredKeyframe { lat: 49.01, ..old }), Identified::Conflict(_)));
         let tiles = std::iter::once(TileKey::of(49.0, 8.4)).collect();
