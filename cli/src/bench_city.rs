@@ -331,7 +331,7 @@ pub fn run(args: Args) -> Result<()> {
     for s in &results {
         eprintln!(
             "{:>7.1} km: ingest {:>6.0} keyframes/s, fusion {:.3} ms/keyframe; queries p50 {:.2} ms p99 {:.2} ms, \
-             {}/{} localised, {} wrong; RSS {:.0} MiB; store {:.1} MB",
+             {}/{} localised, {} wrong; RSS {:.0} MiB; store {:.1} MB ({:.1} KB/km)",
             s.map_km,
             s.keyframes_per_s,
             s.fusion_ms_per_keyframe,
@@ -341,7 +341,8 @@ pub fn run(args: Args) -> Result<()> {
             s.queries,
             s.wrong,
             s.rss_mib,
-            s.store_bytes as f64 / 1e6
+            s.store_bytes as f64 / 1e6,
+            s.store_bytes as f64 / 1e3 / s.map_km.max(1e-9)
         );
     }
     let report = json!({
@@ -360,6 +361,10 @@ pub fn run(args: Args) -> Result<()> {
         "query": results.iter().map(|s| json!({"map_km": s.map_km, "p50_ms": s.p50_ms, "p99_ms": s.p99_ms,
             "wrong": s.wrong, "localised": s.localised, "queries": s.queries})).collect::<Vec<_>>(),
         "rss_mb": results.iter().map(|s| json!({"map_km": s.map_km, "rss_mb": s.rss_mib})).collect::<Vec<_>>(),
+        // What an operator provisions disk by: sled's files per km of road
+        // (with a floor of a few MB whatever the map).
+        "store": results.iter().map(|s| json!({"map_km": s.map_km, "store_bytes": s.store_bytes,
+            "store_bytes_per_km": s.store_bytes as f64 / s.map_km.max(1e-9)})).collect::<Vec<_>>(),
         "rss_mb_peak": rss_peak,
         "rss_mb_after_restart": rss_after_restart,
         "store_bytes": results.last().map_or(0, |s| s.store_bytes),
