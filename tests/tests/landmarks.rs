@@ -238,13 +238,13 @@ async fn a_car_seen_twice_is_transient_and_one_gone_from_later_drives_decays() {
     // The third drive adds its fused blocks (one per 256 ids, key: name
     // length, name, id / 256 8 B, pass 4 B; 9 B per keyframe: its id's low
     // byte and content hash), its positions by tile (key: tile 9 B, pass 4 B;
-    // 16 B per keyframe) and its drive record (name, 25 B), and takes one
+    // 8 B per keyframe) and its drive record (name, 25 B), and takes one
     // landmark's bookkeeping away.
     let third = drive(2_000_000, false);
     let name = drive_name(2_000_000).len() as u64;
     let blocks = third.iter().map(|k| k.id / 256).collect::<std::collections::BTreeSet<_>>().len() as u64;
     let tiles = third.iter().map(|k| TileKey::of(k.lat, k.lon)).collect::<std::collections::BTreeSet<_>>().len() as u64;
-    let added = blocks * (1 + name + 8 + 4) + tiles * (9 + 4) + (frames.len() as u64) * (9 + 16) + name + 25;
+    let added = blocks * (1 + name + 8 + 4) + tiles * (9 + 4) + (frames.len() as u64) * (9 + 8) + name + 25;
     let removed = two.bookkeeping_bytes + added - three.bookkeeping_bytes;
     assert_eq!(removed, objloc_core::landmark::BOOK_BYTES as u64, "exactly one landmark's bookkeeping went");
     assert!((0.5..0.7).contains(&three.mapped_km), "three drives of one road are one road: {} km", three.mapped_km);

@@ -211,14 +211,18 @@ pub fn pass_of_block_key(key: &[u8]) -> Option<u32> {
 }
 
 /// The positions one pass fused in one tile (tree `tile_positions`): key
-/// `tile (9 B) · pass u32 BE`, value `(lat f64 · lon f64)*` LE — what the
-/// mapped length is measured against, read by tile; written once per pass.
+/// `tile (9 B) · pass u32 BE`, value `(east f32 · north f32)*` LE in the
+/// tile's frame (`TileKey::enu`; a few µm at a tile's few hundred metres) —
+/// what the mapped length is measured against (its same-road test is at
+/// metres), read by tile; written once per pass.
 pub fn tile_positions(pass: u32, positions: &[(f64, f64)]) -> Vec<(Vec<u8>, Vec<u8>)> {
     let mut by_tile: std::collections::BTreeMap<TileKey, Vec<u8>> = std::collections::BTreeMap::new();
     for &(lat, lon) in positions {
-        let v = by_tile.entry(TileKey::of(lat, lon)).or_default();
-        v.extend_from_slice(&lat.to_le_bytes());
-        v.extend_from_slice(&lon.to_le_bytes());
+        let tile = TileKey::of(lat, lon);
+        let (east, north) = tile.enu().to_enu(lat, lon);
+        let v = by_tile.entry(tile).or_default();
+        v.extend_from_slice(&(east as f32).to_le_bytes());
+        v.extend_from_slice(&(north as f32).to_le_bytes());
     }
     by_tile
         .into_iter()
@@ -230,13 +234,14 @@ pub fn tile_positions(pass: u32, positions: &[(f64, f64)]) -> Vec<(Vec<u8>, Vec<
         .collect()
 }
 
-/// The (lat, lon) pairs of a [`tile_positions`] value, or `None` when it does not parse.
-pub fn decode_positions(v: &[u8]) -> Option<Vec<(f64, f64)>> {
-    if !v.len().is_multiple_of(16) {
+/// The (lat, lon) pairs of a [`tile_positions`] record, or `None` when it does not parse.
+pub fn decode_positions(key: &[u8], v: &[u8]) -> Option<Vec<(f64, f64)>> {
+    let tile = TileKey::from_bytes(key.get(..9)?)?.enu();
+    if !v.len().is_multiple_of(8) {
         return None;
     }
-    let f = |b: &[u8]| f64::from_le_bytes(b.try_into().expect("8 bytes"));
-    Some(v.chunks_exact(16).map(|c| (f(&c[..8]), f(&c[8..]))).collect())
+    let f = |b: &[u8]| f64::from(f32::from_le_bytes(b.try_into().expect("4 bytes")));
+    Some(v.chunks_exact(8).map(|c| tile.to_geodetic(f(&c[..4]), f(&c[4..]))).collect())
 }
 
 /// Hex of bytes (error messages).
@@ -293,13 +298,17 @@ mod tests {
         let positions = [(49.011, 8.4237), (49.011_001, 8.423_701), far];
         let records = tile_positions(4, &positions);
         assert_eq!(records.len(), 2);
-        let mut back: Vec<(f64, f64)> = records.iter().flat_map(|(_, v)| decode_positions(v).unwrap()).collect();
+        let mut back: Vec<(f64, f64)> = records.iter().flat_map(|(k, v)| decode_positions(k, v).unwrap()).collect();
         back.sort_by(|a, b| a.0.total_cmp(&b.0));
-        assert_eq!(back, positions.to_vec());
+        for (got, want) in back.iter().zip(&positions) {
+            let (e, n) = objloc_core::geo::Enu { lat0: want.0, lon0: want.1 }.to_enu(got.0, got.1);
+            assert!(e.hypot(n) < 1e-4, "{got:?} is {} m from {want:?}", e.hypot(n));
+        }
         for (key, _) in &records {
             assert_eq!(key.len(), 13);
             assert_eq!(&key[9..], &4u32.to_be_bytes());
         }
-        assert_eq!(decode_positions(&[0; 15]), None);
+        assert_eq!(decode_positions(&records[0].0, &[0; 15]), None);
+        assert_eq!(decode_positions(&[1, 2], &[0; 16]), None, "a key without its tile");
     }
 }

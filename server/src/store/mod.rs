@@ -29,7 +29,7 @@
 //!   keys): key `keys::fused_block_prefix · pass`, value the content hash of
 //!   each keyframe of that drive and id block the pass fused
 //!   (`keys::fused_blocks`); tree `tile_positions`: key `tile · pass`, the
-//!   positions that pass fused in the tile (`keys::tile_positions`). A pass
+//!   positions that pass fused in the tile (`keys::tile_positions`, 8 B each). A pass
 //!   writes each of its records once and never rewrites one: sled spent
 //!   ~110 B of disk on each small record (a store 38× its served map).
 //!
@@ -439,7 +439,7 @@ pub fn positions_near(
             }
         }
         for (k, v) in store.scan(Tree::TilePositions, &tile.to_bytes())? {
-            out.extend(keys::decode_positions(&v).ok_or_else(|| StoreError::Corrupt {
+            out.extend(keys::decode_positions(&k, &v).ok_or_else(|| StoreError::Corrupt {
                 key: keys::hex(&k),
                 detail: "tile positions: not whole (lat, lon) pairs".into(),
             })?);

@@ -451,7 +451,7 @@ impl MapStore for SledStore {
         }
         for kv in self.tile_positions.iter() {
             let (k, v) = kv?;
-            out.extend(super::keys::decode_positions(&v).ok_or_else(|| StoreError::Corrupt {
+            out.extend(super::keys::decode_positions(&k, &v).ok_or_else(|| StoreError::Corrupt {
                 key: hex(&k),
                 detail: "tile positions: not whole (lat, lon) pairs".into(),
             })?);
@@ -608,7 +608,9 @@ mod tests {
         assert_eq!(identify(&old), Identified::Unchanged);
         assert!(matches!(identify(&StoredKeyframe { lat: 49.01, ..old }), Identified::Conflict(_)));
         let tiles = std::iter::once(TileKey::of(49.0, 8.4)).collect();
-        assert_eq!(super::super::positions_near(&s, &tiles).unwrap(), vec![(49.0, 8.4); 4]);
+        let near = super::super::positions_near(&s, &tiles).unwrap();
+        assert_eq!(near.len(), 4, "three of the pass, one of the store before");
+        assert!(near.iter().all(|p| (p.0 - 49.0).abs() < 1e-9 && (p.1 - 8.4).abs() < 1e-9), "{near:?}");
         assert_eq!(s.mapped_positions().unwrap().len(), 4);
         // The tile's delete takes both kinds of positions with it.
         s.delete_tile(TileKey::of(49.0, 8.4)).unwrap();
