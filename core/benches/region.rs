@@ -130,7 +130,7 @@ fn bench_region(c: &mut Criterion) {
                 let runs: Vec<f64> = (0..30)
                     .map(|_| {
                         let t = std::time::Instant::now();
-                        let map = PreparedSet::new(m);
+                        let map = PreparedSet::region(m, CentroidNoise::standard());
                         register_gated(&PreparedSet::with_noise(q, noise), &map, &matcher, &reg, Some(gate))
                             .expect("geometric");
                         t.elapsed().as_secs_f64() * 1e3
@@ -154,7 +154,7 @@ fn bench_region(c: &mut Criterion) {
             b.iter(|| {
                 let (q, noise, m, gate) = &cases[i % cases.len()];
                 i += 1;
-                let map = PreparedSet::new(m);
+                let map = PreparedSet::region(m, CentroidNoise::standard());
                 register_gated(&PreparedSet::with_noise(q, noise), &map, &matcher, &reg, Some(gate)).expect("geometric")
             })
         });

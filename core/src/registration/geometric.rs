@@ -190,16 +190,40 @@ impl GeometricMatcher {
         // query's CPU).
         let (qi, mj): (Vec<usize>, Vec<usize>) = candidates.iter().map(|c| (c.query as usize, c.map as usize)).unzip();
         let sigma: Vec<f64> = qi.iter().map(|&i| query.sigma_m[i]).collect();
+        // The map side's distances: its own table (a keyframe's, kept with
+        // it), else a table of the map objects the candidates name, numbered
+        // locally (a region of hundreds of landmarks has none of its own).
+        let local_table;
+        let (map_distances, ml, k): (&[f32], Vec<usize>, usize) = match map.distance_table() {
+            Some(table) => (table, mj.clone(), map.len()),
+            None => {
+                let mut local = vec![u32::MAX; map.len()];
+                let mut named: Vec<u32> = Vec::new();
+                let ml = mj
+                    .iter()
+                    .map(|&j| {
+                        if local[j] == u32::MAX {
+                            local[j] = named.len() as u32;
+                            named.push(j as u32);
+                        }
+                        local[j] as usize
+                    })
+                    .collect();
+                local_table = map.distances_among(&named);
+                (&local_table, ml, named.len())
+            }
+        };
         let tol = self.params.distance_tol_m;
         for a in 0..n {
             let (ia, ja, sa) = (qi[a], mj[a], sigma[a]);
+            let row = &map_distances[ml[a] * k..(ml[a] + 1) * k];
             for b in a + 1..n {
                 let (ib, jb) = (qi[b], mj[b]);
                 if ia == ib || ja == jb {
                     continue;
                 }
                 let slack = sa + sigma[b];
-                if f64::from((query.distance_m(ia, ib) - map.distance_m(ja, jb)).abs()) > tol + slack {
+                if f64::from((query.distance_m(ia, ib) - row[ml[b]]).abs()) > tol + slack {
                     continue;
                 }
                 if self.vertical_consistent(query, map, (ia, ib), (ja, jb), slack, lean) {

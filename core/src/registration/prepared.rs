@@ -100,6 +100,20 @@ impl PreparedSet {
 
     /// Prepares `set`, each object's σ from `noise`.
     pub fn with_noise(set: &ObjectSet, noise: &CentroidNoise) -> PreparedSet {
+        PreparedSet::prepare(set, noise, DISTANCE_TABLE_MAX)
+    }
+
+    /// Prepares a landmark region (the map side of one query, prepared for
+    /// it and matched once): without the pairwise-distance table — the
+    /// consistency graph takes the distances among the map objects its
+    /// candidates name ([`PreparedSet::distances_among`]), a fraction of a
+    /// region's n² (a quarter of its preparation, measured).
+    pub fn region(set: &ObjectSet, noise: &CentroidNoise) -> PreparedSet {
+        PreparedSet::prepare(set, noise, 0)
+    }
+
+    /// Prepares `set`, with the distance table when it has at most `table_max` objects.
+    fn prepare(set: &ObjectSet, noise: &CentroidNoise, table_max: usize) -> PreparedSet {
         let start = Instant::now();
         let points: Vec<Point3<f64>> = set.objects.iter().map(|o| o.point()).collect();
         let classes: Vec<Class> = set.objects.iter().map(|o| o.class).collect();
@@ -112,7 +126,7 @@ impl PreparedSet {
         }
         let n = points.len();
         let mut distances_m = Vec::new();
-        if n <= DISTANCE_TABLE_MAX {
+        if n <= table_max {
             distances_m = vec![0f32; n * n];
             for i in 0..n {
                 for j in i + 1..n {
@@ -237,6 +251,28 @@ impl PreparedSet {
             false => self.distances_m[i * self.points.len() + j],
             true => pair_distance_m(&self.points, i, j),
         }
+    }
+
+    /// The pairwise-distance table (row-major, n²), when the set has one.
+    pub fn distance_table(&self) -> Option<&[f32]> {
+        (!self.distances_m.is_empty()).then_some(self.distances_m.as_slice())
+    }
+
+    /// The distances among objects `indices` (row-major, `indices.len()`²),
+    /// metres: what the consistency graph reads for its candidates' map
+    /// objects, from the table when the set has one, else computed (the same
+    /// f32 distances either way).
+    pub fn distances_among(&self, indices: &[u32]) -> Vec<f32> {
+        let k = indices.len();
+        let mut out = vec![0f32; k * k];
+        for a in 0..k {
+            for b in a + 1..k {
+                let d = self.distance_m(indices[a] as usize, indices[b] as usize);
+                out[a * k + b] = d;
+                out[b * k + a] = d;
+            }
+        }
+        out
     }
 
     /// The nearest object of `class` to `p` if one lies within `max_m`:

@@ -154,7 +154,7 @@ impl Service {
             }
             let t_register = Instant::now();
             let landmarks = region.0.len();
-            let map = PreparedSet::with_noise(&ObjectSet::new(region.0), noise);
+            let map = PreparedSet::region(&ObjectSet::new(region.0), noise);
             // Preparing the sets is a third of the work: a caller gone meanwhile gets no
             // matching (a job overruns its deadline by one registration at most).
             self.check_deadline(query.deadline)?;
