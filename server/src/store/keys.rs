@@ -7,7 +7,7 @@ use objloc_core::geo::TileKey;
 use objloc_core::hash::fnv1a64;
 use objloc_core::Pose;
 
-use super::{StoreError, StoredKeyframe, SCHEMA_VERSION};
+use super::{FusedKeyframe, StoreError, StoredKeyframe, SCHEMA_VERSION};
 
 const RECORD_HEADER: usize = 1 + 8 * 9;
 
@@ -171,12 +171,12 @@ pub fn fused_block_prefix(drive: &str, id: u64) -> Vec<u8> {
 /// (u32 BE), value the block's entries ascending by id — each keyframe's
 /// content hash ([`content_hash`]). A pass writes each of its blocks once:
 /// no record is ever read back to be rewritten.
-pub fn fused_blocks(pass: u32, fused: &[(String, u64, u64)]) -> Vec<(Vec<u8>, Vec<u8>)> {
+pub fn fused_blocks(pass: u32, fused: &[FusedKeyframe]) -> Vec<(Vec<u8>, Vec<u8>)> {
     let mut blocks: std::collections::BTreeMap<Vec<u8>, Vec<(u8, u64)>> = std::collections::BTreeMap::new();
-    for (drive, id, hash) in fused {
-        let mut key = fused_block_prefix(drive, *id);
+    for k in fused {
+        let mut key = fused_block_prefix(&k.drive, k.id);
         key.extend_from_slice(&pass.to_be_bytes());
-        blocks.entry(key).or_default().push(((id % BLOCK_IDS) as u8, *hash));
+        blocks.entry(key).or_default().push(((k.id % BLOCK_IDS) as u8, k.hash));
     }
     blocks
         .into_iter()
@@ -215,9 +215,9 @@ pub fn pass_of_block_key(key: &[u8]) -> Option<u32> {
 /// tile's frame (`TileKey::enu`; a few µm at a tile's few hundred metres) —
 /// what the mapped length is measured against (its same-road test is at
 /// metres), read by tile; written once per pass.
-pub fn tile_positions(pass: u32, positions: &[(f64, f64)]) -> Vec<(Vec<u8>, Vec<u8>)> {
+pub fn tile_positions(pass: u32, fused: &[FusedKeyframe]) -> Vec<(Vec<u8>, Vec<u8>)> {
     let mut by_tile: std::collections::BTreeMap<TileKey, Vec<u8>> = std::collections::BTreeMap::new();
-    for &(lat, lon) in positions {
+    for &FusedKeyframe { lat, lon, .. } in fused {
         let tile = TileKey::of(lat, lon);
         let (east, north) = tile.enu().to_enu(lat, lon);
         let v = by_tile.entry(tile).or_default();
@@ -234,14 +234,19 @@ pub fn tile_positions(pass: u32, positions: &[(f64, f64)]) -> Vec<(Vec<u8>, Vec<
         .collect()
 }
 
-/// The (lat, lon) pairs of a [`tile_positions`] record, or `None` when it does not parse.
-pub fn decode_positions(key: &[u8], v: &[u8]) -> Option<Vec<(f64, f64)>> {
-    let tile = TileKey::from_bytes(key.get(..9)?)?.enu();
-    if !v.len().is_multiple_of(8) {
-        return None;
-    }
+/// The (lat, lon) pairs of a [`tile_positions`] record.
+///
+/// # Errors
+/// [`StoreError::Corrupt`]: a key without its tile, or a value not of whole pairs.
+pub fn decode_positions(key: &[u8], v: &[u8]) -> Result<Vec<(f64, f64)>, StoreError> {
+    let tile = key.get(..9).and_then(TileKey::from_bytes).filter(|_| v.len().is_multiple_of(8)).ok_or_else(|| {
+        StoreError::Corrupt {
+            key: hex(key),
+            detail: "tile positions: no tile, or not whole (east, north) pairs".into(),
+        }
+    })?;
     let f = |b: &[u8]| f64::from(f32::from_le_bytes(b.try_into().expect("4 bytes")));
-    Some(v.chunks_exact(8).map(|c| tile.to_geodetic(f(&c[..4]), f(&c[4..]))).collect())
+    Ok(v.chunks_exact(8).map(|c| tile.enu().to_geodetic(f(&c[..4]), f(&c[4..]))).collect())
 }
 
 /// Hex of bytes (error messages).
@@ -270,16 +275,13 @@ mod tests {
 
     #[test]
     fn a_pass_writes_one_block_per_drive_and_id_block_and_each_keyframe_is_found_in_its_own() {
-        let fused = vec![
-            ("a".to_string(), 7, 70),
-            ("a".to_string(), 300, 3000),
-            ("a".to_string(), 5, 50),
-            (String::new(), 7, 700),
-            ("ab".to_string(), 7, 7000),
-        ];
+        let fused: Vec<FusedKeyframe> = [("a", 7, 70), ("a", 300, 3000), ("a", 5, 50), ("", 7, 700), ("ab", 7, 7000)]
+            .into_iter()
+            .map(|(drive, id, hash)| FusedKeyframe { drive: drive.into(), id, lat: 49.0, lon: 8.4, hash })
+            .collect();
         let blocks = fused_blocks(9, &fused);
         assert_eq!(blocks.len(), 4, "a's ids 5 and 7 share a block; 300 has its own; '' and 'ab' theirs");
-        for (drive, id, hash) in &fused {
+        for FusedKeyframe { drive, id, hash, .. } in &fused {
             let prefix = fused_block_prefix(drive, *id);
             let mine: Vec<_> = blocks.iter().filter(|(k, _)| k.starts_with(&prefix)).collect();
             assert_eq!(mine.len(), 1, "{drive} {id}: prefixes are prefix-free");
@@ -296,7 +298,9 @@ mod tests {
     fn a_pass_writes_its_positions_once_per_tile() {
         let far = (49.1, 8.5);
         let positions = [(49.011, 8.4237), (49.011_001, 8.423_701), far];
-        let records = tile_positions(4, &positions);
+        let fused: Vec<FusedKeyframe> =
+            positions.iter().map(|&(lat, lon)| FusedKeyframe { drive: "d".into(), id: 1, lat, lon, hash: 0 }).collect();
+        let records = tile_positions(4, &fused);
         assert_eq!(records.len(), 2);
         let mut back: Vec<(f64, f64)> = records.iter().flat_map(|(k, v)| decode_positions(k, v).unwrap()).collect();
         back.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -308,7 +312,7 @@ mod tests {
             assert_eq!(key.len(), 13);
             assert_eq!(&key[9..], &4u32.to_be_bytes());
         }
-        assert_eq!(decode_positions(&records[0].0, &[0; 15]), None);
-        assert_eq!(decode_positions(&[1, 2], &[0; 16]), None, "a key without its tile");
+        assert!(decode_positions(&records[0].0, &[0; 15]).is_err());
+        assert!(decode_positions(&[1, 2], &[0; 16]).is_err(), "a key without its tile");
     }
 }

@@ -48,7 +48,6 @@ use objloc_core::Pose;
 
 pub use drives::{describe, drive, drives, identify, staged, staged_keys, DriveRecord, Fresh, Identified};
 pub use keys::{content_hash, encode_record, identity, FusedRecord, MAX_DRIVE_NAME};
-
 pub use plan::conflict;
 pub use section::Section;
 pub use sled_store::{SledStore, DEFAULT_MIN_FREE_BYTES};
@@ -439,10 +438,7 @@ pub fn positions_near(
             }
         }
         for (k, v) in store.scan(Tree::TilePositions, &tile.to_bytes())? {
-            out.extend(keys::decode_positions(&k, &v).ok_or_else(|| StoreError::Corrupt {
-                key: keys::hex(&k),
-                detail: "tile positions: not whole (lat, lon) pairs".into(),
-            })?);
+            out.extend(keys::decode_positions(&k, &v)?);
         }
     }
     Ok(out)

@@ -107,12 +107,10 @@ impl SledStore {
         for k in &write.fused {
             writes.push(Write::remove(Tree::Staged, &identity(&k.drive, k.id)));
         }
-        let fused: Vec<(String, u64, u64)> = write.fused.iter().map(|k| (k.drive.clone(), k.id, k.hash)).collect();
-        for (key, value) in fused_blocks(write.pass, &fused) {
+        for (key, value) in fused_blocks(write.pass, &write.fused) {
             writes.push(Write::put(Tree::FusedBlocks, &key, &value));
         }
-        let positions: Vec<(f64, f64)> = write.fused.iter().map(|k| (k.lat, k.lon)).collect();
-        for (key, value) in tile_positions(write.pass, &positions) {
+        for (key, value) in tile_positions(write.pass, &write.fused) {
             writes.push(Write::put(Tree::TilePositions, &key, &value));
         }
         if let Some((name, record)) = &write.drive {

@@ -451,10 +451,7 @@ impl MapStore for SledStore {
         }
         for kv in self.tile_positions.iter() {
             let (k, v) = kv?;
-            out.extend(super::keys::decode_positions(&k, &v).ok_or_else(|| StoreError::Corrupt {
-                key: hex(&k),
-                detail: "tile positions: not whole (lat, lon) pairs".into(),
-            })?);
+            out.extend(super::keys::decode_positions(&k, &v)?);
         }
         Ok(out)
     }
