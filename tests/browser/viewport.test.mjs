@@ -48,7 +48,10 @@ try {
   check(!near.includes(target), `${target} has no content before`);
   const [mx, my] = [box.x + box.width / 2, box.y + box.height / 2];
   for (let i = 0; i < 200; i++) {
+    // The page redraws a tile as its content arrives (a new element), so
+    // the one measured may have just left the document: measure again.
     const r = await page.locator(`[data-tile="${target}"] rect`).boundingBox();
+    if (!r) { await page.waitForTimeout(50); continue; }
     const [dx, dy] = [mx - (r.x + r.width / 2), my - (r.y + r.height / 2)];
     if (Math.abs(dx) < 40 && Math.abs(dy) < 40) break;
     const clamp = (v, m) => Math.max(-m, Math.min(m, v));
