@@ -179,6 +179,40 @@ pub struct MapBytes {
     pub bookkeeping: u64,
 }
 
+impl MapBytes {
+    /// Which of the three a tree's records count in (`None`: neither — the
+    /// meta records and the derived id index).
+    pub fn share(tree: Tree) -> Option<fn(&mut MapBytes) -> &mut u64> {
+        match tree {
+            Tree::Keyframes => Some(|b| &mut b.keyframes),
+            Tree::Landmarks => Some(|b| &mut b.landmarks),
+            Tree::Book
+            | Tree::Fused
+            | Tree::Staged
+            | Tree::Drives
+            | Tree::Positions
+            | Tree::FusedBlocks
+            | Tree::TilePositions => Some(|b| &mut b.bookkeeping),
+            Tree::Meta | Tree::Ids => None,
+        }
+    }
+
+    /// 24 bytes: the three counts, u64 LE each.
+    pub fn encode(&self) -> [u8; 24] {
+        let mut out = [0u8; 24];
+        for (i, v) in [self.keyframes, self.landmarks, self.bookkeeping].into_iter().enumerate() {
+            out[8 * i..8 * i + 8].copy_from_slice(&v.to_le_bytes());
+        }
+        out
+    }
+
+    /// [`MapBytes::encode`]'s bytes; `None` when they are not 24.
+    pub fn decode(b: &[u8]) -> Option<MapBytes> {
+        let at = |i: usize| Some(u64::from_le_bytes(b.get(8 * i..8 * i + 8)?.try_into().ok()?));
+        (b.len() == 24).then_some(MapBytes { keyframes: at(0)?, landmarks: at(1)?, bookkeeping: at(2)? })
+    }
+}
+
 /// What an upload changed.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct PutOutcome {
@@ -456,3 +490,9 @@ pub fn position_record(identity: &[u8], lat: f64, lon: f64) -> (Vec<u8>, Vec<u8>
 
 /// Local meta (never replicated): the last cluster stream sequence applied.
 pub const APPLIED_SEQUENCE_KEY: &str = "cluster_applied_sequence";
+
+/// Meta key of the store's byte totals ([`MapBytes`], kept by the engine in
+/// every write's transaction: totals without a scan of the map). Each store
+/// keeps its own, like [`APPLIED_SEQUENCE_KEY`]: never planned, journalled or
+/// replicated.
+pub const MAP_BYTES_KEY: &str = "store_map_bytes";

@@ -10,7 +10,7 @@ use objloc_core::hash::fnv1a64;
 use super::keys::{decode_keyed_record, hex};
 use super::{
     LandmarkWrite, MapBytes, MapStore, PutOutcome, Record, Section, StoreError, StoredKeyframe, TileStats, Tree, Write,
-    APPLIED_SEQUENCE_KEY, SCHEMA_VERSION,
+    APPLIED_SEQUENCE_KEY, MAP_BYTES_KEY, SCHEMA_VERSION,
 };
 
 /// The sled-backed store.
@@ -77,6 +77,10 @@ impl SledStore {
         };
         store.index_ids()?;
         store.index_positions()?;
+        // A store from before the byte totals: counted once, here.
+        if store.meta.get(MAP_BYTES_KEY)?.is_none() {
+            store.count_map_bytes()?;
+        }
         match store.meta("schema_version")? {
             None => store.set_meta("schema_version", &[SCHEMA_VERSION])?,
             Some(v) if v == [SCHEMA_VERSION] => {}
@@ -101,6 +105,10 @@ impl SledStore {
         for (tag, tree) in self.trees() {
             for kv in tree.iter() {
                 let (k, v) = kv?;
+                // Derived, like the id index: an import counts its own.
+                if tag == Tree::Meta.tag() && k == MAP_BYTES_KEY.as_bytes() {
+                    continue;
+                }
                 out.push(tag);
                 out.extend_from_slice(&(k.len() as u32).to_le_bytes());
                 out.extend_from_slice(&k);
@@ -167,9 +175,26 @@ impl SledStore {
         for ((_, tree), batch) in self.trees().into_iter().zip(batches) {
             tree.apply_batch(batch)?;
         }
-        self.db.flush()?;
         self.index_ids()?;
+        // The file's own totals (if any) were the exporter's: counted again.
+        self.count_map_bytes()?;
         Ok(n)
+    }
+
+    /// Sets the byte totals from a scan of every tree (a store from before
+    /// them, an import); every write keeps them after that ([`SledStore::apply`]).
+    fn count_map_bytes(&self) -> Result<(), StoreError> {
+        let mut bytes = MapBytes::default();
+        for tree in Tree::ALL {
+            let Some(share) = MapBytes::share(tree) else { continue };
+            for kv in self.tree(tree).iter() {
+                let (k, v) = kv?;
+                *share(&mut bytes) += (k.len() + v.len()) as u64;
+            }
+        }
+        self.meta.insert(MAP_BYTES_KEY, &bytes.encode()[..])?;
+        self.db.flush()?;
+        Ok(())
     }
 
     /// Builds the id index from the keyframes when it is missing (a store
@@ -308,6 +333,9 @@ impl SledStore {
         )
             .transaction(
                 |(meta, keyframes, landmarks, book, fused, ids, staged, drives, positions, blocks, by_tile)| {
+                    // The byte totals move with the records, in the same
+                    // transaction (a retried one starts again from the stored totals).
+                    let mut bytes = meta.get(MAP_BYTES_KEY)?.and_then(|v| MapBytes::decode(&v)).unwrap_or_default();
                     for w in writes {
                         let tree = match w.tree {
                             Tree::Meta => meta,
@@ -322,11 +350,18 @@ impl SledStore {
                             Tree::FusedBlocks => blocks,
                             Tree::TilePositions => by_tile,
                         };
-                        match &w.value {
+                        let old = match &w.value {
                             Some(v) => tree.insert(w.key.as_slice(), v.as_slice())?,
                             None => tree.remove(w.key.as_slice())?,
                         };
+                        if let Some(share) = MapBytes::share(w.tree) {
+                            let record = |v: usize| (w.key.len() + v) as u64;
+                            let total = share(&mut bytes);
+                            *total = total.saturating_sub(old.map_or(0, |v| record(v.len())))
+                                + w.value.as_ref().map_or(0, |v| record(v.len()));
+                        }
                     }
+                    meta.insert(MAP_BYTES_KEY, &bytes.encode()[..])?;
                     if let Some(seq) = applied {
                         meta.insert(APPLIED_SEQUENCE_KEY, &seq.to_le_bytes()[..])?;
                     }
@@ -457,22 +492,10 @@ impl MapStore for SledStore {
     }
 
     fn map_bytes(&self) -> Result<MapBytes, StoreError> {
-        let bytes = |tree: &sled::Tree| -> Result<u64, StoreError> {
-            tree.iter().try_fold(0u64, |acc, kv| {
-                let (k, v) = kv?;
-                Ok(acc + (k.len() + v.len()) as u64)
-            })
-        };
-        Ok(MapBytes {
-            keyframes: bytes(&self.keyframes)?,
-            landmarks: bytes(&self.landmarks)?,
-            bookkeeping: bytes(&self.book)?
-                + bytes(&self.fused)?
-                + bytes(&self.staged)?
-                + bytes(&self.drives)?
-                + bytes(&self.positions)?
-                + bytes(&self.fused_blocks)?
-                + bytes(&self.tile_positions)?,
+        let v = self.meta.get(MAP_BYTES_KEY)?.unwrap_or_default();
+        MapBytes::decode(&v).ok_or_else(|| StoreError::Corrupt {
+            key: MAP_BYTES_KEY.into(),
+            detail: format!("{} bytes, not the 24 of the byte totals", v.len()),
         })
     }
 
@@ -612,5 +635,61 @@ mod tests {
         // The tile's delete takes both kinds of positions with it.
         s.delete_tile(TileKey::of(49.0, 8.4)).unwrap();
         assert!(super::super::positions_near(&s, &tiles).unwrap().is_empty());
+    }
+
+    /// The byte totals as a scan of the trees finds them.
+    fn scanned(s: &SledStore) -> MapBytes {
+        let mut bytes = MapBytes::default();
+        for tree in Tree::ALL {
+            if let Some(share) = MapBytes::share(tree) {
+                *share(&mut bytes) +=
+                    s.tree(tree).iter().map(|kv| kv.map(|(k, v)| (k.len() + v.len()) as u64).unwrap()).sum::<u64>();
+            }
+        }
+        bytes
+    }
+
+    #[test]
+    fn the_byte_totals_are_kept_by_every_write_and_equal_a_scan() {
+        use crate::store::FusedKeyframe;
+        let dir = tempfile::tempdir().unwrap();
+        let s = SledStore::open(dir.path()).unwrap();
+        assert_eq!(s.map_bytes().unwrap(), MapBytes::default());
+        let (a, b) = (TileKey::of(49.0, 8.4), TileKey::of(49.01, 8.42));
+        s.put(&[(a, kf(1)), (a, kf(2))]).unwrap();
+        s.put(&[(a, kf(1))]).unwrap(); // unchanged: nothing moves
+        let fused = vec![FusedKeyframe { drive: "d".into(), id: 5, lat: 49.01, lon: 8.42, hash: 9 }];
+        s.put_landmarks(&LandmarkWrite { fused, pass: 1, ..LandmarkWrite::default() }).unwrap();
+        // A record rewritten with other bytes, one written twice in one write, one removed.
+        s.put_records(vec![
+            Write::put(Tree::Landmarks, &b.to_bytes(), &[1; 40]),
+            Write::put(Tree::Landmarks, &b.to_bytes(), &[2; 27]),
+            Write::put(Tree::Drives, b"\x01d", &[0; 12]),
+        ])
+        .unwrap();
+        s.put_records(vec![Write::remove(Tree::Drives, b"\x01d"), Write::remove(Tree::Drives, b"not there")]).unwrap();
+        let now = s.map_bytes().unwrap();
+        assert_eq!(now, scanned(&s));
+        assert!(
+            now.keyframes > 0 && now.landmarks == (b.to_bytes().len() + 27) as u64 && now.bookkeeping > 0,
+            "{now:?}"
+        );
+        s.delete_tile(a).unwrap();
+        assert_eq!(s.map_bytes().unwrap(), scanned(&s));
+        assert_eq!(s.map_bytes().unwrap().keyframes, 0);
+        // An export carries the records, not the totals; the import counts its own.
+        let file = dir.path().join("map.olmap");
+        s.export(&file).unwrap();
+        let other = tempfile::tempdir().unwrap();
+        let t = SledStore::open(other.path()).unwrap();
+        t.import(&file).unwrap();
+        assert_eq!(t.map_bytes().unwrap(), s.map_bytes().unwrap());
+        // A store from before the totals is counted at open.
+        let kept = s.map_bytes().unwrap();
+        s.meta.remove(MAP_BYTES_KEY).unwrap();
+        assert!(s.map_bytes().is_err(), "missing totals are an error, not zero");
+        drop(s);
+        let s = SledStore::open(dir.path()).unwrap();
+        assert_eq!(s.map_bytes().unwrap(), kept);
     }
 }
