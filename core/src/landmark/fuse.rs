@@ -16,7 +16,7 @@ use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::{Landmark, ViewpointModel};
-use crate::class::Class;
+use crate::class::{Class, Permanence};
 use crate::object::{ObjectSet, Pose};
 use crate::registration::CentroidNoise;
 
@@ -41,14 +41,18 @@ pub struct FusionParams {
     /// Consecutive misses after which a landmark is removed.
     pub max_misses: u32,
     /// The served map keeps at most `serve_per_cell` landmarks in each
-    /// `serve_cell_m` square (of the tile's frame), the most observed first
-    /// (what the mapping drives saw most, a query most likely sees), then the
-    /// most viewpoint-stable class: a budget of bytes per area, so a street
-    /// lined with parked cars costs no more than one with poles. (Measured on
-    /// kitti00 against stable-class-first: equal, 0.4–2 points of recall
-    /// better at tighter budgets. 25 m / 12 sits inside a plateau: every
-    /// budget from 20 m / 10 to 30 m / 18 localised all on-map queries of
-    /// the dev drive's map and ≥ 99.1 % the other way round; README.)
+    /// `serve_cell_m` square (of the tile's frame): what lasts first (the
+    /// class's [`Permanence`], a convention: a parked car is gone by the
+    /// time the map is used, a pole is not — issue 30), then the most
+    /// observed (what the mapping drives saw most, a query most likely
+    /// sees), then the most viewpoint-stable: a budget of bytes per area, so
+    /// a street lined with parked cars costs no more than one with poles.
+    /// (On the dev map of kitti00 the budget is binding: observations first
+    /// served 152 of its 190 poles and trunks, lasting first serves all
+    /// 190; README "A world that changes" has what it did to each scenario.
+    /// 25 m / 12 sits inside a plateau: every budget from 20 m / 10 to
+    /// 30 m / 18 localised all on-map queries of the dev drive's map and
+    /// ≥ 99.1 % the other way round, when the decision was by count; README.)
     pub serve_cell_m: f64,
     /// See `serve_cell_m`.
     pub serve_per_cell: usize,
@@ -113,7 +117,8 @@ impl FusionParams {
 }
 
 /// Which of a tile's landmarks (positions in the tile's frame) the map
-/// serves: those [`Landmark::served`], at most `serve_per_cell` per cell.
+/// serves: those [`Landmark::served`], at most `serve_per_cell` per cell,
+/// lasting ones first (see [`FusionParams::serve_cell_m`]).
 pub fn served_mask(landmarks: &[Landmark], params: &FusionParams) -> Vec<bool> {
     let cell = |l: &Landmark| {
         ((l.position.x / params.serve_cell_m).floor() as i64, (l.position.y / params.serve_cell_m).floor() as i64)
@@ -122,8 +127,10 @@ pub fn served_mask(landmarks: &[Landmark], params: &FusionParams) -> Vec<bool> {
     order.sort_by(|&a, &b| {
         let (la, lb) = (&landmarks[a], &landmarks[b]);
         let sigma = |l: &Landmark| l.sigma_m(params.noise.sigma_m(l.class));
-        lb.observations
-            .cmp(&la.observations)
+        let lasting = |l: &Landmark| l.class.permanence() == Permanence::Lasting;
+        lasting(lb)
+            .cmp(&lasting(la))
+            .then(lb.observations.cmp(&la.observations))
             .then(sigma(la).total_cmp(&sigma(lb)))
             .then(lb.passes.cmp(&la.passes))
             .then(a.cmp(&b))
@@ -422,5 +429,31 @@ mod tests {
         let r = fuse_pass(&mut map, &posed(&later), 3, &params);
         assert_eq!(r.removed, 1);
         assert_eq!(map.len(), 2);
+    }
+
+    #[test]
+    fn a_full_cell_serves_what_lasts_before_what_was_seen_most() {
+        let params = FusionParams::default();
+        let landmark = |x: f64, class: Class, observations: u32| Landmark {
+            class,
+            position: Point3::new(x, 1.0, 0.5),
+            spread_m: 0.1,
+            observations,
+            passes: 1,
+            misses: 0,
+            first_seen: 1,
+            last_seen: 1,
+        };
+        // One 25 m cell: a row of cars seen in many frames, three poles seen in few.
+        let mut ls: Vec<Landmark> = (0..params.serve_per_cell).map(|i| landmark(i as f64 * 2.0, car(), 20)).collect();
+        ls.extend((0..3).map(|i| landmark(1.0 + i as f64 * 2.0, pole(), 3)));
+        let mask = served_mask(&ls, &params);
+        assert_eq!(mask.iter().filter(|&&m| m).count(), params.serve_per_cell);
+        assert!(ls.iter().zip(&mask).filter(|(l, _)| l.class == pole()).all(|(_, &m)| m), "every pole served");
+        let cars = ls.iter().zip(&mask).filter(|(l, &m)| m && l.class == car()).count();
+        assert_eq!(cars, params.serve_per_cell - 3, "the cars fill what is left");
+        // Another cell has room for all of its landmarks.
+        let far = [landmark(100.0, car(), 2), landmark(102.0, pole(), 2)];
+        assert!(served_mask(&far, &params).iter().all(|&m| m));
     }
 }
