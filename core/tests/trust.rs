@@ -152,3 +152,50 @@ fn the_covariance_covers_the_error_about_as_often_as_2_sigma_should() {
         assert!(median_sigma < max_median_sigma_m, "{file}: median σ_xy {median_sigma:.3} m");
     }
 }
+
+#[test]
+fn a_re_parked_row_loses_to_the_poles_that_stayed() {
+    // A street: eight cars parked at a real row's irregular gaps (5.2–7.3 m)
+    // on one side, poles and trunks at irregular places on both. Weeks later
+    // the whole row stands 2.6 m further along (re-parked together, the
+    // world change `row_shift`): its cars explain more objects at the pose
+    // 2.6 m off (eight, exactly) than the poles and trunks do at the truth (six).
+    let class = |n: &str| Class::from_name(n).unwrap();
+    let object = |x: f64, y: f64, c: &str| Object { position_m: [x as f32, y as f32, 0.8], class: class(c) };
+    let row = [0.0, 5.2, 11.9, 17.3, 24.6, 30.1, 37.4, 42.9];
+    let lasting =
+        [(3.0, -5.5, "pole"), (11.5, 6.0, "trunk"), (19.0, -6.0, "pole"), (26.5, 6.5, "trunk"), (37.0, -5.0, "pole")];
+    let street = |shift: f64| {
+        let mut objects: Vec<Object> = row.iter().map(|x| object(x + shift, 3.5, "car")).collect();
+        objects.extend(lasting.iter().map(|&(x, y, c)| object(x, y, c)).chain([object(44.5, 6.2, "trunk")]));
+        ObjectSet::new(objects)
+    };
+    let turn = yaw(35.0);
+    let r = reg(&street(0.0), &street(2.6).transformed(&turn));
+    // Ranked by units of evidence (the row one, not eight), the poles' pose
+    // is the best; the pose 2.6 m along explains more objects, but with the
+    // row alone (fewer than three units), so it does not make it ambiguous.
+    assert!(r.is_localised(), "refused: {:?} ({} inliers, log10 NFA {:.1})", r.not_localised, r.inliers, r.log10_nfa);
+    let e = pose_error(&r.t_map_from_query.unwrap(), &turn.inverse());
+    assert!(e.rte_planar_m < 0.3 && e.rre_yaw_deg < 1.0, "followed the row: {e:?} ({} inliers)", r.inliers);
+    assert_eq!(r.lasting_inliers, 6);
+}
+
+#[test]
+fn street_trees_a_planting_apart_are_not_an_answer_where_the_cars_say_otherwise() {
+    // kitti00 3628 ↔ 3613 (19 m apart, bundled): regularly planted street
+    // trees align 16.5 m along the street on centimetre residuals (six
+    // units), while the truth explains more objects — mostly parked cars in
+    // rows (three units). Each pose leads on one measure: ambiguous, never
+    // the trees' pose.
+    let ds = Dataset::open(&common::fixtures().join("objects/kitti00"), std::path::Path::new("pairs_far.csv")).unwrap();
+    let p = ds.pairs.iter().find(|p| p.src_frame == 3628 && p.que_frame == 3613).expect("the bundled pair");
+    for y in (0..36).map(|i| f64::from(i) * 10.0 - 180.0) {
+        let turn = yaw(y);
+        let r = reg(&ds.frames[&p.src_frame], &ds.frames[&p.que_frame].transformed(&turn));
+        if r.is_localised() {
+            let e = pose_error(&r.t_map_from_query.unwrap(), &(p.t_src_from_que * turn.inverse()));
+            assert!(e.rte_planar_m <= 2.0 && e.rre_yaw_deg <= 5.0, "yaw {y}: wrong by {e:?}");
+        }
+    }
+}

@@ -646,11 +646,15 @@ pub fn register_gated(
         .collect();
     let by_support = |a: &(usize, IcpResult, usize, bool, Significance),
                       b: &(usize, IcpResult, usize, bool, Significance)| {
-        b.0.cmp(&a.0).then(a.1.rmse_m.total_cmp(&b.1.rmse_m))
+        b.4.inlier_units.cmp(&a.4.inlier_units).then(b.0.cmp(&a.0)).then(a.1.rmse_m.total_cmp(&b.1.rmse_m))
     };
-    // Ranked by support, not by NFA: ranked by NFA, a lasting hypothesis on
-    // street trees planted at a regular spacing won 16 m along the street
-    // over the truth (kitti00 frame 3633 in bench-city, an honest fix).
+    // Ranked by support in units of evidence (a row of vehicles one, as the
+    // test counts it), then in objects: a row re-parked along itself
+    // explains more objects than the poles that stayed, not more evidence.
+    // Not by NFA: ranked by NFA, a lasting hypothesis on street trees
+    // planted at a regular spacing won 16 m along the street over the truth
+    // (kitti00 frame 3633 in bench-city, an honest fix); where that makes
+    // the trees' pose the best, the truth's objects make it ambiguous (below).
     refined.sort_by(by_support);
     // The best pose that may be an answer; every other (beyond the answer
     // radius too) may be its rival.
@@ -725,6 +729,21 @@ pub fn register_gated(
             out.sigma_yaw_deg = u.sigma_yaw_deg;
         }
         out.not_localised = decide(&out, query.len().min(map.len()), uncertainty.as_ref(), params);
+        // Ranked by units of evidence, the best may explain fewer objects
+        // than another pose: unless that one holds fewer than three units
+        // (vehicles' rows alone, which decide nothing), each leads on one
+        // measure and one query cannot tell which is right — ambiguous
+        // (kitti00 3628 ↔ 3613: street trees a planting apart, six units on
+        // centimetre residuals, against the truth's twelve objects in three).
+        // Any pose, beyond the answer radius too, as for a lasting rival.
+        if out.not_localised.is_none() {
+            let outnumbered = refined[1..]
+                .iter()
+                .find(|r| r.0 > *inliers && r.4.inlier_units >= 3 && poses_differ(&r.1.pose, &best.pose, params));
+            if let Some(r) = outnumbered {
+                out.not_localised = Some(NotLocalised::Ambiguous { best: *inliers, rival: r.0 });
+            }
+        }
     }
     out.times.total_ms = ms_since(start);
     Ok(out)

@@ -55,9 +55,13 @@
 //! would be the vehicles', which move; and an answer must be significant by
 //! its residuals *and* by its count (residual power must not turn structure
 //! the independence model misses — street trees at a regular spacing — into
-//! evidence). Poses are ranked by support (most inliers), not by NFA: ranked
-//! by NFA, a lasting hypothesis on regularly planted trees won 16 m along
-//! the street over the truth (bench-city, kitti00 frame 3633, honest fix).
+//! evidence). Poses are ranked by support in units (a row of vehicles one),
+//! then in objects, not by NFA: ranked by NFA, a lasting hypothesis on
+//! regularly planted trees won 16 m along the street over the truth
+//! (bench-city, kitti00 frame 3633, honest fix); ranked by objects, a row
+//! re-parked along itself outranked the poles that stayed. A pose that
+//! explains more objects than the best, in three units or more, makes the
+//! answer ambiguous: each leads on one measure.
 //!
 //! The other bounds stay as chosen on the training side of the
 //! place-disjoint split (issue 12's note): at least 4 inliers, a rival pose
