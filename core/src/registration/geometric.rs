@@ -3,6 +3,8 @@
 //! consistent groups found by a bounded maximum-clique search (the idea of
 //! TEASER++/3DMAC-style consistency graphs, on objects instead of points).
 
+use std::borrow::Cow;
+
 use serde::{Deserialize, Serialize};
 
 use super::clique::{max_clique, BitGraph};
@@ -194,8 +196,8 @@ impl GeometricMatcher {
         // it), else a table of the map objects the candidates name, numbered
         // locally (a region of hundreds of landmarks has none of its own).
         let local_table;
-        let (map_distances, ml, k): (&[f32], Vec<usize>, usize) = match map.distance_table() {
-            Some(table) => (table, mj.clone(), map.len()),
+        let (map_distances, ml, k): (&[f32], Cow<'_, [usize]>, usize) = match map.distance_table() {
+            Some(table) => (table, Cow::Borrowed(&mj), map.len()),
             None => {
                 let mut local = vec![u32::MAX; map.len()];
                 let mut named: Vec<u32> = Vec::new();
@@ -210,7 +212,7 @@ impl GeometricMatcher {
                     })
                     .collect();
                 local_table = map.distances_among(&named);
-                (&local_table, ml, named.len())
+                (&local_table, Cow::Owned(ml), named.len())
             }
         };
         let tol = self.params.distance_tol_m;

@@ -31,7 +31,7 @@ pub use noise::{centroid_sigma_m, CentroidNoise};
 pub use prepared::{signature_similarity, PreparedSet, Signature};
 pub use ransac::{estimate_pose_ransac, RansacParams, RansacResult};
 pub use significance::{
-    log10_tail, residuals_of, search_tests, support_area_m2, ChanceModel, Significance, SignificanceParams,
+    log10_tail, residuals_of, search_tests, support_area_m2, ChanceModel, Significance, SignificanceParams, MIN_UNITS,
 };
 pub use uncertainty::{pose_uncertainty, ClassNoise, Inlier, PairNoise, PoseUncertainty, UncertaintyParams};
 
@@ -737,9 +737,9 @@ pub fn register_gated(
         // centimetre residuals, against the truth's twelve objects in three).
         // Any pose, beyond the answer radius too, as for a lasting rival.
         if out.not_localised.is_none() {
-            let outnumbered = refined[1..]
-                .iter()
-                .find(|r| r.0 > *inliers && r.4.inlier_units >= 3 && poses_differ(&r.1.pose, &best.pose, params));
+            let outnumbered = refined[1..].iter().find(|r| {
+                r.0 > *inliers && r.4.inlier_units >= MIN_UNITS && poses_differ(&r.1.pose, &best.pose, params)
+            });
             if let Some(r) = outnumbered {
                 out.not_localised = Some(NotLocalised::Ambiguous { best: *inliers, rival: r.0 });
             }

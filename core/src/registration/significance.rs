@@ -141,6 +141,10 @@ impl SignificanceParams {
     }
 }
 
+/// Fewest units the count can call significant: the fit takes two (x, y,
+/// yaw), so below three nothing is left to check it (the NFA is ∞).
+pub const MIN_UNITS: usize = 3;
+
 /// Most raster rows [`support_area_m2`] sets, over all discs.
 const MAX_RASTER_ROWS: f64 = 4096.0;
 
@@ -476,7 +480,7 @@ impl ChanceModel {
     /// radius (the count alone, no residuals): what the test was before it
     /// weighed residuals, kept for callers with counts only.
     pub fn log10_nfa(&self, inliers: usize) -> f64 {
-        if inliers < 3 || self.weight.len() < 3 {
+        if inliers < MIN_UNITS || self.weight.len() < MIN_UNITS {
             return f64::INFINITY;
         }
         let p: Vec<f64> = self.tail_units.iter().map(|&u| chance(self.weight[u as usize], 1.0)).collect();

@@ -184,6 +184,14 @@ impl SledStore {
     /// Sets the byte totals from a scan of every tree (a store from before
     /// them, an import); every write keeps them after that ([`SledStore::apply`]).
     fn count_map_bytes(&self) -> Result<(), StoreError> {
+        let bytes = self.scan_map_bytes()?;
+        self.meta.insert(MAP_BYTES_KEY, &bytes.encode()[..])?;
+        self.db.flush()?;
+        Ok(())
+    }
+
+    /// The byte totals as a scan of every tree finds them.
+    fn scan_map_bytes(&self) -> Result<MapBytes, StoreError> {
         let mut bytes = MapBytes::default();
         for tree in Tree::ALL {
             let Some(share) = MapBytes::share(tree) else { continue };
@@ -192,9 +200,7 @@ impl SledStore {
                 *share(&mut bytes) += (k.len() + v.len()) as u64;
             }
         }
-        self.meta.insert(MAP_BYTES_KEY, &bytes.encode()[..])?;
-        self.db.flush()?;
-        Ok(())
+        Ok(bytes)
     }
 
     /// Builds the id index from the keyframes when it is missing (a store
@@ -637,18 +643,6 @@ mod tests {
         assert!(super::super::positions_near(&s, &tiles).unwrap().is_empty());
     }
 
-    /// The byte totals as a scan of the trees finds them.
-    fn scanned(s: &SledStore) -> MapBytes {
-        let mut bytes = MapBytes::default();
-        for tree in Tree::ALL {
-            if let Some(share) = MapBytes::share(tree) {
-                *share(&mut bytes) +=
-                    s.tree(tree).iter().map(|kv| kv.map(|(k, v)| (k.len() + v.len()) as u64).unwrap()).sum::<u64>();
-            }
-        }
-        bytes
-    }
-
     #[test]
     fn the_byte_totals_are_kept_by_every_write_and_equal_a_scan() {
         use crate::store::FusedKeyframe;
@@ -669,13 +663,13 @@ mod tests {
         .unwrap();
         s.put_records(vec![Write::remove(Tree::Drives, b"\x01d"), Write::remove(Tree::Drives, b"not there")]).unwrap();
         let now = s.map_bytes().unwrap();
-        assert_eq!(now, scanned(&s));
+        assert_eq!(now, s.scan_map_bytes().unwrap());
         assert!(
             now.keyframes > 0 && now.landmarks == (b.to_bytes().len() + 27) as u64 && now.bookkeeping > 0,
             "{now:?}"
         );
         s.delete_tile(a).unwrap();
-        assert_eq!(s.map_bytes().unwrap(), scanned(&s));
+        assert_eq!(s.map_bytes().unwrap(), s.scan_map_bytes().unwrap());
         assert_eq!(s.map_bytes().unwrap().keyframes, 0);
         // An export carries the records, not the totals; the import counts its own.
         let file = dir.path().join("map.olmap");
