@@ -882,10 +882,12 @@ fn a_writer_paused_past_its_lease_has_its_write_refused_and_loses_nothing() {
         assert!(written > 0, "b wrote while a was stopped");
         assert_eq!(refused.status(), reqwest::StatusCode::SERVICE_UNAVAILABLE);
         let body: Value = refused.json().await.unwrap();
-        // Refused for the takeover (or, stopped before its copy caught up, for
-        // the write timeout that ran out meanwhile): either way before a write.
+        // Refused for the takeover (or, stopped before its copy caught up or
+        // while it read a leftover journal, for the timeout that ran out
+        // meanwhile): either way before a write of its own.
         let message = body["message"].as_str().unwrap();
-        assert!(message.contains("took the write lease over") || message.contains("did not reach sequence"), "{body}");
+        let before_a_write = ["took the write lease over", "did not reach sequence", "reading the journal: timed out"];
+        assert!(before_a_write.iter().any(|m| message.contains(m)), "{body}");
         // Nothing of it was written: ended again, the whole drive is fused.
         let (body, _) = until_written(&http, &a, &end).await;
         assert_eq!(body["fused"], drive.len(), "{body}");

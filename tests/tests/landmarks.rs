@@ -621,10 +621,16 @@ async fn a_local_map_localises_where_its_single_scan_refuses_with_every_car_re_p
         window_ok += usize::from(local.is_some_and(|(m, d)| m < 0.5 && d < 5.0));
         rescued += usize::from(single.is_none() && local.is_some());
     }
-    // Measured on the bundled fixture (every other frame): single scans 40 %,
-    // windows 85 %.
+    // Measured on the bundled fixture (every other frame, each fourth query):
+    // single scans 40 % and windows 85 % with stop 38's rule, 79 % and 96 %
+    // now; the single scans that stay refused are the stretches with too
+    // little that lasts, which windows gather (8 of 10).
     assert!(window_ok * 100 >= n * 70, "windows localised {window_ok} of {n} (single scans {single_ok})");
-    assert!(rescued * 5 >= n, "{rescued} of {n} refused single scans localised as windows");
+    let refused = n - single_ok;
+    assert!(
+        refused > 0 && rescued * 2 >= refused,
+        "{rescued} of the {refused} refused single scans (of {n}) localised as windows"
+    );
     s.stop().await;
 }
 

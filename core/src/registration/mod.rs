@@ -471,9 +471,29 @@ pub fn level(pose: &Pose) -> Pose {
     Pose::from_parts(pose.translation, nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, yaw))
 }
 
+/// Whether `b` is another answer than `a`: another place or heading.
+/// For a gravity-aligned search (vehicles on roads) poses that differ in
+/// roll and pitch only are one place — the tilt the data leave open is the
+/// answer's uncertainty, settled level ([`register_gated`]), not a rival
+/// place; otherwise any difference of the full pose counts.
 fn poses_differ(a: &Pose, b: &Pose, params: &RegistrationParams) -> bool {
-    let d = a.inverse() * b;
-    d.translation.vector.norm() > params.rival_distance_m || d.rotation.angle().to_degrees() > params.rival_angle_deg
+    let (d, apart_m) = if params.gravity_aligned {
+        let d = level(a).inverse() * level(b);
+        (d, d.translation.vector.xy().norm())
+    } else {
+        let d = a.inverse() * b;
+        (d, d.translation.vector.norm())
+    };
+    apart_m > params.rival_distance_m || d.rotation.angle().to_degrees() > params.rival_angle_deg
+}
+
+/// Whether `a` and `b` are one place and heading at tilts further apart
+/// than a rival's angle: roll and pitch that the objects do not pin.
+fn tilt_open(a: &Pose, b: &Pose, params: &RegistrationParams) -> bool {
+    params.gravity_aligned
+        && !params.levelled_query
+        && !poses_differ(a, b, params)
+        && (a.rotation.inverse() * b.rotation).angle().to_degrees() > params.rival_angle_deg
 }
 
 /// Registers a query set against a map set (both prepared; `prepare_ms` is
@@ -551,6 +571,23 @@ pub fn register_gated(
     } else {
         params.icp.clone()
     };
+    // One ICP refinement from `initial`: (inliers, their squared residuals,
+    // the result), or none when its pose tilts too far or leaves the gate.
+    let fit = |initial: &Pose, icp_params: &IcpParams| -> Option<(usize, f64, IcpResult)> {
+        let icp = refine_icp(query, map, initial, icp_params);
+        if params.gravity_aligned && tilt_deg(&icp.pose) > params.max_tilt_deg {
+            return None;
+        }
+        if gate.is_some_and(|g| !g.holds(&icp.pose)) {
+            return None;
+        }
+        let (mut inliers, mut ssr) = (0usize, 0.0);
+        for (_, moved, partner) in inliers_of(query, map, &icp.pose, params.inlier_base_m) {
+            inliers += 1;
+            ssr += (moved - partner).norm_squared();
+        }
+        Some((inliers, ssr, icp))
+    };
     // (inliers, −rmse) ranks the refined hypotheses: (inliers, ICP, core
     // size, whether the pose may be an answer — a gate's rivals may not).
     let mut refined: Vec<(usize, IcpResult, usize, bool)> = Vec::new();
@@ -609,18 +646,7 @@ pub fn register_gated(
         }
         let mut best: Option<(usize, f64, usize, IcpResult)> = None;
         for (initial, dof) in &starts {
-            let icp = refine_icp(query, map, initial, &icp_params);
-            if params.gravity_aligned && tilt_deg(&icp.pose) > params.max_tilt_deg {
-                continue;
-            }
-            if gate.is_some_and(|g| !g.holds(&icp.pose)) {
-                continue;
-            }
-            let (mut inliers, mut ssr) = (0usize, 0.0);
-            for (_, moved, partner) in inliers_of(query, map, &icp.pose, params.inlier_base_m) {
-                inliers += 1;
-                ssr += (moved - partner).norm_squared();
-            }
+            let Some((inliers, ssr, icp)) = fit(initial, &icp_params) else { continue };
             let better = match &best {
                 None => true,
                 Some((b, _, _, _)) if inliers != *b => inliers > *b,
@@ -663,6 +689,44 @@ pub fn register_gated(
     } else {
         refined.clear();
     }
+    // Roll and pitch the objects leave open: another refinement puts the
+    // same place and heading at a tilt more than a rival's angle away (a
+    // few objects along one kerb pin no roll about it: kitti00 30 m windows
+    // of seven poles and trunks, fitted at +4.8° and −6.9° of roll 5 cm
+    // apart; the truth's is under 1°). Vehicles drive on roads, so the
+    // answer is that place refined level (x, y, z and yaw), as a tilt that
+    // does not pay is ([`tilt_pays`]) — never another place's rival.
+    // The level refinement answers when it explains as many units as the
+    // tilted best; otherwise the objects disagree on the tilt (each tilt
+    // catching other centroids' heights): ambiguous, as two poses are.
+    // Alternatives below the rival ratio leave the best's tilt as it is.
+    let rival_ratio = match params.decision {
+        DecisionRule::Counts => params.ambiguity_ratio,
+        DecisionRule::Significance => params.significance.rival_ratio,
+    };
+    let tilt_rival = refined
+        .first()
+        .and_then(|b| {
+            refined[1..]
+                .iter()
+                .find(|r| r.0 as f64 >= rival_ratio * b.0 as f64 && tilt_open(&r.1.pose, &b.1.pose, params))
+        })
+        .map(|r| r.0);
+    let mut tilt_unsettled = None;
+    if let Some(rival_inliers) = tilt_rival {
+        let planar = IcpParams { mode: IcpMode::Planar, ..icp_params.clone() };
+        let units = refined[0].4.inlier_units;
+        let levelled = fit(&level(&refined[0].1.pose), &planar)
+            .filter(|f| gate.is_none_or(|g| g.answers(&f.2.pose)))
+            .map(|(inliers, _, icp)| {
+                (inliers, chance.assess(residuals_of(query, map, &icp.pose, params.inlier_base_m)), icp)
+            })
+            .filter(|(_, sig, _)| sig.inlier_units >= units);
+        match levelled {
+            Some((inliers, sig, icp)) => refined[0] = (inliers, icp, refined[0].2, true, sig),
+            None => tilt_unsettled = Some(rival_inliers),
+        }
+    }
     let estimate_ms = ms_since(t_est);
 
     let mut out = Registration::refused(NotLocalised::NoConsistentMatches, start);
@@ -694,12 +758,15 @@ pub fn register_gated(
         out.icp_iterations = best.iterations;
         out.hypothesis_size = *size;
         out.confidence = confidence(*inliers, rival_inliers, params.min_inliers);
-        // Significant by its residuals *and* by its count: the residuals'
-        // power must not make chance out of structure the independence model
-        // misses — street trees planted at a regular spacing put a row alias
-        // 16 m along on centimetre residuals (kitti00 frame 3633, an honest
-        // fix, wrong with the residual test alone).
-        out.log10_nfa = sig.log10_nfa.max(chance.log10_nfa(sig.inlier_units));
+        // Significant by its residuals (ORSA), not also by its count: the
+        // count was a guard against street trees planted at a regular
+        // spacing (a row alias 16 m along on centimetre residuals, kitti00
+        // frame 3633) from before poses were ranked by units and an
+        // outnumbered best made ambiguous, which refuse it now; kept, it
+        // threw away the residuals' evidence — a 30 m window's seven poles
+        // and trunks at 1–12 cm: 10^−7.4 by residuals, refused at 10^−0.4
+        // by the count (kitti00 frame 3741).
+        out.log10_nfa = sig.log10_nfa;
         out.nfa_units = sig.units;
         out.nfa_radius_scale = sig.radius_scale;
         out.rival_log10_nfa = rival.map_or(f64::INFINITY, |r| r.4.log10_nfa);
@@ -736,6 +803,9 @@ pub fn register_gated(
         // (kitti00 3628 ↔ 3613: street trees a planting apart, six units on
         // centimetre residuals, against the truth's twelve objects in three).
         // Any pose, beyond the answer radius too, as for a lasting rival.
+        if let (None, Some(rival)) = (&out.not_localised, tilt_unsettled) {
+            out.not_localised = Some(NotLocalised::Ambiguous { best: *inliers, rival });
+        }
         if out.not_localised.is_none() {
             let outnumbered = refined[1..].iter().find(|r| {
                 r.0 > *inliers && r.4.inlier_units >= MIN_UNITS && poses_differ(&r.1.pose, &best.pose, params)
@@ -751,7 +821,35 @@ pub fn register_gated(
 
 #[cfg(test)]
 mod tests {
-    use super::tilt_pays;
+    use super::{poses_differ, tilt_open, tilt_pays, RegistrationParams};
+    use crate::object::Pose;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    fn pose(x: f64, y: f64, z: f64, roll_deg: f64, pitch_deg: f64, yaw_deg: f64) -> Pose {
+        let r = UnitQuaternion::from_euler_angles(roll_deg.to_radians(), pitch_deg.to_radians(), yaw_deg.to_radians());
+        Pose::from_parts(Translation3::new(x, y, z), r)
+    }
+
+    #[test]
+    fn poses_that_differ_in_tilt_only_are_one_place_whose_tilt_is_open() {
+        let params = RegistrationParams::default();
+        // The kitti00 window (frame 3741): one place, rolls of +4.8° and −6.9°, 0.8 m apart in height.
+        let a = pose(1.38, 1.66, 7.64, 4.8, 2.2, 93.8);
+        let b = pose(1.33, 1.63, 6.84, -6.9, 1.0, 93.7);
+        assert!(!poses_differ(&a, &b, &params), "not another place or heading");
+        assert!(tilt_open(&a, &b, &params), "the tilt is open");
+        // A tilt within a rival's angle is not open; another place or heading is a rival, whatever the tilt.
+        assert!(!tilt_open(&a, &pose(1.38, 1.66, 7.6, 3.0, 1.0, 93.8), &params));
+        let along = pose(3.0, 1.66, 7.64, 4.8, 2.2, 93.8);
+        assert!(poses_differ(&a, &along, &params) && !tilt_open(&a, &along, &params));
+        let turned = pose(1.38, 1.66, 7.64, 4.8, 2.2, 100.0);
+        assert!(poses_differ(&a, &turned, &params) && !tilt_open(&a, &turned, &params));
+        // Without gravity (any attitude) or with a levelled query, every difference of the pose counts.
+        let free = RegistrationParams { gravity_aligned: false, ..RegistrationParams::default() };
+        assert!(poses_differ(&a, &b, &free) && !tilt_open(&a, &b, &free));
+        let levelled = RegistrationParams { levelled_query: true, ..RegistrationParams::default() };
+        assert!(!tilt_open(&a, &b, &levelled));
+    }
 
     #[test]
     fn the_tilt_pays_only_when_it_explains_more_than_noise() {

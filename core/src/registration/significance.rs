@@ -52,10 +52,7 @@
 //! among those refined however many vehicles crowd the search; a different
 //! pose that three or more lasting units support at least as well as the
 //! best ([`Significance::lasting_log10_p`]) refuses the answer — its lead
-//! would be the vehicles', which move; and an answer must be significant by
-//! its residuals *and* by its count (residual power must not turn structure
-//! the independence model misses — street trees at a regular spacing — into
-//! evidence). Poses are ranked by support in units (a row of vehicles one),
+//! would be the vehicles', which move. Poses are ranked by support in units (a row of vehicles one),
 //! then in objects, not by NFA: ranked by NFA, a lasting hypothesis on
 //! regularly planted trees won 16 m along the street over the truth
 //! (bench-city, kitti00 frame 3633, honest fix); ranked by objects, a row
@@ -141,7 +138,7 @@ impl SignificanceParams {
     }
 }
 
-/// Fewest units the count can call significant: the fit takes two (x, y,
+/// Fewest units the test can call significant: the fit takes two (x, y,
 /// yaw), so below three nothing is left to check it (the NFA is ∞).
 pub const MIN_UNITS: usize = 3;
 
@@ -474,17 +471,6 @@ impl ChanceModel {
             }
         }
         best
-    }
-
-    /// The significance of a pose with `inliers` units all at the full
-    /// radius (the count alone, no residuals): what the test was before it
-    /// weighed residuals, kept for callers with counts only.
-    pub fn log10_nfa(&self, inliers: usize) -> f64 {
-        if inliers < MIN_UNITS || self.weight.len() < MIN_UNITS {
-            return f64::INFINITY;
-        }
-        let p: Vec<f64> = self.tail_units.iter().map(|&u| chance(self.weight[u as usize], 1.0)).collect();
-        self.log10_tests + log10_tail(&p, inliers - 2)
     }
 }
 
