@@ -31,7 +31,8 @@ pub use noise::{centroid_sigma_m, CentroidNoise};
 pub use prepared::{signature_similarity, PreparedSet, Signature};
 pub use ransac::{estimate_pose_ransac, RansacParams, RansacResult};
 pub use significance::{
-    log10_tail, residuals_of, search_tests, support_area_m2, ChanceModel, Significance, SignificanceParams, MIN_UNITS,
+    log10_tail, residuals_of, search_tests, support_area_m2, ChanceModel, Significance, SignificanceParams, StreetTest,
+    LASTING_FOR_SINGLE_VEHICLES, MIN_UNITS,
 };
 pub use uncertainty::{pose_uncertainty, ClassNoise, Inlier, PairNoise, PoseUncertainty, UncertaintyParams};
 
@@ -660,13 +661,14 @@ pub fn register_gated(
         let answers = gate.is_none_or(|g| g.answers(&icp.pose));
         refined.push((inliers, icp, hyp.core.len(), answers));
     }
-    // Each refined pose's significance ([`ChanceModel::assess`]: a row of
-    // parked cars counts as one piece of evidence, residuals weighed).
-    let chance = ChanceModel::new(query, map, params.inlier_base_m, &params.significance, tests);
+    // Each refined pose's significance ([`StreetTest`]: a row of parked cars
+    // one piece of evidence unless what lasts agrees, residuals weighed).
+    let chance = StreetTest::new(query, map, params.inlier_base_m, &params.significance, tests);
+    let assess = |pose: &Pose| chance.assess(&residuals_of(query, map, pose, params.inlier_base_m));
     let mut refined: Vec<(usize, IcpResult, usize, bool, Significance)> = refined
         .into_iter()
         .map(|(i, icp, size, answers)| {
-            let sig = chance.assess(residuals_of(query, map, &icp.pose, params.inlier_base_m));
+            let sig = assess(&icp.pose);
             (i, icp, size, answers, sig)
         })
         .collect();
@@ -718,9 +720,7 @@ pub fn register_gated(
         let units = refined[0].4.inlier_units;
         let levelled = fit(&level(&refined[0].1.pose), &planar)
             .filter(|f| gate.is_none_or(|g| g.answers(&f.2.pose)))
-            .map(|(inliers, _, icp)| {
-                (inliers, chance.assess(residuals_of(query, map, &icp.pose, params.inlier_base_m)), icp)
-            })
+            .map(|(inliers, _, icp)| (inliers, assess(&icp.pose), icp))
             .filter(|(_, sig, _)| sig.inlier_units >= units);
         match levelled {
             Some((inliers, sig, icp)) => refined[0] = (inliers, icp, refined[0].2, true, sig),
@@ -758,14 +758,8 @@ pub fn register_gated(
         out.icp_iterations = best.iterations;
         out.hypothesis_size = *size;
         out.confidence = confidence(*inliers, rival_inliers, params.min_inliers);
-        // Significant by its residuals (ORSA), not also by its count: the
-        // count was a guard against street trees planted at a regular
-        // spacing (a row alias 16 m along on centimetre residuals, kitti00
-        // frame 3633) from before poses were ranked by units and an
-        // outnumbered best made ambiguous, which refuse it now; kept, it
-        // threw away the residuals' evidence — a 30 m window's seven poles
-        // and trunks at 1–12 cm: 10^−7.4 by residuals, refused at 10^−0.4
-        // by the count (kitti00 frame 3741).
+        // The street's test ([`StreetTest`]: residuals and count, rows, and
+        // vehicles one by one where what lasts agrees).
         out.log10_nfa = sig.log10_nfa;
         out.nfa_units = sig.units;
         out.nfa_radius_scale = sig.radius_scale;

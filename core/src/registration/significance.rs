@@ -52,7 +52,12 @@
 //! among those refined however many vehicles crowd the search; a different
 //! pose that three or more lasting units support at least as well as the
 //! best ([`Significance::lasting_log10_p`]) refuses the answer — its lead
-//! would be the vehicles', which move. Poses are ranked by support in units (a row of vehicles one),
+//! would be the vehicles', which move; an answer must be significant by its
+//! residuals *and* by its count (residual power must not turn structure the
+//! independence model misses into evidence); and the vehicles of a pose
+//! that something lasting supports count one by one as well
+//! ([`StreetTest`]: the smaller NFA of the two nulls, counted twice).
+//! Poses are ranked by support in units (a row of vehicles one),
 //! then in objects, not by NFA: ranked by NFA, a lasting hypothesis on
 //! regularly planted trees won 16 m along the street over the truth
 //! (bench-city, kitti00 frame 3633, honest fix); ranked by objects, a row
@@ -472,6 +477,73 @@ impl ChanceModel {
         }
         best
     }
+    /// The significance of a pose with `inliers` units all at the full
+    /// radius: the count alone, no residuals.
+    pub fn count_log10_nfa(&self, inliers: usize) -> f64 {
+        if inliers < MIN_UNITS || self.weight.len() < MIN_UNITS {
+            return f64::INFINITY;
+        }
+        let p: Vec<f64> = self.tail_units.iter().map(|&u| chance(self.weight[u as usize], 1.0)).collect();
+        self.log10_tests + log10_tail(&p, inliers - 2)
+    }
+}
+
+/// Fewest lasting inliers at which a pose's vehicles count one by one: at a
+/// pose that something lasting supports, a row of cars is no longer the
+/// only thing that aligns (issue 30: "vehicles add support only where the
+/// lasting ones agree"; one is the least agreement there is).
+pub const LASTING_FOR_SINGLE_VEHICLES: usize = 1;
+
+/// The test an answer passes: by its residuals *and* by its count (the
+/// residuals' power must not turn structure the independence model misses
+/// into evidence: an 80 m lying fix put a 180° alias 72 m from the truth at
+/// log₁₀ NFA −0.7 by residuals alone, kitti00 frame 3652, seed 2), under
+/// the null of rows — and, where at least
+/// [`LASTING_FOR_SINGLE_VEHICLES`] lasting units agree with the pose, under
+/// the null of vehicles one by one too, the smaller NFA counted twice (ε
+/// split between the two nulls, Bonferroni). Where nothing lasting agrees,
+/// a row stays one unit: a row re-parked along itself aligns with itself.
+pub struct StreetTest {
+    rows: ChanceModel,
+    singles: ChanceModel,
+}
+
+impl StreetTest {
+    /// The test of `query` on `map` (see [`ChanceModel::new`]).
+    pub fn new(
+        query: &PreparedSet,
+        map: &PreparedSet,
+        inlier_base_m: f64,
+        params: &SignificanceParams,
+        tests: f64,
+    ) -> StreetTest {
+        let singles = SignificanceParams { row_link_m: 0.0, ..params.clone() };
+        StreetTest {
+            rows: ChanceModel::new(query, map, inlier_base_m, params, tests),
+            singles: ChanceModel::new(query, map, inlier_base_m, &singles, tests),
+        }
+    }
+
+    /// The significance of a pose whose inliers are `residuals` (as
+    /// [`ChanceModel::assess`] takes them); units, lasting support and the
+    /// ranking's `inlier_units` are the rows' (a row one).
+    pub fn assess(&self, residuals: &[(usize, f64)]) -> Significance {
+        let judged = |m: &ChanceModel| {
+            let mut sig = m.assess(residuals.iter().copied());
+            sig.log10_nfa = sig.log10_nfa.max(m.count_log10_nfa(sig.inlier_units));
+            sig
+        };
+        let mut sig = judged(&self.rows);
+        if sig.lasting_units >= LASTING_FOR_SINGLE_VEHICLES {
+            let one_by_one = judged(&self.singles);
+            if one_by_one.log10_nfa < sig.log10_nfa {
+                sig.units = one_by_one.units;
+                sig.radius_scale = one_by_one.radius_scale;
+            }
+            sig.log10_nfa = sig.log10_nfa.min(one_by_one.log10_nfa) + 2f64.log10();
+        }
+        sig
+    }
 }
 
 /// The inliers of `query` under `pose` as [`ChanceModel::assess`] takes them:
@@ -570,15 +642,21 @@ mod tests {
         assert!((sig.log10_nfa - expected).abs() < 1e-9, "{} vs {expected}", sig.log10_nfa);
     }
 
-    #[test]
-    fn a_row_of_cars_is_one_piece_of_evidence() {
-        // Six parked cars 6 m apart and three poles; a pose that aligns the
-        // whole row and nothing else.
+    /// Six parked cars 6 m apart and three poles, on a map with 30 more cars.
+    fn row_and_poles() -> (PreparedSet, PreparedSet) {
         let mut query: Vec<([f64; 2], &str)> = (0..6).map(|i| ([f64::from(i) * 6.0, 4.0], "car")).collect();
         query.extend([([3.0, -5.0], "pole"), ([17.0, -5.0], "pole"), ([29.0, -6.0], "pole")]);
         let mut map = query.clone();
         map.extend((0..30).map(|i| ([f64::from(i) * 6.0 + 40.0, 4.0], "car")));
         let (query, map) = (prepared(&query), prepared(&map));
+        (query, map)
+    }
+
+    #[test]
+    fn a_row_of_cars_is_one_piece_of_evidence() {
+        // Six parked cars 6 m apart and three poles; a pose that aligns the
+        // whole row and nothing else.
+        let (query, map) = row_and_poles();
         let row_aligned = (0..6).map(|i| (i, 0.05));
         let rows = ChanceModel::new(&query, &map, 0.3, &SignificanceParams::default(), 1e3);
         let sig = rows.assess(row_aligned.clone());
@@ -592,6 +670,28 @@ mod tests {
         // The poles agreeing as well make it an answer, and they last.
         let all = rows.assess((0..9).map(|i| (i, 0.05)));
         assert!(all.log10_nfa <= 0.0 && all.lasting_units == 3, "{all:?}");
+    }
+
+    #[test]
+    fn vehicles_count_one_by_one_only_where_something_lasting_agrees() {
+        let (query, map) = row_and_poles();
+        let test = StreetTest::new(&query, &map, 0.3, &SignificanceParams::default(), 1e3);
+        // The row alone (a row re-parked along itself): one unit, nothing decided.
+        let row: Vec<(usize, f64)> = (0..6).map(|i| (i, 0.05)).collect();
+        assert!(test.assess(&row).log10_nfa.is_infinite(), "{:?}", test.assess(&row));
+        // One pole agreeing: the cars count one by one (and the test twice).
+        let mut with_pole = row.clone();
+        with_pole.push((6, 0.05));
+        let sig = test.assess(&with_pole);
+        assert!(sig.log10_nfa <= 0.0 && sig.units == 7 && sig.inlier_units == 2, "{sig:?}");
+        let rows = ChanceModel::new(&query, &map, 0.3, &SignificanceParams::default(), 1e3);
+        let singles = SignificanceParams { row_link_m: 0.0, ..SignificanceParams::default() };
+        let singles = ChanceModel::new(&query, &map, 0.3, &singles, 1e3);
+        let by_singles = singles.assess(with_pole.iter().copied());
+        let by_count = singles.count_log10_nfa(by_singles.inlier_units);
+        let expected = by_singles.log10_nfa.max(by_count) + 2f64.log10();
+        assert!((sig.log10_nfa - expected).abs() < 1e-9, "{} vs {expected}", sig.log10_nfa);
+        assert!(rows.assess(with_pole.iter().copied()).log10_nfa.is_infinite(), "as a row: two units");
     }
 
     /// The cell-by-cell scan the run-based raster must agree with, on the
