@@ -365,6 +365,15 @@ pub fn confidence(inliers: usize, rival_inliers: usize, min_inliers: usize) -> f
 }
 
 impl RegistrationParams {
+    /// The share of the best's inliers from which another pose is a close
+    /// rival, under the decision rule in use.
+    fn rival_ratio(&self) -> f64 {
+        match self.decision {
+            DecisionRule::Counts => self.ambiguity_ratio,
+            DecisionRule::Significance => self.significance.rival_ratio,
+        }
+    }
+
     /// Sanity checks.
     ///
     /// # Errors
@@ -415,7 +424,7 @@ fn decide(
     let (inliers, rival) = (reg.inliers, reg.rival_inliers);
     match params.decision {
         DecisionRule::Counts => {
-            let rival_close = rival as f64 >= params.ambiguity_ratio * inliers as f64;
+            let rival_close = rival as f64 >= params.rival_ratio() * inliers as f64;
             let needed = params.min_inliers.max((params.min_inlier_fraction * smaller_set as f64).ceil() as usize);
             if inliers < needed {
                 Some(NotLocalised::TooFewInliers { found: inliers, needed })
@@ -433,7 +442,7 @@ fn decide(
             if reg.log10_nfa > limit {
                 return Some(NotLocalised::NotSignificant { log10_nfa: reg.log10_nfa, limit });
             }
-            let rival_close = rival as f64 >= params.significance.rival_ratio * inliers as f64;
+            let rival_close = rival as f64 >= params.rival_ratio() * inliers as f64;
             if rival_close && reg.rival_log10_nfa <= limit {
                 return Some(NotLocalised::Ambiguous { best: inliers, rival });
             }
@@ -702,16 +711,12 @@ pub fn register_gated(
     // tilted best; otherwise the objects disagree on the tilt (each tilt
     // catching other centroids' heights): ambiguous, as two poses are.
     // Alternatives below the rival ratio leave the best's tilt as it is.
-    let rival_ratio = match params.decision {
-        DecisionRule::Counts => params.ambiguity_ratio,
-        DecisionRule::Significance => params.significance.rival_ratio,
-    };
     let tilt_rival = refined
         .first()
         .and_then(|b| {
             refined[1..]
                 .iter()
-                .find(|r| r.0 as f64 >= rival_ratio * b.0 as f64 && tilt_open(&r.1.pose, &b.1.pose, params))
+                .find(|r| r.0 as f64 >= params.rival_ratio() * b.0 as f64 && tilt_open(&r.1.pose, &b.1.pose, params))
         })
         .map(|r| r.0);
     let mut tilt_unsettled = None;
