@@ -71,6 +71,14 @@ fn bench_max_size(c: &mut Criterion) {
     c.bench_function("register/max_objects_512", |b| {
         b.iter(|| register(&PreparedSet::new(&query), &PreparedSet::new(&set), &matcher, &params).expect("geometric"))
     });
+    // The largest job the server runs on an async worker (its
+    // `inline_max_objects`, 64) against a map set of the bound: what one
+    // keyframe tried can hold a worker for.
+    let inline = ObjectSet::new(query.objects[..64].to_vec());
+    let map = PreparedSet::new(&set);
+    c.bench_function("register/inline_64_against_512", |b| {
+        b.iter(|| register(&PreparedSet::new(&inline), &map, &matcher, &params).expect("geometric"))
+    });
 }
 
 fn bench_codecs(c: &mut Criterion) {

@@ -57,6 +57,14 @@ pub struct Settings {
     /// it only into capacity no one else uses. Waiting jobs are served
     /// round-robin by client, on as many workers as cores.
     pub max_in_flight_per_client: Option<usize>,
+    /// A localisation of at most this many query objects runs on the async
+    /// worker that admitted it (the geometric matcher only); a larger one, or
+    /// the learned matcher's, on the blocking pool. The pool's two thread
+    /// hand-offs per request cost a quarter of a keyframe answer's CPU
+    /// (measured, issue 32), while a scan-sized job is a fraction of a
+    /// millisecond: short enough to hold a worker. A large job on the pool
+    /// cannot hold the runtime's I/O for long; 0 sends every job there.
+    pub inline_max_objects: usize,
     /// Deadline of one localisation, milliseconds.
     pub deadline_ms: u64,
     /// Fix accuracy assumed when the request gives none, metres.
@@ -272,6 +280,9 @@ impl Default for Settings {
             max_staged_keyframes_per_token: 1_000_000,
             max_in_flight: 64,
             max_in_flight_per_client: None,
+            // Real scans give 3–80 objects, a kitti00 scan ~30; a 30 m
+            // local map about twice that (and more often the pool's).
+            inline_max_objects: 64,
             deadline_ms: 2_000,
             default_accuracy_m: 15.0,
             search_margin_m: 5.0,

@@ -561,8 +561,8 @@ pub fn register_gated(
     if params.decision == DecisionRule::Significance {
         if let Some((lasting, index)) = query.lasting_part() {
             let own = match gate {
-                Some(g) => matcher.match_gated(&lasting, map, g)?,
-                None => matcher.match_objects(&lasting, map)?,
+                Some(g) => matcher.match_gated(lasting, map, g)?,
+                None => matcher.match_objects(lasting, map)?,
             };
             let back = |c: &Correspondence| Correspondence { query: index[c.query as usize], ..*c };
             matches.hypotheses.extend(own.hypotheses.iter().map(|h| Hypothesis {

@@ -68,6 +68,9 @@ impl Signature {
     }
 }
 
+/// A set's lasting objects prepared on their own, and each one's index in the set.
+type LastingPart = (PreparedSet, Vec<u32>);
+
 /// An object set ready to be matched.
 pub struct PreparedSet {
     /// Object centroids.
@@ -81,10 +84,17 @@ pub struct PreparedSet {
     /// Row-major n×n pairwise distances, metres, for sets of at most
     /// [`DISTANCE_TABLE_MAX`] objects; empty for larger ones.
     distances_m: Vec<f32>,
-    /// Object indices per class.
-    by_class: Vec<(Class, Vec<u32>)>,
+    /// Object indices per class, each with a grid over that class's objects
+    /// alone (positions in the list): ICP asks for the nearest partner *of
+    /// its class* for every query object at every iteration, and a grid of
+    /// all classes made it visit the other classes' objects too (a third of
+    /// a keyframe answer's association time).
+    by_class: Vec<(Class, Vec<u32>, Grid)>,
     /// The objects bucketed by x, y ([`Grid`]).
     grid: Grid,
+    /// The lasting objects on their own, prepared once ([`PreparedSet::lasting_part`]):
+    /// a keyframe query meets up to `max_keyframes_tried` keyframes.
+    lasting: OnceLock<Option<Box<LastingPart>>>,
     /// Time preparing took, milliseconds (reported as `prepare_ms`).
     pub prepare_ms: f64,
     /// The support area of the first (radius, cell) asked, by their bits
@@ -117,13 +127,21 @@ impl PreparedSet {
         let start = Instant::now();
         let points: Vec<Point3<f64>> = set.objects.iter().map(|o| o.point()).collect();
         let classes: Vec<Class> = set.objects.iter().map(|o| o.class).collect();
-        let mut by_class: Vec<(Class, Vec<u32>)> = Vec::new();
+        let mut members: Vec<(Class, Vec<u32>)> = Vec::new();
         for (i, c) in classes.iter().enumerate() {
-            match by_class.iter_mut().find(|(k, _)| k == c) {
+            match members.iter_mut().find(|(k, _)| k == c) {
                 Some((_, v)) => v.push(i as u32),
-                None => by_class.push((*c, vec![i as u32])),
+                None => members.push((*c, vec![i as u32])),
             }
         }
+        let by_class = members
+            .into_iter()
+            .map(|(c, v)| {
+                let own: Vec<Point3<f64>> = v.iter().map(|&i| points[i as usize]).collect();
+                let grid = Grid::new(&own, GRID_CELL_M);
+                (c, v, grid)
+            })
+            .collect();
         let n = points.len();
         let mut distances_m = Vec::new();
         if n <= table_max {
@@ -174,6 +192,7 @@ impl PreparedSet {
             distances_m,
             by_class,
             grid,
+            lasting: OnceLock::new(),
             prepare_ms,
             support_area: OnceLock::new(),
         }
@@ -195,9 +214,13 @@ impl PreparedSet {
     }
 
     /// The set's lasting objects on their own ([`crate::class::Permanence`]),
-    /// prepared, with each one's index in this set; `None` when every
-    /// object lasts or fewer than three do (no pose of their own).
-    pub fn lasting_part(&self) -> Option<(PreparedSet, Vec<u32>)> {
+    /// prepared (once, then kept), with each one's index in this set; `None`
+    /// when every object lasts or fewer than three do (no pose of their own).
+    pub fn lasting_part(&self) -> Option<(&PreparedSet, &[u32])> {
+        self.lasting.get_or_init(|| self.prepare_lasting().map(Box::new)).as_deref().map(|(p, i)| (p, i.as_slice()))
+    }
+
+    fn prepare_lasting(&self) -> Option<LastingPart> {
         let keep: Vec<u32> = (0..self.len() as u32)
             .filter(|&i| self.classes[i as usize].permanence() == crate::class::Permanence::Lasting)
             .collect();
@@ -224,8 +247,11 @@ impl PreparedSet {
     pub fn heap_bytes(&self) -> usize {
         use std::mem::size_of;
         let signatures = self.signatures.capacity() * size_of::<Signature>();
-        let by_class: usize =
-            self.by_class.iter().map(|(_, v)| size_of::<(Class, Vec<u32>)>() + v.capacity() * size_of::<u32>()).sum();
+        let by_class: usize = self
+            .by_class
+            .iter()
+            .map(|(_, v, g)| size_of::<(Class, Vec<u32>, Grid)>() + v.capacity() * size_of::<u32>() + g.heap_bytes())
+            .sum();
         self.points.capacity() * size_of::<Point3<f64>>()
             + self.classes.capacity() * size_of::<Class>()
             + self.sigma_m.capacity() * size_of::<f64>()
@@ -233,6 +259,11 @@ impl PreparedSet {
             + self.grid.heap_bytes()
             + signatures
             + by_class
+            + self
+                .lasting
+                .get()
+                .and_then(Option::as_ref)
+                .map_or(0, |l| l.0.heap_bytes() + l.1.capacity() * size_of::<u32>())
     }
 
     /// Number of objects.
@@ -278,13 +309,13 @@ impl PreparedSet {
     /// The nearest object of `class` to `p` if one lies within `max_m`:
     /// (index, distance m); of equally near ones the lowest index.
     pub fn nearest_of_class_within(&self, class: Class, p: &Point3<f64>, max_m: f64) -> Option<(usize, f64)> {
+        let (_, members, grid) = self.by_class.iter().find(|(c, _, _)| *c == class)?;
         let mut best: Option<(usize, f64)> = None;
-        self.grid.for_each_near(p, max_m, |j| {
-            if self.classes[j] == class {
-                let d2 = (self.points[j] - p).norm_squared();
-                if best.is_none_or(|(b, bd2)| d2 < bd2 || (d2 == bd2 && j < b)) {
-                    best = Some((j, d2));
-                }
+        grid.for_each_near(p, max_m, |m| {
+            let j = members[m] as usize;
+            let d2 = (self.points[j] - p).norm_squared();
+            if best.is_none_or(|(b, bd2)| d2 < bd2 || (d2 == bd2 && j < b)) {
+                best = Some((j, d2));
             }
         });
         best.map(|(j, d2)| (j, d2.sqrt())).filter(|(_, d)| *d <= max_m)
@@ -292,12 +323,12 @@ impl PreparedSet {
 
     /// Each class present, with the indices of its objects.
     pub fn classes_with_members(&self) -> impl Iterator<Item = (Class, &[u32])> {
-        self.by_class.iter().map(|(c, v)| (*c, v.as_slice()))
+        self.by_class.iter().map(|(c, v, _)| (*c, v.as_slice()))
     }
 
     /// Indices of the objects of `class`.
     pub fn of_class(&self, class: Class) -> &[u32] {
-        self.by_class.iter().find(|(c, _)| *c == class).map_or(&[], |(_, v)| v)
+        self.by_class.iter().find(|(c, _, _)| *c == class).map_or(&[], |(_, v, _)| v)
     }
 }
 

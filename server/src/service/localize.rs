@@ -21,7 +21,7 @@ use super::request::{Fix, LocalizeRequest};
 use super::tile_cache::{CachedKeyframe, CachedTile};
 use super::{ms, validate, Service};
 use crate::error::ServiceError;
-use crate::settings::MapKind;
+use crate::settings::{MapKind, MatcherKind};
 
 /// A keyframe selected for a query: its tile, the tile's decoded keyframes
 /// and its index there, and its distance to the best position guess.
@@ -123,19 +123,27 @@ impl Service {
             return_matches: request.return_matches,
             deadline: start + deadline,
         };
-        // Matching and ICP are CPU work: on the blocking pool, bounded by the
-        // semaphore, inside the request's span so its log lines carry the id.
+        // Matching and ICP are CPU work, bounded by the fair gate and run
+        // inside the request's span so its log lines carry the id: a
+        // scan-sized job where it was admitted, a larger one on the blocking
+        // pool (`Settings::inline_max_objects`).
         let span = tracing::info_span!("localize", client_request_id = %request.request_id);
         let work = Arc::clone(&self.work);
+        let inline = self.runs_inline(&query);
         let job = async move {
             // In the client's turn; the deadline covers the wait.
             let slot = work.run(&ticket).await?;
-            let job = tokio::task::spawn_blocking(move || {
+            let run = move || {
                 let _running = (slot, ticket);
                 let _in = span.enter();
-                this.localize_blocking(query)
-            });
-            Ok::<_, ServiceError>(job.await)
+                this.localize_job(query)
+            };
+            if inline {
+                metrics::counter!("objloc_localize_jobs_total", "runs_on" => "worker").increment(1);
+                return Ok::<_, ServiceError>(Ok(run()));
+            }
+            metrics::counter!("objloc_localize_jobs_total", "runs_on" => "pool").increment(1);
+            Ok(tokio::task::spawn_blocking(run).await)
         };
         let mut answer = match tokio::time::timeout(deadline, job).await {
             Err(_) => return Err(ServiceError::DeadlineExceeded(self.settings.deadline_ms)),
@@ -168,7 +176,13 @@ impl Service {
         Ok(answer)
     }
 
-    fn localize_blocking(&self, query: Query) -> Result<LocalizeAnswer, ServiceError> {
+    /// Whether `query`'s job runs on the async worker that admitted it
+    /// rather than on the blocking pool ([`Settings::inline_max_objects`]).
+    fn runs_inline(&self, query: &Query) -> bool {
+        self.settings.matcher == MatcherKind::Geometric && query.objects.len() <= self.settings.inline_max_objects
+    }
+
+    fn localize_job(&self, query: Query) -> Result<LocalizeAnswer, ServiceError> {
         // A job that waited in the pool past its deadline has no caller left:
         // it gives its slot back at once instead of matching for nobody.
         self.check_deadline(query.deadline)?;
