@@ -217,33 +217,22 @@ impl GeometricMatcher {
         };
         let tol = self.params.distance_tol_m;
         let (query_table, qn) = (query.distance_table(), query.len());
-        // Row by row: the distance half of the rule for every later
-        // candidate as one bit each, without a branch (which way it goes is
-        // chance, and mispredicted it was most of the loop's time), then the
-        // vertical half for the few that pass.
-        let mut passed = vec![0u64; n.div_ceil(64)];
         for a in 0..n {
             let (ia, ja, sa) = (qi[a], mj[a], sigma[a]);
             let row = &map_distances[ml[a] * k..(ml[a] + 1) * k];
             let query_row = query_table.map(|t| &t[ia * qn..(ia + 1) * qn]);
-            passed.fill(0);
             for b in a + 1..n {
                 let (ib, jb) = (qi[b], mj[b]);
+                if ia == ib || ja == jb {
+                    continue;
+                }
+                let slack = sa + sigma[b];
                 let d_query = query_row.map_or_else(|| query.distance_m(ia, ib), |r| r[ib]);
-                let apart = f64::from((d_query - row[ml[b]]).abs());
-                // Not "beyond": a NaN distance is left to the vertical half, as before.
-                let within = apart.partial_cmp(&(tol + (sa + sigma[b]))) != Some(std::cmp::Ordering::Greater);
-                let holds = (ia != ib) & (ja != jb) & within;
-                passed[b / 64] |= u64::from(holds) << (b % 64);
-            }
-            for (w, &word) in passed.iter().enumerate() {
-                let mut bits = word;
-                while bits != 0 {
-                    let b = w * 64 + bits.trailing_zeros() as usize;
-                    bits &= bits - 1;
-                    if self.vertical_consistent(query, map, (ia, qi[b]), (ja, mj[b]), sa + sigma[b], lean) {
-                        g.add_edge(a, b);
-                    }
+                if f64::from((d_query - row[ml[b]]).abs()) > tol + slack {
+                    continue;
+                }
+                if self.vertical_consistent(query, map, (ia, ib), (ja, jb), slack, lean) {
+                    g.add_edge(a, b);
                 }
             }
         }
