@@ -221,14 +221,16 @@ impl GeometricMatcher {
             let (ia, ja, sa) = (qi[a], mj[a], sigma[a]);
             let row = &map_distances[ml[a] * k..(ml[a] + 1) * k];
             let query_row = query_table.map(|t| &t[ia * qn..(ia + 1) * qn]);
-            for b in a + 1..n {
-                let (ib, jb) = (qi[b], mj[b]);
+            // The later candidates' fields side by side (no bounds check per
+            // field: a tenth of the loop's instructions).
+            let later = qi[a + 1..].iter().zip(&mj[a + 1..]).zip(&sigma[a + 1..]).zip(&ml[a + 1..]);
+            for (b, (((&ib, &jb), &sb), &lb)) in (a + 1..).zip(later) {
                 if ia == ib || ja == jb {
                     continue;
                 }
-                let slack = sa + sigma[b];
+                let slack = sa + sb;
                 let d_query = query_row.map_or_else(|| query.distance_m(ia, ib), |r| r[ib]);
-                if f64::from((d_query - row[ml[b]]).abs()) > tol + slack {
+                if f64::from((d_query - row[lb]).abs()) > tol + slack {
                     continue;
                 }
                 if self.vertical_consistent(query, map, (ia, ib), (ja, jb), slack, lean) {
