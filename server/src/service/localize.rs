@@ -140,15 +140,18 @@ impl Service {
             };
             if inline {
                 metrics::counter!("objloc_localize_jobs_total", "runs_on" => "worker").increment(1);
-                return Ok::<_, ServiceError>(Ok(run()));
+                // A panic is this request's failure, answered as on the pool
+                // (the slot and ticket go back as it unwinds).
+                let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(run));
+                return Ok::<_, ServiceError>(caught.map_err(|_| "the job panicked".to_string()));
             }
             metrics::counter!("objloc_localize_jobs_total", "runs_on" => "pool").increment(1);
-            Ok(tokio::task::spawn_blocking(run).await)
+            Ok(tokio::task::spawn_blocking(run).await.map_err(|e| e.to_string()))
         };
         let mut answer = match tokio::time::timeout(deadline, job).await {
             Err(_) => return Err(ServiceError::DeadlineExceeded(self.settings.deadline_ms)),
             Ok(Err(e)) => return Err(e),
-            Ok(Ok(Err(join))) => return Err(ServiceError::Internal(format!("localisation task failed: {join}"))),
+            Ok(Ok(Err(why))) => return Err(ServiceError::Internal(format!("localisation task failed: {why}"))),
             Ok(Ok(Ok(r))) => r.inspect_err(|e| {
                 if matches!(e, ServiceError::Internal(_)) {
                     metrics::counter!("objloc_matcher_failures_total").increment(1);
@@ -182,6 +185,7 @@ impl Service {
         self.settings.matcher == MatcherKind::Geometric && query.objects.len() <= self.settings.inline_max_objects
     }
 
+    /// The localisation itself, on whichever thread [`Service::runs_inline`] chose.
     fn localize_job(&self, query: Query) -> Result<LocalizeAnswer, ServiceError> {
         // A job that waited in the pool past its deadline has no caller left:
         // it gives its slot back at once instead of matching for nobody.
