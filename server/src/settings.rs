@@ -49,7 +49,8 @@ pub struct Settings {
     pub max_open_drives_per_token: usize,
     /// Keyframes one operator token's open drives may stage together.
     pub max_staged_keyframes_per_token: u64,
-    /// Localisations running at once (on the blocking pool); more are refused.
+    /// Localisations admitted at once, running or waiting for a worker (a
+    /// client within its share up to twice this); more are refused.
     pub max_in_flight: usize,
     /// A client's share of those (its verified token, else its address;
     /// default a quarter of `max_in_flight`): within it a client is admitted

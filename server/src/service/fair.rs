@@ -1,6 +1,7 @@
 //! A fair share of the matching work (issue 26): localisations run on at
-//! most `workers` blocking threads at once (the cores: more would only
-//! share them), and what waits is served round-robin by client — a client
+//! most `workers` threads at once (the cores: more would only share them;
+//! a scan-sized job on the async worker that admitted it, a larger one on
+//! the blocking pool — `Settings::inline_max_objects`), and what waits is served round-robin by client — a client
 //! being its verified key ([`super::auth::ClientKey`]: a checked token, else
 //! the peer address). A client within its share (`max_per_client` jobs
 //! admitted, running or waiting) is admitted while fewer than twice
