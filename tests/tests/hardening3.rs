@@ -8,8 +8,7 @@ mod common;
 use std::net::{IpAddr, SocketAddr};
 use std::time::{Duration, Instant};
 
-use common::{upload_demo, with_token, Server, TOKEN};
-use objloc_core::codec::{encode, Codec};
+use common::{counter, demo_request, upload_demo, with_token, Server, TOKEN};
 use objloc_demo::Demo;
 use objloc_proto::v1 as pb;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -205,24 +204,13 @@ async fn one_address_guessing_tokens_locks_no_operator_out() {
     s.stop().await;
 }
 
-/// The counter `name` of the server's `/metrics` (0 when absent).
-async fn counter(s: &Server, name: &str) -> f64 {
-    let text = reqwest::get(s.url("/metrics")).await.unwrap().text().await.unwrap();
-    text.lines().filter(|l| l.starts_with(name)).filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok()).sum()
-}
-
 /// `n` demo localisations over one gRPC connection from `from`: (answered, latencies in ms).
 async fn vehicle(s: &Server, demo: &Demo, from: IpAddr, n: usize) -> (usize, Vec<f64>) {
     let mut c = pb::localizer_client::LocalizerClient::new(grpc_from(s.grpc, from).await.unwrap());
     let (mut answered, mut ms) = (0, Vec::new());
     for i in 0..n {
         let q = &demo.queries[i % demo.queries.len()];
-        let req = pb::LocalizeRequest {
-            objects: Some(pb::ObjectSet { payload: encode(&q.objects, Codec::Wire13).unwrap().into() }),
-            fix: Some(pb::GpsFix { lat: q.lat, lon: q.lon, accuracy_m: Some(10.0), heading_deg: None }),
-            request_id: format!("v{i}"),
-            ..Default::default()
-        };
+        let req = demo_request(q, &q.objects, format!("v{i}"));
         let t = Instant::now();
         answered += usize::from(c.localize(req).await.is_ok());
         ms.push(t.elapsed().as_secs_f64() * 1e3);

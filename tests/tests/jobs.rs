@@ -5,25 +5,9 @@
 
 mod common;
 
-use common::{upload_demo, Server};
-use objloc_core::codec::{encode, Codec};
+use common::{counter, demo_request, upload_demo, Server};
 use objloc_demo::Demo;
 use objloc_proto::v1 as pb;
-
-fn localize_req(q: &objloc_demo::DemoQuery, objects: &objloc_core::ObjectSet) -> pb::LocalizeRequest {
-    pb::LocalizeRequest {
-        request_id: format!("q{}", q.frame),
-        fix: Some(pb::GpsFix { lat: q.lat, lon: q.lon, accuracy_m: Some(10.0), heading_deg: None }),
-        objects: Some(pb::ObjectSet { payload: encode(objects, Codec::Wire13).unwrap().into() }),
-        ..Default::default()
-    }
-}
-
-/// The counter `objloc_localize_jobs_total{runs_on="…"}` in a /metrics text.
-fn jobs_on(metrics: &str, runs_on: &str) -> f64 {
-    let key = format!("objloc_localize_jobs_total{{runs_on=\"{runs_on}\"}} ");
-    metrics.lines().find_map(|l| l.strip_prefix(&key)).map_or(0.0, |v| v.trim().parse().unwrap())
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_scan_sized_job_runs_where_it_is_admitted_and_a_larger_one_on_the_pool() {
@@ -34,7 +18,7 @@ async fn a_scan_sized_job_runs_where_it_is_admitted_and_a_larger_one_on_the_pool
     let limit = objloc_server::settings::Settings::default().inline_max_objects;
     let q = demo.queries.iter().find(|q| q.objects.objects.len() <= limit).expect("a scan-sized query");
     let mut client = s.localizer().await;
-    let small = client.localize(localize_req(q, &q.objects)).await.unwrap().into_inner();
+    let small = client.localize(demo_request(q, &q.objects, format!("q{}", q.frame))).await.unwrap().into_inner();
     // The same scan with copies of itself 300 m along, past the bound: an
     // answer as any (a keyframe map has no gate, so each copy fits its
     // keyframe as well as the scan does: ambiguous, said as such).
@@ -47,10 +31,11 @@ async fn a_scan_sized_job_runs_where_it_is_admitted_and_a_larger_one_on_the_pool
         }));
         k += 1;
     }
-    let big = client.localize(localize_req(q, &large)).await.unwrap().into_inner();
+    let big = client.localize(demo_request(q, &large, format!("q{}", q.frame))).await.unwrap().into_inner();
     assert_eq!(small.status, pb::localize_response::Status::Localised as i32, "{}", small.reason);
     assert!(!big.reason.is_empty() || big.status == small.status, "{big:?}");
-    let m = reqwest::get(s.url("/metrics")).await.unwrap().text().await.unwrap();
-    assert_eq!((jobs_on(&m, "worker"), jobs_on(&m, "pool")), (1.0, 1.0), "{m}");
+    let on = |place: &str| format!("objloc_localize_jobs_total{{runs_on=\"{place}\"}} ");
+    let (worker, pool) = (counter(&s, &on("worker")).await, counter(&s, &on("pool")).await);
+    assert_eq!((worker, pool), (1.0, 1.0));
     s.stop().await;
 }

@@ -187,7 +187,7 @@ impl Service {
 
     /// The localisation itself, on whichever thread [`Service::runs_inline`] chose.
     fn localize_job(&self, query: Query) -> Result<LocalizeAnswer, ServiceError> {
-        // A job that waited in the pool past its deadline has no caller left:
+        // A job that waited for a worker past its deadline has no caller left:
         // it gives its slot back at once instead of matching for nobody.
         self.check_deadline(query.deadline)?;
         if self.map_kind == MapKind::Landmarks {

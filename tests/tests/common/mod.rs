@@ -86,3 +86,25 @@ pub async fn upload_demo(s: &Server, demo: &Demo) -> pb::UploadResponse {
     let req = with_token(futures::stream::iter(pb_keyframes(demo)), TOKEN);
     s.admin().await.upload_keyframes(req).await.unwrap().into_inner()
 }
+
+/// The counter `name` of the server's `/metrics` (0 when absent): every line
+/// starting with it summed, so a name with its labels reads one series.
+pub async fn counter(s: &Server, name: &str) -> f64 {
+    let text = reqwest::get(s.url("/metrics")).await.unwrap().text().await.unwrap();
+    text.lines().filter(|l| l.starts_with(name)).filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok()).sum()
+}
+
+/// A Localize request of `objects` (wire13) at demo query `q`'s true fix, stated 10 m.
+pub fn demo_request(
+    q: &objloc_demo::DemoQuery,
+    objects: &objloc_core::ObjectSet,
+    request_id: String,
+) -> pb::LocalizeRequest {
+    use objloc_core::codec::{encode, Codec};
+    pb::LocalizeRequest {
+        objects: Some(pb::ObjectSet { payload: encode(objects, Codec::Wire13).unwrap().into() }),
+        fix: Some(pb::GpsFix { lat: q.lat, lon: q.lon, accuracy_m: Some(10.0), heading_deg: None }),
+        request_id,
+        ..Default::default()
+    }
+}
