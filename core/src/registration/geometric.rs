@@ -181,63 +181,7 @@ impl GeometricMatcher {
     /// anyone (the hybrid matcher passes the learned network's best scores).
     pub fn hypotheses_from(&self, query: &PreparedSet, map: &PreparedSet, candidates: &[Correspondence]) -> Matches {
         let n = candidates.len();
-        let mut g = BitGraph::new(n);
-        // Vertical slack per metre of horizontal separation.
-        let lean = self.params.max_tilt_deg.to_radians().sin();
-        // The edge rule: two correspondences may both hold when they pair
-        // distinct objects on both sides, their pairwise distances agree
-        // within the tolerance and the two query objects' centroid noise,
-        // and so do their vertical offsets. Up to 384² / 2 pairs: what each
-        // check reads is laid out per candidate once (a sixth of a keyframe
-        // query's CPU).
-        let (qi, mj): (Vec<usize>, Vec<usize>) = candidates.iter().map(|c| (c.query as usize, c.map as usize)).unzip();
-        let sigma: Vec<f64> = qi.iter().map(|&i| query.sigma_m[i]).collect();
-        // The map side's distances: its own table (a keyframe's, kept with
-        // it), else a table of the map objects the candidates name, numbered
-        // locally (a region of hundreds of landmarks has none of its own).
-        let local_table;
-        let (map_distances, ml, k): (&[f32], Cow<'_, [usize]>, usize) = match map.distance_table() {
-            Some(table) => (table, Cow::Borrowed(&mj), map.len()),
-            None => {
-                let mut local = vec![u32::MAX; map.len()];
-                let mut named: Vec<u32> = Vec::new();
-                let ml = mj
-                    .iter()
-                    .map(|&j| {
-                        if local[j] == u32::MAX {
-                            local[j] = named.len() as u32;
-                            named.push(j as u32);
-                        }
-                        local[j] as usize
-                    })
-                    .collect();
-                local_table = map.distances_among(&named);
-                (&local_table, Cow::Owned(ml), named.len())
-            }
-        };
-        let tol = self.params.distance_tol_m;
-        let (query_table, qn) = (query.distance_table(), query.len());
-        for a in 0..n {
-            let (ia, ja, sa) = (qi[a], mj[a], sigma[a]);
-            let row = &map_distances[ml[a] * k..(ml[a] + 1) * k];
-            let query_row = query_table.map(|t| &t[ia * qn..(ia + 1) * qn]);
-            // The later candidates' fields side by side (no bounds check per
-            // field: a tenth of the loop's instructions).
-            let later = qi[a + 1..].iter().zip(&mj[a + 1..]).zip(&sigma[a + 1..]).zip(&ml[a + 1..]);
-            for (b, (((&ib, &jb), &sb), &lb)) in (a + 1..).zip(later) {
-                if ia == ib || ja == jb {
-                    continue;
-                }
-                let slack = sa + sb;
-                let d_query = query_row.map_or_else(|| query.distance_m(ia, ib), |r| r[ib]);
-                if f64::from((d_query - row[lb]).abs()) > tol + slack {
-                    continue;
-                }
-                if self.vertical_consistent(query, map, (ia, ib), (ja, jb), slack, lean) {
-                    g.add_edge(a, b);
-                }
-            }
-        }
+        let g = self.consistency_graph(query, map, candidates);
         let mut allowed = vec![true; n];
         let mut out = Matches { truncated: n >= self.params.max_candidates, ..Matches::default() };
         for _ in 0..self.params.hypotheses {
@@ -264,6 +208,86 @@ impl GeometricMatcher {
         out.candidates = n;
         out
     }
+
+    /// The consistency graph over `candidates` (vertex v is candidate v):
+    /// an edge where two correspondences may both hold.
+    fn consistency_graph(&self, query: &PreparedSet, map: &PreparedSet, candidates: &[Correspondence]) -> BitGraph {
+        let n = candidates.len();
+        let mut g = BitGraph::new(n);
+        // Vertical slack per metre of horizontal separation.
+        let lean = self.params.max_tilt_deg.to_radians().sin();
+        // The edge rule: two correspondences may both hold when they pair
+        // distinct objects on both sides, their pairwise distances agree
+        // within the tolerance and the two query objects' centroid noise,
+        // and so do their vertical offsets. Up to 384² / 2 pairs (a sixth of
+        // a keyframe query's CPU).
+        let (qi, mj): (Vec<usize>, Vec<usize>) = candidates.iter().map(|c| (c.query as usize, c.map as usize)).unzip();
+        // The map side's distances: its own table (a keyframe's, kept with
+        // it), else a table of the map objects the candidates name, numbered
+        // locally (a region of hundreds of landmarks has none of its own).
+        let local_table;
+        let (map_distances, ml, k): (&[f32], Cow<'_, [usize]>, usize) = match map.distance_table() {
+            Some(table) => (table, Cow::Borrowed(&mj), map.len()),
+            None => {
+                let mut local = vec![u32::MAX; map.len()];
+                let mut named: Vec<u32> = Vec::new();
+                let ml = mj
+                    .iter()
+                    .map(|&j| {
+                        if local[j] == u32::MAX {
+                            local[j] = named.len() as u32;
+                            named.push(j as u32);
+                        }
+                        local[j] as usize
+                    })
+                    .collect();
+                local_table = map.distances_among(&named);
+                (&local_table, Cow::Owned(ml), named.len())
+            }
+        };
+        let tol = self.params.distance_tol_m;
+        let (query_table, qn) = (query.distance_table(), query.len());
+        // Candidates grouped by query object: a pair of groups shares one
+        // query distance and one slack, so what is left per pair of
+        // candidates is one map distance read and one comparison (the edge
+        // set is the same whatever order the pairs are visited in: every
+        // check is symmetric in its two candidates, to the bit).
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by_key(|&a| qi[a]);
+        let (ord_mj, ord_ml): (Vec<usize>, Vec<usize>) = order.iter().map(|&a| (mj[a], ml[a])).unzip();
+        let mut groups: Vec<(usize, usize)> = Vec::new();
+        for x in 0..n {
+            match groups.last_mut() {
+                Some((_, end)) if qi[order[*end - 1]] == qi[order[x]] => *end += 1,
+                _ => groups.push((x, x + 1)),
+            }
+        }
+        for (g1, &(s1, e1)) in groups.iter().enumerate() {
+            let ia = qi[order[s1]];
+            let sa = query.sigma_m[ia];
+            let query_row = query_table.map(|t| &t[ia * qn..(ia + 1) * qn]);
+            for &(s2, e2) in &groups[g1 + 1..] {
+                let ib = qi[order[s2]];
+                let slack = sa + query.sigma_m[ib];
+                let limit = tol + slack;
+                let d_query = query_row.map_or_else(|| query.distance_m(ia, ib), |r| r[ib]);
+                let (later_mj, later_ml) = (&ord_mj[s2..e2], &ord_ml[s2..e2]);
+                for x in s1..e1 {
+                    let ja = ord_mj[x];
+                    let row = &map_distances[ord_ml[x] * k..(ord_ml[x] + 1) * k];
+                    for (y, (&jb, &lb)) in (s2..).zip(later_mj.iter().zip(later_ml)) {
+                        if ja == jb || f64::from((d_query - row[lb]).abs()) > limit {
+                            continue;
+                        }
+                        if self.vertical_consistent(query, map, (ia, ib), (ja, jb), slack, lean) {
+                            g.add_edge(order[x], order[y]);
+                        }
+                    }
+                }
+            }
+        }
+        g
+    }
 }
 
 #[cfg(test)]
@@ -289,6 +313,43 @@ mod tests {
         let map = ObjectSet::new(map);
         let query = map.transformed(&t_map_from_query.inverse());
         (map, query)
+    }
+
+    #[test]
+    fn the_graph_holds_exactly_the_pairs_the_edge_rule_admits_in_any_candidate_order() {
+        let (map, query) = street();
+        // Some query objects moved off their truth, so the rule refuses some pairs.
+        let mut moved = query.clone();
+        for (i, o) in moved.objects.iter_mut().enumerate() {
+            o.position_m[0] += [0.0, 0.45, -0.2, 0.0, 1.1][i % 5];
+            o.position_m[2] += [0.0, 0.0, 0.5, -0.25, 0.0][i % 5];
+        }
+        let (m, q) = (PreparedSet::new(&map), PreparedSet::new(&moved));
+        let matcher = GeometricMatcher::new(GeometricParams { max_tilt_deg: 3.0, ..GeometricParams::region() });
+        let mut candidates = matcher.candidates(&q, &m);
+        // Not grouped by query object, as a total cap's sort by score leaves them.
+        candidates.reverse();
+        candidates.rotate_left(7);
+        let g = matcher.consistency_graph(&q, &m, &candidates);
+        let lean = 3f64.to_radians().sin();
+        let (mut edges, mut refused) = (0, 0);
+        for (a, ca) in candidates.iter().enumerate() {
+            for (b, cb) in candidates.iter().enumerate().filter(|(b, _)| *b != a) {
+                let (ia, ib, ja, jb) = (ca.query as usize, cb.query as usize, ca.map as usize, cb.map as usize);
+                let slack = q.sigma_m[ia] + q.sigma_m[ib];
+                let rule = ia != ib
+                    && ja != jb
+                    && f64::from((q.distance_m(ia, ib) - m.distance_m(ja, jb)).abs()) <= 0.3 + slack
+                    && matcher.vertical_consistent(&q, &m, (ia, ib), (ja, jb), slack, lean);
+                assert_eq!(g.has_edge(a, b), rule, "candidates {a} and {b}");
+                if rule {
+                    edges += 1;
+                } else if ia != ib && ja != jb {
+                    refused += 1;
+                }
+            }
+        }
+        assert!(edges > 0 && refused > 0, "{edges} edges, {refused} refused");
     }
 
     #[test]
