@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::kabsch::{kabsch_planar_weighted, kabsch_weighted};
 use super::prepared::PreparedSet;
 use super::uncertainty::Inlier;
+use crate::class::Class;
 use crate::object::Pose;
 
 /// Parameters of [`refine_icp`].
@@ -94,9 +95,73 @@ pub struct IcpResult {
 
 type Pairs = Vec<(Point3<f64>, Point3<f64>, f64)>;
 
-fn associate(query: &PreparedSet, map: &PreparedSet, pose: &Pose, gate_m: f64, params: &IcpParams) -> Pairs {
+/// What one query object's last look-up found: where the object stood, its
+/// partner there, and how near any other same-class object could be.
+#[derive(Debug, Clone, Copy)]
+struct Found {
+    at: Point3<f64>,
+    partner: Option<usize>,
+    others_beyond_m: f64,
+}
+
+/// A margin for rounding, metres (distances here carry errors of ~1e-13 m).
+const MARGIN_M: f64 = 1e-9;
+
+/// Each query object's nearest same-class map object over ICP's
+/// iterations. An iteration moves the objects by millimetres, and an object
+/// that moved by s keeps its partner while that partner is nearer than
+/// every other object's bound less s (the triangle inequality): then the
+/// answer is the partner's distance alone, the same answer a look-up gives
+/// (strictly nearest, so no tie to break); else it looks up again.
+struct Partners {
+    found: Vec<Option<Found>>,
+}
+
+impl Partners {
+    fn new(query: &PreparedSet) -> Partners {
+        Partners { found: vec![None; query.len()] }
+    }
+
+    /// The nearest object of `class` to `moved` within `gate_m` (as
+    /// [`PreparedSet::nearest_of_class_within`]) for query object `i`.
+    fn nearest(
+        &mut self,
+        map: &PreparedSet,
+        i: usize,
+        class: Class,
+        moved: &Point3<f64>,
+        gate_m: f64,
+    ) -> Option<(usize, f64)> {
+        if let Some(f) = self.found[i] {
+            let shift = (moved - f.at).norm();
+            let others_m = f.others_beyond_m - shift - MARGIN_M;
+            match f.partner {
+                Some(j) => {
+                    let d = (map.points[j] - moved).norm_squared().sqrt();
+                    if d < others_m {
+                        return (d <= gate_m).then_some((j, d));
+                    }
+                }
+                None if gate_m < others_m => return None,
+                None => {}
+            }
+        }
+        let (partner, others_beyond_m) = map.nearest_of_class_with_margin(class, moved, gate_m);
+        self.found[i] = Some(Found { at: *moved, partner: partner.map(|(j, _)| j), others_beyond_m });
+        partner
+    }
+}
+
+fn associate(
+    query: &PreparedSet,
+    map: &PreparedSet,
+    pose: &Pose,
+    gate_m: f64,
+    params: &IcpParams,
+    partners: &mut Partners,
+) -> Pairs {
     let mut pairs = Vec::with_capacity(query.len());
-    associate_into(&mut pairs, query, map, pose, gate_m, params);
+    associate_into(&mut pairs, query, map, pose, gate_m, params, partners);
     pairs
 }
 
@@ -108,11 +173,12 @@ fn associate_into(
     pose: &Pose,
     gate_m: f64,
     params: &IcpParams,
+    partners: &mut Partners,
 ) {
     pairs.clear();
-    for ((p, c), sigma) in query.points.iter().zip(&query.classes).zip(&query.sigma_m) {
+    for (i, ((p, c), sigma)) in query.points.iter().zip(&query.classes).zip(&query.sigma_m).enumerate() {
         let moved = pose * p;
-        if let Some((j, d)) = map.nearest_of_class_within(*c, &moved, gate_m) {
+        if let Some((j, d)) = partners.nearest(map, i, *c, &moved, gate_m) {
             let robust = 1.0 / (1.0 + (d / (params.cauchy_scale_of_gate * gate_m)).powi(2));
             pairs.push((*p, map.points[j], weight_of_sigma(*sigma, params) * robust));
         }
@@ -125,20 +191,21 @@ pub fn refine_icp(query: &PreparedSet, map: &PreparedSet, initial: &Pose, params
     let mut iterations = 0;
     let mut converged = false;
     let planar = params.mode != IcpMode::Full;
+    let mut partners = Partners::new(query);
     for &gate in &params.gates_m {
-        let (n, c) = run_stage(query, map, &mut pose, gate, planar, params);
+        let (n, c) = run_stage(query, map, &mut pose, gate, planar, params, &mut partners);
         iterations += n;
         converged = c;
     }
     let last_gate = params.gates_m.last().copied().unwrap_or(IcpParams::default().gates_m[2]);
     if params.mode == IcpMode::Auto
-        && associate(query, map, &pose, last_gate, params).len() >= params.full_dof_min_correspondences
+        && associate(query, map, &pose, last_gate, params, &mut partners).len() >= params.full_dof_min_correspondences
     {
-        let (n, c) = run_stage(query, map, &mut pose, last_gate, false, params);
+        let (n, c) = run_stage(query, map, &mut pose, last_gate, false, params, &mut partners);
         iterations += n;
         converged = c;
     }
-    let pairs = associate(query, map, &pose, last_gate, params);
+    let pairs = associate(query, map, &pose, last_gate, params, &mut partners);
     let wsum: f64 = pairs.iter().map(|p| p.2).sum();
     let sse: f64 = pairs.iter().map(|(q, m, w)| w * (pose * q - m).norm_squared()).sum();
     let rmse_m = if wsum > 0.0 { (sse / wsum).sqrt() } else { f64::NAN };
@@ -159,10 +226,11 @@ fn run_stage(
     gate: f64,
     planar: bool,
     params: &IcpParams,
+    partners: &mut Partners,
 ) -> (usize, bool) {
     let (mut pairs, mut levelled) = (Vec::with_capacity(query.len()), Vec::with_capacity(query.len()));
     for it in 1..=params.max_iterations_per_stage {
-        associate_into(&mut pairs, query, map, pose, gate, params);
+        associate_into(&mut pairs, query, map, pose, gate, params, partners);
         let next =
             if planar { kabsch_planar_planar_from(&pairs, pose, &mut levelled) } else { kabsch_weighted(&pairs) };
         let Some(next) = next else { return (it, false) };
@@ -244,4 +312,54 @@ pub fn count_inliers(query: &PreparedSet, map: &PreparedSet, pose: &Pose, base_m
 pub fn yaw_rad(pose: &Pose) -> f64 {
     let v: Vector3<f64> = pose.rotation * Vector3::x();
     v.y.atan2(v.x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::object::{Object, ObjectSet};
+
+    /// A street of poles and cars with repeated positions (ties) and
+    /// objects at equal distances from the walk's points.
+    fn street() -> PreparedSet {
+        let (pole, car) = (Class::from_name("pole").unwrap(), Class::from_name("car").unwrap());
+        let mut objects: Vec<Object> = (0..60)
+            .map(|i| {
+                let class = if i % 3 == 0 { car } else { pole };
+                let x = (i as f32 * 1.7) % 41.0 - 20.0;
+                let y = if i % 2 == 0 { 4.0 } else { -4.0 } + (i % 5) as f32 * 0.3;
+                Object { position_m: [x, y, 1.0], class }
+            })
+            .collect();
+        objects.extend((0..3).map(|_| Object { position_m: [0.5, 4.0, 1.0], class: pole }));
+        PreparedSet::new(&ObjectSet::new(objects))
+    }
+
+    #[test]
+    fn a_kept_partner_is_the_partner_a_look_up_finds() {
+        let map = street();
+        let pole = Class::from_name("pole").unwrap();
+        let mut partners = Partners { found: vec![None; 1] };
+        let (mut p, mut kept, mut looked) = (Point3::new(-21.0, 3.0, 1.2), 0, 0);
+        for step in 0..4000 {
+            // Millimetre steps, as ICP's iterations move an object, with a jump now and then.
+            let t = step as f64;
+            p += Vector3::new(0.004 + 0.003 * (t * 0.37).sin(), 0.002 * (t * 0.11).cos(), 0.0);
+            if step % 97 == 0 {
+                p.y = -p.y;
+            }
+            for gate in [2.0, 1.0, 0.5] {
+                let before = partners.found[0].map(|f| f.at);
+                let got = partners.nearest(&map, 0, pole, &p, gate);
+                assert_eq!(got, map.nearest_of_class_within(pole, &p, gate), "step {step} gate {gate} at {p:?}");
+                if partners.found[0].map(|f| f.at) == before {
+                    kept += 1;
+                } else {
+                    looked += 1;
+                }
+            }
+        }
+        // Both ways are exercised: answers kept without a look-up, and look-ups.
+        assert!(kept > 1000 && looked > 100, "{kept} kept, {looked} looked up");
+    }
 }

@@ -306,6 +306,41 @@ impl PreparedSet {
         out
     }
 
+    /// [`PreparedSet::nearest_of_class_within`], and how near any *other*
+    /// object of `class` can be to `p`: the second nearest's distance among
+    /// those looked at, or `max_m` (what was not looked at lies beyond it).
+    /// A point that then moves by s keeps its answer while its partner
+    /// stays nearer than that bound less s (ICP's next iteration).
+    pub fn nearest_of_class_with_margin(
+        &self,
+        class: Class,
+        p: &Point3<f64>,
+        max_m: f64,
+    ) -> (Option<(usize, f64)>, f64) {
+        let Some((_, members, grid)) = self.by_class.iter().find(|(c, _, _)| *c == class) else {
+            return (None, f64::INFINITY);
+        };
+        let mut best: Option<(usize, f64)> = None;
+        let mut second = f64::INFINITY;
+        grid.for_each_near(p, max_m, |m| {
+            let j = members[m] as usize;
+            let d2 = (self.points[j] - p).norm_squared();
+            match best {
+                Some((b, bd2)) if d2 < bd2 || (d2 == bd2 && j < b) => {
+                    second = bd2;
+                    best = Some((j, d2));
+                }
+                Some(_) => second = second.min(d2),
+                None => best = Some((j, d2)),
+            }
+        });
+        match best.map(|(j, d2)| (j, d2.sqrt())) {
+            Some((j, d)) if d <= max_m => (Some((j, d)), second.sqrt().min(max_m)),
+            // Nothing within reach: every object lies beyond it.
+            _ => (None, max_m),
+        }
+    }
+
     /// The nearest object of `class` to `p` if one lies within `max_m`:
     /// (index, distance m); of equally near ones the lowest index.
     pub fn nearest_of_class_within(&self, class: Class, p: &Point3<f64>, max_m: f64) -> Option<(usize, f64)> {
