@@ -306,8 +306,9 @@ impl PreparedSet {
         out
     }
 
-    /// [`PreparedSet::nearest_of_class_within`], and how near any *other*
-    /// object of `class` can be to `p`: the second nearest's distance among
+    /// [`PreparedSet::nearest_of_class_within`] (of equally near objects the
+    /// lowest index), and how near any *other* object of `class` can be to
+    /// `p`: the second nearest's distance among
     /// those looked at, or `max_m` (what was not looked at lies beyond it).
     /// A point that then moves by s keeps its answer while its partner
     /// stays nearer than that bound less s (ICP's next iteration).
@@ -344,16 +345,7 @@ impl PreparedSet {
     /// The nearest object of `class` to `p` if one lies within `max_m`:
     /// (index, distance m); of equally near ones the lowest index.
     pub fn nearest_of_class_within(&self, class: Class, p: &Point3<f64>, max_m: f64) -> Option<(usize, f64)> {
-        let (_, members, grid) = self.by_class.iter().find(|(c, _, _)| *c == class)?;
-        let mut best: Option<(usize, f64)> = None;
-        grid.for_each_near(p, max_m, |m| {
-            let j = members[m] as usize;
-            let d2 = (self.points[j] - p).norm_squared();
-            if best.is_none_or(|(b, bd2)| d2 < bd2 || (d2 == bd2 && j < b)) {
-                best = Some((j, d2));
-            }
-        });
-        best.map(|(j, d2)| (j, d2.sqrt())).filter(|(_, d)| *d <= max_m)
+        self.nearest_of_class_with_margin(class, p, max_m).0
     }
 
     /// Each class present, with the indices of its objects.
