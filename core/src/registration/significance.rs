@@ -237,12 +237,23 @@ pub fn log10_tail(p: &[f64], k: usize) -> f64 {
         return f64::NEG_INFINITY;
     }
     // dist[j] = P(exactly j so far), j < k; the mass reaching k is accumulated.
-    let mut dist = vec![0.0f64; k];
+    // On the stack for the counts a query has (the test runs per k and per
+    // pose: an allocation each adds up).
+    let mut on_stack = [0.0f64; 64];
+    let mut on_heap = Vec::new();
+    let dist: &mut [f64] = if k <= on_stack.len() {
+        &mut on_stack[..k]
+    } else {
+        on_heap.resize(k, 0.0);
+        &mut on_heap
+    };
     dist[0] = 1.0;
     let mut reached = 0.0f64;
-    for &pi in p {
+    for (t, &pi) in p.iter().enumerate() {
         reached += dist[k - 1] * pi;
-        for j in (1..k).rev() {
+        // After t units at most t successes: dist[j > t] is still 0, and
+        // stays 0 where dist[j − 1] is too, so only j ≤ t + 1 can change.
+        for j in (1..k.min(t + 2)).rev() {
             dist[j] = dist[j] * (1.0 - pi) + dist[j - 1] * pi;
         }
         dist[0] *= 1.0 - pi;
@@ -588,6 +599,35 @@ mod tests {
         assert_eq!(log10_tail(&p, 0), 0.0);
         assert_eq!(log10_tail(&p, 11), f64::NEG_INFINITY);
         assert!((log10_tail(&p, 10) - 10.0 * 0.1f64.log10()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_tail_skips_only_counts_that_cannot_be_reached_yet() {
+        // The full recursion over every count, as written before the skip.
+        fn full(p: &[f64], k: usize) -> f64 {
+            let mut dist = vec![0.0f64; k];
+            dist[0] = 1.0;
+            let mut reached = 0.0f64;
+            for &pi in p {
+                reached += dist[k - 1] * pi;
+                for j in (1..k).rev() {
+                    dist[j] = dist[j] * (1.0 - pi) + dist[j - 1] * pi;
+                }
+                dist[0] *= 1.0 - pi;
+            }
+            if reached > 0.0 {
+                reached.log10()
+            } else {
+                f64::NEG_INFINITY
+            }
+        }
+        // Chances spread over decades, counts past the stack's 64 included.
+        let p: Vec<f64> = (0..90).map(|i| ((i as f64 * 0.618).fract() * 0.3 + 1e-4).min(1.0)).collect();
+        for n in [1, 2, 5, 17, 64, 65, 90] {
+            for k in 1..=n {
+                assert_eq!(log10_tail(&p[..n], k).to_bits(), full(&p[..n], k).to_bits(), "n {n} k {k}");
+            }
+        }
     }
 
     use crate::class::Class;
