@@ -603,29 +603,27 @@ mod tests {
 
     #[test]
     fn the_tail_skips_only_counts_that_cannot_be_reached_yet() {
-        // The full recursion over every count, as written before the skip.
+        // P(X ≥ k) by the full recursion: every count updated at every unit,
+        // from a copy of the last unit's.
         fn full(p: &[f64], k: usize) -> f64 {
             let mut dist = vec![0.0f64; k];
             dist[0] = 1.0;
-            let mut reached = 0.0f64;
+            let mut at_least_k = 0.0f64;
             for &pi in p {
-                reached += dist[k - 1] * pi;
-                for j in (1..k).rev() {
-                    dist[j] = dist[j] * (1.0 - pi) + dist[j - 1] * pi;
+                at_least_k += dist[k - 1] * pi;
+                let last = dist.clone();
+                dist[0] = last[0] * (1.0 - pi);
+                for j in 1..k {
+                    dist[j] = last[j] * (1.0 - pi) + last[j - 1] * pi;
                 }
-                dist[0] *= 1.0 - pi;
             }
-            if reached > 0.0 {
-                reached.log10()
-            } else {
-                f64::NEG_INFINITY
-            }
+            at_least_k
         }
         // Chances spread over decades, counts past the stack's 64 included.
         let p: Vec<f64> = (0..90).map(|i| ((i as f64 * 0.618).fract() * 0.3 + 1e-4).min(1.0)).collect();
         for n in [1, 2, 5, 17, 64, 65, 90] {
             for k in 1..=n {
-                assert_eq!(log10_tail(&p[..n], k).to_bits(), full(&p[..n], k).to_bits(), "n {n} k {k}");
+                assert_eq!(log10_tail(&p[..n], k).to_bits(), full(&p[..n], k).log10().to_bits(), "n {n} k {k}");
             }
         }
     }
