@@ -52,7 +52,7 @@ for m in "landmarks" "keyframes --keyframe-spacing-m 2"; do
   echo; echo "## Map localisation: kitti00 first drive as a $m map, second-drive queries (GPS σ 3 m, no heading)"
   # shellcheck disable=SC2086
   $bin eval-map --dataset $fx/objects/kitti00 --map-frames 628-1424 --query-frames 3578-4396 --map $m \
-    --json "out/eval_map_${m%% *}.json" --plot "out/eval_map_${m%% *}.png"
+    --json "out/eval_map_${m%% *}.json" --plot "out/eval_map_${m%% *}.png" --queries-out "out/eval_map_${m%% *}.csv"
 done
 echo; echo "## Fixes that lie: every fix 20 m off while stating 3 m (an urban canyon), then with the vehicle's roll/pitch"
 $bin eval-map --dataset $fx/objects/kitti00 --map-frames 628-1424 --query-frames 3578-4396 --fix-error-m 20 \

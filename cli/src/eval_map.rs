@@ -126,6 +126,10 @@ pub struct Args {
     /// JSON report.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// One CSV row per query (frame, where it is, the answer or the server's
+    /// reason, errors, support, stages, time): which frames a change loses.
+    #[arg(long)]
+    queries_out: Option<PathBuf>,
 }
 
 /// `--map`.
@@ -534,6 +538,9 @@ async fn run_async(args: Args) -> Result<()> {
         report[k] = v;
     }
     println!("{}", serde_json::to_string_pretty(&report)?);
+    if let Some(p) = &args.queries_out {
+        std::fs::write(p, queries_csv(&outcomes)).with_context(|| format!("writing {}", p.display()))?;
+    }
     if let Some(p) = &args.json {
         std::fs::write(p, serde_json::to_string_pretty(&report)? + "\n").with_context(|| p.display().to_string())?;
     }
@@ -574,6 +581,39 @@ fn landmarks_by_class(
             .map(|(k, v)| (k.to_string(), json!({"landmarks": v.len(), "spread_m_median": median(&v)})))
             .collect(),
     ))
+}
+
+/// `--queries-out`: a header and one row per query, in frame order.
+fn queries_csv(outcomes: &[Outcome]) -> String {
+    use std::fmt::Write as _;
+    let mut s = String::from(
+        "frame,place,localised,reason,rte_m,rre_deg,rte_planar_m,rre_yaw_deg,fix_error_m,fix_inconsistent,inliers,stages,log10_nfa,ms\n",
+    );
+    for o in outcomes {
+        let place = match o.place {
+            Place::OnMap => "on_map",
+            Place::OffMap => "off_map",
+            Place::Between => "between",
+        };
+        let e = o.error.map_or(",,,".to_string(), |e| {
+            format!("{:.4},{:.4},{:.4},{:.4}", e.rte_3d_m, e.rre_3d_deg, e.rte_planar_m, e.rre_yaw_deg)
+        });
+        // A reason is prose (commas included): quoted, its quotes doubled (RFC 4180).
+        let reason = o.reason.as_deref().map_or(String::new(), |r| format!("\"{}\"", r.replace('"', "\"\"")));
+        let nfa = if o.log10_nfa.is_finite() { format!("{:.3}", o.log10_nfa) } else { String::new() };
+        let _ = writeln!(
+            s,
+            "{},{place},{},{reason},{e},{:.2},{},{},{},{nfa},{:.3}",
+            o.frame,
+            o.error.is_some(),
+            o.fix_error_m,
+            o.fix_inconsistent,
+            o.inliers,
+            o.stages,
+            o.ms
+        );
+    }
+    s
 }
 
 /// A reason's kind: its text with every number replaced by `N`, so that
@@ -756,5 +796,42 @@ mod tests {
         assert_eq!(parse_ranges("7").unwrap(), vec![(7, 7)]);
         assert!(parse_ranges("9-3").unwrap_err().to_string().contains("9 > 3"));
         assert!(parse_ranges("a-3").is_err());
+    }
+
+    #[test]
+    fn the_queries_csv_has_a_row_per_query_and_quotes_the_reasons() {
+        let answered = Outcome {
+            frame: 3600,
+            truth_xy: (1.0, 2.0),
+            place: Place::OnMap,
+            error: Some(PoseError { rte_3d_m: 0.2, rre_3d_deg: 0.5, rte_planar_m: 0.1, rre_yaw_deg: 0.25 }),
+            estimate_xy: Some((1.1, 2.0)),
+            fix_error_m: 2.5,
+            reason: None,
+            fix_inconsistent: false,
+            inliers: 14,
+            stages: 1,
+            log10_nfa: -7.25,
+            ms: 0.8,
+        };
+        let refused = Outcome {
+            frame: 3814,
+            error: None,
+            estimate_xy: None,
+            reason: Some("support could be \"chance\" (searched 2 stages, up to 134 m)".into()),
+            log10_nfa: f64::INFINITY,
+            place: Place::OffMap,
+            ..answered
+        };
+        let csv = queries_csv(&[answered, refused]);
+        let rows: Vec<&str> = csv.lines().collect();
+        assert_eq!(rows.len(), 3);
+        let columns = rows[0].split(',').count();
+        assert_eq!(columns, 14);
+        assert_eq!(rows[1], "3600,on_map,true,,0.2000,0.5000,0.1000,0.2500,2.50,false,14,1,-7.250,0.800");
+        assert_eq!(
+            rows[2],
+            "3814,off_map,false,\"support could be \"\"chance\"\" (searched 2 stages, up to 134 m)\",,,,,2.50,false,14,1,,0.800"
+        );
     }
 }
