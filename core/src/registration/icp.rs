@@ -107,37 +107,35 @@ struct Found {
 /// A margin for rounding, metres (distances here carry errors of ~1e-13 m).
 const MARGIN_M: f64 = 1e-9;
 
-/// Each query object's nearest same-class map object over ICP's
-/// iterations. An iteration moves the objects by millimetres, and an object
-/// that moved by s keeps its partner while that partner is nearer than
-/// every other object's bound less s (the triangle inequality): then the
-/// answer is the partner's distance alone, the same answer a look-up gives
-/// (strictly nearest, so no tie to break); else it looks up again.
-struct Partners {
+/// ICP's association of `query` with `map`: each query object's nearest
+/// same-class map object, kept over the iterations. An iteration moves the
+/// objects by millimetres, and an object that moved by s keeps its partner
+/// while that partner is nearer than every other object's bound less s (the
+/// triangle inequality): then the answer is the partner's distance alone,
+/// the same answer a look-up gives (strictly nearest, so no tie to break);
+/// else it looks up again.
+struct Association<'a> {
+    query: &'a PreparedSet,
+    map: &'a PreparedSet,
+    params: &'a IcpParams,
+    /// Per query object: its last look-up.
     found: Vec<Option<Found>>,
 }
 
-impl Partners {
-    fn new(query: &PreparedSet) -> Partners {
-        Partners { found: vec![None; query.len()] }
+impl<'a> Association<'a> {
+    fn new(query: &'a PreparedSet, map: &'a PreparedSet, params: &'a IcpParams) -> Association<'a> {
+        Association { query, map, params, found: vec![None; query.len()] }
     }
 
     /// The nearest object of `class` to `moved` within `gate_m` (as
     /// [`PreparedSet::nearest_of_class_within`]) for query object `i`.
-    fn nearest(
-        &mut self,
-        map: &PreparedSet,
-        i: usize,
-        class: Class,
-        moved: &Point3<f64>,
-        gate_m: f64,
-    ) -> Option<(usize, f64)> {
+    fn nearest(&mut self, i: usize, class: Class, moved: &Point3<f64>, gate_m: f64) -> Option<(usize, f64)> {
         if let Some(f) = self.found[i] {
             let shift = (moved - f.at).norm();
             let others_m = f.others_beyond_m - shift - MARGIN_M;
             match f.partner {
                 Some(j) => {
-                    let d = (map.points[j] - moved).norm_squared().sqrt();
+                    let d = (self.map.points[j] - moved).norm_squared().sqrt();
                     if d < others_m {
                         return (d <= gate_m).then_some((j, d));
                     }
@@ -146,41 +144,28 @@ impl Partners {
                 None => {}
             }
         }
-        let (partner, others_beyond_m) = map.nearest_of_class_with_margin(class, moved, gate_m);
+        let (partner, others_beyond_m) = self.map.nearest_of_class_with_margin(class, moved, gate_m);
         self.found[i] = Some(Found { at: *moved, partner: partner.map(|(j, _)| j), others_beyond_m });
         partner
     }
-}
 
-fn associate(
-    query: &PreparedSet,
-    map: &PreparedSet,
-    pose: &Pose,
-    gate_m: f64,
-    params: &IcpParams,
-    partners: &mut Partners,
-) -> Pairs {
-    let mut pairs = Vec::with_capacity(query.len());
-    associate_into(&mut pairs, query, map, pose, gate_m, params, partners);
-    pairs
-}
+    /// The pairs under `pose` within `gate_m`: (query object, its partner, weight).
+    fn pairs(&mut self, pose: &Pose, gate_m: f64) -> Pairs {
+        let mut pairs = Vec::with_capacity(self.query.len());
+        self.pairs_into(&mut pairs, pose, gate_m);
+        pairs
+    }
 
-/// [`associate`] into `pairs` (cleared first): an iteration's buffer reused by the next.
-fn associate_into(
-    pairs: &mut Pairs,
-    query: &PreparedSet,
-    map: &PreparedSet,
-    pose: &Pose,
-    gate_m: f64,
-    params: &IcpParams,
-    partners: &mut Partners,
-) {
-    pairs.clear();
-    for (i, ((p, c), sigma)) in query.points.iter().zip(&query.classes).zip(&query.sigma_m).enumerate() {
-        let moved = pose * p;
-        if let Some((j, d)) = partners.nearest(map, i, *c, &moved, gate_m) {
-            let robust = 1.0 / (1.0 + (d / (params.cauchy_scale_of_gate * gate_m)).powi(2));
-            pairs.push((*p, map.points[j], weight_of_sigma(*sigma, params) * robust));
+    /// [`Association::pairs`] into `pairs` (cleared first): an iteration's buffer reused by the next.
+    fn pairs_into(&mut self, pairs: &mut Pairs, pose: &Pose, gate_m: f64) {
+        pairs.clear();
+        let (query, params) = (self.query, self.params);
+        for (i, ((p, c), sigma)) in query.points.iter().zip(&query.classes).zip(&query.sigma_m).enumerate() {
+            let moved = pose * p;
+            if let Some((j, d)) = self.nearest(i, *c, &moved, gate_m) {
+                let robust = 1.0 / (1.0 + (d / (params.cauchy_scale_of_gate * gate_m)).powi(2));
+                pairs.push((*p, self.map.points[j], weight_of_sigma(*sigma, params) * robust));
+            }
         }
     }
 }
@@ -191,21 +176,20 @@ pub fn refine_icp(query: &PreparedSet, map: &PreparedSet, initial: &Pose, params
     let mut iterations = 0;
     let mut converged = false;
     let planar = params.mode != IcpMode::Full;
-    let mut partners = Partners::new(query);
+    let mut association = Association::new(query, map, params);
     for &gate in &params.gates_m {
-        let (n, c) = run_stage(query, map, &mut pose, gate, planar, params, &mut partners);
+        let (n, c) = run_stage(&mut association, &mut pose, gate, planar);
         iterations += n;
         converged = c;
     }
     let last_gate = params.gates_m.last().copied().unwrap_or(IcpParams::default().gates_m[2]);
-    if params.mode == IcpMode::Auto
-        && associate(query, map, &pose, last_gate, params, &mut partners).len() >= params.full_dof_min_correspondences
+    if params.mode == IcpMode::Auto && association.pairs(&pose, last_gate).len() >= params.full_dof_min_correspondences
     {
-        let (n, c) = run_stage(query, map, &mut pose, last_gate, false, params, &mut partners);
+        let (n, c) = run_stage(&mut association, &mut pose, last_gate, false);
         iterations += n;
         converged = c;
     }
-    let pairs = associate(query, map, &pose, last_gate, params, &mut partners);
+    let pairs = association.pairs(&pose, last_gate);
     let wsum: f64 = pairs.iter().map(|p| p.2).sum();
     let sse: f64 = pairs.iter().map(|(q, m, w)| w * (pose * q - m).norm_squared()).sum();
     let rmse_m = if wsum > 0.0 { (sse / wsum).sqrt() } else { f64::NAN };
@@ -219,18 +203,11 @@ pub fn refine_icp(query: &PreparedSet, map: &PreparedSet, initial: &Pose, params
     }
 }
 
-fn run_stage(
-    query: &PreparedSet,
-    map: &PreparedSet,
-    pose: &mut Pose,
-    gate: f64,
-    planar: bool,
-    params: &IcpParams,
-    partners: &mut Partners,
-) -> (usize, bool) {
-    let (mut pairs, mut levelled) = (Vec::with_capacity(query.len()), Vec::with_capacity(query.len()));
+fn run_stage(association: &mut Association, pose: &mut Pose, gate: f64, planar: bool) -> (usize, bool) {
+    let (params, n) = (association.params, association.query.len());
+    let (mut pairs, mut levelled) = (Vec::with_capacity(n), Vec::with_capacity(n));
     for it in 1..=params.max_iterations_per_stage {
-        associate_into(&mut pairs, query, map, pose, gate, params, partners);
+        association.pairs_into(&mut pairs, pose, gate);
         let next =
             if planar { kabsch_planar_planar_from(&pairs, pose, &mut levelled) } else { kabsch_weighted(&pairs) };
         let Some(next) = next else { return (it, false) };
@@ -339,7 +316,9 @@ mod tests {
     fn a_kept_partner_is_the_partner_a_look_up_finds() {
         let map = street();
         let pole = Class::from_name("pole").unwrap();
-        let mut partners = Partners { found: vec![None; 1] };
+        let one = PreparedSet::new(&ObjectSet::new(vec![Object { position_m: [0.0, 0.0, 1.0], class: pole }]));
+        let params = IcpParams::default();
+        let mut partners = Association::new(&one, &map, &params);
         let (mut p, mut kept, mut looked) = (Point3::new(-21.0, 3.0, 1.2), 0, 0);
         for step in 0..4000 {
             // Millimetre steps, as ICP's iterations move an object, with a jump now and then.
@@ -350,7 +329,7 @@ mod tests {
             }
             for gate in [2.0, 1.0, 0.5] {
                 let before = partners.found[0].map(|f| f.at);
-                let got = partners.nearest(&map, 0, pole, &p, gate);
+                let got = partners.nearest(0, pole, &p, gate);
                 assert_eq!(got, map.nearest_of_class_within(pole, &p, gate), "step {step} gate {gate} at {p:?}");
                 if partners.found[0].map(|f| f.at) == before {
                     kept += 1;

@@ -1,10 +1,11 @@
 //! A fair share of the matching work (issue 26): localisations run on at
 //! most `workers` threads at once (the cores: more would only share them;
 //! a scan-sized job on the async worker that admitted it, a larger one on
-//! the blocking pool — `Settings::inline_max_objects`), and what waits is served round-robin by client — a client
-//! being its verified key ([`super::auth::ClientKey`]: a checked token, else
-//! the peer address). A client within its share (`max_per_client` jobs
-//! admitted, running or waiting) is admitted while fewer than twice
+//! the blocking pool — `Settings::inline_max_objects`), and what waits is
+//! served round-robin by client — a client being its verified key
+//! ([`super::auth::ClientKey`]: a checked token, else the peer address). A
+//! client within its share (`max_per_client` jobs admitted, running or
+//! waiting) is admitted while fewer than twice
 //! `max_admitted` are (the memory bound); beyond its share only while fewer
 //! than `max_admitted` are — capacity no one else is using. A client alone
 //! may thus use it all, and a newcomer still gets in and is served in its
