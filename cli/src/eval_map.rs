@@ -29,7 +29,7 @@ use objloc_core::metrics::{median, percentile, pose_error, recall, PoseError, TH
 use objloc_core::world_change::WorldChange;
 use objloc_core::{ObjectSet, Pose};
 use objloc_server::service::{
-    Attitude, Caller, Fix, JsonObject, LocalizeRequest, ObjectsPayload, QueryWindow, Service,
+    heading_deg, Attitude, Caller, Fix, JsonObject, LocalizeRequest, ObjectsPayload, QueryWindow, Service,
 };
 use objloc_server::settings::{MapKind, Settings};
 use objloc_server::store::{MapStore, SledStore};
@@ -90,6 +90,12 @@ pub struct Args {
     /// N(0, S) degrees each, drawn from seed and frame), as an IMU gives them.
     #[arg(long)]
     attitude_sigma_deg: Option<f64>,
+    /// Each fix carries the vehicle's heading (a GNSS course over ground, as
+    /// a moving vehicle's receiver gives it): from poses.csv + N(0, S)
+    /// degrees, drawn from seed and frame; the server refuses a pose turned
+    /// more than 3 of its `heading_sigma_deg` from it.
+    #[arg(long)]
+    fix_heading_sigma_deg: Option<f64>,
     /// Change the query frames' world: `vehicles_dropped=P`, `vehicles_moved=P`
     /// (`vehicles_moved_m=A-B`), `row_shift=P`, `dropout=P`, `spurious=P`,
     /// comma-separated (DESIGN.md; drawn per physical object from the seed).
@@ -215,6 +221,9 @@ async fn run_async(args: Args) -> Result<()> {
     }
     if !(0.0..=1.0).contains(&args.fix_outlier_rate) {
         bail!("--fix-outlier-rate must be a share in [0, 1]");
+    }
+    if args.fix_heading_sigma_deg.is_some_and(|s| !(s.is_finite() && s >= 0.0)) {
+        bail!("--fix-heading-sigma-deg must be an angle ≥ 0");
     }
     let parse_change = |spec: &Option<String>, flag: &str| -> Result<WorldChange> {
         spec.as_deref()
@@ -369,6 +378,7 @@ async fn run_async(args: Args) -> Result<()> {
         let seed = args.seed;
         let (fix_error_m, fix_outlier_rate) = (args.fix_error_m, args.fix_outlier_rate);
         let attitude_sigma = args.attitude_sigma_deg;
+        let heading_sigma = args.fix_heading_sigma_deg;
         async move {
             let t = truth.translation.vector;
             let d = map_xy.iter().map(|&(x, y)| (x - t.x).hypot(y - t.y)).fold(f64::INFINITY, f64::min);
@@ -383,7 +393,12 @@ async fn run_async(args: Args) -> Result<()> {
             let (lat, lon) = world.to_geodetic(fe, fn_);
             let request = LocalizeRequest {
                 objects: json_objects(&set),
-                fix: Some(Fix { lat, lon, accuracy_m: Some(sigma), heading_deg: None }),
+                fix: Some(Fix {
+                    lat,
+                    lon,
+                    accuracy_m: Some(sigma),
+                    heading_deg: heading_sigma.map(|s| fix_heading_deg(seed, frame, &truth, s)),
+                }),
                 request_id: format!("eval-map-{frame}"),
                 timestamp_ns: None,
                 extraction_fingerprint: None,
@@ -508,6 +523,7 @@ async fn run_async(args: Args) -> Result<()> {
         "fix_error_m": args.fix_error_m,
         "fix_outlier_rate": args.fix_outlier_rate,
         "attitude_sigma_deg": args.attitude_sigma_deg,
+        "fix_heading_sigma_deg": args.fix_heading_sigma_deg,
         "on_map_fix_inconsistent": on.iter().filter(|o| o.fix_inconsistent).count(),
         "seed": args.seed,
     });
@@ -693,6 +709,15 @@ fn imu_attitude(seed: u64, frame: u32, t_world_from_lidar: &Pose, sigma_deg: f64
     }
 }
 
+/// The compass heading a GNSS receiver would give of a frame's world pose
+/// (its course over ground), + N(0, σ) degrees from (seed, frame) — a
+/// stream of its own, so the fix's and the attitude's draws stay as they are.
+fn fix_heading_deg(seed: u64, frame: u32, t_world_from_lidar: &Pose, sigma_deg: f64) -> f64 {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x4ead_1e55);
+    rng.set_stream(u64::from(frame));
+    (heading_deg(t_world_from_lidar) + sigma_deg * gaussian(&mut rng)).rem_euclid(360.0)
+}
+
 /// Length of a trajectory, km.
 fn trajectory_km(poses: &[Pose]) -> f64 {
     poses.windows(2).map(|w| (w[1].translation.vector - w[0].translation.vector).norm()).sum::<f64>() / 1000.0
@@ -789,6 +814,26 @@ fn keyframe(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_fix_heading_is_the_pose_s_compass_heading_with_its_noise() {
+        use nalgebra::{Translation3, UnitQuaternion};
+        // x axis (forward) pointing north-east: compass 45°.
+        let pose = Pose::from_parts(
+            Translation3::new(1.0, 2.0, 0.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_4),
+        );
+        assert!((fix_heading_deg(7, 3600, &pose, 0.0) - 45.0).abs() < 1e-9);
+        // Drawn from (seed, frame) alone: the same twice, another per frame.
+        assert_eq!(fix_heading_deg(7, 3600, &pose, 10.0), fix_heading_deg(7, 3600, &pose, 10.0));
+        let errors: Vec<f64> = (0..2000).map(|f| fix_heading_deg(7, f, &pose, 10.0) - 45.0).collect();
+        let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+        let sd = (errors.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / errors.len() as f64).sqrt();
+        assert!(mean.abs() < 1.0 && (sd - 10.0).abs() < 1.0, "mean {mean:.2}°, σ {sd:.2}°");
+        // Kept in [0, 360) across north.
+        let north = Pose::identity() * UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        assert!((0..200).all(|f| (0.0..360.0).contains(&fix_heading_deg(1, f, &north, 10.0))));
+    }
 
     #[test]
     fn ranges_parse_and_bad_ones_are_named() {

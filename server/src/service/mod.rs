@@ -45,6 +45,7 @@ pub use admin::{Readiness, TileDetail};
 pub use answer::{LocalizeAnswer, Region, Stats, Times, UploadOutcome};
 pub use auth::{Actor, Caller};
 pub use drives::DriveTotals;
+pub use localize::heading_deg;
 pub use prior::Prior;
 pub use request::{
     Attitude, Fix, JsonObject, KeyframeRequest, LocalizeRequest, ObjectsPayload, QueryWindow, StreamOdometry,
