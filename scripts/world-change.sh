@@ -61,7 +61,7 @@ window_m = sys.argv[1]
 seeds, directions = sys.argv[2].split(), sys.argv[3].split()
 names = [s.split('|')[0] for s in sys.argv[4:]]
 load = lambda seed, direction, i, mode: json.load(open(f"out/world-change/{seed}-{direction}-{i}-{mode}.json"))
-rows, out = [], []
+out = []
 print(f"| query drive's world | single scan: on-map @0.5 m · wrong · off-map wrong | {window_m} m window: on-map @0.5 m · wrong · off-map wrong | window objects · bytes |")
 print("|---|---|---|---|")
 for i, name in enumerate(names):
@@ -70,8 +70,7 @@ for i, name in enumerate(names):
     print(f"| {name} | {cell(s)} | {cell(w)} | {w['query_objects_median']:.0f} · {w['query_bytes_median']:.0f} B |")
     out.append({"scenario": name, "single": s, "window": w})
 json.dump(out, open("out/world-change.json", "w"), indent=1)
-wrong = sum(r[m]["wrong_confident"] + r[m]["off_map_wrong"] for r in out for m in ("window",))
-print(f"\nwindows (seed {seeds[0]}, forward): {wrong} wrong answers over all scenarios")
+print()
 # Every seed and direction: the wrong answers (on and off the map) per mode,
 # and which scenarios gave them.
 for seed in seeds:

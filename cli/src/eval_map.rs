@@ -679,8 +679,7 @@ pub(crate) fn simulated_fix(
     outlier_rate: f64,
 ) -> (f64, f64) {
     use rand::Rng;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream(u64::from(frame));
+    let mut rng = frame_rng(seed, frame);
     let noise = (sigma_m * gaussian(&mut rng), sigma_m * gaussian(&mut rng));
     // Drawn whatever the flags, so a frame's draws never depend on them.
     let (outlier, outlier_m, bearing) = (
@@ -695,12 +694,19 @@ pub(crate) fn simulated_fix(
     }
 }
 
+/// A frame's own random stream of `seed`: its draws depend on (seed, frame)
+/// alone, whatever else a run draws or in which order frames run.
+fn frame_rng(seed: u64, frame: u32) -> rand_chacha::ChaCha8Rng {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(u64::from(frame));
+    rng
+}
+
 /// The roll and pitch an IMU would give of a frame's world pose, each +
 /// N(0, σ) degrees from (seed, frame) — a stream of its own, so the fix's
 /// draws stay as they are.
 fn imu_attitude(seed: u64, frame: u32, t_world_from_lidar: &Pose, sigma_deg: f64) -> Attitude {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x1a77_17de);
-    rng.set_stream(u64::from(frame));
+    let mut rng = frame_rng(seed ^ 0x1a77_17de, frame);
     let (roll, pitch, _) = t_world_from_lidar.rotation.euler_angles();
     Attitude {
         roll_deg: roll.to_degrees() + sigma_deg * gaussian(&mut rng),
@@ -713,8 +719,7 @@ fn imu_attitude(seed: u64, frame: u32, t_world_from_lidar: &Pose, sigma_deg: f64
 /// (its course over ground), + N(0, σ) degrees from (seed, frame) — a
 /// stream of its own, so the fix's and the attitude's draws stay as they are.
 fn fix_heading_deg(seed: u64, frame: u32, t_world_from_lidar: &Pose, sigma_deg: f64) -> f64 {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x4ead_1e55);
-    rng.set_stream(u64::from(frame));
+    let mut rng = frame_rng(seed ^ 0x4ead_1e55, frame);
     (heading_deg(t_world_from_lidar) + sigma_deg * gaussian(&mut rng)).rem_euclid(360.0)
 }
 
